@@ -1,0 +1,57 @@
+//! The `planecal` binary: one build, every role as a subcommand.
+
+use clap::{Parser, Subcommand};
+use planecal::cli;
+use std::process::ExitCode;
+
+#[derive(Debug, Parser)]
+#[command(name = "planecal", version, about = "LiDAR–camera extrinsic calibration from a hand-held checkerboard")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Decode a recording or an image and print what planecal sees in it, as JSON.
+    #[command(subcommand)]
+    Inspect(Inspect),
+    /// Benchmarks, runnable on the target computer.
+    #[command(subcommand)]
+    Bench(Bench),
+}
+
+#[derive(Debug, Subcommand)]
+enum Inspect {
+    /// One JSON object per LiDAR frame of a capture.
+    Lidar(cli::inspect_lidar::Args),
+}
+
+#[derive(Debug, Subcommand)]
+enum Bench {
+    /// Decoding throughput: capture → scan → xyz.
+    Lidar(cli::bench_lidar::Args),
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("PLANECAL_LOG")
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Command::Inspect(Inspect::Lidar(a)) => cli::inspect_lidar::run(a),
+        Command::Bench(Bench::Lidar(a)) => cli::bench_lidar::run(a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            // One line: the chain of contexts, outermost first.
+            eprintln!("planecal: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
