@@ -25,4 +25,9 @@
 //! - **Covariances** of poses are 6×6 in the order [rotation vector (rad), translation (m)], for a
 //!   perturbation applied on the left: `T' = exp(δ) · T`.
 
+pub mod board;
+pub mod camera;
 pub mod cli;
+pub mod geometry;
+pub mod lidar;
+pub mod solve;

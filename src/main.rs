@@ -5,7 +5,11 @@ use planecal::cli;
 use std::process::ExitCode;
 
 #[derive(Debug, Parser)]
-#[command(name = "planecal", version, about = "LiDAR–camera extrinsic calibration from a hand-held checkerboard")]
+#[command(
+    name = "planecal",
+    version,
+    about = "LiDAR–camera extrinsic calibration from a hand-held checkerboard"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -25,12 +29,16 @@ enum Command {
 enum Inspect {
     /// One JSON object per LiDAR frame of a capture.
     Lidar(cli::inspect_lidar::Args),
+    /// Find the checkerboard in one image and print its corners and pose.
+    Board(cli::inspect_board::Args),
 }
 
 #[derive(Debug, Subcommand)]
 enum Bench {
     /// Decoding throughput: capture → scan → xyz.
     Lidar(cli::bench_lidar::Args),
+    /// Checkerboard detection: ms per image, corner error, against OpenCV.
+    Board(cli::bench_board::Args),
 }
 
 fn main() -> ExitCode {
@@ -44,7 +52,9 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Inspect(Inspect::Lidar(a)) => cli::inspect_lidar::run(a),
+        Command::Inspect(Inspect::Board(a)) => cli::inspect_board::run(a),
         Command::Bench(Bench::Lidar(a)) => cli::bench_lidar::run(a),
+        Command::Bench(Bench::Board(a)) => cli::bench_board::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
