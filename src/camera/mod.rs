@@ -1,6 +1,10 @@
 //! The camera model: lens models (project, unproject, Jacobians), intrinsics files, and the board
 //! pose from detected corners (planar PnP with covariance).
 
+pub mod lens;
+
+pub use lens::{CameraModel, CameraModelError, Distortion};
+
 use nalgebra::{Matrix2x3, Vector2, Vector3};
 
 /// Why a pixel could not be turned back into a ray.
