@@ -1,8 +1,10 @@
 //! The camera model: lens models (project, unproject, Jacobians), intrinsics files, and the board
 //! pose from detected corners (planar PnP with covariance).
 
+pub mod intrinsics;
 pub mod lens;
 
+pub use intrinsics::{CameraIntrinsics, IntrinsicsError, load_intrinsics};
 pub use lens::{CameraModel, CameraModelError, Distortion};
 
 use nalgebra::{Matrix2x3, Vector2, Vector3};
@@ -44,4 +46,16 @@ pub trait Projection: Send + Sync + std::fmt::Debug {
 
     /// Image size in pixels, [width, height].
     fn image_size(&self) -> [u32; 2];
+}
+
+/// The shared third-party test data (`../shared/data` beside the checkout; `/work/shared/data`
+/// from a worktree elsewhere).
+#[cfg(test)]
+pub(crate) fn shared_data_dir() -> std::path::PathBuf {
+    let beside = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data");
+    if beside.is_dir() {
+        beside
+    } else {
+        std::path::PathBuf::from("/work/shared/data")
+    }
 }
