@@ -3,9 +3,13 @@
 
 pub mod intrinsics;
 pub mod lens;
+pub mod pnp;
 
 pub use intrinsics::{CameraIntrinsics, IntrinsicsError, load_intrinsics};
 pub use lens::{CameraModel, CameraModelError, Distortion};
+pub use pnp::{
+    AlternativePose, BoardPose, PixelNoise, PlaneInCamera, PnpError, estimate_board_pose,
+};
 
 use nalgebra::{Matrix2x3, Vector2, Vector3};
 

@@ -8,6 +8,13 @@ interior pixels with their undistorted normalised coordinates from cv2.undistort
 cv2.fisheye.undistortPoints, iterated to convergence (OpenCV's default of 5 / 10 iterations does
 not converge for strong distortion).
 
+It also writes opencv_pnp_reference.json: OpenCV's board poses for the shared checkerboard images,
+from the corners in ../shared/data/checkerboards/opencv_reference_corners.json
+(findChessboardCorners+cornerSubPix): for the pinhole images cv2.solvePnP (SOLVEPNP_IPPE) refined by
+cv2.solvePnPRefineLM to convergence (the minimum of the pixel reprojection error, the cost planecal's
+PnP minimises too), for the fisheye images cv2.fisheye.solvePnP (which minimises the error of the
+undistorted points instead, so it is a nearby but not identical optimum).
+
 Run:  python3 -m venv /tmp/cvenv && /tmp/cvenv/bin/pip install opencv-python-headless numpy
       /tmp/cvenv/bin/python src/camera/testdata/gen_opencv_reference.py
 """
@@ -139,5 +146,49 @@ def main():
         f.write("\n")
 
 
+def shared_data():
+    beside = os.path.join(HERE, "..", "..", "..", "..", "shared", "data")
+    return beside if os.path.isdir(beside) else "/work/shared/data"
+
+
+def pnp_reference():
+    data = shared_data()
+    corners = json.load(open(os.path.join(data, "checkerboards", "opencv_reference_corners.json")))
+    fs = cv2.FileStorage(os.path.join(data, "checkerboards", "opencv", "left_intrinsics.yml"),
+                         cv2.FILE_STORAGE_READ)
+    K_left = fs.getNode("camera_matrix").mat()
+    D_left = fs.getNode("distortion_coefficients").mat()
+    square_left = fs.getNode("square_size").real()
+    fish = {"K": np.array([1176.93, 0.0, 962.275, 0.0, 1177.72, 612.725, 0.0, 0.0, 1.0]).reshape(3, 3),
+            "D": np.array([-0.0540096, -0.0784275, 0.0959641, -0.0515253])}
+    out = {"opencv_version": cv2.__version__, "detector": "findChessboardCorners+cornerSubPix",
+           "views": []}
+    lm = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-15)
+    for name, img in corners["images"].items():
+        det = img["detectors"]["findChessboardCorners+cornerSubPix"]
+        if not det["found"]:
+            continue
+        cols, rows = img["pattern_size"]
+        fisheye = name.startswith("acfr_fisheye")
+        square = 0.095 if fisheye else square_left
+        obj = np.array([[c * square, r * square, 0.0] for r in range(rows) for c in range(cols)])
+        px = np.array(det["corners"], dtype=np.float64)
+        if fisheye:
+            ok, rvec, tvec = cv2.fisheye.solvePnP(obj.reshape(-1, 1, 3), px.reshape(-1, 1, 2),
+                                                  fish["K"], fish["D"])
+            method = "cv2.fisheye.solvePnP"
+        else:
+            ok, rvec, tvec = cv2.solvePnP(obj, px, K_left, D_left, flags=cv2.SOLVEPNP_IPPE)
+            rvec, tvec = cv2.solvePnPRefineLM(obj, px, K_left, D_left, rvec, tvec, lm)
+            method = "cv2.solvePnP(IPPE) + cv2.solvePnPRefineLM"
+        out["views"].append({"image": name, "square_m": square, "pattern_size": [cols, rows],
+                             "method": method, "rvec": rvec.reshape(-1).tolist(),
+                             "tvec": tvec.reshape(-1).tolist()})
+    with open(os.path.join(HERE, "opencv_pnp_reference.json"), "w") as f:
+        json.dump(out, f, indent=1)
+        f.write("\n")
+
+
 if __name__ == "__main__":
     main()
+    pnp_reference()
