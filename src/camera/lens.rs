@@ -243,7 +243,8 @@ pub struct CameraModel {
     /// Principal point y, pixels.
     pub cy: f64,
     /// Skew, pixels: the K[0][1] entry of the camera matrix (0 for every modern camera; OpenCV's
-    /// fisheye `alpha` is skew / fx).
+    /// fisheye `alpha` is skew / fx). Applied as the product K·x does; note that
+    /// `cv::projectPoints` ignores K[0][1] for the pinhole models.
     pub skew: f64,
     distortion: Distortion,
     kernel: Kernel,
@@ -603,7 +604,7 @@ impl CameraModel {
         let scale_px = self.fx.max(self.fy);
         let mut p = target;
         let mut residual_px = f64::INFINITY;
-        for iteration in 0..UNPROJECT_MAX_ITERATIONS {
+        for _ in 0..UNPROJECT_MAX_ITERATIONS {
             let (d, j) = k.distort(p.x, p.y);
             let e = d - target;
             residual_px = e.norm() * scale_px;
@@ -625,7 +626,6 @@ impl CameraModel {
             if r > self.max_radius {
                 p *= self.max_radius / r;
             }
-            tracing::trace!(iteration, residual_px, "undistort");
         }
         Err(LensError::NoConvergence {
             u: pixel.x,
@@ -1010,6 +1010,10 @@ pub(crate) mod tests {
                 }
             }
             assert!(count > 15_000);
+            eprintln!(
+                "{}: round trip over {count} pixels, worst {worst:.1e} px",
+                model.distortion().ros_name()
+            );
             assert!(
                 worst < 1e-8,
                 "{}: worst {worst:.2e} px",
@@ -1143,6 +1147,7 @@ pub(crate) mod tests {
         assert_eq!(fx.cameras.len(), 4);
         for c in &fx.cameras {
             let model = fixture_model(c);
+            let mut worst: f64 = 0.0;
             assert!(c.points.len() > 200);
             for (p, px) in c.points.iter().zip(&c.pixels) {
                 let ours = model
@@ -1152,12 +1157,17 @@ pub(crate) mod tests {
                 let centre = Vector2::new(model.cx, model.cy);
                 let scale = (cv - centre).norm().max(1.0);
                 let rel = (ours - cv).norm() / scale;
+                worst = worst.max(rel);
                 assert!(
                     rel < 1e-9,
                     "{}: {p:?}: ours {ours:?} cv {cv:?} rel {rel:.2e}",
                     c.name
                 );
             }
+            eprintln!(
+                "{}: projection vs OpenCV, worst relative {worst:.1e}",
+                c.name
+            );
         }
     }
 
@@ -1167,17 +1177,23 @@ pub(crate) mod tests {
     fn unprojection_matches_opencv() {
         for c in &fixture().cameras {
             let model = fixture_model(c);
+            let mut worst: f64 = 0.0;
             for (px, und) in c.undistort_pixels.iter().zip(&c.undistorted) {
                 let ray = model.unproject(&Vector2::new(px[0], px[1])).unwrap();
                 let ours = Vector2::new(ray.x / ray.z, ray.y / ray.z);
                 let cv = Vector2::new(und[0], und[1]);
                 let rel = (ours - cv).norm() / cv.norm().max(1e-3);
+                worst = worst.max(rel);
                 assert!(
                     rel < 1e-9,
                     "{}: {px:?}: ours {ours:?} cv {cv:?} rel {rel:.2e}",
                     c.name
                 );
             }
+            eprintln!(
+                "{}: unprojection vs OpenCV, worst relative {worst:.1e}",
+                c.name
+            );
         }
     }
 }

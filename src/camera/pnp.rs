@@ -713,6 +713,23 @@ mod tests {
         }
     }
 
+    #[test]
+    fn four_corners_suffice() {
+        let board = a3_board();
+        let outer: Vec<Point3<f64>> = [0, 7, 32, 39].iter().map(|&i| board[i]).collect();
+        for camera in all_models() {
+            let mut rng = Rng::new(21);
+            for _ in 0..20 {
+                let truth = random_visible_pose(&camera, &board, &mut rng);
+                let pixels = project_all(&camera, &outer, &truth);
+                let est = estimate_board_pose(&camera, &outer, &pixels, PixelNoise::SigmaPx(0.5))
+                    .unwrap();
+                let e = left_delta(&truth, &est.camera_from_board);
+                assert!(e.norm() < 1e-8, "{}: {e}", camera.distortion().ros_name());
+            }
+        }
+    }
+
     /// Over many noisy seeds the pose errors are distributed as the covariance says: the mean
     /// NEES eᵀΣ⁻¹e is 6 (χ² with 6 dof, standard error √(12/n) over n seeds; the tolerance is 4
     /// standard errors, ≈ ±1 here, while a covariance off by a factor 1.5 moves the mean to 4 or 9).
@@ -1058,6 +1075,15 @@ mod tests {
             let cv = pose_from_rvec(&view.rvec, &view.tvec);
             let e = left_delta(&cv, &est.camera_from_board);
             let m = (e.transpose() * est.covariance.try_inverse().unwrap() * e)[0];
+            eprintln!(
+                "{}: vs fisheye::solvePnP Mahalanobis² {m:.3}, rotation {:.4}°, translation {:.2} mm, rms {:.3} px",
+                view.image,
+                cv.rotation
+                    .angle_to(&est.camera_from_board.rotation)
+                    .to_degrees(),
+                (cv.translation.vector - est.camera_from_board.translation.vector).norm() * 1e3,
+                est.reprojection_rms_px
+            );
             assert!(m < 9.0, "{}: Mahalanobis² {m:.2}, error {e}", view.image);
             assert!(
                 est.reprojection_rms_px < 1.0,
