@@ -13,7 +13,7 @@
 //!    the pixel noise), in the crate's order [rotation vector, translation].
 
 use super::{LensError, Projection};
-use crate::geometry::{perturb_left, skew};
+use crate::geometry::{left_delta, perturb_left, skew};
 use nalgebra::{
     Isometry3, Matrix2x3, Matrix3, Matrix4, Matrix6, Point3, Rotation3, SMatrix, SVector,
     Translation3, UnitQuaternion, Vector2, Vector3, Vector6,
@@ -36,6 +36,9 @@ const MIN_RAY_Z: f64 = 1e-3;
 /// Below this cost difference (in units of σ², i.e. a χ² difference) between the two local minima
 /// the pose is ambiguous: a likelihood ratio of exp(−16/2) ≈ 3·10⁻⁴ is the least accepted.
 pub const AMBIGUOUS_DELTA_CHI2: f64 = 16.0;
+
+/// Two refined candidates closer than this many standard deviations are the same minimum.
+const SAME_MINIMUM_SIGMA: f64 = 0.1;
 
 /// Levenberg–Marquardt iteration limit.
 const LM_MAX_ITERATIONS: usize = 100;
@@ -107,6 +110,20 @@ pub struct AlternativePose {
 }
 
 impl BoardPose {
+    /// The largest rotation standard deviation over all axes, radians (√ of the largest
+    /// eigenvalue of the covariance's rotation block). The covariance is a linearisation: it
+    /// describes the error well when this is small (under ~1° in the tests, see
+    /// `pose_errors_match_the_covariance`); for poorly determined poses (small or distant boards)
+    /// the real error has heavier tails than it says.
+    pub fn max_rotation_sd_rad(&self) -> f64 {
+        self.covariance
+            .fixed_view::<3, 3>(0, 0)
+            .symmetric_eigenvalues()
+            .max()
+            .max(0.0)
+            .sqrt()
+    }
+
     /// Whether the data cannot tell the pose from its mirror: the alternative's cost exceeds the
     /// winner's by less than [`AMBIGUOUS_DELTA_CHI2`] σ². The covariance describes the winner's
     /// minimum only; for an ambiguous pose the truth may be the other one (typical of a small or
@@ -180,18 +197,7 @@ pub fn estimate_board_pose(
     refined.sort_by(|a, b| a.1.total_cmp(&b.1));
     let mut it = refined.into_iter();
     let (pose, cost, iterations) = it.next().ok_or(PnpError::OutOfView)?;
-    let alternative = it
-        .next()
-        // The same minimum reached from both starts is no alternative.
-        .filter(|(other, _, _)| {
-            other.rotation.angle_to(&pose.rotation) > 1e-6
-                || (other.translation.vector - pose.translation.vector).norm() > 1e-9
-        })
-        .map(|(camera_from_board, cost_px2, _)| AlternativePose {
-            camera_from_board,
-            cost_px2,
-        });
-
+    let second = it.next();
     let (jtj, residuals_px) =
         normal_matrix(camera, board_points, pixels, &pose).ok_or(PnpError::OutOfView)?;
     let n = pixels.len() as f64;
@@ -205,6 +211,18 @@ pub fn estimate_board_pose(
         .try_inverse()
         .ok_or(PnpError::NoStart("singular normal matrix at the optimum"))?;
     let covariance = inv * (sigma_px * sigma_px);
+    // The second start may have stopped elsewhere in the same basin (a flat valley stops LM
+    // anywhere within rounding of the minimum): it is another minimum only if it lies further
+    // than SAME_MINIMUM_SIGMA standard deviations away.
+    let alternative = second
+        .filter(|(other, _, _)| {
+            let e = left_delta(&pose, other);
+            e.dot(&(jtj * e)) / (sigma_px * sigma_px) > SAME_MINIMUM_SIGMA * SAME_MINIMUM_SIGMA
+        })
+        .map(|(camera_from_board, cost_px2, _)| AlternativePose {
+            camera_from_board,
+            cost_px2,
+        });
     let (plane_in_camera, plane_covariance) = plane_with_covariance(&pose, &covariance);
     Ok(BoardPose {
         camera_from_board: pose,
@@ -541,6 +559,12 @@ fn refine(
             jtj += j.transpose() * j;
             jtr += j.transpose() * (px - u);
         }
+        // The most the quadratic model can still gain, ½ gᵀ(JᵀJ)⁻¹g (the Gauss–Newton step's
+        // predicted decrease): below what rounding resolves in the cost, the pose is converged.
+        let gain = jtj.cholesky().map(|c| 0.5 * jtr.dot(&c.solve(&jtr)));
+        if gain.is_some_and(|g| g <= LM_COST_TOLERANCE * current) {
+            break;
+        }
         let mut accepted = false;
         let mut small_step = false;
         for _ in 0..20 {
@@ -551,6 +575,12 @@ fn refine(
                 lambda *= 10.0;
                 continue;
             };
+            // A step below the tolerance cannot improve the pose: converged, without spending
+            // more cost evaluations on ever larger damping.
+            if step.norm() < LM_STEP_TOLERANCE * (1.0 + pose.translation.vector.norm()) {
+                small_step = true;
+                break;
+            }
             let candidate = perturb_left(&pose, &step);
             match cost(camera, board_points, pixels, &candidate) {
                 Some(c) if c <= current => {
@@ -568,7 +598,7 @@ fn refine(
                 _ => lambda *= 10.0,
             }
         }
-        if !accepted || small_step {
+        if small_step || !accepted {
             break;
         }
     }
@@ -581,7 +611,6 @@ mod tests {
     use crate::camera::lens::CameraModel;
     use crate::camera::lens::tests::{Rng, acfr_fisheye, all_models, opencv_left};
     use crate::camera::shared_data_dir;
-    use crate::geometry::left_delta;
 
     /// The A3 board of DESIGN.md: 8 × 5 inner corners, 40 mm squares.
     fn a3_board() -> Vec<Point3<f64>> {

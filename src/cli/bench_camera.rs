@@ -108,9 +108,19 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         "model", "project ns", "with J ns", "unproject ns", "board pose µs"
     );
     for (name, reference, model) in models()? {
+        // Detected corners carry noise (LM then stops on a non-zero cost): a fixed ±0.3 px
+        // pattern keeps the benchmark deterministic.
         let pixels: Vec<Vector2<f64>> = points
             .iter()
-            .map(|p| model.project(p).context("a corner does not project"))
+            .enumerate()
+            .map(|(i, p)| {
+                let jitter =
+                    Vector2::new(((i * 7) % 5) as f64 - 2.0, ((i * 3) % 5) as f64 - 2.0) * 0.15;
+                model
+                    .project(p)
+                    .map(|u| u + jitter)
+                    .context("a corner does not project")
+            })
             .collect::<anyhow::Result<_>>()?;
         let project = |m: &CameraModel| {
             time_per_call(budget, || {
