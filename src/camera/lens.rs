@@ -242,9 +242,9 @@ pub struct CameraModel {
     pub cx: f64,
     /// Principal point y, pixels.
     pub cy: f64,
-    /// Skew, pixels: the K[0][1] entry of the camera matrix (0 for every modern camera; OpenCV's
+    /// Skew, pixels: the `K[0][1]` entry of the camera matrix (0 for every modern camera; OpenCV's
     /// fisheye `alpha` is skew / fx). Applied as the product K·x does; note that
-    /// `cv::projectPoints` ignores K[0][1] for the pinhole models.
+    /// `cv::projectPoints` ignores `K[0][1]` for the pinhole models.
     pub skew: f64,
     distortion: Distortion,
     kernel: Kernel,
@@ -951,6 +951,20 @@ pub(crate) mod tests {
             fish.project(&Vector3::new(inside.sin(), 0.0, inside.cos()))
                 .is_some()
         );
+        // Pixels beyond the image of the limit circle do not unproject; just inside they do.
+        let rd = fish.max_distorted_radius;
+        let px = |r: f64| Vector2::new(fish.cx + fish.fx * r, fish.cy);
+        assert!(matches!(
+            fish.unproject(&px(rd * 1.001)),
+            Err(LensError::NoConvergence { .. })
+        ));
+        let ray = fish.unproject(&px(rd * 0.999)).unwrap();
+        let theta = ray.z.acos();
+        assert!(
+            theta < limit && theta > limit - 0.05,
+            "θ {theta} vs limit {limit}"
+        );
+        assert!((fish.project(&ray).unwrap() - px(rd * 0.999)).norm() < 1e-8);
     }
 
     #[test]

@@ -241,8 +241,8 @@ pub fn estimate_board_pose(
 
 /// The board plane of a pose and its 4×4 covariance from the pose covariance.
 ///
-/// With `T' = exp(δ)·T`: n' = exp(ω) n ≈ n − [n]× ω and d' = n'·t' ≈ d + n·τ (a rotation keeps dot
-/// products), so ∂(n, d)/∂(ω, τ) = [[−[n]×, 0], [0, nᵀ]].
+/// With `T' = exp(δ)·T`: `n' = exp(ω) n ≈ n − [n]× ω` and `d' = n'·t' ≈ d + n·τ` (a rotation keeps
+/// dot products), so `∂(n, d)/∂(ω, τ) = [[−[n]×, 0], [0, nᵀ]]`.
 pub fn plane_with_covariance(
     camera_from_board: &Isometry3<f64>,
     covariance: &Matrix6<f64>,
