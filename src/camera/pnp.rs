@@ -1029,6 +1029,9 @@ mod tests {
         assert_eq!(order.len(), 13);
         let fixture: PnpFixture =
             serde_json::from_str(include_str!("testdata/opencv_pnp_reference.json")).unwrap();
+        let per_view_rms =
+            crate::camera::intrinsics::load_opencv_matrix(&path, "per_view_reprojection_errors")
+                .unwrap();
         let corners = reference_corners();
         let mut checked = 0;
         let mut worst_vs_solvepnp: f64 = 0.0;
@@ -1057,6 +1060,12 @@ mod tests {
             assert!(m < 1e-3, "{}: {m:.2e} σ from solvePnP: {e}", view.image);
             worst_vs_solvepnp = worst_vs_solvepnp.max(m);
             let row = order.iter().position(|n| *n == view.image).unwrap();
+            eprintln!(
+                "{}: rms {:.3} px (calibration's per-view {:.3} px)",
+                view.image,
+                est.reprojection_rms_px,
+                per_view_rms.get(row, 0).unwrap()
+            );
             let calib: Vec<f64> = (0..6).map(|c| extrinsics.get(row, c).unwrap()).collect();
             let cal = pose_from_rvec(&calib[..3], &calib[3..]);
             let e = left_delta(&cal, &est.camera_from_board);
