@@ -1,2 +1,223 @@
 //! The extrinsic estimator: closed-form start, plane-to-plane baseline, maximum-likelihood joint
 //! adjustment, the Cramér–Rao bound, coverage and the stop rule.
+//!
+//! Unknowns are `camera_from_lidar` and, per board hold, `camera_from_board_i`, all perturbed on the
+//! left in the camera frame (`T' = exp(δ)·T`, δ = [ω, t], see [`crate::geometry`]). Every 6×6
+//! covariance here is in that parameterisation.
+//!
+//! Data flow: [`Observation`]s → [`closed_form::closed_form`] (no prior needed) →
+//! [`ml::solve_ml`] (default) or [`baseline::solve_plane_to_plane`] (the published method);
+//! [`bound::cramer_rao_bound`] gives what the data allow; [`coverage`] decides which observations to
+//! keep, when to stop and what pose to ask for next. [`synth`] makes scenes with known truth.
+
+pub mod baseline;
+pub mod bench;
+pub mod bound;
+pub mod closed_form;
+pub mod coverage;
+pub mod ml;
+pub mod model;
+pub mod observation;
+pub mod plane;
+pub mod synth;
+
+pub use observation::{Corner, LidarPoint, Observation, PlaneFit};
+
+use nalgebra::{Matrix6, SymmetricEigen, Vector6};
+
+/// Why the estimator refused or failed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SolveError {
+    /// Fewer observations than the method needs.
+    #[error("{method} needs at least {needed} observations, got {got}")]
+    TooFewObservations {
+        method: &'static str,
+        needed: usize,
+        got: usize,
+    },
+    /// An observation is malformed (the field and what was expected).
+    #[error("observation {index}: field `{field}`: {expected}")]
+    InvalidObservation {
+        index: usize,
+        field: &'static str,
+        expected: String,
+    },
+    /// The observations do not pin down all six degrees of freedom.
+    #[error("degenerate observation set; weak directions: {}", describe_weak(.weak))]
+    Degenerate { weak: Vec<WeakDirection> },
+    /// A linear system could not be solved (numerically singular).
+    #[error("singular normal equations in {0}")]
+    Singular(&'static str),
+}
+
+fn describe_weak(weak: &[WeakDirection]) -> String {
+    weak.iter()
+        .map(|w| w.axis.name().to_string())
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// One of the six degrees of freedom of the extrinsic, in the camera frame (optical: x right,
+/// y down, z forward).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub enum Axis {
+    RotationX,
+    RotationY,
+    RotationZ,
+    TranslationX,
+    TranslationY,
+    TranslationZ,
+}
+
+impl Axis {
+    /// All six, in covariance order.
+    pub const ALL: [Axis; 6] = [
+        Axis::RotationX,
+        Axis::RotationY,
+        Axis::RotationZ,
+        Axis::TranslationX,
+        Axis::TranslationY,
+        Axis::TranslationZ,
+    ];
+
+    /// Index in the 6-vector [ω, t].
+    pub fn index(self) -> usize {
+        self as usize
+    }
+
+    /// Human name, e.g. "rotation about camera x (right)".
+    pub fn name(self) -> &'static str {
+        match self {
+            Axis::RotationX => "rotation about camera x (right)",
+            Axis::RotationY => "rotation about camera y (down)",
+            Axis::RotationZ => "rotation about camera z (optical axis)",
+            Axis::TranslationX => "translation along camera x (right)",
+            Axis::TranslationY => "translation along camera y (down)",
+            Axis::TranslationZ => "translation along camera z (forward)",
+        }
+    }
+}
+
+/// A poorly constrained direction of the extrinsic.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct WeakDirection {
+    /// Unit direction in target-scaled coordinates (each axis divided by its 1σ target).
+    pub direction_scaled: Vector6<f64>,
+    /// The axis the direction is mostly made of.
+    pub axis: Axis,
+    /// Predicted 1σ along the direction divided by the axis target (> 1: above target;
+    /// infinite: not observable at all).
+    pub sigma_over_target: f64,
+}
+
+/// 1σ targets per axis: what "constrained well enough" means.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Targets {
+    /// 1σ target per rotation axis, radians (default 0.1°).
+    pub sigma_rotation_rad: f64,
+    /// 1σ target per translation axis, metres (default 3 mm).
+    pub sigma_translation_m: f64,
+}
+
+impl Default for Targets {
+    fn default() -> Self {
+        Targets {
+            sigma_rotation_rad: 0.1_f64.to_radians(),
+            sigma_translation_m: 0.003,
+        }
+    }
+}
+
+impl Targets {
+    /// Diagonal of the scaling that divides each axis by its target.
+    pub fn scale(&self) -> Vector6<f64> {
+        let r = 1.0 / self.sigma_rotation_rad;
+        let t = 1.0 / self.sigma_translation_m;
+        Vector6::new(r, r, r, t, t, t)
+    }
+}
+
+/// Information below this fraction of the largest eigenvalue (in target-scaled units) counts as no
+/// information at all: the direction is unobservable rather than merely weak.
+pub const UNOBSERVABLE_EIGEN_RATIO: f64 = 1e-9;
+
+/// The directions of an information matrix (about the extrinsic) whose predicted 1σ exceeds the
+/// targets, weakest first. Works on singular information (those directions get an infinite σ).
+pub fn weak_directions(information: &Matrix6<f64>, targets: &Targets) -> Vec<WeakDirection> {
+    let s = targets.scale();
+    // Scaled information: I' = S⁻¹ I S⁻¹, so that σ' = 1/√λ' is σ in units of the target.
+    let inv = Matrix6::from_diagonal(&s.map(|x| 1.0 / x));
+    let scaled = inv * information * inv;
+    let scaled = (scaled + scaled.transpose()) * 0.5;
+    let eig = SymmetricEigen::new(scaled);
+    let max = eig.eigenvalues.max().max(0.0);
+    let mut out: Vec<WeakDirection> = eig
+        .eigenvalues
+        .iter()
+        .zip(eig.eigenvectors.column_iter())
+        .filter_map(|(&lambda, v)| {
+            let sigma = if lambda <= UNOBSERVABLE_EIGEN_RATIO * max || lambda <= 0.0 {
+                f64::INFINITY
+            } else {
+                1.0 / lambda.sqrt()
+            };
+            (sigma > 1.0).then(|| {
+                let dir: Vector6<f64> = v.into_owned();
+                WeakDirection {
+                    axis: dominant_axis(&dir),
+                    direction_scaled: dir,
+                    sigma_over_target: sigma,
+                }
+            })
+        })
+        .collect();
+    out.sort_by(|a, b| b.sigma_over_target.total_cmp(&a.sigma_over_target));
+    out
+}
+
+/// The directions of an information matrix that carry (numerically) no information at all.
+pub fn unobservable_directions(
+    information: &Matrix6<f64>,
+    targets: &Targets,
+) -> Vec<WeakDirection> {
+    weak_directions(information, targets)
+        .into_iter()
+        .filter(|w| w.sigma_over_target.is_infinite())
+        .collect()
+}
+
+/// The axis with the largest component of a direction.
+pub fn dominant_axis(direction: &Vector6<f64>) -> Axis {
+    let mut best = Axis::RotationX;
+    let mut best_v = -1.0;
+    for a in Axis::ALL {
+        let v = direction[a.index()].abs();
+        if v > best_v {
+            best_v = v;
+            best = a;
+        }
+    }
+    best
+}
+
+/// Eigen-decomposition of a symmetric 3×3 matrix, eigenpairs in ascending order of eigenvalue.
+pub(crate) fn sorted_eigen3(m: &nalgebra::Matrix3<f64>) -> [(f64, nalgebra::Vector3<f64>); 3] {
+    let eig = SymmetricEigen::new(*m);
+    let mut pairs: [(f64, nalgebra::Vector3<f64>); 3] = [(0.0, nalgebra::Vector3::zeros()); 3];
+    for (slot, (value, vector)) in pairs
+        .iter_mut()
+        .zip(eig.eigenvalues.iter().zip(eig.eigenvectors.column_iter()))
+    {
+        *slot = (*value, vector.into_owned());
+    }
+    pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    pairs
+}
+
+/// Inverts a symmetric positive-definite matrix by Cholesky; `None` when it is not.
+pub(crate) fn spd_inverse6(m: &Matrix6<f64>) -> Option<Matrix6<f64>> {
+    let sym = (m + m.transpose()) * 0.5;
+    sym.cholesky().map(|c| c.inverse())
+}
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,213 @@
+//! Accuracy trials over simulated seeds, for tests and for `planecal bench accuracy`: per mode the
+//! error against truth, the Cramér–Rao bound, their ratio, the reported σ, the NEES and the solve
+//! time.
+
+use crate::camera::Projection;
+use crate::geometry::left_delta;
+use nalgebra::{Matrix6, Vector6};
+use std::fmt::Write as _;
+use std::time::Instant;
+
+use super::SolveError;
+use super::baseline::{BaselineConfig, solve_plane_to_plane};
+use super::bound::cramer_rao_bound;
+use super::closed_form::closed_form;
+use super::ml::{MlConfig, solve_ml};
+use super::synth::{SceneConfig, SynthError, SynthRng, random_extrinsic, simulate};
+
+/// Why a trial failed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum TrialError {
+    /// The scene could not be simulated.
+    #[error("simulating the scene: {0}")]
+    Synth(#[from] SynthError),
+    /// A solver failed.
+    #[error("solving: {0}")]
+    Solve(#[from] SolveError),
+}
+
+/// One estimator's result in a trial.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ModeResult {
+    /// `left_delta(truth, estimate)`: [ω (rad), t (m)].
+    pub error: Vector6<f64>,
+    /// The covariance the estimator reported.
+    pub covariance: Matrix6<f64>,
+    /// Wall time of the solve, seconds (excluding the closed-form start).
+    pub seconds: f64,
+}
+
+/// One seed: the scene's bound and each mode's result.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Trial {
+    /// The Cramér–Rao bound at the truth.
+    pub bound: Matrix6<f64>,
+    /// The closed-form start's error.
+    pub closed_form_error: Vector6<f64>,
+    /// Maximum-likelihood adjustment (default).
+    pub ml: ModeResult,
+    /// Plane-to-plane baseline.
+    pub baseline: ModeResult,
+    /// Observations in the scene.
+    pub observations: usize,
+}
+
+/// Simulates one seed and runs both modes from the closed-form start.
+pub fn run_trial(
+    cfg: &SceneConfig,
+    camera: &dyn Projection,
+    seed: u64,
+) -> Result<Trial, TrialError> {
+    let mut rng = SynthRng::new(seed);
+    let truth = random_extrinsic(&mut rng);
+    let scene = simulate(cfg, camera, &truth, &mut rng)?;
+    let bound = cramer_rao_bound(
+        camera,
+        &cfg.board,
+        &scene.observations,
+        &truth,
+        &scene.camera_from_board,
+        cfg.sigma_px,
+        cfg.sigma_range_m,
+    )?;
+    let start = closed_form(&scene.observations)?;
+    let t0 = Instant::now();
+    let ml = solve_ml(
+        camera,
+        &cfg.board,
+        &scene.observations,
+        &start,
+        &MlConfig::default(),
+    )?;
+    let ml_s = t0.elapsed().as_secs_f64();
+    let t1 = Instant::now();
+    let base = solve_plane_to_plane(&scene.observations, &start, &BaselineConfig::default())?;
+    let base_s = t1.elapsed().as_secs_f64();
+    Ok(Trial {
+        bound: bound.covariance,
+        closed_form_error: left_delta(&truth, &start),
+        ml: ModeResult {
+            error: left_delta(&truth, &ml.camera_from_lidar),
+            covariance: ml.covariance,
+            seconds: ml_s,
+        },
+        baseline: ModeResult {
+            error: left_delta(&truth, &base.camera_from_lidar),
+            covariance: base.covariance,
+            seconds: base_s,
+        },
+        observations: scene.observations.len(),
+    })
+}
+
+/// Summary of one mode over trials.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ModeSummary {
+    /// RMS error per axis over trials ([ω rad, t m]).
+    pub rms_error: Vector6<f64>,
+    /// RMS of the bound's σ per axis over trials.
+    pub rms_bound: Vector6<f64>,
+    /// RMS of the reported σ per axis over trials.
+    pub rms_reported_sigma: Vector6<f64>,
+    /// √(Σ‖e_rot‖² / Σ tr(bound_rot)): rotation error relative to the bound.
+    pub rotation_ratio_to_bound: f64,
+    /// The same for translation.
+    pub translation_ratio_to_bound: f64,
+    /// Mean NEES eᵀ Σ⁻¹ e / 6 with the reported covariance (1 when it is right).
+    pub mean_nees_per_dof: f64,
+    /// Median solve time, seconds.
+    pub median_seconds: f64,
+}
+
+/// Summarises trials for one mode.
+pub fn summarise(trials: &[Trial], mode: impl Fn(&Trial) -> &ModeResult) -> ModeSummary {
+    let k = trials.len().max(1) as f64;
+    let mut e2 = Vector6::zeros();
+    let mut b2 = Vector6::zeros();
+    let mut s2 = Vector6::zeros();
+    let (mut er, mut et, mut br, mut bt, mut nees) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    let mut times = Vec::new();
+    for t in trials {
+        let m = mode(t);
+        e2 += m.error.component_mul(&m.error);
+        b2 += t.bound.diagonal();
+        s2 += m.covariance.diagonal();
+        er += m.error.fixed_rows::<3>(0).norm_squared();
+        et += m.error.fixed_rows::<3>(3).norm_squared();
+        br += t.bound.fixed_view::<3, 3>(0, 0).trace();
+        bt += t.bound.fixed_view::<3, 3>(3, 3).trace();
+        if let Some(inv) = super::spd_inverse6(&m.covariance) {
+            nees += m.error.dot(&(inv * m.error)) / 6.0;
+        }
+        times.push(m.seconds);
+    }
+    times.sort_by(f64::total_cmp);
+    ModeSummary {
+        rms_error: (e2 / k).map(f64::sqrt),
+        rms_bound: (b2 / k).map(f64::sqrt),
+        rms_reported_sigma: (s2 / k).map(f64::sqrt),
+        rotation_ratio_to_bound: (er / br).sqrt(),
+        translation_ratio_to_bound: (et / bt).sqrt(),
+        mean_nees_per_dof: nees / k,
+        median_seconds: times.get(times.len() / 2).copied().unwrap_or(0.0),
+    }
+}
+
+/// The accuracy table: rows per mode, errors in degrees and millimetres.
+pub fn accuracy_table(trials: &[Trial]) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "{} seeds, {} observations each",
+        trials.len(),
+        trials.first().map_or(0, |t| t.observations)
+    );
+    let _ = writeln!(
+        s,
+        "{:<16} {:>26} {:>26} {:>26} {:>8} {:>8} {:>6} {:>9}",
+        "mode",
+        "rms err rot x,y,z (deg)",
+        "bound rot (deg)",
+        "reported σ rot (deg)",
+        "rot/crb",
+        "tr/crb",
+        "NEES",
+        "time ms"
+    );
+    for (name, sm) in [
+        ("ml (default)", summarise(trials, |t| &t.ml)),
+        ("plane-to-plane", summarise(trials, |t| &t.baseline)),
+    ] {
+        let deg = |v: &Vector6<f64>| {
+            format!(
+                "{:.4},{:.4},{:.4}",
+                v[0].to_degrees(),
+                v[1].to_degrees(),
+                v[2].to_degrees()
+            )
+        };
+        let mm =
+            |v: &Vector6<f64>| format!("{:.2},{:.2},{:.2}", v[3] * 1e3, v[4] * 1e3, v[5] * 1e3);
+        let _ = writeln!(
+            s,
+            "{:<16} {:>26} {:>26} {:>26} {:>8.3} {:>8.3} {:>6.2} {:>9.2}",
+            name,
+            deg(&sm.rms_error),
+            deg(&sm.rms_bound),
+            deg(&sm.rms_reported_sigma),
+            sm.rotation_ratio_to_bound,
+            sm.translation_ratio_to_bound,
+            sm.mean_nees_per_dof,
+            sm.median_seconds * 1e3
+        );
+        let _ = writeln!(
+            s,
+            "{:<16} {:>26} {:>26} {:>26}   (translation, mm)",
+            "",
+            mm(&sm.rms_error),
+            mm(&sm.rms_bound),
+            mm(&sm.rms_reported_sigma)
+        );
+    }
+    s
+}

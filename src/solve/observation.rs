@@ -1,0 +1,76 @@
+//! The [`Observation`]: what the detector publishes for one board hold and what the solver keeps
+//! (and persists). Plain data, serde-serialisable.
+
+use nalgebra::{Isometry3, Matrix4, Matrix6, Vector2, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// One detected inner corner.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Corner {
+    /// Board index [c, r]: the corner at (c·s, r·s, 0) in the board frame.
+    pub index: [u32; 2],
+    /// Pixel ((0, 0) = centre of the top-left pixel).
+    pub pixel: Vector2<f64>,
+}
+
+/// One LiDAR return on the board, with its beam, so noise can be modelled along the beam.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LidarPoint {
+    /// The point, LiDAR sensor frame: `origin + range · direction`.
+    pub p_in_lidar: Vector3<f64>,
+    /// Where the beam starts (the Ouster beam origin is offset from the sensor origin), LiDAR frame.
+    pub beam_origin_in_lidar: Vector3<f64>,
+    /// Unit beam direction, LiDAR frame.
+    pub beam_direction_in_lidar: Vector3<f64>,
+    /// Measured range along the beam from its origin, metres.
+    pub range_m: f64,
+}
+
+/// A plane `n · p = d` with unit `n`, and the covariance of `[n; d]` (4×4, rank 3: no variance of `n`
+/// along itself).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PlaneFit {
+    /// Unit normal, oriented away from the sensor (so `d > 0`).
+    pub normal: Vector3<f64>,
+    /// Distance of the plane from the frame origin along `normal`, metres.
+    pub d_m: f64,
+    /// Covariance of `[n_x, n_y, n_z, d]`.
+    pub covariance: Matrix4<f64>,
+    /// RMS of the fit's residuals along the beams, metres.
+    pub rms_m: f64,
+}
+
+/// One board hold seen by both sensors.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Observation {
+    /// Host time of the camera frame, ns since the unix epoch.
+    pub host_time_ns: u64,
+    /// Detected inner corners.
+    pub corners: Vec<Corner>,
+    /// The detector's estimate of the corner noise (1σ per pixel coordinate).
+    pub sigma_px: f64,
+    /// The board's pose from the corners (planar PnP).
+    pub camera_from_board: Isometry3<f64>,
+    /// Covariance of `camera_from_board` (left perturbation, [ω, t]).
+    pub camera_from_board_covariance: Matrix6<f64>,
+    /// The board's LiDAR returns (its face, edges excluded).
+    pub lidar_points: Vec<LidarPoint>,
+    /// Returns on the board's edges (the last on the board along a scan line), if the extractor
+    /// found them. Not used by the estimators yet.
+    pub lidar_edge_points: Vec<LidarPoint>,
+    /// The plane fitted to `lidar_points`, LiDAR frame.
+    pub lidar_plane: PlaneFit,
+    /// The extractor's estimate of the range noise (1σ along the beam), metres.
+    pub sigma_range_m: f64,
+}
+
+impl Observation {
+    /// The board plane in the camera frame from `camera_from_board` (board z = 0, normal = board z,
+    /// which points away from the camera), with its covariance propagated from the pose's.
+    pub fn camera_plane(&self) -> PlaneFit {
+        crate::solve::plane::plane_from_pose(
+            &self.camera_from_board,
+            &self.camera_from_board_covariance,
+        )
+    }
+}
