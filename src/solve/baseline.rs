@@ -9,7 +9,7 @@
 use crate::geometry::{perturb_left, skew};
 use nalgebra::{Isometry3, Matrix4, Matrix6, SMatrix, Vector4, Vector6};
 
-use super::{Observation, SolveError, Targets, spd_inverse6, unobservable_directions};
+use super::{Observation, SolveError, Targets, spd_inverse6, weak_directions};
 
 /// Settings of the baseline.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -137,7 +137,7 @@ pub fn solve_plane_to_plane(
         let step = -h
             .cholesky()
             .ok_or_else(|| SolveError::Degenerate {
-                weak: unobservable_directions(&h, &Targets::default()),
+                weak: weak_directions(&h, &Targets::default()),
             })?
             .solve(&g);
         t = perturb_left(&t, &step);

@@ -9,7 +9,7 @@ use crate::camera::Projection;
 use nalgebra::{Isometry3, Matrix6, Vector3};
 
 use super::ml::{observation_blocks, schur_information};
-use super::{Observation, SolveError, Targets, spd_inverse6, unobservable_directions};
+use super::{Observation, SolveError, Targets, spd_inverse6, weak_directions};
 
 /// The bound.
 #[derive(Debug, Clone, PartialEq)]
@@ -71,7 +71,7 @@ pub fn cramer_rao_bound(
     }
     let information = schur_information(&c, &l);
     let covariance = spd_inverse6(&information).ok_or_else(|| SolveError::Degenerate {
-        weak: unobservable_directions(&information, &Targets::default()),
+        weak: weak_directions(&information, &Targets::default()),
     })?;
     Ok(Bound {
         information,

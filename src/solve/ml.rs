@@ -24,7 +24,9 @@ use crate::geometry::perturb_left;
 use nalgebra::{Isometry3, Matrix6, Vector6};
 
 use super::model::{corner_in_board, corner_residual, inside_outline, range_residual};
-use super::{Observation, SolveError, Targets, spd_inverse6, unobservable_directions};
+use super::{
+    Observation, SolveError, Targets, refuse_if_degenerate, spd_inverse6, weak_directions,
+};
 
 /// The robust loss on residuals normalised by their noise scale.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -161,6 +163,10 @@ struct Weighting {
     lid_factor: f64,
     /// Zero-weight beyond this |r| (normalised); infinite in the first round.
     cutoff: f64,
+    /// Cost of a residual that is excluded (outside the outline, beam missing the plane, lens
+    /// undefined): ρ at `outlier_sigmas`. Without it the adjustment could lower its cost by
+    /// moving returns off the board.
+    penalty: f64,
     outline_margin_m: f64,
 }
 
@@ -212,6 +218,7 @@ fn accumulate(
                 }
             })?;
             let Some((r, j)) = corner_residual(camera, pose, &x, &corner.pixel) else {
+                blocks.cost += 2.0 * wt.penalty;
                 continue;
             };
             for (rk, jk) in r.iter().zip(j.row_iter()) {
@@ -224,11 +231,7 @@ fn accumulate(
                 let jn = jk.transpose() / s_px;
                 *c += jn * jn.transpose() * w;
                 *gc += jn * (rn * w);
-                blocks.cost += if w > 0.0 {
-                    wt.loss.rho(rn)
-                } else {
-                    wt.loss.rho(wt.cutoff)
-                };
+                blocks.cost += if w > 0.0 { wt.loss.rho(rn) } else { wt.penalty };
                 if w > 0.0 {
                     st.cam_sq += (rk / obs.sigma_px).powi(2);
                     st.cam_px_sq += rk * rk;
@@ -241,16 +244,18 @@ fn accumulate(
         for p in &obs.lidar_points {
             let Some(res) = range_residual(camera_from_lidar, pose, p) else {
                 outliers += 1;
+                blocks.cost += wt.penalty;
                 continue;
             };
             if !inside_outline(&res.hit_in_board, &outline, wt.outline_margin_m) {
                 outliers += 1;
+                blocks.cost += wt.penalty;
                 continue;
             }
             let rn = res.residual_m / s_r;
             if rn.abs() > wt.cutoff {
                 outliers += 1;
-                blocks.cost += wt.loss.rho(wt.cutoff);
+                blocks.cost += wt.penalty;
                 continue;
             }
             let w = wt.loss.weight(rn);
@@ -413,15 +418,12 @@ pub fn solve_ml(
         cam_factor: 1.0,
         lid_factor: 1.0,
         cutoff: f64::INFINITY,
+        penalty: config.loss.rho(config.outlier_sigmas),
         outline_margin_m: config.outline_margin_m,
     };
     // Refuse a set that cannot pin the extrinsic down before iterating in its null space.
     let first = accumulate(camera, board, observations, &t, &boards, &wt, None)?;
-    let unobservable =
-        unobservable_directions(&schur_information(&first.c, &first.l), &Targets::default());
-    if !unobservable.is_empty() {
-        return Err(SolveError::Degenerate { weak: unobservable });
-    }
+    refuse_if_degenerate(&schur_information(&first.c, &first.l), &Targets::default())?;
     let mut iterations = 0;
     let rounds = if config.reestimate_noise {
         config.noise_rounds.max(1)
@@ -479,8 +481,10 @@ pub fn solve_ml(
             &probe,
             Some(&mut stats),
         )?;
-        let s_inv = spd_inverse6(&schur_information(&b.c, &b.l))
-            .ok_or(SolveError::Singular("extrinsic information"))?;
+        let info = schur_information(&b.c, &b.l);
+        let s_inv = spd_inverse6(&info).ok_or_else(|| SolveError::Degenerate {
+            weak: weak_directions(&info, &Targets::default()),
+        })?;
         let p_total = 6.0 * (observations.len() + 1) as f64;
         let p_cam = camera_parameter_share(&b, &s_inv).clamp(0.0, p_total);
         let p_lid = p_total - p_cam;
@@ -515,7 +519,7 @@ pub fn solve_ml(
     )?;
     let information = schur_information(&b.c, &b.l);
     let covariance = spd_inverse6(&information).ok_or_else(|| SolveError::Degenerate {
-        weak: unobservable_directions(&information, &Targets::default()),
+        weak: weak_directions(&information, &Targets::default()),
     })?;
     let p_total = 6.0 * (observations.len() + 1) as f64;
     let n = (stats.cam_n + stats.lid_n) as f64;

@@ -175,14 +175,19 @@ pub fn weak_directions(information: &Matrix6<f64>, targets: &Targets) -> Vec<Wea
     out
 }
 
-/// The directions of an information matrix that carry (numerically) no information at all.
+/// A direction whose predicted 1σ exceeds this many targets (10° or 30 cm with the default
+/// targets) is not constrained at all for practical purposes: an estimator refuses the set.
+pub const DEGENERATE_SIGMA_OVER_TARGET: f64 = 100.0;
+
+/// The directions of an information matrix that are practically unobservable (σ above
+/// [`DEGENERATE_SIGMA_OVER_TARGET`] targets, or no information at all).
 pub fn unobservable_directions(
     information: &Matrix6<f64>,
     targets: &Targets,
 ) -> Vec<WeakDirection> {
     weak_directions(information, targets)
         .into_iter()
-        .filter(|w| w.sigma_over_target.is_infinite())
+        .filter(|w| w.sigma_over_target > DEGENERATE_SIGMA_OVER_TARGET)
         .collect()
 }
 
@@ -198,6 +203,21 @@ pub fn dominant_axis(direction: &Vector6<f64>) -> Axis {
         }
     }
     best
+}
+
+/// Refuses an information matrix with a practically unobservable direction, naming every weak
+/// direction (σ above target), weakest first.
+pub fn refuse_if_degenerate(
+    information: &Matrix6<f64>,
+    targets: &Targets,
+) -> Result<(), SolveError> {
+    if unobservable_directions(information, targets).is_empty() {
+        Ok(())
+    } else {
+        Err(SolveError::Degenerate {
+            weak: weak_directions(information, targets),
+        })
+    }
 }
 
 /// Eigen-decomposition of a symmetric 3×3 matrix, eigenpairs in ascending order of eigenvalue.

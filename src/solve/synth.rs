@@ -410,21 +410,25 @@ pub fn simulate(
                 pixel: uv + Vector2::new(rng.normal(), rng.normal()) * cfg.sigma_px,
             })
             .collect();
-        let lidar_points: Vec<LidarPoint> = beams
-            .into_iter()
-            .map(|(o, b, rho)| {
-                let mut range = rho + cfg.range_bias_m + rng.normal() * cfg.sigma_range_m;
-                if rng.uniform() < cfg.outlier_fraction {
-                    range = rho + rng.range(0.2, 1.0);
-                }
-                LidarPoint {
-                    p_in_lidar: o + b * range,
-                    beam_origin_in_lidar: o,
-                    beam_direction_in_lidar: b,
-                    range_m: range,
-                }
-            })
-            .collect();
+        let mut lidar_points = Vec::with_capacity(beams.len());
+        let mut inliers = Vec::with_capacity(beams.len());
+        for (o, b, rho) in beams {
+            let mut range = rho + cfg.range_bias_m + rng.normal() * cfg.sigma_range_m;
+            let outlier = rng.uniform() < cfg.outlier_fraction;
+            if outlier {
+                range = rho + rng.range(0.2, 1.0);
+            }
+            let p = LidarPoint {
+                p_in_lidar: o + b * range,
+                beam_origin_in_lidar: o,
+                beam_direction_in_lidar: b,
+                range_m: range,
+            };
+            lidar_points.push(p);
+            if !outlier {
+                inliers.push(p);
+            }
+        }
         // The detector's PnP: the nominal board (it cannot know the print scale), refined from a
         // start near the truth.
         let (camera_from_board, camera_from_board_covariance) =
@@ -434,7 +438,9 @@ pub fn simulate(
                 },
             )?;
         let lidar_plane =
-            fit_lidar_plane(&lidar_points, cfg.sigma_range_m).ok_or(SynthError::NoValidPose {
+            // The extractor's plane is robust (RANSAC, then refinement on its inliers); the
+            // solver still gets every return, outliers included.
+            fit_lidar_plane(&inliers, cfg.sigma_range_m).ok_or(SynthError::NoValidPose {
                 attempts: MAX_POSE_DRAWS,
             })?;
         observations.push(Observation {

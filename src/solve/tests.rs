@@ -1,9 +1,23 @@
 //! Estimator tests against synthetic truth over many seeds.
 
 use super::bench::{accuracy_table, run_trial, summarise};
-use super::synth::{PinholeCamera, SceneConfig};
+use super::bound::cramer_rao_bound;
+use super::closed_form::closed_form;
+use super::coverage::{Coverage, CoverageConfig, Decision, QuarantineReason, StopStatus};
+use super::ml::{MlConfig, solve_ml};
+use super::synth::{PinholeCamera, Scene, SceneConfig, SynthRng, random_extrinsic, simulate};
+use super::{Axis, SolveError, Targets, WeakDirection};
+use crate::geometry::left_delta;
+use std::collections::HashSet;
 
 const SEEDS: u64 = 20;
+
+fn scene(cfg: &SceneConfig, seed: u64) -> Scene {
+    let cam = PinholeCamera::default_automotive();
+    let mut rng = SynthRng::new(seed);
+    let truth = random_extrinsic(&mut rng);
+    simulate(cfg, &cam, &truth, &mut rng).unwrap()
+}
 
 #[test]
 fn ml_reaches_the_bound_and_reports_a_consistent_covariance() {
@@ -14,7 +28,487 @@ fn ml_reaches_the_bound_and_reports_a_consistent_covariance() {
         .collect();
     println!("{}", accuracy_table(&trials));
     let ml = summarise(&trials, |t| &t.ml);
+    let base = summarise(&trials, |t| &t.baseline);
+    // Efficiency: the ML error is at the Cramér–Rao bound.
     assert!(ml.rotation_ratio_to_bound <= 1.2, "{ml:?}");
     assert!(ml.translation_ratio_to_bound <= 1.2, "{ml:?}");
+    // Consistency: the reported covariance is neither optimistic nor pessimistic by 2×.
     assert!((0.5..=2.0).contains(&ml.mean_nees_per_dof), "{ml:?}");
+    // Side by side: the ML default beats the published plane-to-plane method, and the baseline's
+    // own (sandwich) covariance is honest about it.
+    assert!(
+        ml.rotation_ratio_to_bound < base.rotation_ratio_to_bound,
+        "{ml:?} {base:?}"
+    );
+    assert!(
+        ml.translation_ratio_to_bound < base.translation_ratio_to_bound,
+        "{ml:?} {base:?}"
+    );
+    assert!((0.5..=2.0).contains(&base.mean_nees_per_dof), "{base:?}");
+}
+
+#[test]
+fn closed_form_is_exact_without_noise() {
+    let cfg = SceneConfig {
+        sigma_px: 0.0,
+        sigma_range_m: 0.0,
+        ..SceneConfig::a3_default()
+    };
+    for seed in 0..5 {
+        let s = scene(&cfg, seed);
+        let est = closed_form(&s.observations).unwrap();
+        let e = left_delta(&s.camera_from_lidar, &est);
+        assert!(e.norm() < 1e-9, "seed {seed}: {e}");
+    }
+}
+
+#[test]
+fn bound_matches_the_spread_of_an_efficient_estimator_on_one_scene() {
+    // One scene, the noise redrawn: the sample covariance of the ML estimate against the bound
+    // (the bound is a property of the scene, so this is its most direct check).
+    let cam = PinholeCamera::default_automotive();
+    let cfg = SceneConfig {
+        poses: 6,
+        ..SceneConfig::a3_default()
+    };
+    let base = scene(&cfg, 77);
+    let bound = cramer_rao_bound(
+        &cam,
+        &cfg.board,
+        &base.observations,
+        &base.camera_from_lidar,
+        &base.camera_from_board,
+        cfg.sigma_px,
+        cfg.sigma_range_m,
+    )
+    .unwrap();
+    let (mut sum_sq, mut n) = (nalgebra::Vector6::zeros(), 0.0);
+    for seed in 0..SEEDS {
+        // Same poses (same rng stream for poses is not reproducible with fresh noise), so re-noise
+        // the stored observations directly.
+        let mut rng = SynthRng::new(5000 + seed);
+        let mut obs = base.observations.clone();
+        for (o, pose) in obs.iter_mut().zip(&base.camera_from_board) {
+            for c in &mut o.corners {
+                let x = cfg.board.corner(c.index[0] as usize, c.index[1] as usize);
+                let uv = nalgebra::Vector2::new(0.0, 0.0)
+                    + crate::camera::Projection::project(&cam, &(pose * x).coords).unwrap();
+                c.pixel = uv + nalgebra::Vector2::new(rng.normal(), rng.normal()) * cfg.sigma_px;
+            }
+            for p in &mut o.lidar_points {
+                let res = super::model::range_residual(&base.camera_from_lidar, pose, p).unwrap();
+                let true_range = p.range_m - res.residual_m;
+                p.range_m = true_range + rng.normal() * cfg.sigma_range_m;
+                p.p_in_lidar = p.beam_origin_in_lidar + p.beam_direction_in_lidar * p.range_m;
+            }
+            let (b, cov) =
+                super::model::refine_board_pose(&cam, &cfg.board, &o.corners, cfg.sigma_px, pose)
+                    .unwrap();
+            o.camera_from_board = b;
+            o.camera_from_board_covariance = cov;
+            o.lidar_plane =
+                super::plane::fit_lidar_plane(&o.lidar_points, cfg.sigma_range_m).unwrap();
+        }
+        let start = closed_form(&obs).unwrap();
+        let ml = solve_ml(&cam, &cfg.board, &obs, &start, &MlConfig::default()).unwrap();
+        let e = left_delta(&base.camera_from_lidar, &ml.camera_from_lidar);
+        sum_sq += e.component_mul(&e);
+        n += 1.0;
+    }
+    let rms = (sum_sq / n).map(f64::sqrt);
+    let sigma = bound.covariance.diagonal().map(f64::sqrt);
+    // Per axis, 20 draws: the sample RMS is within ±35 % of σ with probability > 99 %; an
+    // efficient estimator may not beat the bound by more than that, nor exceed 1.2× + that.
+    for k in 0..6 {
+        let ratio = rms[k] / sigma[k];
+        assert!(
+            (0.6..=1.5).contains(&ratio),
+            "axis {k}: rms {} bound {} ratio {ratio}",
+            rms[k],
+            sigma[k]
+        );
+    }
+}
+
+fn axes(weak: &[WeakDirection]) -> HashSet<Axis> {
+    weak.iter().map(|w| w.axis).collect()
+}
+
+/// Translation components of a weak direction in the direction's own (scaled) units.
+fn translation_part(w: &WeakDirection) -> nalgebra::Vector3<f64> {
+    w.direction_scaled.fixed_rows::<3>(3).into_owned()
+}
+
+#[test]
+fn frontal_boards_are_refused_naming_rotation_about_the_optical_axis_and_lateral_translation() {
+    let cam = PinholeCamera::default_automotive();
+    let cfg = SceneConfig {
+        max_tilt_about_board_x_rad: 0.0,
+        max_tilt_about_board_y_rad: 0.0,
+        ..SceneConfig::a3_default()
+    };
+    for seed in 0..5 {
+        let s = scene(&cfg, 300 + seed);
+        let Err(SolveError::Degenerate { weak }) = closed_form(&s.observations) else {
+            panic!("closed form accepted frontal boards");
+        };
+        let a = axes(&weak);
+        assert!(a.contains(&Axis::RotationZ), "{a:?}");
+        // The free translation is in the image plane (x, y), not along the optical axis.
+        for w in weak.iter().filter(|w| w.axis != Axis::RotationZ) {
+            assert!(translation_part(w).z.abs() < 0.2, "{w:?}");
+        }
+        // ML from the truth itself either refuses or reports those directions as far above
+        // target; the stop rule refuses the set naming them.
+        let weak: Vec<WeakDirection> = match solve_ml(
+            &cam,
+            &cfg.board,
+            &s.observations,
+            &s.camera_from_lidar,
+            &MlConfig::default(),
+        ) {
+            Err(SolveError::Degenerate { weak }) => weak,
+            Ok(sol) => super::weak_directions(&sol.information, &Targets::default()),
+            Err(e) => panic!("{e}"),
+        }
+        .into_iter()
+        .filter(|w| w.sigma_over_target > 10.0)
+        .collect();
+        let a = axes(&weak);
+        assert!(a.contains(&Axis::RotationZ), "{a:?}");
+        assert!(
+            a.contains(&Axis::TranslationX) || a.contains(&Axis::TranslationY),
+            "{a:?}"
+        );
+        assert!(!a.contains(&Axis::TranslationZ), "{a:?}");
+        let (cov, _) = coverage_of(&s, Targets::default());
+        let StopStatus::NotYet { weak, .. } = cov.stop() else {
+            panic!("stop rule met by frontal boards");
+        };
+        let a = axes(&weak);
+        assert!(a.contains(&Axis::RotationZ), "{a:?}");
+        assert!(
+            a.contains(&Axis::TranslationX) || a.contains(&Axis::TranslationY),
+            "{a:?}"
+        );
+        assert!(
+            cov.guidance(&cam).starts_with("Tilt the board"),
+            "{}",
+            cov.guidance(&cam)
+        );
+    }
+}
+
+fn coverage_of(s: &Scene, targets: Targets) -> (Coverage, Vec<Decision>) {
+    let cam = PinholeCamera::default_automotive();
+    let board = super::synth::a3_board();
+    let mut cov = Coverage::new(
+        CoverageConfig {
+            targets,
+            ..CoverageConfig::default()
+        },
+        Some(s.camera_from_lidar),
+    );
+    let decisions = s
+        .observations
+        .iter()
+        .map(|o| cov.consider(&cam, &board, o.clone()))
+        .collect();
+    (cov, decisions)
+}
+
+#[test]
+fn one_tilt_axis_leaves_the_matching_translation_free_and_guidance_names_the_other_tilt() {
+    let cam = PinholeCamera::default_automotive();
+    // Tilted only about the board's vertical axis: normals in the camera's x–z plane, nothing on
+    // camera y, so translation along y is free; the cure is a tilt about the horizontal axis.
+    let vertical_only = SceneConfig {
+        max_tilt_about_board_x_rad: 0.0,
+        max_roll_rad: 0.0,
+        ..SceneConfig::a3_default()
+    };
+    let horizontal_only = SceneConfig {
+        max_tilt_about_board_y_rad: 0.0,
+        max_roll_rad: 0.0,
+        ..SceneConfig::a3_default()
+    };
+    for seed in 0..4 {
+        for (cfg, free, cure) in [
+            (&vertical_only, Axis::TranslationY, "horizontal axis"),
+            (&horizontal_only, Axis::TranslationX, "vertical axis"),
+        ] {
+            let s = scene(cfg, 400 + seed);
+            let Err(SolveError::Degenerate { weak }) = closed_form(&s.observations) else {
+                panic!("closed form accepted a single tilt axis");
+            };
+            assert_eq!(axes(&weak), HashSet::from([free]), "{weak:?}");
+            let (cov, _) = coverage_of(&s, Targets::default());
+            let StopStatus::NotYet { weak, .. } = cov.stop() else {
+                panic!("stop rule met with a free direction");
+            };
+            assert_eq!(weak.first().map(|w| w.axis), Some(free), "{weak:?}");
+            let sentence = cov.guidance(&cam);
+            assert!(
+                sentence.contains(cure) && sentence.contains("closer"),
+                "{sentence}"
+            );
+        }
+    }
+}
+
+#[test]
+fn following_the_guidance_constrains_the_weak_axis() {
+    // A set tilted only about the vertical axis, then one more hold: tilted about the horizontal
+    // axis (what the guidance asks) or about the vertical axis again (what it does not).
+    let vertical_only = SceneConfig {
+        max_tilt_about_board_x_rad: 0.0,
+        max_roll_rad: 0.0,
+        ..SceneConfig::a3_default()
+    };
+    let one = |cfg: SceneConfig, truth, seed| {
+        let cam = PinholeCamera::default_automotive();
+        let mut rng = SynthRng::new(seed);
+        simulate(&SceneConfig { poses: 1, ..cfg }, &cam, &truth, &mut rng).unwrap()
+    };
+    for seed in 0..4 {
+        let s = scene(&vertical_only, 500 + seed);
+        let follow = one(
+            SceneConfig {
+                max_tilt_about_board_y_rad: 0.0,
+                max_tilt_about_board_x_rad: 40_f64.to_radians(),
+                ..vertical_only.clone()
+            },
+            s.camera_from_lidar,
+            900 + seed,
+        );
+        let against = one(vertical_only.clone(), s.camera_from_lidar, 900 + seed);
+        let sigma_y = |extra: &Scene| {
+            let mut all = s.clone();
+            all.observations.extend(extra.observations.iter().cloned());
+            let (cov, _) = coverage_of(&all, Targets::default());
+            cov.predicted_covariance()
+                .map_or(f64::INFINITY, |c| c[(4, 4)].sqrt())
+        };
+        let (f, a) = (sigma_y(&follow), sigma_y(&against));
+        assert!(f < 0.1 * a, "σ_y following {f} vs against {a}");
+    }
+}
+
+#[test]
+fn coverage_accepts_informative_holds_quarantines_duplicates_and_stops_on_target() {
+    let cam = PinholeCamera::default_automotive();
+    let board = super::synth::a3_board();
+    // Loose targets so the rule is met within a short stream; the rule itself is what is tested.
+    let targets = Targets {
+        sigma_rotation_rad: 0.15_f64.to_radians(),
+        sigma_translation_m: 0.005,
+    };
+    for seed in 0..3 {
+        let s = scene(
+            &SceneConfig {
+                poses: 30,
+                ..SceneConfig::a3_default()
+            },
+            600 + seed,
+        );
+        let mut cov = Coverage::new(
+            CoverageConfig {
+                targets,
+                ..CoverageConfig::default()
+            },
+            None,
+        );
+        let mut ready_at = None;
+        for (i, o) in s.observations.iter().enumerate() {
+            let d = cov.consider(&cam, &board, o.clone());
+            if i == 4 {
+                // The same hold again adds nothing new: quarantined as a duplicate.
+                let again = cov.consider(&cam, &board, o.clone());
+                assert!(
+                    matches!(
+                        again,
+                        Decision::Quarantined(QuarantineReason::NearDuplicate { .. })
+                    ),
+                    "{again:?}"
+                );
+            }
+            assert!(
+                !matches!(
+                    d,
+                    Decision::Quarantined(QuarantineReason::PlaneMismatch { .. })
+                ),
+                "{d:?}"
+            );
+            if cov.stop() == StopStatus::Ready {
+                ready_at = Some(i);
+                break;
+            }
+        }
+        let i = ready_at.unwrap_or_else(|| panic!("seed {seed}: never ready"));
+        let pred = cov.predicted_covariance().unwrap();
+        for k in 0..6 {
+            let target = if k < 3 {
+                targets.sigma_rotation_rad
+            } else {
+                targets.sigma_translation_m
+            };
+            assert!(pred[(k, k)].sqrt() <= target, "seed {seed} axis {k}");
+        }
+        assert!(cov.separated_normals() >= 3);
+        // The solve on the accepted set: its error is within 3.5σ of what was predicted.
+        let accepted: Vec<_> = cov.accepted().into_iter().cloned().collect();
+        let start = closed_form(&accepted).unwrap();
+        let ml = solve_ml(&cam, &board, &accepted, &start, &MlConfig::default()).unwrap();
+        let e = left_delta(&s.camera_from_lidar, &ml.camera_from_lidar);
+        for k in 0..6 {
+            assert!(
+                e[k].abs() < 3.5 * ml.covariance[(k, k)].sqrt(),
+                "seed {seed} axis {k}: {e}"
+            );
+        }
+        assert!(i < 29);
+    }
+}
+
+#[test]
+fn gross_lidar_outliers_do_not_move_the_ml_estimate() {
+    let cam = PinholeCamera::default_automotive();
+    let cfg = SceneConfig {
+        outlier_fraction: 0.05,
+        ..SceneConfig::a3_default()
+    };
+    let trials: Vec<_> = (0..SEEDS)
+        .map(|s| run_trial(&cfg, &cam, 2000 + s).unwrap())
+        .collect();
+    let ml = summarise(&trials, |t| &t.ml);
+    println!("{ml:?}");
+    // 5 % of the returns are 0.2–1 m long; the bound is that of the clean returns (slightly
+    // optimistic: the outliers carry no information), so allow a little above 1.2.
+    assert!(ml.rotation_ratio_to_bound <= 1.3, "{ml:?}");
+    assert!(ml.translation_ratio_to_bound <= 1.3, "{ml:?}");
+    assert!((0.5..=2.0).contains(&ml.mean_nees_per_dof), "{ml:?}");
+}
+
+#[test]
+fn noise_scales_are_re_estimated_when_the_nominal_ones_are_wrong() {
+    let cam = PinholeCamera::default_automotive();
+    let cfg = SceneConfig {
+        sigma_px: 0.5,
+        sigma_range_m: 0.01,
+        ..SceneConfig::a3_default()
+    };
+    let mut nees = 0.0;
+    for seed in 0..SEEDS {
+        let mut s = scene(&cfg, 3000 + seed);
+        // The detector under-reports the pixel noise and over-reports the range noise.
+        for o in &mut s.observations {
+            o.sigma_px = 0.2;
+            o.sigma_range_m = 0.02;
+        }
+        let start = closed_form(&s.observations).unwrap();
+        let ml = solve_ml(
+            &cam,
+            &cfg.board,
+            &s.observations,
+            &start,
+            &MlConfig::default(),
+        )
+        .unwrap();
+        assert!(
+            (ml.camera_noise_factor / 2.5 - 1.0).abs() < 0.1,
+            "{}",
+            ml.camera_noise_factor
+        );
+        assert!(
+            (ml.lidar_noise_factor / 0.5 - 1.0).abs() < 0.1,
+            "{}",
+            ml.lidar_noise_factor
+        );
+        let e = left_delta(&s.camera_from_lidar, &ml.camera_from_lidar);
+        nees += e.dot(&(ml.covariance.try_inverse().unwrap() * e)) / 6.0;
+    }
+    let mean = nees / SEEDS as f64;
+    assert!((0.5..=2.0).contains(&mean), "NEES {mean}");
+}
+
+#[test]
+fn wrong_board_scale_and_range_bias_are_caught_and_a_good_set_is_not_flagged() {
+    let cases = [
+        (
+            SceneConfig {
+                print_scale: 0.95,
+                ..SceneConfig::a3_default()
+            },
+            Some(true),
+            None,
+        ),
+        // A constant range bias looks like a forward shift of the LiDAR except through the spread
+        // of the board directions, which the camera's field of view limits: only a gross bias is
+        // separable (σ ≈ 2–4 cm here), so the check is tested on one, with boards spread wide.
+        (
+            SceneConfig {
+                range_bias_m: 0.15,
+                poses: 25,
+                max_offaxis_rad: [32_f64.to_radians(), 22_f64.to_radians()],
+                ..SceneConfig::a3_default()
+            },
+            None,
+            Some(true),
+        ),
+        (SceneConfig::a3_default(), Some(false), Some(false)),
+    ];
+    for (cfg, scale_wrong, biased) in cases {
+        for seed in 0..6 {
+            let s = scene(
+                &SceneConfig {
+                    poses: cfg.poses.max(15),
+                    ..cfg.clone()
+                },
+                700 + seed,
+            );
+            let obs: Vec<&super::Observation> = s.observations.iter().collect();
+            // Checked about the set's own closed-form estimate, as the coverage does.
+            let t = closed_form(&s.observations).unwrap();
+            let check = super::coverage::set_check(&obs, &t, &CoverageConfig::default()).unwrap();
+            if let Some(w) = scale_wrong {
+                assert_eq!(
+                    check.scale_wrong, w,
+                    "print scale {}: {check:?}",
+                    cfg.print_scale
+                );
+            }
+            if let Some(b) = biased {
+                assert_eq!(
+                    check.range_biased, b,
+                    "bias {}: {check:?}",
+                    cfg.range_bias_m
+                );
+            }
+            if cfg.range_bias_m != 0.0 {
+                let err = (check.range_bias_m - cfg.range_bias_m).abs();
+                assert!(err < 3.0 * check.range_bias_sigma_m, "{check:?}");
+            }
+            if cfg.print_scale != 1.0 {
+                assert!(
+                    (check.scale_error - (cfg.print_scale - 1.0)).abs()
+                        < 3.0 * check.scale_error_sigma + 0.005,
+                    "{check:?}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn observation_round_trips_through_json() {
+    let s = scene(
+        &SceneConfig {
+            poses: 1,
+            ..SceneConfig::a3_default()
+        },
+        1,
+    );
+    let text = serde_json::to_string(&s.observations[0]).unwrap();
+    let back: super::Observation = serde_json::from_str(&text).unwrap();
+    assert_eq!(back, s.observations[0]);
 }
