@@ -211,3 +211,52 @@ pub fn accuracy_table(trials: &[Trial]) -> String {
     }
     s
 }
+
+/// The budget for one solve of 30 observations, seconds.
+pub const SOLVE_BUDGET_30_OBSERVATIONS_S: f64 = 0.050;
+
+/// The full accuracy report: `seeds` trials of the default scene (10 holds) and of a 30-hold
+/// scene (for the solve-time budget), as text.
+pub fn accuracy_report(camera: &dyn Projection, seeds: u64) -> Result<String, TrialError> {
+    let mut out = String::new();
+    for poses in [10usize, 30] {
+        let cfg = SceneConfig {
+            poses,
+            ..SceneConfig::a3_default()
+        };
+        let trials = (0..seeds)
+            .map(|s| run_trial(&cfg, camera, 10_000 + s))
+            .collect::<Result<Vec<_>, _>>()?;
+        out += &accuracy_table(&trials);
+        let ml = summarise(&trials, |t| &t.ml);
+        let base = summarise(&trials, |t| &t.baseline);
+        let _ = writeln!(
+            out,
+            "ML median solve {:.2} ms = {:.2}× the plane-to-plane baseline{}\n",
+            ml.median_seconds * 1e3,
+            ml.median_seconds / base.median_seconds.max(1e-12),
+            if poses == 30 {
+                format!(
+                    ", {:.2}× the {:.0} ms budget",
+                    ml.median_seconds / SOLVE_BUDGET_30_OBSERVATIONS_S,
+                    SOLVE_BUDGET_30_OBSERVATIONS_S * 1e3
+                )
+            } else {
+                String::new()
+            }
+        );
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    /// The benchmark table; run in release:
+    /// `cargo test --release --lib solve::bench -- --ignored --nocapture`.
+    #[test]
+    #[ignore = "benchmark: run in release with --ignored"]
+    fn accuracy_benchmark() {
+        let cam = super::super::synth::PinholeCamera::default_automotive();
+        println!("{}", super::accuracy_report(&cam, 50).unwrap());
+    }
+}

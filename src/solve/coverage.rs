@@ -76,33 +76,59 @@ pub enum QuarantineReason {
     InvalidData(String),
     /// Too few LiDAR returns on the board.
     #[error("{points} LiDAR points on the board, need {needed}")]
-    TooFewPoints { points: usize, needed: usize },
+    TooFewPoints {
+        /// Returns on the board.
+        points: usize,
+        /// Returns needed.
+        needed: usize,
+    },
     /// The same board pose as an accepted observation (index into the accepted set).
     #[error("near duplicate of accepted observation {of}")]
-    NearDuplicate { of: usize },
+    NearDuplicate {
+        /// Index into the accepted set.
+        of: usize,
+    },
     /// It would not shrink the predicted covariance enough.
     #[error("adds too little information (covariance shrinks by {relative_gain:.3})")]
-    NoInformation { relative_gain: f64 },
+    NoInformation {
+        /// Relative shrink of the target-scaled covariance trace it would give.
+        relative_gain: f64,
+    },
     /// The corners do not fit the board pose within the pixel noise.
     #[error("corner reprojection RMS is {rms_sigmas:.1} σ")]
-    PixelsInconsistent { rms_sigmas: f64 },
+    PixelsInconsistent {
+        /// RMS reprojection error in units of the corner σ.
+        rms_sigmas: f64,
+    },
     /// The LiDAR returns are not a plane within the range noise (a bent board, mixed returns).
     #[error("LiDAR plane fit RMS is {rms_sigmas:.1} σ")]
-    RangesInconsistent { rms_sigmas: f64 },
+    RangesInconsistent {
+        /// RMS of the plane fit in units of the range σ.
+        rms_sigmas: f64,
+    },
     /// Camera and LiDAR disagree about where the board is, beyond their uncertainties.
     #[error("camera and LiDAR planes disagree (χ² = {chi2:.1} for 3 dof)")]
-    PlaneMismatch { chi2: f64 },
+    PlaneMismatch {
+        /// Mahalanobis distance² of the plane difference (3 dof).
+        chi2: f64,
+    },
     /// The camera puts the board at a different distance than the LiDAR by a ratio that is not 1:
     /// the board is printed at another scale than `board.toml` says.
     #[error("board distance camera/LiDAR = {ratio:.3}: board printed at the wrong scale?")]
-    BoardScale { ratio: f64 },
+    BoardScale {
+        /// Camera distance over LiDAR distance to the board plane.
+        ratio: f64,
+    },
 }
 
 /// What [`Coverage::consider`] decided.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Decision {
     /// Kept; the relative shrink of the predicted covariance (None before an estimate exists).
-    Accepted { relative_gain: Option<f64> },
+    Accepted {
+        /// Relative shrink of the target-scaled covariance trace (None before an estimate).
+        relative_gain: Option<f64>,
+    },
     /// Not kept, with the reason.
     Quarantined(QuarantineReason),
 }
@@ -114,7 +140,9 @@ pub enum StopStatus {
     Ready,
     /// Keep collecting: the weak directions (weakest first) and the count of separated normals.
     NotYet {
+        /// Directions above target, weakest first.
         weak: Vec<WeakDirection>,
+        /// Pairwise well-separated board normals so far.
         separated_normals: usize,
     },
     /// The set is inconsistent as a whole (scale or range bias); more poses will not help.

@@ -23,7 +23,7 @@ use crate::camera::Projection;
 use crate::geometry::perturb_left;
 use nalgebra::{Isometry3, Matrix6, Vector6};
 
-use super::model::{corner_in_board, corner_residual, inside_outline, range_residual};
+use super::model::{RangeModel, corner_in_board, corner_residual, inside_outline};
 use super::{
     Observation, SolveError, Targets, refuse_if_degenerate, spd_inverse6, weak_directions,
 };
@@ -34,9 +34,15 @@ pub enum RobustLoss {
     /// Plain least squares.
     None,
     /// Huber with threshold `k` (in σ).
-    Huber { k: f64 },
+    Huber {
+        /// Threshold, σ.
+        k: f64,
+    },
     /// Cauchy with scale `c` (in σ).
-    Cauchy { c: f64 },
+    Cauchy {
+        /// Scale, σ.
+        c: f64,
+    },
 }
 
 impl RobustLoss {
@@ -241,8 +247,9 @@ fn accumulate(
         }
         let s_r = obs.sigma_range_m * wt.lid_factor;
         let mut outliers = 0usize;
+        let model = RangeModel::new(camera_from_lidar, pose);
         for p in &obs.lidar_points {
-            let Some(res) = range_residual(camera_from_lidar, pose, p) else {
+            let Some(res) = model.residual(p) else {
                 outliers += 1;
                 blocks.cost += wt.penalty;
                 continue;
@@ -318,8 +325,9 @@ pub fn observation_blocks(
     }
     let outline = board.outline();
     let mut l = Matrix6::zeros();
+    let model = RangeModel::new(camera_from_lidar, camera_from_board);
     for p in &observation.lidar_points {
-        if let Some(res) = range_residual(camera_from_lidar, camera_from_board, p)
+        if let Some(res) = model.residual(p)
             && inside_outline(&res.hit_in_board, &outline, 0.0)
         {
             l += res.d_extrinsic.transpose() * res.d_extrinsic / (sigma_range_m * sigma_range_m);
@@ -333,6 +341,9 @@ const LM_LAMBDA_MIN: f64 = 1e-9;
 const LM_LAMBDA_GROWTH: f64 = 10.0;
 /// Relative cost decrease below which an LM round has converged.
 const LM_COST_TOLERANCE: f64 = 1e-10;
+/// Absolute cost decrease (in units of ½χ²) below which an LM round has converged: the estimate
+/// then moves by far less than a thousandth of its σ.
+const LM_COST_TOLERANCE_ABS: f64 = 1e-6;
 /// Variance of a standard normal truncated at ±3σ: corrects the inlier variance estimate.
 const TRUNCATED_3SIGMA_VARIANCE: f64 = 0.973;
 /// Noise-scale rounds stop when both factors change by less than this fraction.
@@ -450,12 +461,13 @@ pub fn solve_ml(
                 .collect();
             let trial = accumulate(camera, board, observations, &t_new, &boards_new, &wt, None)?;
             if trial.cost <= current.cost {
-                let rel = (current.cost - trial.cost) / current.cost.max(f64::MIN_POSITIVE);
+                let decrease = current.cost - trial.cost;
+                let rel = decrease / current.cost.max(f64::MIN_POSITIVE);
                 t = t_new;
                 boards = boards_new;
                 current = trial;
                 lambda = (lambda / LM_LAMBDA_GROWTH).max(LM_LAMBDA_MIN);
-                if rel < LM_COST_TOLERANCE {
+                if rel < LM_COST_TOLERANCE || decrease < LM_COST_TOLERANCE_ABS {
                     break;
                 }
             } else {

@@ -31,20 +31,29 @@ pub enum SolveError {
     /// Fewer observations than the method needs.
     #[error("{method} needs at least {needed} observations, got {got}")]
     TooFewObservations {
+        /// The estimator.
         method: &'static str,
+        /// Observations it needs.
         needed: usize,
+        /// Observations given.
         got: usize,
     },
     /// An observation is malformed (the field and what was expected).
     #[error("observation {index}: field `{field}`: {expected}")]
     InvalidObservation {
+        /// Index of the observation in the input.
         index: usize,
+        /// The offending field.
         field: &'static str,
+        /// What was expected there.
         expected: String,
     },
     /// The observations do not pin down all six degrees of freedom.
     #[error("degenerate observation set; weak directions: {}", describe_weak(.weak))]
-    Degenerate { weak: Vec<WeakDirection> },
+    Degenerate {
+        /// Every direction above target, weakest first.
+        weak: Vec<WeakDirection>,
+    },
     /// A linear system could not be solved (numerically singular).
     #[error("singular normal equations in {0}")]
     Singular(&'static str),
@@ -61,11 +70,17 @@ fn describe_weak(weak: &[WeakDirection]) -> String {
 /// y down, z forward).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 pub enum Axis {
+    /// Rotation about camera x (right): pitch of the LiDAR as the camera sees it.
     RotationX,
+    /// Rotation about camera y (down).
     RotationY,
+    /// Rotation about camera z (the optical axis).
     RotationZ,
+    /// Translation along camera x (right).
     TranslationX,
+    /// Translation along camera y (down).
     TranslationY,
+    /// Translation along camera z (forward).
     TranslationZ,
 }
 

@@ -21,7 +21,7 @@
 
 use crate::camera::Projection;
 use crate::geometry::skew;
-use nalgebra::{Isometry3, Matrix2x6, Point3, RowVector6, Vector2, Vector3};
+use nalgebra::{Isometry3, Matrix2x6, Matrix3, Point3, RowVector6, Vector2, Vector3};
 
 use super::LidarPoint;
 
@@ -68,28 +68,56 @@ pub fn range_residual(
     camera_from_board: &Isometry3<f64>,
     point: &LidarPoint,
 ) -> Option<RangeResidual> {
-    let n: Vector3<f64> = camera_from_board.rotation * Vector3::z();
-    let d = n.dot(&camera_from_board.translation.vector);
-    let o = camera_from_lidar * Point3::from(point.beam_origin_in_lidar);
-    let b = camera_from_lidar.rotation * point.beam_direction_in_lidar;
-    let c = n.dot(&b);
-    if c.abs() < MIN_BEAM_INCIDENCE_COS {
-        return None;
+    RangeModel::new(camera_from_lidar, camera_from_board).residual(point)
+}
+
+/// [`range_residual`] with everything that depends only on the two poses computed once, for the
+/// inner loops over thousands of returns.
+#[derive(Debug, Clone, Copy)]
+pub struct RangeModel {
+    rotation: Matrix3<f64>,
+    translation: Vector3<f64>,
+    normal: Vector3<f64>,
+    d: f64,
+    board_from_camera: Isometry3<f64>,
+}
+
+impl RangeModel {
+    /// The model for one extrinsic and one board pose.
+    pub fn new(camera_from_lidar: &Isometry3<f64>, camera_from_board: &Isometry3<f64>) -> Self {
+        let normal: Vector3<f64> = camera_from_board.rotation * Vector3::z();
+        RangeModel {
+            rotation: camera_from_lidar.rotation.to_rotation_matrix().into_inner(),
+            translation: camera_from_lidar.translation.vector,
+            normal,
+            d: normal.dot(&camera_from_board.translation.vector),
+            board_from_camera: camera_from_board.inverse(),
+        }
     }
-    let rho_pred = (d - n.dot(&o.coords)) / c;
-    if rho_pred <= 0.0 {
-        return None;
+
+    /// The residual of one return.
+    pub fn residual(&self, point: &LidarPoint) -> Option<RangeResidual> {
+        let n = &self.normal;
+        let o = self.rotation * point.beam_origin_in_lidar + self.translation;
+        let b = self.rotation * point.beam_direction_in_lidar;
+        let c = n.dot(&b);
+        if c.abs() < MIN_BEAM_INCIDENCE_COS {
+            return None;
+        }
+        let rho_pred = (self.d - n.dot(&o)) / c;
+        if rho_pred <= 0.0 {
+            return None;
+        }
+        let q = o + b * rho_pred;
+        let rot = q.cross(n) / c;
+        let tr = n / c;
+        Some(RangeResidual {
+            residual_m: point.range_m - rho_pred,
+            d_extrinsic: RowVector6::new(rot.x, rot.y, rot.z, tr.x, tr.y, tr.z),
+            hit_in_board: self.board_from_camera * Point3::from(q),
+            incidence_cos: c.abs(),
+        })
     }
-    let q = o.coords + b * rho_pred;
-    let rot = q.cross(&n) / c;
-    let tr = n / c;
-    let d_extrinsic = RowVector6::new(rot.x, rot.y, rot.z, tr.x, tr.y, tr.z);
-    Some(RangeResidual {
-        residual_m: point.range_m - rho_pred,
-        d_extrinsic,
-        hit_in_board: camera_from_board.inverse() * Point3::from(q),
-        incidence_cos: c.abs(),
-    })
 }
 
 /// Whether a hit point (board frame) lies inside the outline grown by `margin_m`.

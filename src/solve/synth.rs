@@ -213,7 +213,10 @@ pub enum SynthError {
     #[error(
         "no valid board hold in {attempts} draws (board outside the image or the LiDAR's view)"
     )]
-    NoValidPose { attempts: usize },
+    NoValidPose {
+        /// Draws made.
+        attempts: usize,
+    },
 }
 
 /// Draws before giving up on one hold.

@@ -512,3 +512,69 @@ fn observation_round_trips_through_json() {
     let back: super::Observation = serde_json::from_str(&text).unwrap();
     assert_eq!(back, s.observations[0]);
 }
+
+#[test]
+fn a_hold_of_a_wrongly_scaled_board_or_a_bent_plane_is_quarantined_with_its_reason() {
+    let cam = PinholeCamera::default_automotive();
+    let board = super::synth::a3_board();
+    for seed in 0..3 {
+        let good = scene(&SceneConfig::a3_default(), 800 + seed);
+        let mut cov = Coverage::new(CoverageConfig::default(), None);
+        for o in &good.observations {
+            cov.consider(&cam, &board, o.clone());
+        }
+        assert!(cov.estimate().is_some());
+        let one = |cfg: SceneConfig, s: u64| {
+            let mut rng = SynthRng::new(s);
+            simulate(
+                &SceneConfig { poses: 1, ..cfg },
+                &cam,
+                &good.camera_from_lidar,
+                &mut rng,
+            )
+            .unwrap()
+            .observations
+            .remove(0)
+        };
+        // The same board printed at 90 %: PnP puts it 11 % too far.
+        let small = one(
+            SceneConfig {
+                print_scale: 0.9,
+                ..SceneConfig::a3_default()
+            },
+            850 + seed,
+        );
+        let d = cov.consider(&cam, &board, small);
+        assert!(
+            matches!(d, Decision::Quarantined(QuarantineReason::BoardScale { ratio }) if (ratio - 1.0 / 0.9).abs() < 0.03),
+            "{d:?}"
+        );
+        // Returns 10 cm too long on a third of the board (a mixed-pixel smear): not a plane.
+        let mut smeared = one(SceneConfig::a3_default(), 860 + seed);
+        for p in smeared.lidar_points.iter_mut().step_by(3) {
+            p.range_m += 0.10;
+            p.p_in_lidar += p.beam_direction_in_lidar * 0.10;
+        }
+        smeared.lidar_plane =
+            super::plane::fit_lidar_plane(&smeared.lidar_points, smeared.sigma_range_m).unwrap();
+        let d = cov.consider(&cam, &board, smeared);
+        assert!(
+            matches!(
+                d,
+                Decision::Quarantined(QuarantineReason::RangesInconsistent { .. })
+            ),
+            "{d:?}"
+        );
+        // A clean new hold is still accepted afterwards.
+        let clean = one(SceneConfig::a3_default(), 870 + seed);
+        let d = cov.consider(&cam, &board, clean);
+        assert!(
+            matches!(
+                d,
+                Decision::Accepted { .. }
+                    | Decision::Quarantined(QuarantineReason::NoInformation { .. })
+            ),
+            "{d:?}"
+        );
+    }
+}
