@@ -11,9 +11,9 @@ use nalgebra::{
 use rand_chacha::ChaCha8Rng;
 use rand_core::{Rng, SeedableRng};
 
-use super::model::refine_board_pose;
 use super::plane::fit_lidar_plane;
 use super::{Corner, LidarPoint, Observation};
+use crate::camera::pnp::{PixelNoise, PnpError, estimate_board_pose};
 
 /// An ideal pinhole camera (no distortion).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -217,7 +217,13 @@ pub enum SynthError {
         /// Draws made.
         attempts: usize,
     },
+    /// The PnP failed on a simulated hold.
+    #[error("PnP on a simulated hold: {0}")]
+    Pnp(#[from] PnpError),
 }
+
+/// The PnP needs a positive pixel σ for its covariance; noise-free scenes use this.
+const MIN_PNP_SIGMA_PX: f64 = 1e-9;
 
 /// Draws before giving up on one hold.
 const MAX_POSE_DRAWS: usize = 2000;
@@ -432,14 +438,21 @@ pub fn simulate(
                 inliers.push(p);
             }
         }
-        // The detector's PnP: the nominal board (it cannot know the print scale), refined from a
-        // start near the truth.
+        // The detector's PnP (homography, IPPE, LM through the lens model) on the nominal board:
+        // it cannot know the print scale.
+        let board_points: Vec<Point3<f64>> = corners
+            .iter()
+            .map(|c| cfg.board.corner(c.index[0] as usize, c.index[1] as usize))
+            .collect();
+        let pixels: Vec<Vector2<f64>> = corners.iter().map(|c| c.pixel).collect();
+        let fit = estimate_board_pose(
+            camera,
+            &board_points,
+            &pixels,
+            PixelNoise::SigmaPx(cfg.sigma_px.max(MIN_PNP_SIGMA_PX)),
+        )?;
         let (camera_from_board, camera_from_board_covariance) =
-            refine_board_pose(camera, &cfg.board, &corners, cfg.sigma_px, &pose).ok_or(
-                SynthError::NoValidPose {
-                    attempts: MAX_POSE_DRAWS,
-                },
-            )?;
+            (fit.camera_from_board, fit.covariance);
         let lidar_plane =
             // The extractor's plane is robust (RANSAC, then refinement on its inliers); the
             // solver still gets every return, outliers included.

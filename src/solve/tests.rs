@@ -578,3 +578,50 @@ fn a_hold_of_a_wrongly_scaled_board_or_a_bent_plane_is_quarantined_with_its_reas
         );
     }
 }
+
+#[test]
+fn ml_reaches_the_bound_through_plumb_bob_and_equidistant_lenses() {
+    use crate::camera::lens::CameraModel;
+    let lenses = [
+        (
+            "plumb_bob",
+            CameraModel::plumb_bob(
+                1280,
+                960,
+                800.0,
+                800.0,
+                639.5,
+                479.5,
+                [-0.28, 0.07, 0.0005, -0.0003, 0.0],
+            )
+            .unwrap(),
+        ),
+        (
+            "equidistant",
+            CameraModel::equidistant(
+                1280,
+                960,
+                420.0,
+                420.0,
+                639.5,
+                479.5,
+                [0.02, -0.004, 0.0005, 0.0],
+            )
+            .unwrap(),
+        ),
+    ];
+    let cfg = SceneConfig::a3_default();
+    for (name, lens) in &lenses {
+        let trials: Vec<_> = (0..SEEDS)
+            .map(|s| run_trial(&cfg, lens, 4000 + s).unwrap())
+            .collect();
+        println!("{name}\n{}", accuracy_table(&trials));
+        let ml = summarise(&trials, |t| &t.ml);
+        assert!(ml.rotation_ratio_to_bound <= 1.2, "{name}: {ml:?}");
+        assert!(ml.translation_ratio_to_bound <= 1.2, "{name}: {ml:?}");
+        assert!(
+            (0.5..=2.0).contains(&ml.mean_nees_per_dof),
+            "{name}: {ml:?}"
+        );
+    }
+}
