@@ -148,6 +148,8 @@ struct Blocks {
     /// Range gradient wrt the extrinsic.
     gl: Vec<Vector6<f64>>,
     cost: f64,
+    /// Residual statistics at these poses.
+    stats: Stats,
 }
 
 /// Residual statistics in nominal units (residual / nominal σ), for the noise re-estimation.
@@ -160,7 +162,16 @@ struct Stats {
     cam_px_sq: f64,
     lid_m_sq: f64,
     outliers: Vec<usize>,
+    /// The same sums over the residuals within [`NOISE_INLIER_SIGMAS`] of the current scale, for
+    /// the noise re-estimation.
+    cam3_sq: f64,
+    cam3_n: usize,
+    lid3_sq: f64,
+    lid3_n: usize,
 }
+
+/// Residuals within this many σ (of the current scale) enter the noise re-estimation.
+const NOISE_INLIER_SIGMAS: f64 = 3.0;
 
 #[derive(Debug, Clone, Copy)]
 struct Weighting {
@@ -194,6 +205,7 @@ fn accumulate(
         gc: vec![Vector6::zeros(); m],
         gl: vec![Vector6::zeros(); m],
         cost: 0.0,
+        stats: Stats::default(),
     };
     let mut st = Stats {
         outliers: vec![0; m],
@@ -238,6 +250,10 @@ fn accumulate(
                 *c += jn * jn.transpose() * w;
                 *gc += jn * (rn * w);
                 blocks.cost += if w > 0.0 { wt.loss.rho(rn) } else { wt.penalty };
+                if rn.abs() <= NOISE_INLIER_SIGMAS {
+                    st.cam3_sq += (rk / obs.sigma_px).powi(2);
+                    st.cam3_n += 1;
+                }
                 if w > 0.0 {
                     st.cam_sq += (rk / obs.sigma_px).powi(2);
                     st.cam_px_sq += rk * rk;
@@ -270,6 +286,10 @@ fn accumulate(
             *l += jn * jn.transpose() * w;
             *gl += jn * (rn * w);
             blocks.cost += wt.loss.rho(rn);
+            if rn.abs() <= NOISE_INLIER_SIGMAS {
+                st.lid3_sq += (res.residual_m / obs.sigma_range_m).powi(2);
+                st.lid3_n += 1;
+            }
             st.lid_sq += (res.residual_m / obs.sigma_range_m).powi(2);
             st.lid_m_sq += res.residual_m.powi(2);
             st.lid_n += 1;
@@ -279,8 +299,9 @@ fn accumulate(
         }
     }
     if let Some(out) = stats {
-        *out = st;
+        *out = st.clone();
     }
+    blocks.stats = st;
     Ok(blocks)
 }
 
@@ -342,8 +363,8 @@ const LM_LAMBDA_GROWTH: f64 = 10.0;
 /// Relative cost decrease below which an LM round has converged.
 const LM_COST_TOLERANCE: f64 = 1e-10;
 /// Absolute cost decrease (in units of ½χ²) below which an LM round has converged: the estimate
-/// then moves by far less than a thousandth of its σ.
-const LM_COST_TOLERANCE_ABS: f64 = 1e-6;
+/// then moves by less than 0.05 σ (a decrease δ of ½χ² means a move of about √(2δ) σ).
+const LM_COST_TOLERANCE_ABS: f64 = 1e-3;
 /// Variance of a standard normal truncated at ±3σ: corrects the inlier variance estimate.
 const TRUNCATED_3SIGMA_VARIANCE: f64 = 0.973;
 /// Noise-scale rounds stop when both factors change by less than this fraction.
@@ -433,8 +454,18 @@ pub fn solve_ml(
         outline_margin_m: config.outline_margin_m,
     };
     // Refuse a set that cannot pin the extrinsic down before iterating in its null space.
-    let first = accumulate(camera, board, observations, &t, &boards, &wt, None)?;
-    refuse_if_degenerate(&schur_information(&first.c, &first.l), &Targets::default())?;
+    let mut first = Some(accumulate(
+        camera,
+        board,
+        observations,
+        &t,
+        &boards,
+        &wt,
+        None,
+    )?);
+    if let Some(f) = &first {
+        refuse_if_degenerate(&schur_information(&f.c, &f.l), &Targets::default())?;
+    }
     let mut iterations = 0;
     let rounds = if config.reestimate_noise {
         config.noise_rounds.max(1)
@@ -443,7 +474,11 @@ pub fn solve_ml(
     };
     for round in 0..rounds {
         let mut lambda = 1e-4;
-        let mut current = accumulate(camera, board, observations, &t, &boards, &wt, None)?;
+        // The first round starts from the degeneracy check's pass (same poses, same weights).
+        let mut current = match first.take() {
+            Some(f) => f,
+            None => accumulate(camera, board, observations, &t, &boards, &wt, None)?,
+        };
         for _ in 0..config.max_iterations {
             iterations += 1;
             let (dt, dbs) = match schur_step(&current, lambda) {
@@ -482,29 +517,19 @@ pub fn solve_ml(
         }
         // Re-estimate the noise factors from the inliers (|r| ≤ 3σ of the current scale), with the
         // dof each sensor spends on the parameters.
-        let probe = Weighting { cutoff: 3.0, ..wt };
-        let mut stats = Stats::default();
-        let b = accumulate(
-            camera,
-            board,
-            observations,
-            &t,
-            &boards,
-            &probe,
-            Some(&mut stats),
-        )?;
+        let (b, stats) = (&current, &current.stats);
         let info = schur_information(&b.c, &b.l);
         let s_inv = spd_inverse6(&info).ok_or_else(|| SolveError::Degenerate {
             weak: weak_directions(&info, &Targets::default()),
         })?;
         let p_total = 6.0 * (observations.len() + 1) as f64;
-        let p_cam = camera_parameter_share(&b, &s_inv).clamp(0.0, p_total);
+        let p_cam = camera_parameter_share(b, &s_inv).clamp(0.0, p_total);
         let p_lid = p_total - p_cam;
-        let cam = (stats.cam_sq
-            / (TRUNCATED_3SIGMA_VARIANCE * (stats.cam_n as f64 - p_cam).max(1.0)))
+        let cam = (stats.cam3_sq
+            / (TRUNCATED_3SIGMA_VARIANCE * (stats.cam3_n as f64 - p_cam).max(1.0)))
         .sqrt();
-        let lid = (stats.lid_sq
-            / (TRUNCATED_3SIGMA_VARIANCE * (stats.lid_n as f64 - p_lid).max(1.0)))
+        let lid = (stats.lid3_sq
+            / (TRUNCATED_3SIGMA_VARIANCE * (stats.lid3_n as f64 - p_lid).max(1.0)))
         .sqrt();
         let change = ((cam / wt.cam_factor) - 1.0)
             .abs()
