@@ -56,7 +56,7 @@ pub fn cramer_rao_bound(
     }
     let mut c = Vec::with_capacity(observations.len());
     let mut l = Vec::with_capacity(observations.len());
-    for (o, b) in observations.iter().zip(camera_from_board) {
+    for (index, (o, b)) in observations.iter().zip(camera_from_board).enumerate() {
         let (ci, li) = observation_blocks(
             camera,
             board,
@@ -65,7 +65,17 @@ pub fn cramer_rao_bound(
             b,
             sigma_px,
             sigma_range_m,
-        )?;
+        )
+        .map_err(|e| match e {
+            SolveError::InvalidObservation {
+                field, expected, ..
+            } => SolveError::InvalidObservation {
+                index,
+                field,
+                expected,
+            },
+            other => other,
+        })?;
         c.push(ci);
         l.push(li);
     }

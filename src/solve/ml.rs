@@ -136,6 +136,20 @@ pub struct MlSolution {
     pub iterations: usize,
 }
 
+/// A re-estimated noise factor outside [1/this, this] means the nominal σ's the detector reported
+/// are off by more than 2×: the χ² consistency check fails and the caller should say so.
+pub const MAX_NOISE_FACTOR: f64 = 2.0;
+
+impl MlSolution {
+    /// Whether the residuals are consistent with the nominal noise within
+    /// [`MAX_NOISE_FACTOR`] (the reported covariance uses the re-estimated noise either way).
+    pub fn noise_consistent(&self) -> bool {
+        [self.camera_noise_factor, self.lidar_noise_factor]
+            .iter()
+            .all(|f| (1.0 / MAX_NOISE_FACTOR..=MAX_NOISE_FACTOR).contains(f))
+    }
+}
+
 /// Per-board normal-equation blocks in normalised units.
 #[derive(Debug, Clone)]
 struct Blocks {
@@ -560,6 +574,15 @@ pub fn solve_ml(
     })?;
     let p_total = 6.0 * (observations.len() + 1) as f64;
     let n = (stats.cam_n + stats.lid_n) as f64;
+    if !(1.0 / MAX_NOISE_FACTOR..=MAX_NOISE_FACTOR).contains(&wt.cam_factor)
+        || !(1.0 / MAX_NOISE_FACTOR..=MAX_NOISE_FACTOR).contains(&wt.lid_factor)
+    {
+        tracing::warn!(
+            camera_noise_factor = wt.cam_factor,
+            lidar_noise_factor = wt.lid_factor,
+            "residuals disagree with the reported noise by more than 2x; the covariance uses the re-estimated noise"
+        );
+    }
     Ok(MlSolution {
         camera_from_lidar: t,
         covariance,

@@ -420,6 +420,10 @@ fn noise_scales_are_re_estimated_when_the_nominal_ones_are_wrong() {
             ml.camera_noise_factor
         );
         assert!(
+            !ml.noise_consistent(),
+            "a 2.5× understated pixel noise must be flagged"
+        );
+        assert!(
             (ml.lidar_noise_factor / 0.5 - 1.0).abs() < 0.1,
             "{}",
             ml.lidar_noise_factor
@@ -622,6 +626,62 @@ fn ml_reaches_the_bound_through_plumb_bob_and_equidistant_lenses() {
         assert!(
             (0.5..=2.0).contains(&ml.mean_nees_per_dof),
             "{name}: {ml:?}"
+        );
+    }
+}
+
+#[test]
+fn lidar_plane_fit_covariance_matches_its_spread() {
+    // One board, the range noise redrawn: the sample covariance of (normal tangent components, d)
+    // against the covariance the fit reports.
+    let cfg = SceneConfig {
+        poses: 1,
+        ..SceneConfig::a3_default()
+    };
+    let s = scene(&cfg, 42);
+    let base = &s.observations[0];
+    let lidar_from_board = s.camera_from_lidar.inverse() * s.camera_from_board[0];
+    let n_true = lidar_from_board.rotation * nalgebra::Vector3::z();
+    let d_true = n_true.dot(&lidar_from_board.translation.vector);
+    let (e1, e2) = super::plane::tangent_basis(&n_true);
+    let mut rng = SynthRng::new(43);
+    let draws = 200;
+    let mut sum = nalgebra::Matrix3::zeros();
+    let mut reported = nalgebra::Matrix3::zeros();
+    for _ in 0..draws {
+        let pts: Vec<super::LidarPoint> = base
+            .lidar_points
+            .iter()
+            .map(|p| {
+                let c = n_true.dot(&p.beam_direction_in_lidar);
+                let rho = (d_true - n_true.dot(&p.beam_origin_in_lidar)) / c;
+                let r = rho + rng.normal() * cfg.sigma_range_m;
+                super::LidarPoint {
+                    range_m: r,
+                    p_in_lidar: p.beam_origin_in_lidar + p.beam_direction_in_lidar * r,
+                    ..*p
+                }
+            })
+            .collect();
+        let fit = super::plane::fit_lidar_plane(&pts, cfg.sigma_range_m).unwrap();
+        let e = nalgebra::Vector3::new(fit.normal.dot(&e1), fit.normal.dot(&e2), fit.d_m - d_true);
+        sum += e * e.transpose();
+        let mut p = nalgebra::SMatrix::<f64, 3, 4>::zeros();
+        p.fixed_view_mut::<1, 3>(0, 0).copy_from(&e1.transpose());
+        p.fixed_view_mut::<1, 3>(1, 0).copy_from(&e2.transpose());
+        p[(2, 3)] = 1.0;
+        reported += p * fit.covariance * p.transpose();
+    }
+    let sample = sum / draws as f64;
+    let reported = reported / draws as f64;
+    // 200 draws: a sample variance is within ±25 % of the truth with > 99 % probability.
+    for k in 0..3 {
+        let ratio = sample[(k, k)] / reported[(k, k)];
+        assert!(
+            (0.75..=1.33).contains(&ratio),
+            "component {k}: sample {} reported {}",
+            sample[(k, k)],
+            reported[(k, k)]
         );
     }
 }
