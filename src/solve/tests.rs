@@ -446,14 +446,12 @@ fn wrong_board_scale_and_range_bias_are_caught_and_a_good_set_is_not_flagged() {
             Some(true),
             None,
         ),
-        // A constant range bias looks like a forward shift of the LiDAR except through the spread
-        // of the board directions, which the camera's field of view limits: only a gross bias is
-        // separable (σ ≈ 2–4 cm here), so the check is tested on one, with boards spread wide.
+        // A constant range bias is close to a forward shift of the LiDAR; what separates them
+        // is how the bias shifts and tilts each fitted plane (σ of the bias ≈ 1 cm with 15 holds,
+        // set mostly by the camera's distance errors at 3–4 m).
         (
             SceneConfig {
-                range_bias_m: 0.15,
-                poses: 25,
-                max_offaxis_rad: [32_f64.to_radians(), 22_f64.to_radians()],
+                range_bias_m: 0.05,
                 ..SceneConfig::a3_default()
             },
             None,
