@@ -151,7 +151,9 @@ pub enum StopStatus {
 
 /// Set-level checks: a common scale error of the camera distances (wrong print scale) and a
 /// common range bias of the LiDAR, estimated jointly with a translation correction from all
-/// plane pairs: `d_l + n·t − d_c = n·δt + α d_c + b (n·b̄)`.
+/// plane pairs: `d_l + n·t − d_c = n·δt + α d_c + b ∂y/∂b`, weighted by the distance variances.
+/// `∂y/∂b` is the response of the LiDAR plane fit to all ranges lengthened together (a bias
+/// shifts and tilts each fitted plane), which is what separates a bias from a forward shift.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct SetCheck {
     /// Estimated relative distance error of the camera, α (0 = correct scale).
