@@ -165,3 +165,38 @@ impl Frame {
         self.grey.get(i).copied()
     }
 }
+
+/// A frame's description without its pixel planes: what [`crate::FrameSource::next_frame_into`]
+/// returns after writing the planes into the caller's buffers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameHeader {
+    /// Capture time: nanoseconds since the unix epoch on the host realtime clock.
+    pub t_ns: u64,
+    /// Sequence number.
+    pub sequence: u64,
+    /// Width in pixels.
+    pub width: u32,
+    /// Height in pixels.
+    pub height: u32,
+    /// Whether the RGB buffer was written (the source has colour and one was given).
+    pub has_rgb: bool,
+    /// The pixel format the source delivered.
+    pub native_format: PixelFormat,
+    /// Where `t_ns` came from.
+    pub timestamp_origin: TimestampOrigin,
+}
+
+impl Frame {
+    /// The frame's description without its planes.
+    pub fn header(&self) -> FrameHeader {
+        FrameHeader {
+            t_ns: self.t_ns,
+            sequence: self.sequence,
+            width: self.width,
+            height: self.height,
+            has_rgb: self.rgb.is_some(),
+            native_format: self.native_format,
+            timestamp_origin: self.timestamp_origin,
+        }
+    }
+}

@@ -26,8 +26,10 @@ pub mod v4l2;
 #[cfg(test)]
 mod test_support;
 
-pub use frame::{FourCc, Frame, PixelFormat, TimestampOrigin};
+pub use frame::{FourCc, Frame, FrameHeader, PixelFormat, TimestampOrigin};
 pub use replay::ReplaySource;
-pub use source::{FrameOptions, FrameSource, NextFrame, SourceCounters, SourceError};
+pub use source::{
+    FrameOptions, FrameSource, NextFrame, NextFrameInto, SourceCounters, SourceError,
+};
 pub use synthetic::SyntheticSource;
 pub use v4l2::{V4l2Config, V4l2Source};

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use crate::frame::Frame;
+use crate::frame::{Frame, FrameHeader};
 
 /// What a source returned.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -13,6 +13,17 @@ pub enum NextFrame {
     /// No frame arrived within the timeout (live sources only); call again.
     TimedOut,
     /// The source has no more frames (replay, synthetic); every later call says so too.
+    EndOfStream,
+}
+
+/// What [`FrameSource::next_frame_into`] returned.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NextFrameInto {
+    /// A frame was written into the caller's buffers.
+    Frame(FrameHeader),
+    /// No frame arrived within the timeout; call again.
+    TimedOut,
+    /// No more frames.
     EndOfStream,
 }
 
@@ -131,6 +142,24 @@ pub enum SourceError {
         /// What was wrong.
         source: crate::still::StillError,
     },
+    /// The caller's buffer for [`FrameSource::next_frame_into`] is not the frame's size.
+    #[error(
+        "frame {sequence} is {width}x{height}: the {plane} buffer holds {len} bytes, it needs {needed}"
+    )]
+    BufferSize {
+        /// The frame's sequence number.
+        sequence: u64,
+        /// Frame width.
+        width: u32,
+        /// Frame height.
+        height: u32,
+        /// "grey" or "rgb".
+        plane: &'static str,
+        /// Bytes in the caller's buffer.
+        len: usize,
+        /// Bytes needed.
+        needed: usize,
+    },
     /// Synthetic: the generator produced an image of the wrong size.
     #[error("synthetic frame {index}: {detail}")]
     Synthetic {
@@ -149,6 +178,38 @@ pub trait FrameSource {
     /// the stream: the next call continues.
     fn next_frame(&mut self, timeout: Duration) -> Result<NextFrame, SourceError>;
 
+    /// Like [`FrameSource::next_frame`], but writes the grey plane into `grey` and, when given
+    /// and the frame has colour, RGB8 into `rgb`: the path for a publisher that hands in a
+    /// shared-memory sample. The buffers must be the frame's size ([`FrameSource::frame_size`]
+    /// tells it ahead for live sources); otherwise [`SourceError::BufferSize`] and the frame is
+    /// lost. The live source converts straight into `grey`; the default copies once.
+    fn next_frame_into(
+        &mut self,
+        timeout: Duration,
+        grey: &mut [u8],
+        rgb: Option<&mut [u8]>,
+    ) -> Result<NextFrameInto, SourceError> {
+        match self.next_frame(timeout)? {
+            NextFrame::Frame(f) => {
+                copy_plane(&f, "grey", &f.grey, grey)?;
+                let mut header = f.header();
+                match (rgb, &f.rgb) {
+                    (Some(dst), Some(src)) => copy_plane(&f, "rgb", src, dst)?,
+                    _ => header.has_rgb = false,
+                }
+                Ok(NextFrameInto::Frame(header))
+            }
+            NextFrame::TimedOut => Ok(NextFrameInto::TimedOut),
+            NextFrame::EndOfStream => Ok(NextFrameInto::EndOfStream),
+        }
+    }
+
+    /// The (width, height) every frame will have, when the source knows it ahead (a live camera's
+    /// negotiated mode); `None` when frames may differ (replay, image lists).
+    fn frame_size(&self) -> Option<(u32, u32)> {
+        None
+    }
+
     /// The counters so far.
     fn counters(&self) -> SourceCounters;
 
@@ -162,4 +223,24 @@ pub struct FrameOptions {
     /// Keep an RGB8 copy of each frame when the source has colour. Off by default: a 1920×1200
     /// RGB copy is 6.9 MB per frame.
     pub keep_colour: bool,
+}
+
+fn copy_plane(
+    f: &Frame,
+    plane: &'static str,
+    src: &[u8],
+    dst: &mut [u8],
+) -> Result<(), SourceError> {
+    if src.len() != dst.len() {
+        return Err(SourceError::BufferSize {
+            sequence: f.sequence,
+            width: f.width,
+            height: f.height,
+            plane,
+            len: dst.len(),
+            needed: src.len(),
+        });
+    }
+    dst.copy_from_slice(src);
+    Ok(())
 }

@@ -20,10 +20,12 @@ use v4l::video::Capture as _;
 
 use crate::convert::{self, RawLayout};
 use crate::device::{self, DeviceSelector, SequenceTracker, classify_io_error};
-use crate::frame::{FourCc, Frame};
+use crate::frame::{FourCc, Frame, FrameHeader};
 use crate::negotiate::{self, AdvertisedFormat, Interval, Intervals, Mode, ModeRequest, Sizes};
 use crate::retry::{RetryPolicy, is_disconnect};
-use crate::source::{FrameOptions, FrameSource, NextFrame, SourceCounters, SourceError};
+use crate::source::{
+    FrameOptions, FrameSource, NextFrame, NextFrameInto, SourceCounters, SourceError,
+};
 use crate::timestamp::{BufferClock, Clocks, DequeueTiming, SystemClocks, TimestampMapper};
 
 /// MMAP buffers to request: enough that a frame being converted does not stall the driver at
@@ -386,8 +388,14 @@ fn describe_capture(c: &Capture) -> String {
     )
 }
 
-impl FrameSource for V4l2Source {
-    fn next_frame(&mut self, timeout: Duration) -> Result<NextFrame, SourceError> {
+impl V4l2Source {
+    /// Dequeues one buffer and converts it into `grey` (and `rgb`), or says why not.
+    fn capture_into(
+        &mut self,
+        timeout: Duration,
+        grey: &mut [u8],
+        rgb: Option<&mut [u8]>,
+    ) -> Result<NextFrameInto, SourceError> {
         if self.capture.is_none() {
             self.reconnect("device closed".into())?;
         }
@@ -410,11 +418,13 @@ impl FrameSource for V4l2Source {
         let result = CaptureStream::next(stream);
         let (data, meta) = match result {
             Ok(v) => v,
-            Err(e) if e.kind() == std::io::ErrorKind::TimedOut => return Ok(NextFrame::TimedOut),
+            Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {
+                return Ok(NextFrameInto::TimedOut);
+            }
             Err(e) if is_disconnect(&e) => {
                 tracing::warn!(device = %device, error = %e, "camera lost; reconnecting");
                 self.reconnect(e.to_string())?;
-                return Ok(NextFrame::TimedOut);
+                return Ok(NextFrameInto::TimedOut);
             }
             Err(e) => return Err(classify_io_error(&device, "VIDIOC_DQBUF", e)),
         };
@@ -424,21 +434,32 @@ impl FrameSource for V4l2Source {
         self.counters.dropped += dropped;
         let flags: u32 = meta.flags.into();
         if meta.flags.contains(v4l::buffer::Flags::ERROR) {
+            // The driver says the buffer is corrupt: count it as dropped, deliver nothing.
             self.counters.dropped += 1;
-            return Ok(NextFrame::TimedOut);
+            return Ok(NextFrameInto::TimedOut);
         }
+        let (width, height) = (cap.mode.width, cap.mode.height);
+        let n = width as usize * height as usize;
+        let size_error = |plane, len, needed| SourceError::BufferSize {
+            sequence,
+            width,
+            height,
+            plane,
+            len,
+            needed,
+        };
+        if grey.len() != n {
+            return Err(size_error("grey", grey.len(), n));
+        }
+        let rgb = rgb.filter(|_| cap.mode.format.has_colour());
+        if let Some(rgb) = rgb.as_deref()
+            && rgb.len() != 3 * n
+        {
+            return Err(size_error("rgb", rgb.len(), 3 * n));
+        }
+        let has_rgb = rgb.is_some();
         let used = data.get(..meta.bytesused as usize).unwrap_or(data);
-        let (w, h) = (cap.mode.width as usize, cap.mode.height as usize);
-        let mut grey = vec![0u8; w * h];
-        let mut rgb = (self.config.options.keep_colour && cap.mode.format.has_colour())
-            .then(|| vec![0u8; 3 * w * h]);
-        if let Err(source) = convert::convert(
-            cap.mode.format,
-            used,
-            cap.layout,
-            &mut grey,
-            rgb.as_deref_mut(),
-        ) {
+        if let Err(source) = convert::convert(cap.mode.format, used, cap.layout, grey, rgb) {
             self.counters.decode_errors += 1;
             return Err(SourceError::Convert {
                 device,
@@ -446,9 +467,10 @@ impl FrameSource for V4l2Source {
                 source,
             });
         }
+        let native_format = cap.mode.format;
         self.mapper.refresh(&self.clocks);
         let buffer_ns = timeval_ns(meta.timestamp.sec, meta.timestamp.usec);
-        let (t_ns, origin) = self.mapper.map(DequeueTiming {
+        let (t_ns, timestamp_origin) = self.mapper.map(DequeueTiming {
             buffer_ns,
             clock: BufferClock::from_flags(flags),
             dequeue_mono_ns,
@@ -456,16 +478,56 @@ impl FrameSource for V4l2Source {
         });
         self.counters.timestamp_fallbacks = self.mapper.fallbacks;
         self.counters.frames += 1;
-        Ok(NextFrame::Frame(Frame {
+        Ok(NextFrameInto::Frame(FrameHeader {
             t_ns,
             sequence,
-            width: cap.mode.width,
-            height: cap.mode.height,
-            grey,
-            rgb,
-            native_format: cap.mode.format,
-            timestamp_origin: origin,
+            width,
+            height,
+            has_rgb,
+            native_format,
+            timestamp_origin,
         }))
+    }
+}
+
+impl FrameSource for V4l2Source {
+    fn next_frame(&mut self, timeout: Duration) -> Result<NextFrame, SourceError> {
+        if self.capture.is_none() {
+            self.reconnect("device closed".into())?;
+        }
+        let Some((w, h)) = self.frame_size() else {
+            return Ok(NextFrame::TimedOut);
+        };
+        let n = w as usize * h as usize;
+        let mut grey = vec![0u8; n];
+        let mut rgb = self.config.options.keep_colour.then(|| vec![0u8; 3 * n]);
+        match self.capture_into(timeout, &mut grey, rgb.as_deref_mut())? {
+            NextFrameInto::Frame(hd) => Ok(NextFrame::Frame(Frame {
+                t_ns: hd.t_ns,
+                sequence: hd.sequence,
+                width: hd.width,
+                height: hd.height,
+                grey,
+                rgb: rgb.filter(|_| hd.has_rgb),
+                native_format: hd.native_format,
+                timestamp_origin: hd.timestamp_origin,
+            })),
+            NextFrameInto::TimedOut => Ok(NextFrame::TimedOut),
+            NextFrameInto::EndOfStream => Ok(NextFrame::EndOfStream),
+        }
+    }
+
+    fn next_frame_into(
+        &mut self,
+        timeout: Duration,
+        grey: &mut [u8],
+        rgb: Option<&mut [u8]>,
+    ) -> Result<NextFrameInto, SourceError> {
+        self.capture_into(timeout, grey, rgb)
+    }
+
+    fn frame_size(&self) -> Option<(u32, u32)> {
+        self.capture.as_ref().map(|c| (c.mode.width, c.mode.height))
     }
 
     fn counters(&self) -> SourceCounters {

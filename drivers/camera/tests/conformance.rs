@@ -14,7 +14,8 @@ use std::time::Duration;
 
 use camera::still::StillImage;
 use camera::{
-    Frame, FrameOptions, FrameSource, NextFrame, ReplaySource, SourceError, SyntheticSource,
+    Frame, FrameOptions, FrameSource, NextFrame, NextFrameInto, ReplaySource, SourceError,
+    SyntheticSource,
 };
 
 /// `/work/shared/data` from the main checkout, a worktree or CI's clone.
@@ -288,5 +289,67 @@ fn replay_of_real_checkerboard_photographs() {
             .iter()
             .fold((255u8, 0u8), |(a, b), &v| (a.min(v), b.max(v)));
         assert!(max - min > 150, "{name}: grey range {min}..{max}");
+    }
+}
+
+#[test]
+fn next_frame_into_caller_buffers_matches_next_frame() {
+    // The publisher's path (planes written into its buffers) gives the same frames as the owned
+    // path, for every source; a buffer of the wrong size is an error naming the sizes.
+    let dir = tempfile::tempdir().unwrap();
+    let (w, h) = (12u32, 8u32);
+    let mut synth = generator_source(w, h, 4, false);
+    while let NextFrame::Frame(f) = synth.next_frame(Duration::ZERO).unwrap() {
+        std::fs::write(
+            dir.path().join(format!("{}.pgm", f.t_ns)),
+            camera::pgm::write_pgm(w, h, &f.grey),
+        )
+        .unwrap();
+    }
+    type Make = Box<dyn Fn() -> Box<dyn FrameSource>>;
+    let path = dir.path().to_path_buf();
+    let makers: Vec<Make> = vec![
+        Box::new(move || Box::new(generator_source(w, h, 4, true))),
+        Box::new(move || Box::new(ReplaySource::open(&path, FrameOptions::default()).unwrap())),
+    ];
+    for make in makers {
+        let mut owned = make();
+        let mut into = make();
+        let mut grey = vec![0u8; (w * h) as usize];
+        let mut rgb = vec![0u8; 3 * (w * h) as usize];
+        loop {
+            let a = owned.next_frame(Duration::ZERO).unwrap();
+            let b = into
+                .next_frame_into(Duration::ZERO, &mut grey, Some(&mut rgb))
+                .unwrap();
+            match (a, b) {
+                (NextFrame::Frame(f), NextFrameInto::Frame(hd)) => {
+                    assert_eq!(f.header(), hd);
+                    assert_eq!(f.grey, grey);
+                    if let Some(c) = &f.rgb {
+                        assert_eq!(c, &rgb);
+                    }
+                }
+                (NextFrame::EndOfStream, NextFrameInto::EndOfStream) => break,
+                (a, b) => panic!("sources disagree: {a:?} vs {b:?}"),
+            }
+        }
+        let mut small = vec![0u8; 3];
+        let mut again = make();
+        let err = again
+            .next_frame_into(Duration::ZERO, &mut small, None)
+            .unwrap_err();
+        assert!(
+            matches!(
+                err,
+                SourceError::BufferSize {
+                    len: 3,
+                    needed: 96,
+                    plane: "grey",
+                    ..
+                }
+            ),
+            "{err}"
+        );
     }
 }
