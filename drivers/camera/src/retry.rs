@@ -56,6 +56,27 @@ impl RetryPolicy {
     }
 }
 
+/// Runs `attempt` until it succeeds or the policy's attempts are used up, calling `sleep` with
+/// each delay first. Returns the value and the attempt count, or the number of attempts and the
+/// last error. `sleep` is a parameter so tests run the loop without waiting.
+pub fn retry_with<T, E>(
+    policy: &RetryPolicy,
+    mut sleep: impl FnMut(Duration),
+    mut attempt: impl FnMut(u32) -> Result<T, E>,
+) -> Result<(T, u32), (u32, Option<E>)> {
+    let mut last = None;
+    let mut n = 0;
+    while let Some(delay) = policy.delay_before(n) {
+        sleep(delay);
+        n += 1;
+        match attempt(n) {
+            Ok(v) => return Ok((v, n)),
+            Err(e) => last = Some(e),
+        }
+    }
+    Err((n, last))
+}
+
 /// Whether an I/O error from a capture ioctl means the device went away (reconnect) rather than
 /// a bug or a configuration problem (report).
 pub fn is_disconnect(err: &std::io::Error) -> bool {
@@ -98,6 +119,35 @@ mod tests {
             ..RetryPolicy::default()
         };
         assert_eq!(flat.delay_before(5), Some(flat.initial_delay));
+    }
+
+    #[test]
+    fn retry_loop_stops_at_first_success_or_after_the_policy() {
+        let p = RetryPolicy::default();
+        for succeed_at in 1..=p.max_attempts {
+            let mut slept = Vec::new();
+            let r = retry_with(
+                &p,
+                |d| slept.push(d),
+                |n| if n == succeed_at { Ok(n * 10) } else { Err(n) },
+            );
+            assert_eq!(r, Ok((succeed_at * 10, succeed_at)));
+            let expect: Vec<Duration> = (0..succeed_at).filter_map(|a| p.delay_before(a)).collect();
+            assert_eq!(slept, expect);
+        }
+        // The camera never comes back: every attempt made, the total wait bounded, last error kept.
+        let mut waited = Duration::ZERO;
+        let r: Result<((), u32), _> = retry_with(&p, |d| waited += d, Err::<(), u32>);
+        assert_eq!(r, Err((p.max_attempts, Some(p.max_attempts))));
+        assert_eq!(waited, p.total_delay());
+        let none = RetryPolicy {
+            max_attempts: 0,
+            ..p
+        };
+        assert_eq!(
+            retry_with(&none, |_| {}, |_| Ok::<_, ()>(1)),
+            Err((0, None))
+        );
     }
 
     #[test]

@@ -22,7 +22,7 @@ use crate::convert::{self, RawLayout};
 use crate::device::{self, DeviceSelector, SequenceTracker, classify_io_error};
 use crate::frame::{FourCc, Frame, FrameHeader};
 use crate::negotiate::{self, AdvertisedFormat, Interval, Intervals, Mode, ModeRequest, Sizes};
-use crate::retry::{RetryPolicy, is_disconnect};
+use crate::retry::{RetryPolicy, is_disconnect, retry_with};
 use crate::source::{
     FrameOptions, FrameSource, NextFrame, NextFrameInto, SourceCounters, SourceError,
 };
@@ -335,32 +335,29 @@ impl V4l2Source {
     }
 
     fn reconnect(&mut self, cause: String) -> Result<(), SourceError> {
+        // Close the old stream and device first: the new node may reuse the path.
         self.capture = None;
-        let mut last_error = cause;
-        let mut attempt = 0;
-        while let Some(delay) = self.config.retry.delay_before(attempt) {
-            attempt += 1;
-            std::thread::sleep(delay);
-            match open_selected(&self.config) {
-                Ok(c) => {
-                    tracing::info!(device = %self.config.device, attempt, "camera reconnected");
-                    self.description = describe_capture(&c);
-                    self.capture = Some(c);
-                    self.sequence.restart();
-                    self.counters.reconnects += 1;
-                    return Ok(());
-                }
-                Err(e) => {
-                    tracing::warn!(device = %self.config.device, attempt, error = %e, "camera reconnect failed");
-                    last_error = e.to_string();
-                }
+        let config = &self.config;
+        let result = retry_with(&config.retry, std::thread::sleep, |attempt| {
+            open_selected(config).inspect_err(|e| {
+                tracing::warn!(device = %config.device, attempt, error = %e, "camera reconnect failed");
+            })
+        });
+        match result {
+            Ok((c, attempt)) => {
+                tracing::info!(device = %self.config.device, attempt, "camera reconnected");
+                self.description = describe_capture(&c);
+                self.capture = Some(c);
+                self.sequence.restart();
+                self.counters.reconnects += 1;
+                Ok(())
             }
+            Err((attempts, last)) => Err(SourceError::Disconnected {
+                device: self.config.device.to_string(),
+                attempts,
+                last_error: last.map_or(cause, |e| e.to_string()),
+            }),
         }
-        Err(SourceError::Disconnected {
-            device: self.config.device.to_string(),
-            attempts: attempt,
-            last_error,
-        })
     }
 }
 
