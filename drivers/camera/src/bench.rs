@@ -1,6 +1,7 @@
 //! Conversion benchmark for `planecal bench camera`: milliseconds per frame for each capture
 //! format to grey at the camera sizes that matter, with two ratios that carry across machines:
-//! to a `memcpy` of the same input (a reference measured on the same machine, same run) and to
+//! to a `memcpy` of one grey plane of that size (a reference measured on the same machine, same
+//! run) and to
 //! the 33.3 ms frame period of a 30 fps camera (real time).
 
 use std::time::Instant;
@@ -27,7 +28,8 @@ pub struct BenchRow {
     pub input_bytes: usize,
     /// Median time per conversion (ms).
     pub ms_per_frame: f64,
-    /// Median time of copying the input once (ms), the same-machine reference.
+    /// Median time of copying one grey plane of this size (ms): the same-machine reference, the
+    /// least any conversion that writes the plane can cost.
     pub memcpy_ms: f64,
     /// `ms_per_frame / memcpy_ms`.
     pub ratio_to_memcpy: f64,
@@ -55,18 +57,27 @@ pub enum BenchError {
     },
 }
 
-/// A synthetic scene: a checkerboard with a soft gradient, so the JPEG has realistic content.
+/// Peak-to-peak sensor noise added to the synthetic scene (grey levels). Without it the JPEG
+/// compresses to a few percent of a real camera frame's size and decodes unrealistically fast.
+pub const BENCH_NOISE_LEVELS: u32 = 24;
+
+/// A synthetic scene: a checkerboard with a soft gradient and sensor-like noise (xorshift64).
 fn scene(w: usize, h: usize) -> Vec<u8> {
     let mut rgb = vec![0u8; 3 * w * h];
-    for (i, px) in rgb.chunks_exact_mut(3).enumerate() {
+    let mut state = 0x2545_f491_4f6c_dd1d_u64;
+    for (i, px) in rgb.as_chunks_mut::<3>().0.iter_mut().enumerate() {
         let (x, y) = (i % w, i / w);
         let check = if ((x / 60) + (y / 60)) % 2 == 0 {
             40u32
         } else {
-            210
+            190
         };
-        let g = (check + (x * 30 / w) as u32) as u8;
-        px.copy_from_slice(&[g, g.saturating_add(5), g.saturating_sub(5)]);
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        let noise = (state >> 40) as u32 % BENCH_NOISE_LEVELS;
+        let g = (check + (x * 30 / w) as u32 + noise) as u8;
+        *px = [g, g.saturating_add(5), g.saturating_sub(5)];
     }
     rgb
 }
@@ -173,10 +184,11 @@ pub fn bench_conversions(repeats: u32) -> Result<Vec<BenchRow>, BenchError> {
                 },
                 repeats,
             )?;
-            let mut copy = vec![0u8; src.len()];
+            let plane = vec![1u8; w * h];
+            let mut copy = vec![0u8; w * h];
             let memcpy_ms = median_ms(
                 || {
-                    copy.copy_from_slice(&src);
+                    copy.copy_from_slice(&plane);
                     std::hint::black_box(&copy);
                     Ok(())
                 },
