@@ -532,12 +532,8 @@ mod tests {
             jpg[pos % n] = byte;
             jpg.truncate(cut.max(1).min(n));
             let _ = decode_grey(&jpg);
-            let _ = decode_rgb(&strip_dht_lossy(&jpg));
+            let abbreviated = crate::test_support::try_strip_dht(&jpg).unwrap_or_else(|| jpg.clone());
+            let _ = decode_rgb(&abbreviated);
         }
-    }
-
-    /// Like `strip_dht` but tolerant of corrupt headers (returns the input when it cannot parse).
-    fn strip_dht_lossy(data: &[u8]) -> Vec<u8> {
-        std::panic::catch_unwind(|| strip_dht(data)).unwrap_or_else(|_| data.to_vec())
     }
 }

@@ -8,6 +8,8 @@
 //! [`jpeg`]), timestamp mapping ([`timestamp`]), device matching and error classification
 //! ([`device`]) and the reconnect policy ([`retry`]); [`v4l2`] is the thin ioctl layer over them.
 
+#![warn(missing_docs)]
+
 pub mod bench;
 pub mod convert;
 pub mod device;

@@ -51,18 +51,28 @@ pub(crate) fn encode_test_jpeg(width: u16, height: u16, colour: bool) -> Vec<u8>
 
 /// Removes every DHT segment before the first SOS, as an abbreviated MJPEG frame has none.
 pub(crate) fn strip_dht(data: &[u8]) -> Vec<u8> {
-    let mut out = data[..2].to_vec();
+    try_strip_dht(data).expect("a well-formed JPEG header")
+}
+
+/// `strip_dht` for possibly corrupt input: `None` when the header does not parse.
+pub(crate) fn try_strip_dht(data: &[u8]) -> Option<Vec<u8>> {
+    let mut out = data.get(..2)?.to_vec();
     let mut pos = 2;
     loop {
-        assert_eq!(data[pos], 0xFF);
-        let marker = data[pos + 1];
-        if marker == 0xDA {
-            out.extend_from_slice(&data[pos..]);
-            return out;
+        if *data.get(pos)? != 0xFF {
+            return None;
         }
-        let len = usize::from(u16::from_be_bytes([data[pos + 2], data[pos + 3]]));
+        let marker = *data.get(pos + 1)?;
+        if marker == 0xDA {
+            out.extend_from_slice(data.get(pos..)?);
+            return Some(out);
+        }
+        let len = usize::from(u16::from_be_bytes([
+            *data.get(pos + 2)?,
+            *data.get(pos + 3)?,
+        ]));
         if marker != 0xC4 {
-            out.extend_from_slice(&data[pos..pos + 2 + len]);
+            out.extend_from_slice(data.get(pos..pos + 2 + len)?);
         }
         pos += 2 + len;
     }
