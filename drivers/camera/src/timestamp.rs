@@ -393,6 +393,47 @@ mod tests {
     }
 
     #[test]
+    fn offset_follows_an_ntp_slew_within_the_reestimate_bound() {
+        // NTP slews realtime at up to 500 ppm. Between re-estimates the mapped time can lag the
+        // true realtime by at most slew × period (0.5 ms per second) plus the estimate's own bound.
+        let slew_ppm = 500i64;
+        let base = 1_650_000_000_000_000_000i64;
+        let run = |seed: i64, period_ns: i64| -> i64 {
+            let clocks = FakeClocks::new(3_000_000_000 + seed * 1_000_003, base, vec![150 + seed]);
+            let mut m = TimestampMapper::new(period_ns);
+            let t0 = clocks.mono.get();
+            let offset_at = |mono: i64| base + (mono - t0) * slew_ppm / 1_000_000;
+            let mut mono = t0;
+            let mut worst = 0i64;
+            for _ in 0..300 {
+                mono += 33_333_333;
+                clocks.mono.set(mono);
+                clocks.offset.set(offset_at(mono));
+                m.refresh(&clocks);
+                let stamp = mono - 5_000_000;
+                let (t, origin) = m.map(timing(stamp, mono, offset_at(mono)));
+                assert_eq!(origin, TimestampOrigin::DriverMonotonic);
+                worst = worst.max((t as i64 - (stamp + offset_at(stamp))).abs());
+            }
+            worst
+        };
+        let bound = OFFSET_REESTIMATE_PERIOD_NS * slew_ppm / 1_000_000 + 1_000;
+        for seed in 0..10i64 {
+            let worst = run(seed, OFFSET_REESTIMATE_PERIOD_NS);
+            assert!(
+                worst <= bound,
+                "seed {seed}: worst error {worst} ns > {bound} ns"
+            );
+            // Control: a mapper that never re-estimates drifts 5 ms over these 10 s.
+            let stale = run(seed, i64::MAX);
+            assert!(
+                stale > 4 * bound,
+                "seed {seed}: stale mapper error {stale} ns"
+            );
+        }
+    }
+
+    #[test]
     fn bad_buffer_times_fall_back_to_the_dequeue_time() {
         let offset = 1_600_000_000_000_000_000i64;
         let mut m = TimestampMapper::default();
