@@ -113,6 +113,37 @@ impl PixelFormat {
     }
 }
 
+/// A pixel format name that is not one the driver converts.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "unknown pixel format {0:?}; expected one of GREY, YUYV, UYVY, NV12, RGB3 (RGB24), BGR3 (BGR24), MJPG (MJPEG)"
+)]
+pub struct UnknownPixelFormat(pub String);
+
+impl std::str::FromStr for PixelFormat {
+    type Err = UnknownPixelFormat;
+
+    /// Parses a config value: the V4L2 fourcc (`"YUYV"`, `"MJPG"`, `"RGB3"`) or a common name
+    /// (`"MJPEG"`, `"RGB24"`, `"BGR24"`, `"GRAY"`), case-insensitive.
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let upper = s.trim().to_ascii_uppercase();
+        let by_name = match upper.as_str() {
+            "MJPEG" => Some(PixelFormat::Mjpeg),
+            "RGB24" => Some(PixelFormat::Rgb24),
+            "BGR24" => Some(PixelFormat::Bgr24),
+            "GRAY" | "GREY8" | "Y8" => Some(PixelFormat::Grey),
+            _ => None,
+        };
+        let by_fourcc = || {
+            let bytes: [u8; 4] = upper.as_bytes().try_into().ok()?;
+            PixelFormat::from_fourcc(FourCc(bytes))
+        };
+        by_name
+            .or_else(by_fourcc)
+            .ok_or_else(|| UnknownPixelFormat(s.to_string()))
+    }
+}
+
 impl fmt::Display for PixelFormat {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self.fourcc() {
@@ -135,7 +166,7 @@ pub enum TimestampOrigin {
 }
 
 /// One camera frame: its capture time, an 8-bit grey plane and optionally its colour.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Clone, PartialEq, Eq)]
 pub struct Frame {
     /// Capture time: nanoseconds since the unix epoch on the host realtime clock.
     pub t_ns: u64,
@@ -153,6 +184,22 @@ pub struct Frame {
     pub native_format: PixelFormat,
     /// Where `t_ns` came from.
     pub timestamp_origin: TimestampOrigin,
+}
+
+impl fmt::Debug for Frame {
+    /// Summarises the planes (a frame's Debug would otherwise print megabytes).
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Frame")
+            .field("t_ns", &self.t_ns)
+            .field("sequence", &self.sequence)
+            .field("width", &self.width)
+            .field("height", &self.height)
+            .field("grey_bytes", &self.grey.len())
+            .field("rgb_bytes", &self.rgb.as_ref().map(Vec::len))
+            .field("native_format", &self.native_format)
+            .field("timestamp_origin", &self.timestamp_origin)
+            .finish()
+    }
 }
 
 impl Frame {
@@ -198,5 +245,46 @@ impl Frame {
             native_format: self.native_format,
             timestamp_origin: self.timestamp_origin,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fourcc_round_trips_and_config_names_parse() {
+        for f in PixelFormat::V4L2_DEFAULT_PREFERENCE {
+            let code = f.fourcc().unwrap();
+            assert_eq!(PixelFormat::from_fourcc(code), Some(f));
+            assert_eq!(FourCc::from_u32(code.to_u32()), code);
+            assert_eq!(f.to_string().parse::<PixelFormat>(), Ok(f));
+        }
+        // v4l2_fourcc('Y','U','Y','V') as the kernel headers define it.
+        assert_eq!(FourCc::new(b"YUYV").to_u32(), 0x5659_5559);
+        assert_eq!("mjpeg".parse(), Ok(PixelFormat::Mjpeg));
+        assert_eq!(" rgb24 ".parse(), Ok(PixelFormat::Rgb24));
+        assert_eq!("JPEG".parse(), Ok(PixelFormat::Mjpeg));
+        let err = "H264".parse::<PixelFormat>().unwrap_err().to_string();
+        assert!(err.contains("H264") && err.contains("YUYV"), "{err}");
+        assert_eq!(format!("{}", FourCc([b'Y', 0, 1, b' '])), "Y?? ");
+    }
+
+    #[test]
+    fn frame_debug_does_not_dump_pixels() {
+        let f = Frame {
+            t_ns: 1,
+            sequence: 2,
+            width: 100,
+            height: 100,
+            grey: vec![7; 10_000],
+            rgb: None,
+            native_format: PixelFormat::Grey,
+            timestamp_origin: TimestampOrigin::Recorded,
+        };
+        let s = format!("{f:?}");
+        assert!(s.len() < 300 && s.contains("grey_bytes: 10000"), "{s}");
+        assert_eq!(f.grey_at(99, 99), Some(7));
+        assert_eq!(f.grey_at(100, 0), None);
     }
 }

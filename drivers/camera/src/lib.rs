@@ -7,6 +7,11 @@
 //! mode negotiation ([`negotiate`]), conversion into caller-provided buffers ([`convert`],
 //! [`jpeg`]), timestamp mapping ([`timestamp`]), device matching and error classification
 //! ([`device`]) and the reconnect policy ([`retry`]); [`v4l2`] is the thin ioctl layer over them.
+//!
+//! Decoders: `zune-jpeg` for JPEG/MJPEG (pure Rust, fuzzed, SIMD, decodes straight to Y when only
+//! grey is wanted and into a caller buffer) and `png` (image-rs) for PNG; PGM is parsed here. The
+//! `image` crate would bring both plus a dozen codecs and its own buffer types for no gain, and
+//! would hide the choice of output colour space that lets MJPEG decode to grey directly.
 
 #![warn(missing_docs)]
 
