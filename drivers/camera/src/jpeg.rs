@@ -36,6 +36,13 @@ pub enum JpegError {
         /// Expected height.
         expected_height: usize,
     },
+    /// No end-of-image marker (after any trailing zero padding): the frame was cut short. zune-jpeg
+    /// cannot notice a cut inside the last MCU row, so this is checked first.
+    #[error("JPEG has no end-of-image marker: truncated ({len} bytes)")]
+    Truncated {
+        /// Bytes present.
+        len: usize,
+    },
     /// The output buffer is not the size the decoded image needs.
     #[error("output buffer holds {len} bytes, the decoded image needs {needed}")]
     OutputSize {
@@ -142,6 +149,14 @@ pub fn with_default_huffman_tables(data: &[u8]) -> Cow<'_, [u8]> {
     }
 }
 
+/// Whether the JPEG ends with an EOI marker, ignoring trailing zero bytes (UVC drivers pad
+/// buffers). `FF D9` cannot occur inside entropy-coded data (an `FF` there is always followed by
+/// `00` or a restart marker), so finding it at the end means the stream is complete.
+pub fn ends_with_eoi(data: &[u8]) -> bool {
+    let end = data.iter().rposition(|&b| b != 0).map_or(0, |i| i + 1);
+    data.get(..end).is_some_and(|d| d.ends_with(&[0xFF, 0xD9]))
+}
+
 /// The decoded size of a JPEG (width, height) from its header.
 pub fn jpeg_dimensions(data: &[u8]) -> Result<(usize, usize), JpegError> {
     let data = with_default_huffman_tables(data);
@@ -152,8 +167,12 @@ pub fn jpeg_dimensions(data: &[u8]) -> Result<(usize, usize), JpegError> {
         .ok_or_else(|| JpegError::Decode("no frame header".into()))
 }
 
+/// Strict mode: a truncated or corrupt entropy-coded segment is an error. By default zune-jpeg
+/// (like browsers) fills the missing part with grey and succeeds, which for a camera frame cut
+/// short by a USB bandwidth hiccup would hand the detector half an image.
 fn options(out: ColorSpace) -> DecoderOptions {
     DecoderOptions::default()
+        .set_strict_mode(true)
         .set_max_width(MAX_JPEG_DIMENSION_PX)
         .set_max_height(MAX_JPEG_DIMENSION_PX)
         .jpeg_set_out_colorspace(out)
@@ -167,6 +186,9 @@ fn decode_into(
     expected: Option<(usize, usize)>,
     out: Option<&mut [u8]>,
 ) -> Result<(usize, usize, Vec<u8>), JpegError> {
+    if !ends_with_eoi(data) {
+        return Err(JpegError::Truncated { len: data.len() });
+    }
     let data = with_default_huffman_tables(data);
     let mut dec = JpegDecoder::new_with_options(ZCursor::new(&*data), options(colorspace));
     dec.decode_headers()
@@ -505,14 +527,44 @@ mod tests {
     }
 
     #[test]
-    fn truncated_jpeg_is_an_error_or_a_full_size_image() {
-        let jpg = encode_test_jpeg(64, 64, true);
-        for cut in [0, 1, 2, 3, 10, 100, 300, jpg.len() / 2, jpg.len() - 2] {
-            // zune-jpeg pads a truncated entropy-coded segment with zeros (as libjpeg does, with a
-            // warning); what matters is that it never panics and never returns a wrong size.
-            if let Ok((w, h, g)) = decode_grey(&jpg[..cut]) {
-                assert_eq!((w, h, g.len()), (64, 64, 64 * 64));
+    fn truncated_jpeg_is_an_error() {
+        for (w, h, colour) in [(64u16, 64u16, true), (320, 240, true), (100, 60, false)] {
+            let jpg = encode_test_jpeg(w, h, colour);
+            for cut in [
+                0,
+                1,
+                2,
+                3,
+                10,
+                100,
+                300,
+                jpg.len() / 2,
+                jpg.len() * 9 / 10,
+                jpg.len() - 8,
+            ] {
+                let cut = cut.min(jpg.len() - 8);
+                assert!(
+                    decode_grey(&jpg[..cut]).is_err(),
+                    "{w}x{h} cut at {cut} of {}",
+                    jpg.len()
+                );
+                assert!(decode_rgb(&jpg[..cut]).is_err(), "{w}x{h} cut at {cut}");
+                let mut out = vec![0u8; usize::from(w) * usize::from(h)];
+                assert!(
+                    decode_grey_into(&jpg[..cut], usize::from(w), usize::from(h), &mut out)
+                        .is_err()
+                );
             }
+            // Even with only the EOI missing it is an error: a cut inside the last MCU row looks
+            // the same to the decoder, so completeness is decided by the marker.
+            assert_eq!(
+                decode_grey(&jpg[..jpg.len() - 2]),
+                Err(JpegError::Truncated { len: jpg.len() - 2 })
+            );
+            // Zero padding after EOI, as UVC drivers leave in the buffer, is fine.
+            let mut padded = jpg.clone();
+            padded.extend_from_slice(&[0; 37]);
+            assert_eq!(decode_grey(&padded).unwrap(), decode_grey(&jpg).unwrap());
         }
     }
 
