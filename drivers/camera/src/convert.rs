@@ -12,6 +12,10 @@
 use crate::frame::PixelFormat;
 use crate::jpeg::{self, JpegError};
 
+/// Largest image the converters accept (pixels): 2^28, 268 Mpx, far beyond any camera; it keeps
+/// every size computation below (up to 3 bytes × pixels + a stride per row) far from overflow.
+pub const MAX_IMAGE_PIXELS: u64 = 1 << 28;
+
 /// Layout of a raw capture buffer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RawLayout {
@@ -47,6 +51,18 @@ pub enum ConvertError {
         width: u32,
         /// Height in pixels.
         height: u32,
+    },
+    /// The image is larger than [`MAX_IMAGE_PIXELS`] or its stride makes the buffer size overflow.
+    #[error("{format}: image {width}x{height} (bytes_per_line {bytes_per_line}) is too large")]
+    TooLarge {
+        /// The format being converted.
+        format: PixelFormat,
+        /// Width in pixels.
+        width: u32,
+        /// Height in pixels.
+        height: u32,
+        /// The stride given.
+        bytes_per_line: u32,
     },
     /// `bytes_per_line` is smaller than a row of pixels needs.
     #[error(
@@ -159,6 +175,17 @@ pub fn convert(
     grey: &mut [u8],
     rgb: Option<&mut [u8]>,
 ) -> Result<(), ConvertError> {
+    let too_large = ConvertError::TooLarge {
+        format,
+        width: layout.width,
+        height: layout.height,
+        bytes_per_line: layout.bytes_per_line,
+    };
+    if u64::from(layout.width) * u64::from(layout.height) > MAX_IMAGE_PIXELS
+        || u64::from(layout.bytes_per_line) * u64::from(layout.height) > 4 * MAX_IMAGE_PIXELS
+    {
+        return Err(too_large);
+    }
     let (w, h) = (layout.width as usize, layout.height as usize);
     check_output("grey", grey, w * h)?;
     if let Some(rgb) = rgb.as_deref() {
@@ -324,7 +351,9 @@ fn packed422_rgb_kernel(src: &[u8], stride: usize, w: usize, h: usize, rgb: &mut
 
 /// NV12 to RGB: each CbCr pair covers a 2×2 block of Y.
 fn nv12_rgb_kernel(src: &[u8], stride: usize, w: usize, h: usize, rgb: &mut [u8]) {
-    let (y_plane, uv_plane) = src.split_at(stride * h);
+    let Some((y_plane, uv_plane)) = src.split_at_checked(stride * h) else {
+        return; // unreachable: the caller checked the buffer holds both planes
+    };
     for (row, (dst_row, y_row)) in rgb
         .chunks_exact_mut(3 * w)
         .zip(y_plane.chunks(stride))
@@ -609,6 +638,10 @@ mod tests {
             let fmt = PixelFormat::V4L2_DEFAULT_PREFERENCE[fmt_i];
             let src: Vec<u8> = (0..len).map(|i| (i * 31 % 251) as u8).collect();
             let n = ((w * h) as i64 + if out_delta == 1 { 1 } else { 0 }).max(0) as usize;
+            // Sizes at the limit must be refused before any allocation or arithmetic.
+            let huge = RawLayout { width: u32::MAX, height: u32::MAX, bytes_per_line: u32::MAX };
+            let refused = matches!(convert(fmt, &src, huge, &mut [], None), Err(ConvertError::TooLarge { .. }));
+            prop_assert!(refused);
             let mut grey = vec![0u8; n];
             let mut rgb = vec![0u8; 3 * (w * h) as usize];
             let layout = RawLayout { width: w, height: h, bytes_per_line: bpl };
