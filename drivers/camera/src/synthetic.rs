@@ -93,10 +93,13 @@ impl SyntheticSource {
         draw: Generator,
     ) -> Result<Self, SourceError> {
         check_times(times.iter().copied())?;
-        if width == 0 || height == 0 {
+        if width == 0
+            || height == 0
+            || u64::from(width) * u64::from(height) > crate::convert::MAX_IMAGE_PIXELS
+        {
             return Err(SourceError::Synthetic {
                 index: 0,
-                detail: format!("empty size {width}x{height}"),
+                detail: format!("bad size {width}x{height}"),
             });
         }
         Ok(Self::new(
