@@ -26,14 +26,17 @@ pub struct BenchRow {
     pub height: u32,
     /// Input bytes per frame.
     pub input_bytes: usize,
-    /// Median time per conversion (ms).
+    /// Median wall time per conversion (ms).
     pub ms_per_frame: f64,
-    /// Median time of copying one grey plane of this size (ms): the same-machine reference, the
+    /// Median CPU time of the converting thread per conversion (ms): the cost without the time
+    /// spent waiting for other processes on a loaded machine.
+    pub cpu_ms_per_frame: f64,
+    /// Median CPU time of copying one grey plane of this size (ms): the same-machine reference, the
     /// least any conversion that writes the plane can cost.
     pub memcpy_ms: f64,
-    /// `ms_per_frame / memcpy_ms`.
+    /// `cpu_ms_per_frame / memcpy_ms`.
     pub ratio_to_memcpy: f64,
-    /// `ms_per_frame / 33.3 ms`: the share of a 30 fps frame period spent converting.
+    /// `cpu_ms_per_frame / 33.3 ms`: the share of a 30 fps frame period spent converting.
     pub ratio_to_30fps_period: f64,
 }
 
@@ -136,19 +139,41 @@ fn input(format: PixelFormat, w: usize, h: usize) -> Result<Vec<u8>, BenchError>
     })
 }
 
+/// CPU time of the calling thread (ms). On a shared machine a conversion longer than a
+/// scheduler slice also waits for other processes, so its wall time overstates its cost; the
+/// thread's CPU time does not.
+fn thread_cpu_ms() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec and CLOCK_THREAD_CPUTIME_ID exists on Linux.
+    unsafe {
+        libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts);
+    }
+    ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 * 1e-6
+}
+
+/// Median wall time and median thread CPU time of `f` (ms).
 fn median_ms(
     mut f: impl FnMut() -> Result<(), BenchError>,
     repeats: u32,
-) -> Result<f64, BenchError> {
+) -> Result<(f64, f64), BenchError> {
     f()?; // warm-up: page in buffers, fill caches
-    let mut times = Vec::with_capacity(repeats as usize);
+    let mut wall = Vec::with_capacity(repeats as usize);
+    let mut cpu = Vec::with_capacity(repeats as usize);
     for _ in 0..repeats.max(1) {
+        let c0 = thread_cpu_ms();
         let t0 = Instant::now();
         f()?;
-        times.push(t0.elapsed().as_secs_f64() * 1e3);
+        wall.push(t0.elapsed().as_secs_f64() * 1e3);
+        cpu.push(thread_cpu_ms() - c0);
     }
-    times.sort_by(f64::total_cmp);
-    Ok(times.get(times.len() / 2).copied().unwrap_or(f64::NAN))
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+    };
+    Ok((median(wall), median(cpu)))
 }
 
 /// The sizes and formats `planecal bench camera` measures.
@@ -171,7 +196,7 @@ pub fn bench_conversions(repeats: u32) -> Result<Vec<BenchRow>, BenchError> {
             let src = input(format, w, h)?;
             let layout = RawLayout::packed(width, height);
             let mut grey = vec![0u8; w * h];
-            let ms = median_ms(
+            let (ms, cpu_ms) = median_ms(
                 || {
                     convert::to_grey(format, &src, layout, &mut grey).map_err(|source| {
                         BenchError::Convert {
@@ -186,7 +211,7 @@ pub fn bench_conversions(repeats: u32) -> Result<Vec<BenchRow>, BenchError> {
             )?;
             let plane = vec![1u8; w * h];
             let mut copy = vec![0u8; w * h];
-            let memcpy_ms = median_ms(
+            let (_, memcpy_ms) = median_ms(
                 || {
                     copy.copy_from_slice(&plane);
                     std::hint::black_box(&copy);
@@ -200,9 +225,10 @@ pub fn bench_conversions(repeats: u32) -> Result<Vec<BenchRow>, BenchError> {
                 height,
                 input_bytes: src.len(),
                 ms_per_frame: ms,
+                cpu_ms_per_frame: cpu_ms,
                 memcpy_ms,
-                ratio_to_memcpy: ms / memcpy_ms.max(1e-6),
-                ratio_to_30fps_period: ms / FRAME_PERIOD_30FPS_MS,
+                ratio_to_memcpy: cpu_ms / memcpy_ms.max(1e-6),
+                ratio_to_30fps_period: cpu_ms / FRAME_PERIOD_30FPS_MS,
             });
         }
     }
@@ -212,16 +238,17 @@ pub fn bench_conversions(repeats: u32) -> Result<Vec<BenchRow>, BenchError> {
 /// The rows as a text table.
 pub fn format_table(rows: &[BenchRow]) -> String {
     let mut s = String::from(
-        "format  size       input_MB  ms/frame  memcpy_ms  x_memcpy  share_of_30fps_period\n",
+        "format  size       input_MB  wall_ms  cpu_ms  memcpy_cpu_ms  x_memcpy  cpu_share_of_30fps\n",
     );
     for r in rows {
         s.push_str(&format!(
-            "{:<6}  {:>4}x{:<4}  {:>8.2}  {:>8.3}  {:>9.3}  {:>8.1}  {:>6.1}%\n",
+            "{:<6}  {:>4}x{:<4}  {:>8.2}  {:>7.3}  {:>6.3}  {:>13.3}  {:>8.1}  {:>17.1}%\n",
             r.format.to_string(),
             r.width,
             r.height,
             r.input_bytes as f64 / 1e6,
             r.ms_per_frame,
+            r.cpu_ms_per_frame,
             r.memcpy_ms,
             r.ratio_to_memcpy,
             100.0 * r.ratio_to_30fps_period
