@@ -28,6 +28,7 @@
 pub mod board;
 pub mod camera;
 pub mod cli;
+pub mod config;
 pub mod geometry;
 pub mod lidar;
 pub mod solve;
