@@ -45,6 +45,13 @@ pub const MAX_INSTANCE_NAME_LEN: usize = 32;
 /// the config file).
 pub const DEFAULT_METADATA_FILE: &str = "lidar.json";
 
+/// Longest unix-socket path: `sun_path` is 108 bytes including the terminating NUL.
+pub const UNIX_SOCKET_PATH_MAX_BYTES: usize = 107;
+
+/// Longest name iceoryx2 0.10 gives an event socket inside its root, after the prefix: the
+/// listener id (a `u128` in decimal, up to 39 digits) and the suffix `.event`.
+pub const ICEORYX2_EVENT_SOCKET_NAME_MAX_BYTES: usize = 39 + ".event".len();
+
 /// Ouster's default UDP port for lidar packets (`udp_port_lidar`).
 pub const DEFAULT_LIDAR_UDP_PORT: u16 = 7502;
 
@@ -544,6 +551,26 @@ impl Config {
         if !i.root_dir.is_absolute() {
             return Err(invalid("ipc.root_dir", "an absolute directory path"));
         }
+        // iceoryx2's event sockets are `<root>/<prefix><listener id>.event`; a longer path than a
+        // unix socket allows fails only when the first listener is created, far from the cause.
+        let socket_path_bytes = i.root_dir.as_os_str().len()
+            + 1
+            + i.prefix().len()
+            + ICEORYX2_EVENT_SOCKET_NAME_MAX_BYTES;
+        if socket_path_bytes > UNIX_SOCKET_PATH_MAX_BYTES {
+            let budget = UNIX_SOCKET_PATH_MAX_BYTES
+                .saturating_sub(1 + i.prefix().len() + ICEORYX2_EVENT_SOCKET_NAME_MAX_BYTES);
+            return Err(invalid(
+                "ipc.root_dir",
+                &format!(
+                    "a directory path of at most {budget} bytes with instance {:?} (iceoryx2 \
+                     names its event sockets <root_dir>/{}<listener id>.event, and a unix \
+                     socket path is limited to {UNIX_SOCKET_PATH_MAX_BYTES} bytes)",
+                    i.instance,
+                    i.prefix()
+                ),
+            ));
+        }
         if i.root_dir.starts_with("/tmp") {
             return Err(invalid(
                 "ipc.root_dir",
@@ -947,6 +974,11 @@ file = "b.toml"
                 "1–32 characters",
             ),
             (
+                "[ipc]\nroot_dir = \"/run/planecal/a/very/long/path/to/a/root/dir/xyz\"\n",
+                "ipc.root_dir",
+                "at most 47 bytes",
+            ),
+            (
                 "[ipc]\nroot_dir = \"/tmp/iceoryx2\"\n",
                 "ipc.root_dir",
                 "outside /tmp",
@@ -1117,6 +1149,34 @@ file = "b.toml"
             ConfigError::Parse { location, .. } => assert_eq!(location, Some((3, 7))),
             other => panic!("expected a parse error, got {other:?}"),
         }
+    }
+
+    #[test]
+    fn the_longest_instance_name_fits_the_default_root() {
+        let name = "x".repeat(MAX_INSTANCE_NAME_LEN);
+        let c = load(&format!("[ipc]\ninstance = \"{name}\"\n")).unwrap();
+        let worst_socket = format!(
+            "{}/{}{}.event",
+            c.ipc.root_dir.display(),
+            c.ipc.prefix(),
+            u128::MAX
+        );
+        assert!(
+            worst_socket.len() <= UNIX_SOCKET_PATH_MAX_BYTES,
+            "{worst_socket}"
+        );
+        // The longest root that still fits with that name, and one byte more.
+        let budget = UNIX_SOCKET_PATH_MAX_BYTES - (worst_socket.len() - "/run/planecal".len());
+        let root = format!("/{}", "r".repeat(budget - 1));
+        load(&format!(
+            "[ipc]\ninstance = \"{name}\"\nroot_dir = \"{root}\"\n"
+        ))
+        .unwrap();
+        let err = load(&format!(
+            "[ipc]\ninstance = \"{name}\"\nroot_dir = \"{root}r\"\n"
+        ))
+        .unwrap_err();
+        assert!(err.to_string().contains("`ipc.root_dir`"), "{err}");
     }
 
     #[test]
