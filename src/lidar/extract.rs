@@ -1,0 +1,871 @@
+//! Finding the board in one organised scan, with no hand-drawn region.
+//!
+//! 1. **Plane-aware region growing** on the organised grid (breadth-first from each unlabelled
+//!    pixel over 4-neighbours). A neighbour joins when the range step to it is within what a surface
+//!    inclined up to [`MAX_INCIDENCE_DEG`] can make, and — once the region has enough points — when
+//!    it lies within 3σ of the region's running least-squares plane, σ including the plane's own
+//!    uncertainty at that distance from the centroid. The board's rim is where the range jumps (a
+//!    held board is in front of the person and the background); its hands and arms leave its plane.
+//!    One pass, no per-pixel allocation, each pixel enters at most one region.
+//! 2. **Shape gates** against the board outline: principal in-plane extents must measure the board
+//!    (at least [`ExtractConfig::min_visible_fraction`] of each side, minus one sample spacing, and
+//!    no more than the side plus the hands' margin), the region must fill its rectangle, and most of
+//!    its boundary must be a step *away* from the sensor (the board is in front of what is behind it;
+//!    a patch of wall seen between occluders is bounded by steps towards the sensor). Walls, ground
+//!    and box faces fail on size, limbs and heads on width, the torso on shape.
+//! 3. **Robust fit** of each surviving candidate: RANSAC, then Gauss–Newton on the range residual
+//!    along each beam ([`crate::lidar::plane`]), with the plane covariance.
+//! 4. **Confidence** from size fit, front-edge fraction, fill, fit RMS against the noise and, where
+//!    the scan has reflectivity, the contrast of black and white squares.
+
+use super::LidarError;
+use super::plane::{
+    BeamSample, Moments, Plane, PlaneFit, SplitMix64, ransac_plane, refine_plane_on_beams,
+};
+use super::scan::ScanView;
+use crate::board::Board;
+use nalgebra::Vector3;
+
+/// Steepest incidence (beam to board normal) at which the board must still hold together, degrees.
+pub const MAX_INCIDENCE_DEG: f64 = 75.0;
+/// Seed lattice: every `SEED_ROW_STEP`-th row and `SEED_COL_STEP`-th column (a board covers many).
+const SEED_ROW_STEP: usize = 2;
+const SEED_COL_STEP: usize = 3;
+/// Seed patch half sizes (rows, columns): a 3 × 7 patch.
+const SEED_HALF_ROWS: usize = 1;
+const SEED_HALF_COLS: usize = 3;
+/// A region whose in-plane extents differ by more than this ratio (and is longer than
+/// `STRIP_MIN_LENGTH_M`) is a strip and stops growing.
+const STRIP_ASPECT: f64 = 4.0;
+const STRIP_MIN_LENGTH_M: f64 = 0.12;
+/// The plane's own variance may widen the admission gate to at most this multiple of the range
+/// variance (beyond that the plane is too poorly known to say anything).
+const MAX_PLANE_VARIANCE_RATIO: f64 = 3.0;
+/// A seed patch must be this flat: RMS distance to its plane in units of the range noise.
+const SEED_MAX_RMS_SIGMAS: f64 = 1.5;
+/// Candidate planes are refitted by RANSAC on at most this many points.
+const RANSAC_MAX_POINTS: usize = 256;
+/// RANSAC iterations: with ≥ 70 % inliers, 48 draws miss an all-inlier triple with p < 1e-7.
+const RANSAC_ITERATIONS: usize = 48;
+/// Residual gate of the final fit, in units of the range noise.
+const OUTLIER_SIGMAS: f64 = 3.5;
+/// Something is in front of the board (a hand) when its range is shorter than the plane's by this
+/// many σ; board returns within `OCCLUDER_MARGIN_PX` pixels of it are left out of the fit.
+const OCCLUDER_SIGMAS: f64 = 4.0;
+const OCCLUDER_MARGIN_PX: usize = 2;
+/// A board spans at least this many beams (three rows pin a plane's tilt).
+const MIN_BEAMS: usize = 3;
+/// Fraction of inliers dropped at each end when measuring the board's sides.
+const EXTENT_TRIM: f64 = 0.03;
+
+/// Tunables of the extractor.
+#[derive(Debug, Clone)]
+pub struct ExtractConfig {
+    /// Range noise of the sensor along the beam, 1σ, metres.
+    pub range_sigma_m: f64,
+    /// Returns nearer than this are ignored, metres.
+    pub min_range_m: f64,
+    /// Returns farther than this are ignored (the board is held within it), metres.
+    pub max_range_m: f64,
+    /// A board needs at least this many returns.
+    pub min_board_returns: usize,
+    /// Each measured side must be at least this fraction of the board's side (occlusion by hands
+    /// and sampling remove a little).
+    pub min_visible_fraction: f64,
+    /// What hands and mixed pixels may add to a measured side, metres.
+    pub size_margin_m: f64,
+    /// Fraction of the boundary that must step away from the sensor.
+    pub min_front_edge_fraction: f64,
+    /// Confidence below which no board is reported.
+    pub min_confidence: f64,
+}
+
+impl Default for ExtractConfig {
+    fn default() -> Self {
+        ExtractConfig {
+            range_sigma_m: 0.01,
+            min_range_m: 0.3,
+            max_range_m: 10.0,
+            min_board_returns: 12,
+            min_visible_fraction: 0.55,
+            size_margin_m: 0.08,
+            min_front_edge_fraction: 0.45,
+            min_confidence: 0.5,
+        }
+    }
+}
+
+/// A predicted board region from an earlier extrinsic and the camera's board pose (or the previous
+/// scan): only candidates near it are considered.
+#[derive(Debug, Clone, Copy)]
+pub struct BoardPrior {
+    /// Predicted board plane, sensor frame.
+    pub plane: Plane,
+    /// Predicted board centre, sensor frame, metres.
+    pub centre_m: Vector3<f64>,
+    /// How far the true centre may be from the prediction, metres.
+    pub radius_m: f64,
+    /// How far the true normal may be from the prediction, radians.
+    pub max_angle_rad: f64,
+}
+
+/// Quality figures of one found board.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Quality {
+    /// Returns used in the final plane fit.
+    pub inliers: usize,
+    /// Distinct beams (rows) among the inliers.
+    pub beams_hit: usize,
+    /// RMS range residual, metres.
+    pub rms_range_m: f64,
+    /// Measured long and short side over the board's, each clipped to 1 (1 = the whole side seen).
+    pub size_fit: [f64; 2],
+    /// Fraction of the region's boundary that steps away from the sensor.
+    pub front_edge_fraction: f64,
+    /// Returns over the area of the measured rectangle, in sample footprints (≈ 1 for a rectangle).
+    pub fill: f64,
+    /// Ratio of the bright to the dark reflectivity cluster (black and white squares), if the scan
+    /// has reflectivity.
+    pub reflectivity_contrast: Option<f64>,
+    /// Overall confidence, 0–1.
+    pub confidence: f64,
+}
+
+/// The board found in one scan.
+#[derive(Debug, Clone)]
+pub struct BoardDetection {
+    /// The refined plane with its covariance.
+    pub fit: PlaneFit,
+    /// Inlier pixels (`row · width + col`).
+    pub inliers: Vec<u32>,
+    /// Boundary pixels of the board region whose outside neighbour is farther away or missing: the
+    /// board's rim.
+    pub edge_pixels: Vec<u32>,
+    /// Centroid of the inliers, sensor frame, metres.
+    pub centroid_m: Vector3<f64>,
+    /// In-plane principal axes (long side first).
+    pub axes: [Vector3<f64>; 2],
+    /// Measured extent along `axes`, metres.
+    pub extent_m: [f64; 2],
+    /// Mean column time of the inliers, ns.
+    pub time_ns: u64,
+    /// Quality figures.
+    pub quality: Quality,
+}
+
+/// The running plane of a growing region, anchor-relative, with what it needs to predict its own
+/// uncertainty at a point.
+#[derive(Debug, Clone, Copy)]
+struct GrowPlane {
+    normal: Vector3<f64>,
+    centroid: Vector3<f64>,
+    axes: [Vector3<f64>; 2],
+    inv_var: [f64; 2],
+    n: f64,
+}
+
+impl GrowPlane {
+    fn from_moments(m: &Moments) -> Option<(GrowPlane, [f64; 3])> {
+        let (axes, ev) = m.principal_axes()?;
+        let c = m.mean();
+        Some((
+            GrowPlane {
+                normal: axes[2],
+                centroid: c,
+                axes: [axes[0], axes[1]],
+                inv_var: [1.0 / ev[0].max(1e-8), 1.0 / ev[1].max(1e-8)],
+                n: m.n as f64,
+            },
+            ev,
+        ))
+    }
+
+    /// Whether `x` is within 3σ of the plane, σ² = σ_r² + the plane's own variance at `x`
+    /// (`σ_r²/n · (1 + a1²/λ1 + a2²/λ2)` for offsets `a_k` along the in-plane principal axes),
+    /// capped at `cap2`.
+    fn admits(&self, x: &Vector3<f64>, tol_sigma2: f64, cap2: f64) -> bool {
+        let v = x - self.centroid;
+        let dist = self.normal.dot(&v);
+        let a1 = v.dot(&self.axes[0]);
+        let a2 = v.dot(&self.axes[1]);
+        let grow = (1.0 + a1 * a1 * self.inv_var[0] + a2 * a2 * self.inv_var[1]) / self.n;
+        dist * dist <= (tol_sigma2 * (1.0 + grow.min(MAX_PLANE_VARIANCE_RATIO))).min(cap2)
+    }
+}
+
+/// A region's pixels and what became of it.
+pub type Explained = (Vec<u32>, Result<Quality, Reject>);
+
+/// Why a region was not taken for the board (diagnostics).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Reject {
+    /// Its points do not span a plane.
+    Degenerate,
+    /// Larger than the board in some direction.
+    TooLarge,
+    /// Smaller than the visible part of a board can be.
+    TooSmall,
+    /// Not where the prior predicts.
+    OutsidePrior,
+    /// Its boundary does not step away from the sensor.
+    NotInFront,
+    /// The robust fit failed.
+    FitFailed,
+    /// Too few returns (or beams) agree with the plane.
+    TooFewInliers,
+    /// Seen too close to grazing for a board.
+    Grazing,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Region {
+    start: usize,
+    end: usize,
+    moments: Moments,
+    anchor: Vector3<f64>,
+}
+
+/// The extractor, holding its scratch buffers so that repeated scans do not allocate.
+#[derive(Debug)]
+pub struct Extractor {
+    config: ExtractConfig,
+    /// Board sides, long then short, metres.
+    sides_m: [f64; 2],
+    label: Vec<u32>,
+    tested: Vec<u32>,
+    order: Vec<u32>,
+    regions: Vec<Region>,
+    samples: Vec<BeamSample>,
+    points: Vec<Vector3<f64>>,
+    keep: Vec<bool>,
+    row_gap_rad: Vec<f64>,
+    edges: Vec<u32>,
+    proj: Vec<f64>,
+    kept_px: Vec<u32>,
+    kept_samples: Vec<BeamSample>,
+}
+
+impl Extractor {
+    /// An extractor for `board` (its outline is the physical extent looked for).
+    pub fn new(board: &Board, config: ExtractConfig) -> Self {
+        let [x0, y0, x1, y1] = board.outline();
+        let (a, b) = ((x1 - x0).abs(), (y1 - y0).abs());
+        Extractor {
+            config,
+            sides_m: [a.max(b), a.min(b)],
+            label: Vec::new(),
+            tested: Vec::new(),
+            order: Vec::new(),
+            regions: Vec::new(),
+            samples: Vec::new(),
+            points: Vec::new(),
+            keep: Vec::new(),
+            row_gap_rad: Vec::new(),
+            edges: Vec::new(),
+            proj: Vec::new(),
+            kept_px: Vec::new(),
+            kept_samples: Vec::new(),
+        }
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ExtractConfig {
+        &self.config
+    }
+
+    /// Finds the board in `scan`; `prior` restricts the search to a predicted region. `Ok(None)`:
+    /// no candidate reached [`ExtractConfig::min_confidence`].
+    pub fn extract(
+        &mut self,
+        scan: &ScanView,
+        prior: Option<&BoardPrior>,
+    ) -> Result<Option<BoardDetection>, LidarError> {
+        let mut all = self.candidates(scan, prior)?;
+        all.retain(|d| d.quality.confidence >= self.config.min_confidence);
+        Ok(all
+            .into_iter()
+            .max_by(|a, b| a.quality.confidence.total_cmp(&b.quality.confidence)))
+    }
+
+    /// Every candidate that passed the shape gates, with its confidence (for diagnostics and for
+    /// the [`Tracker`](super::tracker::Tracker)).
+    pub fn candidates(
+        &mut self,
+        scan: &ScanView,
+        prior: Option<&BoardPrior>,
+    ) -> Result<Vec<BoardDetection>, LidarError> {
+        scan.validate()?;
+        self.segment(scan, prior);
+        let mut out = Vec::new();
+        for k in 0..self.regions.len() {
+            if let Some(region) = self.regions.get(k).copied()
+                && let Ok(d) = self.evaluate(scan, &region, prior)
+            {
+                out.push(d);
+            }
+        }
+        Ok(out)
+    }
+
+    /// Every region of at least [`ExtractConfig::min_board_returns`] pixels with its pixels and
+    /// what became of it (for tests and tuning).
+    pub fn explain(&mut self, scan: &ScanView) -> Result<Vec<Explained>, LidarError> {
+        scan.validate()?;
+        self.segment(scan, None);
+        let mut out = Vec::new();
+        for k in 0..self.regions.len() {
+            if let Some(region) = self.regions.get(k).copied() {
+                let px = self
+                    .order
+                    .get(region.start..region.end)
+                    .unwrap_or_default()
+                    .to_vec();
+                out.push((px, self.evaluate(scan, &region, None).map(|d| d.quality)));
+            }
+        }
+        Ok(out)
+    }
+
+    fn valid(&self, scan: &ScanView, i: usize, prior: Option<&BoardPrior>) -> bool {
+        let Some(&r) = scan.range_m.get(i) else {
+            return false;
+        };
+        let r = r as f64;
+        if !(r >= self.config.min_range_m && r <= self.config.max_range_m) {
+            return false;
+        }
+        match (prior, scan.xyz_m.get(i)) {
+            (Some(p), Some(x)) => {
+                let v = Vector3::new(x[0] as f64, x[1] as f64, x[2] as f64);
+                (v - p.centre_m).norm_squared() <= p.radius_m * p.radius_m
+            }
+            (None, Some(_)) => true,
+            (_, None) => false,
+        }
+    }
+
+    /// Region growing; fills `self.regions` with the regions large enough to be a board.
+    // Indices: every index is `row·w + col` with row < h and col < w; the buffers have h·w entries
+    // (validated at entry and resized here).
+    #[allow(clippy::indexing_slicing)]
+    fn segment(&mut self, scan: &ScanView, prior: Option<&BoardPrior>) {
+        let (w, h) = (scan.width, scan.height);
+        let n = w * h;
+        self.label.clear();
+        self.label.resize(n, 0);
+        self.tested.clear();
+        self.tested.resize(n, 0);
+        self.order.clear();
+        self.regions.clear();
+        self.row_gap_rad.clear();
+        // Angular gap to the next row, measured on the LUT at column 0 (beam spacing is not uniform
+        // on every sensor).
+        for r in 0..h {
+            let a = scan.beam_dir[r * w];
+            let b = scan.beam_dir[(r + 1).min(h - 1) * w];
+            let b = if r + 1 < h {
+                b
+            } else {
+                scan.beam_dir[(h - 2) * w]
+            };
+            let dot = (a[0] * b[0] + a[1] * b[1] + a[2] * b[2]).clamp(-1.0, 1.0) as f64;
+            self.row_gap_rad.push(dot.acos());
+        }
+        let col_gap = std::f64::consts::TAU / w as f64;
+        let tan_inc = MAX_INCIDENCE_DEG.to_radians().tan();
+        let sigma = self.config.range_sigma_m;
+        let base_jump = 4.0 * sigma;
+        let tol_sigma2 = 9.0 * sigma * sigma;
+        let max_scatter = (SEED_MAX_RMS_SIGMAS * sigma).powi(2);
+        let mut id = 0u32;
+        let xyz = |i: usize| {
+            let p = scan.xyz_m[i];
+            Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
+        };
+        // Seeds on a sparse lattice, each needing a planar patch around it: a plane is known from
+        // the first pixel on, so thin or curved things (arms, edges, noise) never start a region
+        // and cannot chain a board to the person through range continuity alone.
+        let seeds = (SEED_HALF_ROWS..h.saturating_sub(SEED_HALF_ROWS))
+            .step_by(SEED_ROW_STEP)
+            .flat_map(|r| {
+                (SEED_HALF_COLS..w.saturating_sub(SEED_HALF_COLS))
+                    .step_by(SEED_COL_STEP)
+                    .map(move |c| r * w + c)
+            });
+        for seed in seeds {
+            if self.label[seed] != 0 || !self.valid(scan, seed, prior) {
+                continue;
+            }
+            let anchor = xyz(seed);
+            let Some(patch) = self.seed_patch(scan, seed, anchor, col_gap, tan_inc, prior) else {
+                continue;
+            };
+            id += 1;
+            let start = self.order.len();
+            self.label[seed] = id;
+            self.order.push(seed as u32);
+            let mut m = Moments::default();
+            m.add(&Vector3::zeros());
+            // Running plane in anchor-relative coordinates: normal, offset, centroid, the smaller
+            // in-plane variance and the count it was fitted on; first from the seed's patch.
+            let mut plane = patch;
+            let mut next_fit = (plane.n as usize).max(8);
+            let mut head = start;
+            while head < self.order.len() {
+                let p = self.order[head] as usize;
+                head += 1;
+                let rp = scan.range_m[p] as f64;
+                let (row, col) = (p / w, p % w);
+                let jump_h = base_jump + rp * col_gap * tan_inc;
+                let jump_v = base_jump + rp * self.row_gap_rad[row] * tan_inc;
+                let left = if col > 0 { p - 1 } else { p + w - 1 };
+                let right = if col + 1 < w { p + 1 } else { p + 1 - w };
+                let nbrs = [
+                    (Some(left), jump_h),
+                    (Some(right), jump_h),
+                    ((row > 0).then(|| p - w), jump_v),
+                    ((row + 1 < h).then(|| p + w), jump_v),
+                ];
+                for (q, jump) in nbrs {
+                    let Some(q) = q else { continue };
+                    if self.label[q] != 0 || self.tested[q] == id {
+                        continue;
+                    }
+                    self.tested[q] = id;
+                    if !self.valid(scan, q, prior) {
+                        continue;
+                    }
+                    if (scan.range_m[q] as f64 - rp).abs() > jump {
+                        continue;
+                    }
+                    let x = xyz(q) - anchor;
+                    if !plane.admits(&x, tol_sigma2, jump * jump) {
+                        continue;
+                    }
+                    self.label[q] = id;
+                    self.order.push(q as u32);
+                    m.add(&x);
+                    if m.n >= next_fit {
+                        if let Some((gp, ev)) = GrowPlane::from_moments(&m) {
+                            plane = gp;
+                            // A curved surface (head, torso) drifts off its own plane as it
+                            // grows, and a strip (an arm, a pole) has a plane free to turn about
+                            // its axis: stop either before it reaches whatever it touches.
+                            let strip = ev[0] > STRIP_ASPECT * STRIP_ASPECT * ev[1]
+                                && 12.0 * ev[0] > STRIP_MIN_LENGTH_M * STRIP_MIN_LENGTH_M;
+                            if ev[2] > max_scatter || strip {
+                                head = self.order.len();
+                                break;
+                            }
+                        }
+                        next_fit = (m.n * 5 / 4).max(m.n + 4);
+                    }
+                }
+            }
+            let end = self.order.len();
+            if end - start >= self.config.min_board_returns {
+                self.regions.push(Region {
+                    start,
+                    end,
+                    moments: m,
+                    anchor,
+                });
+            }
+        }
+    }
+
+    /// The plane of the patch around a seed, if the patch is planar (anchor-relative: normal,
+    /// offset, centroid, smaller in-plane variance, point count).
+    // Indices: the seed lattice keeps the patch inside the grid.
+    #[allow(clippy::indexing_slicing)]
+    fn seed_patch(
+        &self,
+        scan: &ScanView,
+        seed: usize,
+        anchor: Vector3<f64>,
+        col_gap: f64,
+        tan_inc: f64,
+        prior: Option<&BoardPrior>,
+    ) -> Option<GrowPlane> {
+        let w = scan.width;
+        let (row, col) = (seed / w, seed % w);
+        let r0 = scan.range_m[seed] as f64;
+        let sigma = self.config.range_sigma_m;
+        let jump_h = 4.0 * sigma + r0 * col_gap * tan_inc;
+        let jump_v = 4.0 * sigma + r0 * self.row_gap_rad[row] * tan_inc;
+        let mut m = Moments::default();
+        for r in row - SEED_HALF_ROWS..=row + SEED_HALF_ROWS {
+            for c in col - SEED_HALF_COLS..=col + SEED_HALF_COLS {
+                let q = r * w + c;
+                if !self.valid(scan, q, prior) {
+                    continue;
+                }
+                let allowed = jump_h * c.abs_diff(col) as f64 + jump_v * r.abs_diff(row) as f64;
+                if (scan.range_m[q] as f64 - r0).abs() > allowed {
+                    continue;
+                }
+                let x = scan.xyz_m[q];
+                m.add(&(Vector3::new(x[0] as f64, x[1] as f64, x[2] as f64) - anchor));
+            }
+        }
+        let full = (2 * SEED_HALF_ROWS + 1) * (2 * SEED_HALF_COLS + 1);
+        if m.n * 4 < full * 3 {
+            return None;
+        }
+        let (gp, ev) = GrowPlane::from_moments(&m)?;
+        // Point-to-plane scatter of a plane seen with range noise σ is at most σ²; allow for the
+        // fit's own loss of degrees of freedom and a little curvature.
+        if ev[2] > SEED_MAX_RMS_SIGMAS * SEED_MAX_RMS_SIGMAS * sigma * sigma {
+            return None;
+        }
+        Some(gp)
+    }
+
+    /// Robust fit, shape gates and confidence for one region.
+    // Indices: region pixels come from `segment` (all < h·w); neighbour indices are bounds-checked
+    // by row/col before use.
+    #[allow(clippy::indexing_slicing)]
+    fn evaluate(
+        &mut self,
+        scan: &ScanView,
+        region: &Region,
+        prior: Option<&BoardPrior>,
+    ) -> Result<BoardDetection, Reject> {
+        let cfg = &self.config;
+        let (w, h) = (scan.width, scan.height);
+        let [long, short] = self.sides_m;
+        let (axes0, ev) = region.moments.principal_axes().ok_or(Reject::Degenerate)?;
+        // Quick reject of large planes (walls, ground) from the moments alone: a rectangle of side
+        // L has variance L²/12 along it.
+        let max_side = long + cfg.size_margin_m;
+        if 12.0 * ev[0] > (1.5 * max_side).powi(2) {
+            return Err(Reject::TooLarge);
+        }
+        let centroid0 = region.anchor + region.moments.mean();
+        if let Some(p) = prior
+            && (axes0[2].dot(&p.plane.normal).abs().acos() > p.max_angle_rad
+                || (centroid0 - p.centre_m).norm() > p.radius_m)
+        {
+            return Err(Reject::OutsidePrior);
+        }
+        let count = region.end - region.start;
+
+        // Robust fit: RANSAC on a deterministic subsample, then the beam-residual refinement.
+        self.samples.clear();
+        self.points.clear();
+        let stride = count.div_ceil(RANSAC_MAX_POINTS).max(1);
+        for (k, &p) in self.order[region.start..region.end].iter().enumerate() {
+            let p = p as usize;
+            let o = scan.beam_origin_m[p];
+            let u = scan.beam_dir[p];
+            let s = BeamSample {
+                origin: Vector3::new(o[0] as f64, o[1] as f64, o[2] as f64),
+                dir: Vector3::new(u[0] as f64, u[1] as f64, u[2] as f64),
+                range: scan.range_m[p] as f64,
+            };
+            if k % stride == 0 {
+                self.points.push(s.point());
+            }
+            self.samples.push(s);
+        }
+        let mut rng = SplitMix64(region.start as u64 ^ 0x5EED);
+        let (start_plane, _) = ransac_plane(
+            &self.points,
+            3.0 * cfg.range_sigma_m,
+            RANSAC_ITERATIONS,
+            &mut rng,
+        )
+        .ok_or(Reject::FitFailed)?;
+        let first = refine_plane_on_beams(
+            &self.samples,
+            start_plane,
+            cfg.range_sigma_m,
+            OUTLIER_SIGMAS,
+            &mut self.keep,
+        )
+        .ok_or(Reject::FitFailed)?;
+        // Hands hold the board from the front: their rims come within the residual gate but are
+        // not the board and pull its normal. Leave out every return within
+        // OCCLUDER_MARGIN_PX of something clearly in front of the plane, and refit.
+        self.kept_px.clear();
+        self.kept_samples.clear();
+        let gate = OCCLUDER_SIGMAS * cfg.range_sigma_m;
+        for (k, &p) in self.order[region.start..region.end].iter().enumerate() {
+            if !self.keep.get(k).copied().unwrap_or(false) {
+                continue;
+            }
+            let p = p as usize;
+            let (row, col) = (p / w, p % w);
+            let mut occluded = false;
+            'near: for r in
+                row.saturating_sub(OCCLUDER_MARGIN_PX)..=(row + OCCLUDER_MARGIN_PX).min(h - 1)
+            {
+                for dc in -(OCCLUDER_MARGIN_PX as isize)..=OCCLUDER_MARGIN_PX as isize {
+                    let c = (col as isize + dc).rem_euclid(w as isize) as usize;
+                    if beam_residual(scan, &first.plane, r * w + c).is_some_and(|e| e > gate) {
+                        occluded = true;
+                        break 'near;
+                    }
+                }
+            }
+            if !occluded {
+                self.kept_px.push(p as u32);
+                self.kept_samples.push(self.samples[k]);
+            }
+        }
+        let fit = refine_plane_on_beams(
+            &self.kept_samples,
+            first.plane,
+            cfg.range_sigma_m,
+            OUTLIER_SIGMAS,
+            &mut self.keep,
+        )
+        .ok_or(Reject::FitFailed)?;
+        let normal = fit.plane.normal;
+
+        // Inliers: their centroid, in-plane principal axes, beams, time and reflectivity.
+        let mut inliers = Vec::with_capacity(fit.inliers);
+        let mut rows_seen = vec![false; h];
+        let mut mom = Moments::default();
+        let mut t_sum = 0u128;
+        let mut refl: Vec<u16> = Vec::new();
+        for (&p, &k) in self.kept_px.iter().zip(&self.keep) {
+            if !k {
+                continue;
+            }
+            let p = p as usize;
+            inliers.push(p as u32);
+            rows_seen[p / w] = true;
+            let x = scan.xyz_m[p];
+            mom.add(&(Vector3::new(x[0] as f64, x[1] as f64, x[2] as f64) - centroid0));
+            t_sum += scan.column_time_ns[p % w] as u128;
+            if let Some(rf) = scan.reflectivity {
+                refl.push(rf[p]);
+            }
+        }
+        let ni = inliers.len();
+        let beams_hit = rows_seen.iter().filter(|&&b| b).count();
+        if ni < cfg.min_board_returns || beams_hit < MIN_BEAMS {
+            return Err(Reject::TooFewInliers);
+        }
+        let centroid = centroid0 + mom.mean();
+        let range = centroid.norm();
+        let cos_inc = (normal.dot(&centroid) / range.max(1e-9)).abs();
+        if cos_inc < MAX_INCIDENCE_DEG.to_radians().cos() {
+            return Err(Reject::Grazing);
+        }
+        let (b1, b2) = fit.plane.tangent_basis();
+        let cov = mom.covariance();
+        let c2 = nalgebra::Matrix2::new(
+            b1.dot(&(cov * b1)),
+            b1.dot(&(cov * b2)),
+            b2.dot(&(cov * b1)),
+            b2.dot(&(cov * b2)),
+        );
+        let e2 = nalgebra::SymmetricEigen::new(c2);
+        let (i0, i1) = if e2.eigenvalues[0] >= e2.eigenvalues[1] {
+            (0, 1)
+        } else {
+            (1, 0)
+        };
+        let axis =
+            |i: usize| (b1 * e2.eigenvectors[(0, i)] + b2 * e2.eigenvectors[(1, i)]).normalize();
+        let axes = [axis(i0), axis(i1)];
+
+        // Trimmed extents along the axes: hands and mixed pixels at the rim are a few per cent.
+        let mut extent = [0.0; 2];
+        let mut nearest = (f64::INFINITY, inliers[0] as usize);
+        for (k, ax) in axes.iter().enumerate() {
+            self.proj.clear();
+            for &p in &inliers {
+                let x = scan.xyz_m[p as usize];
+                let v = Vector3::new(x[0] as f64, x[1] as f64, x[2] as f64) - centroid;
+                if k == 0 {
+                    let d2 = v.norm_squared();
+                    if d2 < nearest.0 {
+                        nearest = (d2, p as usize);
+                    }
+                }
+                self.proj.push(v.dot(ax));
+            }
+            let trim = (ni as f64 * EXTENT_TRIM) as usize;
+            let lo = *self.proj.select_nth_unstable_by(trim, f64::total_cmp).1;
+            let hi = *self
+                .proj
+                .select_nth_unstable_by(ni - 1 - trim, f64::total_cmp)
+                .1;
+            extent[k] = hi - lo;
+        }
+        // Sample spacing on the plane along each axis: where the neighbouring beams of the pixel
+        // nearest the centroid meet the plane.
+        let p0 = nearest.1;
+        let (row, col) = (p0 / w, p0 % w);
+        let on_plane = |q: usize| -> Option<Vector3<f64>> {
+            let o = scan.beam_origin_m[q];
+            let u = scan.beam_dir[q];
+            let o = Vector3::new(o[0] as f64, o[1] as f64, o[2] as f64);
+            let u = Vector3::new(u[0] as f64, u[1] as f64, u[2] as f64);
+            fit.plane.beam_range(&o, &u).map(|r| o + u * r)
+        };
+        let here = on_plane(p0).ok_or(Reject::Grazing)?;
+        let right = if col + 1 < w { p0 + 1 } else { p0 + 1 - w };
+        let below = if row + 1 < h { p0 + w } else { p0 - w };
+        let dh = on_plane(right).ok_or(Reject::Grazing)? - here;
+        let dv = on_plane(below).ok_or(Reject::Grazing)? - here;
+        let spacing = [
+            dh.dot(&axes[0]).abs().max(dv.dot(&axes[0]).abs()),
+            dh.dot(&axes[1]).abs().max(dv.dot(&axes[1]).abs()),
+        ];
+        // Range noise moves points along the beam, which shifts them in the plane by σ·tan(inc).
+        let smear = 3.0 * cfg.range_sigma_m * (1.0 - cos_inc * cos_inc).sqrt() / cos_inc;
+        let sides = [long, short];
+        let mut size_fit = [0.0; 2];
+        for k in 0..2 {
+            if extent[k] > sides[k] + cfg.size_margin_m + smear {
+                return Err(Reject::TooLarge);
+            }
+            let seen = (extent[k] + spacing[k]) / sides[k];
+            if seen < cfg.min_visible_fraction {
+                return Err(Reject::TooSmall);
+            }
+            size_fit[k] = seen.min(1.0);
+        }
+        let footprint = dh.cross(&dv).norm();
+        let fill = ni as f64 * footprint / ((extent[0] + spacing[0]) * (extent[1] + spacing[1]));
+
+        // Boundary: classify each outside neighbour (stepping over a one-pixel hole).
+        let id = self.label[self.order[region.start] as usize];
+        let (mut far, mut near, mut same) = (0usize, 0usize, 0usize);
+        self.edges.clear();
+        let edge_jump = 0.1f64.max(6.0 * cfg.range_sigma_m);
+        for &p in &self.order[region.start..region.end] {
+            let p = p as usize;
+            let (row, col) = (p / w, p % w);
+            let rp = scan.range_m[p] as f64;
+            let mut is_edge = false;
+            let steps: [(isize, isize); 4] = [(0, -1), (0, 1), (-1, 0), (1, 0)];
+            for (dr, dc) in steps {
+                let at = |k: isize| -> Option<usize> {
+                    let r = row as isize + dr * k;
+                    let c = (col as isize + dc * k).rem_euclid(w as isize);
+                    (r >= 0 && (r as usize) < h).then(|| r as usize * w + c as usize)
+                };
+                let Some(q) = at(1) else { continue };
+                if self.label[q] == id {
+                    continue;
+                }
+                let rq = scan.range_m[q] as f64;
+                let rq = if rq > 0.0 {
+                    rq
+                } else {
+                    match at(2) {
+                        Some(q2) if self.label[q2] == id => continue,
+                        Some(q2) => scan.range_m[q2] as f64,
+                        None => 0.0,
+                    }
+                };
+                // A pixel of the same surface the growth left out (noise beyond its gate, a
+                // dropout's neighbour) is a hole, not the rim.
+                if let Some(e) = beam_residual(scan, &fit.plane, q)
+                    && e.abs() <= OUTLIER_SIGMAS * cfg.range_sigma_m
+                {
+                    continue;
+                }
+                if rq <= 0.0 || rq > rp + edge_jump {
+                    far += 1;
+                    is_edge = true;
+                } else if rq < rp - edge_jump {
+                    near += 1;
+                } else {
+                    same += 1;
+                }
+            }
+            if is_edge {
+                self.edges.push(p as u32);
+            }
+        }
+        let front = far as f64 / (far + near + same).max(1) as f64;
+        if front < cfg.min_front_edge_fraction {
+            return Err(Reject::NotInFront);
+        }
+        let contrast = reflectivity_contrast(&refl);
+
+        // Confidence: each factor is 1 for a clear board and falls towards 0 as the evidence weakens.
+        let size_score = (size_fit[0] * size_fit[1]).sqrt();
+        let front_score = ((front - 0.3) / 0.4).clamp(0.0, 1.0);
+        let fill_score = if fill < 0.6 {
+            fill / 0.6
+        } else if fill > 1.6 {
+            1.6 / fill
+        } else {
+            1.0
+        }
+        .clamp(0.0, 1.0);
+        let rms_ratio = fit.rms_range_m / cfg.range_sigma_m;
+        let fit_score = (1.5 / rms_ratio.max(1e-9)).min(1.0);
+        let inlier_score = (ni as f64 / count as f64 / 0.8).min(1.0);
+        let refl_score = match contrast {
+            Some(c) => 0.7 + 0.3 * ((c - 1.5) / 3.0).clamp(0.0, 1.0),
+            None => 1.0,
+        };
+        let confidence =
+            size_score * front_score * fill_score * fit_score * inlier_score * refl_score;
+        let quality = Quality {
+            inliers: ni,
+            beams_hit,
+            rms_range_m: fit.rms_range_m,
+            size_fit,
+            front_edge_fraction: front,
+            fill,
+            reflectivity_contrast: contrast,
+            confidence,
+        };
+        Ok(BoardDetection {
+            fit,
+            inliers,
+            edge_pixels: self.edges.clone(),
+            centroid_m: centroid,
+            axes,
+            extent_m: extent,
+            time_ns: (t_sum / ni as u128) as u64,
+            quality,
+        })
+    }
+}
+
+/// Range residual of pixel `q` against `plane`, if it has a return and meets the plane.
+fn beam_residual(scan: &ScanView, plane: &Plane, q: usize) -> Option<f64> {
+    let r = *scan.range_m.get(q)? as f64;
+    if r <= 0.0 {
+        return None;
+    }
+    let o = scan.beam_origin_m.get(q)?;
+    let u = scan.beam_dir.get(q)?;
+    let o = Vector3::new(o[0] as f64, o[1] as f64, o[2] as f64);
+    let u = Vector3::new(u[0] as f64, u[1] as f64, u[2] as f64);
+    Some(plane.beam_range(&o, &u)? - r)
+}
+
+/// Ratio of the mean of the brighter to the darker half of a two-level split at the mean
+/// (black and white squares give ≫ 1; a uniform surface ≈ 1). `None` with fewer than 8 values.
+fn reflectivity_contrast(values: &[u16]) -> Option<f64> {
+    if values.len() < 8 {
+        return None;
+    }
+    let mean = values.iter().map(|&v| v as f64).sum::<f64>() / values.len() as f64;
+    let (mut lo, mut nlo, mut hi, mut nhi) = (0.0, 0usize, 0.0, 0usize);
+    for &v in values.iter() {
+        let v = v as f64;
+        if v < mean {
+            lo += v;
+            nlo += 1;
+        } else {
+            hi += v;
+            nhi += 1;
+        }
+    }
+    if nlo == 0 || nhi == 0 {
+        return Some(1.0);
+    }
+    Some((hi / nhi as f64) / (lo / nlo as f64).max(1.0))
+}
