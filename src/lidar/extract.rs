@@ -28,6 +28,9 @@ use nalgebra::Vector3;
 
 /// Steepest incidence (beam to board normal) at which the board must still hold together, degrees.
 pub const MAX_INCIDENCE_DEG: f64 = 75.0;
+/// Steepest incidence at which a candidate is taken for the board, degrees. Lower than the growth
+/// limit: near grazing, ground rings split into board-sized bands that the growth cannot join.
+pub const MAX_BOARD_INCIDENCE_DEG: f64 = 70.0;
 /// Seed lattice: every `SEED_ROW_STEP`-th row and `SEED_COL_STEP`-th column (a board covers many).
 const SEED_ROW_STEP: usize = 2;
 const SEED_COL_STEP: usize = 3;
@@ -41,6 +44,8 @@ const STRIP_MIN_LENGTH_M: f64 = 0.12;
 /// The plane's own variance may widen the admission gate to at most this multiple of the range
 /// variance (beyond that the plane is too poorly known to say anything).
 const MAX_PLANE_VARIANCE_RATIO: f64 = 3.0;
+/// In the first seeding pass a patch must be complete and this flat.
+const SEED_STRICT_RMS_SIGMAS: f64 = 1.0;
 /// A seed patch must be this flat: RMS distance to its plane in units of the range noise.
 const SEED_MAX_RMS_SIGMAS: f64 = 1.5;
 /// Candidate planes are refitted by RANSAC on at most this many points.
@@ -53,10 +58,15 @@ const OUTLIER_SIGMAS: f64 = 3.5;
 /// many σ; board returns within `OCCLUDER_MARGIN_PX` pixels of it are left out of the fit.
 const OCCLUDER_SIGMAS: f64 = 4.0;
 const OCCLUDER_MARGIN_PX: usize = 2;
+/// Least fraction of a side seen when the board reaches the edge of the vertical field of view.
+const FOV_EDGE_MIN_VISIBLE_FRACTION: f64 = 0.3;
+/// Regions whose moments give a side this many times the board's are rejected before any fit.
+const QUICK_REJECT_SIDES: f64 = 3.0;
+/// The regrowth of a candidate stops at this many pixels (a wall would otherwise be regrown whole;
+/// far more than any board).
+const REGROW_MAX_PX: usize = 20_000;
 /// A board spans at least this many beams (three rows pin a plane's tilt).
 const MIN_BEAMS: usize = 3;
-/// Fraction of inliers dropped at each end when measuring the board's sides.
-const EXTENT_TRIM: f64 = 0.03;
 
 /// Tunables of the extractor.
 #[derive(Debug, Clone)]
@@ -86,11 +96,11 @@ impl Default for ExtractConfig {
             range_sigma_m: 0.01,
             min_range_m: 0.3,
             max_range_m: 10.0,
-            min_board_returns: 12,
+            min_board_returns: 20,
             min_visible_fraction: 0.55,
             size_margin_m: 0.08,
             min_front_edge_fraction: 0.45,
-            min_confidence: 0.5,
+            min_confidence: 0.6,
         }
     }
 }
@@ -240,9 +250,13 @@ pub struct Extractor {
     keep: Vec<bool>,
     row_gap_rad: Vec<f64>,
     edges: Vec<u32>,
-    proj: Vec<f64>,
     kept_px: Vec<u32>,
     kept_samples: Vec<BeamSample>,
+    col_has_return: Vec<bool>,
+    seeds: Vec<u32>,
+    visit: Vec<u32>,
+    visit_stamp: u32,
+    first_px: Vec<u32>,
 }
 
 impl Extractor {
@@ -262,9 +276,13 @@ impl Extractor {
             keep: Vec::new(),
             row_gap_rad: Vec::new(),
             edges: Vec::new(),
-            proj: Vec::new(),
             kept_px: Vec::new(),
             kept_samples: Vec::new(),
+            col_has_return: Vec::new(),
+            seeds: Vec::new(),
+            visit: Vec::new(),
+            visit_stamp: 0,
+            first_px: Vec::new(),
         }
     }
 
@@ -358,6 +376,13 @@ impl Extractor {
         self.order.clear();
         self.regions.clear();
         self.row_gap_rad.clear();
+        self.col_has_return.clear();
+        self.col_has_return.resize(w, false);
+        for (i, &r) in scan.range_m.iter().enumerate() {
+            if r > 0.0 {
+                self.col_has_return[i % w] = true;
+            }
+        }
         // Angular gap to the next row, measured on the LUT at column 0 (beam spacing is not uniform
         // on every sensor).
         for r in 0..h {
@@ -385,19 +410,28 @@ impl Extractor {
         // Seeds on a sparse lattice, each needing a planar patch around it: a plane is known from
         // the first pixel on, so thin or curved things (arms, edges, noise) never start a region
         // and cannot chain a board to the person through range continuity alone.
-        let seeds = (SEED_HALF_ROWS..h.saturating_sub(SEED_HALF_ROWS))
-            .step_by(SEED_ROW_STEP)
-            .flat_map(|r| {
-                (SEED_HALF_COLS..w.saturating_sub(SEED_HALF_COLS))
-                    .step_by(SEED_COL_STEP)
-                    .map(move |c| r * w + c)
-            });
-        for seed in seeds {
+        // Seeds in two passes: first only seeds whose whole patch is flat, so that plane interiors
+        // grow before patches straddling an edge (board and forearm) can claim them. (Nearest
+        // first was tried: the hands, in front of the board, then claim it.)
+        self.seeds.clear();
+        for r in (SEED_HALF_ROWS..h.saturating_sub(SEED_HALF_ROWS)).step_by(SEED_ROW_STEP) {
+            for c in (SEED_HALF_COLS..w.saturating_sub(SEED_HALF_COLS)).step_by(SEED_COL_STEP) {
+                let i = r * w + c;
+                if self.valid(scan, i, prior) {
+                    self.seeds.push(i as u32);
+                }
+            }
+        }
+        let seeds = std::mem::take(&mut self.seeds);
+        let order = [true, false]
+            .into_iter()
+            .flat_map(|strict| seeds.iter().map(move |&i| (i as usize, strict)));
+        for (seed, strict) in order {
             if self.label[seed] != 0 || !self.valid(scan, seed, prior) {
                 continue;
             }
             let anchor = xyz(seed);
-            let Some(patch) = self.seed_patch(scan, seed, anchor, col_gap, tan_inc, prior) else {
+            let Some(patch) = self.seed_patch(scan, seed, anchor, prior, strict) else {
                 continue;
             };
             id += 1;
@@ -472,6 +506,7 @@ impl Extractor {
                 });
             }
         }
+        self.seeds = seeds;
     }
 
     /// The plane of the patch around a seed, if the patch is planar (anchor-relative: normal,
@@ -483,11 +518,12 @@ impl Extractor {
         scan: &ScanView,
         seed: usize,
         anchor: Vector3<f64>,
-        col_gap: f64,
-        tan_inc: f64,
         prior: Option<&BoardPrior>,
+        strict: bool,
     ) -> Option<GrowPlane> {
         let w = scan.width;
+        let col_gap = std::f64::consts::TAU / w as f64;
+        let tan_inc = MAX_INCIDENCE_DEG.to_radians().tan();
         let (row, col) = (seed / w, seed % w);
         let r0 = scan.range_m[seed] as f64;
         let sigma = self.config.range_sigma_m;
@@ -509,13 +545,18 @@ impl Extractor {
             }
         }
         let full = (2 * SEED_HALF_ROWS + 1) * (2 * SEED_HALF_COLS + 1);
-        if m.n * 4 < full * 3 {
+        let (need, max_rms) = if strict {
+            (full, SEED_STRICT_RMS_SIGMAS)
+        } else {
+            (full * 3 / 4, SEED_MAX_RMS_SIGMAS)
+        };
+        if m.n < need {
             return None;
         }
         let (gp, ev) = GrowPlane::from_moments(&m)?;
         // Point-to-plane scatter of a plane seen with range noise σ is at most σ²; allow for the
         // fit's own loss of degrees of freedom and a little curvature.
-        if ev[2] > SEED_MAX_RMS_SIGMAS * SEED_MAX_RMS_SIGMAS * sigma * sigma {
+        if ev[2] > max_rms * max_rms * sigma * sigma {
             return None;
         }
         Some(gp)
@@ -537,8 +578,10 @@ impl Extractor {
         let (axes0, ev) = region.moments.principal_axes().ok_or(Reject::Degenerate)?;
         // Quick reject of large planes (walls, ground) from the moments alone: a rectangle of side
         // L has variance L²/12 along it.
+        // (Only for regions far larger than the board: a board merged with a forearm and part of
+        // the torso is still worth the robust fit, which takes the board's plane out of it.)
         let max_side = long + cfg.size_margin_m;
-        if 12.0 * ev[0] > (1.5 * max_side).powi(2) {
+        if 12.0 * ev[0] > (QUICK_REJECT_SIDES * max_side).powi(2) {
             return Err(Reject::TooLarge);
         }
         let centroid0 = region.anchor + region.moments.mean();
@@ -584,16 +627,68 @@ impl Extractor {
             &mut self.keep,
         )
         .ok_or(Reject::FitFailed)?;
+        // Regrow the candidate with its fitted plane, now well known, over neighbours of any
+        // label: board returns that another region took (a patch straddling the board's edge
+        // and a forearm) come back, and nothing off the plane is followed.
+        let n_px = w * h;
+        if self.visit.len() != n_px || self.visit_stamp > u32::MAX - 4 {
+            self.visit.clear();
+            self.visit.resize(n_px, 0);
+            self.visit_stamp = 0;
+        }
+        self.visit_stamp += 2;
+        let member = self.visit_stamp;
+        let tested = member + 1;
+        self.first_px.clear();
+        for (k, &p) in self.order[region.start..region.end].iter().enumerate() {
+            if self.keep.get(k).copied().unwrap_or(false) {
+                self.visit[p as usize] = member;
+                self.first_px.push(p);
+            }
+        }
+        let col_gap = std::f64::consts::TAU / w as f64;
+        let tan_inc = MAX_INCIDENCE_DEG.to_radians().tan();
+        let regrow_gate = OUTLIER_SIGMAS * cfg.range_sigma_m;
+        let mut head = 0;
+        while head < self.first_px.len() && self.first_px.len() < REGROW_MAX_PX {
+            let p = self.first_px[head] as usize;
+            head += 1;
+            let rp = scan.range_m[p] as f64;
+            let (row, col) = (p / w, p % w);
+            let jump_h = 4.0 * cfg.range_sigma_m + rp * col_gap * tan_inc;
+            let jump_v = 4.0 * cfg.range_sigma_m + rp * self.row_gap_rad[row] * tan_inc;
+            let left = if col > 0 { p - 1 } else { p + w - 1 };
+            let right = if col + 1 < w { p + 1 } else { p + 1 - w };
+            let nbrs = [
+                (Some(left), jump_h),
+                (Some(right), jump_h),
+                ((row > 0).then(|| p - w), jump_v),
+                ((row + 1 < h).then(|| p + w), jump_v),
+            ];
+            for (q, jump) in nbrs {
+                let Some(q) = q else { continue };
+                if self.visit[q] == member || self.visit[q] == tested {
+                    continue;
+                }
+                self.visit[q] = tested;
+                if !self.valid(scan, q, prior)
+                    || (scan.range_m[q] as f64 - rp).abs() > jump
+                    || !beam_residual(scan, &first.plane, q).is_some_and(|e| e.abs() <= regrow_gate)
+                {
+                    continue;
+                }
+                self.visit[q] = member;
+                self.first_px.push(q as u32);
+            }
+        }
+
         // Hands hold the board from the front: their rims come within the residual gate but are
         // not the board and pull its normal. Leave out every return within
         // OCCLUDER_MARGIN_PX of something clearly in front of the plane, and refit.
         self.kept_px.clear();
         self.kept_samples.clear();
         let gate = OCCLUDER_SIGMAS * cfg.range_sigma_m;
-        for (k, &p) in self.order[region.start..region.end].iter().enumerate() {
-            if !self.keep.get(k).copied().unwrap_or(false) {
-                continue;
-            }
+        for &p in &self.first_px {
             let p = p as usize;
             let (row, col) = (p / w, p % w);
             let mut occluded = false;
@@ -609,8 +704,14 @@ impl Extractor {
                 }
             }
             if !occluded {
+                let o = scan.beam_origin_m[p];
+                let u = scan.beam_dir[p];
                 self.kept_px.push(p as u32);
-                self.kept_samples.push(self.samples[k]);
+                self.kept_samples.push(BeamSample {
+                    origin: Vector3::new(o[0] as f64, o[1] as f64, o[2] as f64),
+                    dir: Vector3::new(u[0] as f64, u[1] as f64, u[2] as f64),
+                    range: scan.range_m[p] as f64,
+                });
             }
         }
         let fit = refine_plane_on_beams(
@@ -645,17 +746,29 @@ impl Extractor {
         }
         let ni = inliers.len();
         let beams_hit = rows_seen.iter().filter(|&&b| b).count();
+        let at_fov_edge = rows_seen.first().copied().unwrap_or(false)
+            || rows_seen.last().copied().unwrap_or(false);
         if ni < cfg.min_board_returns || beams_hit < MIN_BEAMS {
             return Err(Reject::TooFewInliers);
         }
         let centroid = centroid0 + mom.mean();
         let range = centroid.norm();
         let cos_inc = (normal.dot(&centroid) / range.max(1e-9)).abs();
-        if cos_inc < MAX_INCIDENCE_DEG.to_radians().cos() {
+        if cos_inc < MAX_BOARD_INCIDENCE_DEG.to_radians().cos() {
             return Err(Reject::Grazing);
         }
         let (b1, b2) = fit.plane.tangent_basis();
-        let cov = mom.covariance();
+        let xyz = |p: u32| {
+            let x = scan.xyz_m[p as usize];
+            Vector3::new(x[0] as f64, x[1] as f64, x[2] as f64)
+        };
+        // In-plane principal axes of the first fit's inliers (the board with the hands'
+        // surroundings, which the refit left out but which are board too).
+        let mut fm = Moments::default();
+        for &p in &self.first_px {
+            fm.add(&(xyz(p) - centroid));
+        }
+        let cov = fm.covariance();
         let c2 = nalgebra::Matrix2::new(
             b1.dot(&(cov * b1)),
             b1.dot(&(cov * b2)),
@@ -672,33 +785,17 @@ impl Extractor {
             |i: usize| (b1 * e2.eigenvectors[(0, i)] + b2 * e2.eigenvectors[(1, i)]).normalize();
         let axes = [axis(i0), axis(i1)];
 
-        // Trimmed extents along the axes: hands and mixed pixels at the rim are a few per cent.
-        let mut extent = [0.0; 2];
-        let mut nearest = (f64::INFINITY, inliers[0] as usize);
-        for (k, ax) in axes.iter().enumerate() {
-            self.proj.clear();
-            for &p in &inliers {
-                let x = scan.xyz_m[p as usize];
-                let v = Vector3::new(x[0] as f64, x[1] as f64, x[2] as f64) - centroid;
-                if k == 0 {
-                    let d2 = v.norm_squared();
-                    if d2 < nearest.0 {
-                        nearest = (d2, p as usize);
-                    }
-                }
-                self.proj.push(v.dot(ax));
-            }
-            let trim = (ni as f64 * EXTENT_TRIM) as usize;
-            let lo = *self.proj.select_nth_unstable_by(trim, f64::total_cmp).1;
-            let hi = *self
-                .proj
-                .select_nth_unstable_by(ni - 1 - trim, f64::total_cmp)
-                .1;
-            extent[k] = hi - lo;
-        }
+        let p0 = inliers
+            .iter()
+            .copied()
+            .min_by(|&a, &b| {
+                (xyz(a) - centroid)
+                    .norm_squared()
+                    .total_cmp(&(xyz(b) - centroid).norm_squared())
+            })
+            .ok_or(Reject::TooFewInliers)? as usize;
         // Sample spacing on the plane along each axis: where the neighbouring beams of the pixel
         // nearest the centroid meet the plane.
-        let p0 = nearest.1;
         let (row, col) = (p0 / w, p0 % w);
         let on_plane = |q: usize| -> Option<Vector3<f64>> {
             let o = scan.beam_origin_m[q];
@@ -716,29 +813,47 @@ impl Extractor {
             dh.dot(&axes[0]).abs().max(dv.dot(&axes[0]).abs()),
             dh.dot(&axes[1]).abs().max(dv.dot(&axes[1]).abs()),
         ];
+        // Sides from the second moments of the first fit's inliers (the hands' surroundings
+        // included: they are board): a rectangle of side L sampled every s has variance
+        // ≈ (L² − s²)/12 along it, so √(12·var) ≈ L. Moments, unlike the extreme points, barely
+        // move for the few pixels of a forearm lying against the board's edge.
+        let fc = cov;
+        let extent = [
+            (12.0 * axes[0].dot(&(fc * axes[0]))).sqrt(),
+            (12.0 * axes[1].dot(&(fc * axes[1]))).sqrt(),
+        ];
         // Range noise moves points along the beam, which shifts them in the plane by σ·tan(inc).
         let smear = 3.0 * cfg.range_sigma_m * (1.0 - cos_inc * cos_inc).sqrt() / cos_inc;
         let sides = [long, short];
         let mut size_fit = [0.0; 2];
         for k in 0..2 {
-            if extent[k] > sides[k] + cfg.size_margin_m + smear {
+            if extent[k] > sides[k] + cfg.size_margin_m + smear + spacing[k] {
+                tracing::debug!(?extent, ?spacing, smear, cos_inc, ni, "too large");
                 return Err(Reject::TooLarge);
             }
             let seen = (extent[k] + spacing[k]) / sides[k];
-            if seen < cfg.min_visible_fraction {
+            // A board reaching the first or last beam may go on beyond the field of view.
+            let min_seen = if at_fov_edge {
+                FOV_EDGE_MIN_VISIBLE_FRACTION
+            } else {
+                cfg.min_visible_fraction
+            };
+            if seen < min_seen {
+                tracing::debug!(?extent, ?spacing, cos_inc, ni, "too small");
                 return Err(Reject::TooSmall);
             }
             size_fit[k] = seen.min(1.0);
         }
         let footprint = dh.cross(&dv).norm();
-        let fill = ni as f64 * footprint / ((extent[0] + spacing[0]) * (extent[1] + spacing[1]));
+        // Returns before the hands' surroundings were left out: those are the board too.
+        let fill = self.first_px.len() as f64 * footprint
+            / ((extent[0] + spacing[0]) * (extent[1] + spacing[1]));
 
         // Boundary: classify each outside neighbour (stepping over a one-pixel hole).
-        let id = self.label[self.order[region.start] as usize];
         let (mut far, mut near, mut same) = (0usize, 0usize, 0usize);
         self.edges.clear();
         let edge_jump = 0.1f64.max(6.0 * cfg.range_sigma_m);
-        for &p in &self.order[region.start..region.end] {
+        for &p in &self.first_px {
             let p = p as usize;
             let (row, col) = (p / w, p % w);
             let rp = scan.range_m[p] as f64;
@@ -751,26 +866,34 @@ impl Extractor {
                     (r >= 0 && (r as usize) < h).then(|| r as usize * w + c as usize)
                 };
                 let Some(q) = at(1) else { continue };
-                if self.label[q] == id {
+                if self.visit[q] == member {
                     continue;
                 }
+                let beyond_in_region = at(2).is_some_and(|q2| self.visit[q2] == member);
                 let rq = scan.range_m[q] as f64;
                 let rq = if rq > 0.0 {
+                    // The same surface going on: a hole the growth left (noise beyond its gate)
+                    // when the region resumes beyond it, else the surface continues (no rim).
+                    if beam_residual(scan, &fit.plane, q)
+                        .is_some_and(|e| e.abs() <= OUTLIER_SIGMAS * cfg.range_sigma_m)
+                    {
+                        if !beyond_in_region {
+                            same += 1;
+                        }
+                        continue;
+                    }
                     rq
                 } else {
+                    // No return: a dropout inside the region, outside the field of view or
+                    // azimuth window (no evidence either way), or open space behind the rim.
+                    if beyond_in_region || !self.col_has_return[q % w] {
+                        continue;
+                    }
                     match at(2) {
-                        Some(q2) if self.label[q2] == id => continue,
                         Some(q2) => scan.range_m[q2] as f64,
                         None => 0.0,
                     }
                 };
-                // A pixel of the same surface the growth left out (noise beyond its gate, a
-                // dropout's neighbour) is a hole, not the rim.
-                if let Some(e) = beam_residual(scan, &fit.plane, q)
-                    && e.abs() <= OUTLIER_SIGMAS * cfg.range_sigma_m
-                {
-                    continue;
-                }
                 if rq <= 0.0 || rq > rp + edge_jump {
                     far += 1;
                     is_edge = true;
@@ -792,7 +915,7 @@ impl Extractor {
 
         // Confidence: each factor is 1 for a clear board and falls towards 0 as the evidence weakens.
         let size_score = (size_fit[0] * size_fit[1]).sqrt();
-        let front_score = ((front - 0.3) / 0.4).clamp(0.0, 1.0);
+        let front_score = ((front - 0.2) / 0.3).clamp(0.0, 1.0);
         let fill_score = if fill < 0.6 {
             fill / 0.6
         } else if fill > 1.6 {
@@ -803,7 +926,7 @@ impl Extractor {
         .clamp(0.0, 1.0);
         let rms_ratio = fit.rms_range_m / cfg.range_sigma_m;
         let fit_score = (1.5 / rms_ratio.max(1e-9)).min(1.0);
-        let inlier_score = (ni as f64 / count as f64 / 0.8).min(1.0);
+        let inlier_score = (first.inliers as f64 / count as f64 / 0.4).min(1.0);
         let refl_score = match contrast {
             Some(c) => 0.7 + 0.3 * ((c - 1.5) / 3.0).clamp(0.0, 1.0),
             None => 1.0,

@@ -1,8 +1,10 @@
-//! Extractor tests over many simulated scenes (truth from the simulator).
+//! Extractor tests over many simulated scenes (truth from the simulator), and the beam model
+//! against the vendor SDK's own xyz.
 
 use super::extract::{BoardDetection, ExtractConfig, Extractor};
 use super::plane::{BeamSample, Plane, SplitMix64, plane_information};
-use super::sim::{self, BeamModel, Scene, SceneSpec, SensorSpec, SimScan, Surface};
+use super::sim::{self, BeamModel, BoardMotion, Scene, SceneSpec, SensorSpec, SimScan, Surface};
+use super::tracker::Tracker;
 use nalgebra::{Matrix2, Vector2, Vector3};
 use std::path::PathBuf;
 
@@ -32,16 +34,21 @@ fn os1_32() -> BeamModel {
     beams("pcaps/OS-1-32-G_v2.1.1_1024x10.json")
 }
 
-/// Board placed around sensor-frame azimuth 0, which is column W/2 (the lidar-to-sensor transform
-/// turns the lidar frame by π); only the ±60° window around it is cast, to keep tests fast.
-fn spec(board: bool, person: bool) -> SceneSpec {
+/// Board around sensor-frame azimuth 0, which is measurement column W/2 (the lidar-to-sensor
+/// transform turns the lidar frame by π).
+fn spec(board: bool, person: bool, motion: BoardMotion) -> SceneSpec {
     SceneSpec {
         board,
         person,
+        motion,
         ..SceneSpec::default()
     }
 }
 
+const HOLD: BoardMotion = BoardMotion::Hold { tremor_m: 0.001 };
+
+/// Only the ±60° window of columns around the board is cast (an azimuth window, as the sensor
+/// can be configured), to keep the tests fast; the extractor sees no returns elsewhere.
 fn sensor(w: usize, sigma: f64) -> SensorSpec {
     SensorSpec {
         range_sigma_m: sigma,
@@ -63,7 +70,8 @@ fn overlap(d: &BoardDetection, s: &SimScan) -> (f64, f64) {
     )
 }
 
-/// Normal error χ² (2 dof) against the bound from the Fisher information of the board's inlier beams.
+/// Normal error as χ² (2 dof) against the bound: the Fisher information of the true plane carried
+/// by the board beams the detection used, at the simulated range noise.
 fn normal_chi2(d: &BoardDetection, s: &SimScan) -> f64 {
     let pose = s.board_in_sensor.unwrap();
     let n = pose.rotation * Vector3::z();
@@ -87,21 +95,38 @@ fn normal_chi2(d: &BoardDetection, s: &SimScan) -> f64 {
     let cnn = Matrix2::new(cov[(0, 0)], cov[(0, 1)], cov[(1, 0)], cov[(1, 1)]);
     let (b1, b2) = truth.tangent_basis();
     let m = d.fit.plane.normal;
-    let m = if m.dot(&n) < 0.0 { -m } else { m };
+    let m = if m.dot(&truth.normal) < 0.0 { -m } else { m };
     let e = Vector2::new(m.dot(&b1), m.dot(&b2));
     (e.transpose() * cnn.try_inverse().unwrap() * e)[0]
 }
 
+/// What a run over seeds found.
 #[derive(Default, Debug)]
 struct Tally {
-    eligible: usize,
-    found: usize,
-    false_boards: usize,
     scans: usize,
+    /// Hold scans with ≥ 30 returns on the board.
+    eligible: usize,
+    /// Of those, scans where the detection is the board (≥ 80 % of its inliers on the board,
+    /// covering ≥ 50 % of the board's returns).
+    found: usize,
+    /// Scans whose reported board is mostly not the board (< 50 % of its inliers on it).
+    false_boards: usize,
+    /// Normal error χ² of each found board.
     chi2: Vec<f64>,
+    /// Confidence of found boards (lowest first) and of false ones.
+    found_conf: Vec<f64>,
 }
 
-fn run(beams: &BeamModel, scene: &SceneSpec, sigma: f64, seeds: std::ops::Range<u64>) -> Tally {
+/// Eligible: at least this many returns on the board.
+const MIN_BOARD_RETURNS: usize = 30;
+
+fn run(
+    beams: &BeamModel,
+    scene: &SceneSpec,
+    sigma: f64,
+    seeds: std::ops::Range<u64>,
+    salt: u64,
+) -> Tally {
     let board = sim::a3_board();
     let mut ex = Extractor::new(
         &board,
@@ -112,186 +137,288 @@ fn run(beams: &BeamModel, scene: &SceneSpec, sigma: f64, seeds: std::ops::Range<
     );
     let mut t = Tally::default();
     for seed in seeds {
-        let mut rng = SplitMix64(seed * 7919 + 1);
+        let mut rng = SplitMix64(seed.wrapping_mul(7919) ^ salt);
         let sc = Scene::random(scene, &board, &mut rng);
         let s = sim::render(&sc, &board, beams, &sensor(beams.width, sigma), &mut rng);
         let d = ex.extract(&s.scan.view(), None).unwrap();
         t.scans += 1;
-        let eligible = s.board_returns >= 30;
-        if eligible {
-            t.eligible += 1;
-        }
-        match d {
-            Some(d) => {
-                let (purity, cover) = overlap(&d, &s);
-                if purity >= 0.8 && cover >= 0.5 {
-                    if eligible {
-                        t.found += 1;
-                        t.chi2.push(normal_chi2(&d, &s));
-                        let person = d
-                            .inliers
-                            .iter()
-                            .filter(|&&p| s.surface[p as usize] == Surface::Person)
-                            .count();
-                        eprintln!(
-                            "chi2 {:.1} person inliers {person} of {} rms {:.4}",
-                            t.chi2.last().unwrap(),
-                            d.inliers.len(),
-                            d.quality.rms_range_m
-                        );
-                    }
-                } else if purity < 0.5 {
-                    t.false_boards += 1;
-                    eprintln!(
-                        "seed {seed}: false board purity {purity:.2} q {:?} ext {:?}",
-                        d.quality, d.extent_m
-                    );
-                }
+        let eligible = s.board_returns >= MIN_BOARD_RETURNS;
+        t.eligible += eligible as usize;
+        let Some(d) = d else {
+            if eligible {
+                eprintln!(
+                    "seed {seed}: missed a board with {} returns on {} beams",
+                    s.board_returns, s.board_beams
+                );
             }
-            None => {
-                if eligible {
-                    eprintln!(
-                        "seed {seed}: missed board with {} returns / {} beams",
-                        s.board_returns, s.board_beams
-                    );
-                }
+            continue;
+        };
+        let (purity, cover) = overlap(&d, &s);
+        if purity < 0.5 {
+            t.false_boards += 1;
+            let mut c = [0usize; 6];
+            for &p in &d.inliers {
+                c[s.surface[p as usize] as usize] += 1;
             }
+            eprintln!(
+                "seed {seed}: false board on {c:?}: {:?} extent {:?}",
+                d.quality, d.extent_m
+            );
+        } else if eligible && purity >= 0.8 && cover >= 0.5 {
+            t.found += 1;
+            t.chi2.push(normal_chi2(&d, &s));
+            t.found_conf.push(d.quality.confidence);
+        } else if eligible {
+            eprintln!("seed {seed}: part of the board only: purity {purity:.2} cover {cover:.2}");
         }
     }
     t
 }
 
-#[test]
-fn explore() {
-    for (name, b) in [("128", os1_128()), ("64", os1_64()), ("32", os1_32())] {
-        let t = run(&b, &spec(true, true), 0.01, 0..40);
-        let mean = t.chi2.iter().sum::<f64>() / t.chi2.len().max(1) as f64;
-        let mut c = t.chi2.clone();
-        c.sort_by(f64::total_cmp);
-        eprintln!(
-            "chi2 sorted {:?}",
-            c.iter()
-                .map(|v| (v * 10.0).round() / 10.0)
-                .collect::<Vec<_>>()
-        );
-        eprintln!(
-            "{name}: scans {} eligible {} found {} false {} mean chi2 {mean:.2}",
-            t.scans, t.eligible, t.found, t.false_boards
-        );
-    }
-}
-
-#[test]
-fn debug_hits() {
-    let b = os1_128();
-    let board = sim::a3_board();
-    let mut rng = SplitMix64(5);
-    let sc = Scene::random(&spec(true, true), &board, &mut rng);
-    let s = sim::render(&sc, &board, &b, &sensor(b.width, 0.01), &mut rng);
-    let mut counts = [0usize; 6];
-    for x in &s.surface {
-        counts[*x as usize] += 1;
-    }
-    eprintln!("{counts:?} pose {:?}", sc.board_in_sensor);
-}
-
-#[test]
-fn debug_cast() {
-    let board = sim::a3_board();
-    let mut rng = SplitMix64(5);
-    let sc = Scene::random(&spec(true, true), &board, &mut rng);
-    let pose = sc.board_in_sensor.unwrap();
-    let c = pose * nalgebra::Point3::new(0.14, 0.08, 0.0);
-    let u = c.coords.normalize();
-    eprintln!("cast {:?}", sc.cast(&Vector3::zeros(), &u, Some(&pose)));
-    let b = os1_128();
-    let (dirs, _) = b.lut();
-    let col = b.width / 2;
+fn report(name: &str, t: &Tally) -> f64 {
+    let mean = t.chi2.iter().sum::<f64>() / t.chi2.len().max(1) as f64;
     eprintln!(
-        "dir at row 64 col W/2 {:?} u {:?}",
-        dirs[64 * b.width + col],
-        u
+        "{name}: scans {} eligible {} found {} false {} normal error / bound {:.2}",
+        t.scans,
+        t.eligible,
+        t.found,
+        t.false_boards,
+        (mean / 2.0).sqrt()
+    );
+    mean
+}
+
+/// The found-rate target of the issue: ≥ 98 % of hold scans with ≥ 30 board returns.
+fn assert_found_rate(t: &Tally) {
+    assert!(
+        t.eligible >= t.scans * 3 / 4,
+        "too few eligible scans: {t:?}"
+    );
+    assert!(
+        t.found as f64 >= 0.98 * t.eligible as f64,
+        "found {} of {}",
+        t.found,
+        t.eligible
     );
 }
 
 #[test]
-fn debug_explain() {
-    let b = match std::env::var("BEAMS").as_deref() {
-        Ok("64") => os1_64(),
-        Ok("32") => os1_32(),
+fn finds_the_held_board_with_128_beams() {
+    let t = run(&os1_128(), &spec(true, true, HOLD), 0.01, 0..50, 1);
+    report("OS1-128", &t);
+    assert_found_rate(&t);
+    assert_eq!(t.false_boards, 0);
+}
+
+#[test]
+fn finds_the_held_board_with_64_beams() {
+    let t = run(&os1_64(), &spec(true, true, HOLD), 0.01, 0..50, 2);
+    report("OS1-64", &t);
+    assert_found_rate(&t);
+    assert_eq!(t.false_boards, 0);
+}
+
+#[test]
+fn finds_the_held_board_with_32_beams() {
+    let t = run(&os1_32(), &spec(true, true, HOLD), 0.01, 0..50, 3);
+    report("OS1-32", &t);
+    assert_found_rate(&t);
+    assert_eq!(t.false_boards, 0);
+}
+
+/// The normal's error over all found boards, against what the range noise allows (the Fisher
+/// bound of the beams that hit the board): RMS within 1.5× the bound, i.e. mean χ²(2) ≤ 2·1.5².
+#[test]
+fn normal_error_is_within_the_noise_bound() {
+    let mut all = Vec::new();
+    for (b, salt, sigma) in [(os1_128(), 11, 0.01), (os1_64(), 12, 0.02)] {
+        let t = run(&b, &spec(true, true, HOLD), sigma, 0..30, salt);
+        all.extend(t.chi2);
+    }
+    let mean = all.iter().sum::<f64>() / all.len() as f64;
+    eprintln!(
+        "normal error RMS / bound: {:.2} over {}",
+        (mean / 2.0).sqrt(),
+        all.len()
+    );
+    assert!(all.len() >= 50, "{}", all.len());
+    assert!(mean <= 2.0 * 1.5 * 1.5, "mean χ² {mean}");
+}
+
+/// No board in scenes without one: the room with boxes alone, and a person standing in it.
+#[test]
+fn no_board_in_scenes_without_one() {
+    let mut false_boards = 0;
+    let mut scans = 0;
+    for (b, salt) in [(os1_128(), 21), (os1_64(), 22)] {
+        for person in [false, true] {
+            let t = run(
+                &b,
+                &spec(false, person, HOLD),
+                0.01,
+                0..40,
+                salt + person as u64,
+            );
+            false_boards += t.false_boards;
+            scans += t.scans;
+        }
+    }
+    eprintln!("{false_boards} false boards in {scans} scans without a board");
+    assert_eq!(false_boards, 0);
+}
+
+/// A board moved at walking-hand speed during the scan is still found: each column sees it where
+/// it is at that column's time.
+#[test]
+fn finds_a_moving_board() {
+    let moving = BoardMotion::Moving {
+        velocity_m_s: Vector3::new(0.1, 0.3, 0.0),
+        omega_rad_s: Vector3::new(0.0, 0.0, 0.5),
+    };
+    let t = run(&os1_128(), &spec(true, true, moving), 0.01, 0..20, 31);
+    report("OS1-128 moving", &t);
+    assert!(t.found as f64 >= 0.9 * t.eligible as f64, "{t:?}");
+    assert_eq!(t.false_boards, 0);
+}
+
+/// The tracker follows a board held at one pose over several scans, using the last board as its
+/// prior after the first.
+#[test]
+fn tracker_follows_a_held_board() {
+    let board = sim::a3_board();
+    let b = os1_64();
+    let mut found = 0;
+    let mut from_prior = 0;
+    for seed in 0..4u64 {
+        let mut rng = SplitMix64(seed + 41);
+        let sc = Scene::random(&spec(true, true, HOLD), &board, &mut rng);
+        let mut tracker = Tracker::new(Extractor::new(&board, ExtractConfig::default()));
+        for _ in 0..3 {
+            let s = sim::render(&sc, &board, &b, &sensor(b.width, 0.01), &mut rng);
+            if let Some(tb) = tracker.update(&s.scan.view()).unwrap() {
+                let (purity, _) = overlap(&tb.detection, &s);
+                assert!(purity > 0.8, "{purity}");
+                found += 1;
+                from_prior += tb.from_prior as usize;
+            }
+        }
+    }
+    assert!(found >= 11, "{found}");
+    assert!(from_prior >= found - 4, "{from_prior} of {found}");
+}
+
+/// The simulator's beam model reproduces the vendor SDK's xyz for real captures: every sampled
+/// pixel of the reference files is `range · dir + offset` of the LUT at (row, measurement column).
+#[test]
+fn beam_model_matches_the_sdk_xyz() {
+    for stem in [
+        "OS-1-128_v2.3.0_1024x10_lb_n3",
+        "OS-1-32-G_v2.1.1_1024x10",
+        "OS-2-128-U1_v2.3.0_1024x10",
+    ] {
+        let dir = shared_data().join("ouster");
+        let ref_path = dir.join(format!("reference/{stem}.reference.json"));
+        let r: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&ref_path).unwrap()).unwrap();
+        let meta = r["metadata"].as_str().unwrap();
+        let meta_path = dir.join("pcaps").join(
+            std::path::Path::new(meta)
+                .file_name()
+                .unwrap()
+                .to_str()
+                .unwrap(),
+        );
+        let model = BeamModel::from_metadata_json(
+            &std::fs::read_to_string(&meta_path).unwrap(),
+            &meta_path.display().to_string(),
+        )
+        .unwrap();
+        let (dirs, offs) = model.lut();
+        let mut checked = 0;
+        let mut worst = 0.0f64;
+        for f in r["frames"].as_array().unwrap() {
+            for smp in f["samples"].as_array().unwrap() {
+                let range = smp["range_mm"].as_f64().unwrap() * 1e-3;
+                if range == 0.0 {
+                    continue;
+                }
+                let i = smp["row"].as_u64().unwrap() as usize * model.width
+                    + smp["col"].as_u64().unwrap() as usize;
+                let xyz: Vec<f64> = smp["xyz_m"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|v| v.as_f64().unwrap())
+                    .collect();
+                for k in 0..3 {
+                    let p = range * dirs[i][k] as f64 + offs[i][k] as f64;
+                    worst = worst.max((p - xyz[k]).abs());
+                }
+                checked += 1;
+            }
+        }
+        eprintln!("{stem}: {checked} pixels, worst xyz error {worst:.2e} m");
+        assert!(checked > 100, "{stem}: {checked}");
+        // f32 LUT entries times ranges of up to ~100 m.
+        assert!(worst < 2e-4, "{stem}: worst {worst}");
+    }
+}
+
+/// Wide sweep for tuning and the report (run with `--ignored`; minutes at test opt-level).
+#[test]
+#[ignore]
+fn sweep() {
+    for (name, b) in [("128", os1_128()), ("64", os1_64()), ("32", os1_32())] {
+        for sigma in [0.005, 0.01, 0.02] {
+            let t = run(&b, &spec(true, true, HOLD), sigma, 0..200, 1000);
+            report(&format!("OS1-{name} σ {sigma}"), &t);
+            let mut c = t.found_conf.clone();
+            c.sort_by(f64::total_cmp);
+            eprintln!(
+                "  lowest confidences of found boards {:?}",
+                &c[..c.len().min(5)]
+            );
+        }
+        let t = run(&b, &spec(false, true, HOLD), 0.01, 0..200, 2000);
+        report(&format!("OS1-{name} person alone"), &t);
+        let t = run(&b, &spec(false, false, HOLD), 0.01, 0..200, 3000);
+        report(&format!("OS1-{name} scene alone"), &t);
+    }
+}
+
+/// One scene's regions and what became of them (tuning aid: `SEED`, `SALT`, `BEAMS` from the
+/// environment; run with `--ignored --nocapture`).
+#[test]
+#[ignore]
+fn explain_one() {
+    let _ = tracing_subscriber::fmt()
+        .with_max_level(tracing::Level::DEBUG)
+        .with_test_writer()
+        .try_init();
+    let env = |k: &str, d: u64| {
+        std::env::var(k)
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(d)
+    };
+    let b = match env("BEAMS", 128) {
+        64 => os1_64(),
+        32 => os1_32(),
         _ => os1_128(),
     };
     let board = sim::a3_board();
-    let seed: u64 = std::env::var("SEED")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(3);
-    let mut rng = SplitMix64(seed * 7919 + 1);
-    let sc = Scene::random(&spec(true, true), &board, &mut rng);
+    let mut rng = SplitMix64(env("SEED", 0).wrapping_mul(7919) ^ env("SALT", 1));
+    let sc = Scene::random(&spec(true, true, HOLD), &board, &mut rng);
     let s = sim::render(&sc, &board, &b, &sensor(b.width, 0.01), &mut rng);
     let mut ex = Extractor::new(&board, ExtractConfig::default());
     eprintln!("board returns {} beams {}", s.board_returns, s.board_beams);
     for (px, r) in ex.explain(&s.scan.view()).unwrap() {
-        let on = px
-            .iter()
-            .filter(|&&p| s.surface[p as usize] == Surface::Board)
-            .count();
-        if on * 5 > px.len() || r.is_ok() {
-            let mut c = [0usize; 6];
-            for &p in &px {
-                c[s.surface[p as usize] as usize] += 1;
-            }
-            eprintln!("region {} px, {:?}: {:?}", px.len(), c, r);
+        let mut c = [0usize; 6];
+        for &p in &px {
+            c[s.surface[p as usize] as usize] += 1;
         }
-    }
-}
-
-#[test]
-fn debug_merge() {
-    let b = os1_128();
-    let board = sim::a3_board();
-    let seed: u64 = std::env::var("SEED")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(15);
-    let mut rng = SplitMix64(seed * 7919 + 1);
-    let sc = Scene::random(&spec(true, true), &board, &mut rng);
-    let s = sim::render(&sc, &board, &b, &sensor(b.width, 0.01), &mut rng);
-    let pose = s.board_in_sensor.unwrap();
-    let n = pose.rotation * Vector3::z();
-    let d = n.dot(&pose.translation.vector);
-    let mut ex = Extractor::new(&board, ExtractConfig::default());
-    for (px, _) in ex.explain(&s.scan.view()).unwrap() {
-        let on = px
-            .iter()
-            .filter(|&&p| s.surface[p as usize] == Surface::Board)
-            .count();
-        if on > 10 && on < px.len() - 20 {
-            let w = s.scan.width;
-            for &p in px.iter().take(3000) {
-                let p = p as usize;
-                if s.surface[p] == Surface::Person {
-                    let x = s.scan.xyz_m[p];
-                    let dist = n.dot(&Vector3::new(x[0] as f64, x[1] as f64, x[2] as f64)) - d;
-                    let _ = dist;
-                }
-            }
-            eprintln!();
-            eprintln!(
-                "first pixel {} {} surf {:?}",
-                px[0] as usize / w,
-                px[0] as usize % w,
-                s.surface[px[0] as usize]
-            );
-            let mut runs: Vec<(Surface, usize, f32)> = Vec::new();
-            for &p in &px {
-                let sf = s.surface[p as usize];
-                match runs.last_mut() {
-                    Some((l, c, _)) if *l == sf => *c += 1,
-                    _ => runs.push((sf, 1, s.scan.range_m[p as usize])),
-                }
-            }
-            eprintln!("runs {:?}", runs);
+        if c[1] > 0 || r.is_ok() {
+            eprintln!("region {} px on {c:?}: {r:?}", px.len());
         }
     }
 }

@@ -175,11 +175,20 @@ mod tests {
             radius_m: 0.2,
         };
         assert!((hit_capsule(&c, &o, &u).unwrap() - 1.8).abs() < 1e-9);
-        let top = Vector3::new(2.0, 0.0, 1.1).normalize();
-        let t = hit_capsule(&c, &o, &top).unwrap();
-        let hit = top * t;
-        let dist = (hit - Vector3::new(2.0, 0.0, 1.0)).norm();
-        assert!((dist - 0.2).abs() < 1e-9, "{dist}");
+        // Rays over the top: every hit is on the surface (radius from the segment) and the first.
+        for z in [0.9, 1.1, 1.15, 1.19] {
+            let dir = Vector3::new(2.0, 0.0, z).normalize();
+            let t = hit_capsule(&c, &o, &dir).unwrap();
+            let hit = dir * t;
+            let along = (hit.z).clamp(-1.0, 1.0);
+            let dist = (hit - Vector3::new(2.0, 0.0, along)).norm();
+            assert!((dist - 0.2).abs() < 1e-9, "z {z}: {dist}");
+            // Just before the hit the ray is outside.
+            let before = dir * (t - 1e-6);
+            let along = before.z.clamp(-1.0, 1.0);
+            assert!((before - Vector3::new(2.0, 0.0, along)).norm() > 0.2);
+        }
+        assert!(hit_capsule(&c, &o, &Vector3::new(2.0, 0.0, 1.3).normalize()).is_none());
         let board = Isometry3::translation(2.0, 0.0, 0.0)
             * Isometry3::rotation(Vector3::new(0.0, std::f64::consts::FRAC_PI_2, 0.0));
         let (t, _, _) = hit_rect(&board, &[-0.1, -0.1, 0.1, 0.1], &o, &u).unwrap();
