@@ -39,6 +39,8 @@ enum Bench {
     Lidar(cli::bench_lidar::Args),
     /// Checkerboard detection: ms per image, corner error, against OpenCV.
     Board(cli::bench_board::Args),
+    /// LiDAR board extraction: ms per scan on one core.
+    Extract(cli::bench_extract::Args),
 }
 
 fn main() -> ExitCode {
@@ -55,6 +57,7 @@ fn main() -> ExitCode {
         Command::Inspect(Inspect::Board(a)) => cli::inspect_board::run(a),
         Command::Bench(Bench::Lidar(a)) => cli::bench_lidar::run(a),
         Command::Bench(Bench::Board(a)) => cli::bench_board::run(a),
+        Command::Bench(Bench::Extract(a)) => cli::bench_extract::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

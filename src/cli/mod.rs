@@ -2,6 +2,7 @@
 //! computation itself lives in the library modules so tests can drive it without a process.
 
 pub mod bench_board;
+pub mod bench_extract;
 pub mod bench_lidar;
 pub mod inspect_board;
 pub mod inspect_lidar;

@@ -49,7 +49,7 @@ const SEED_STRICT_RMS_SIGMAS: f64 = 1.0;
 /// A seed patch must be this flat: RMS distance to its plane in units of the range noise.
 const SEED_MAX_RMS_SIGMAS: f64 = 1.5;
 /// Candidate planes are refitted by RANSAC on at most this many points.
-const RANSAC_MAX_POINTS: usize = 256;
+const RANSAC_MAX_POINTS: usize = 160;
 /// RANSAC iterations: with ≥ 70 % inliers, 48 draws miss an all-inlier triple with p < 1e-7.
 const RANSAC_ITERATIONS: usize = 48;
 /// Residual gate of the final fit, in units of the range noise.
@@ -60,11 +60,15 @@ const OCCLUDER_SIGMAS: f64 = 4.0;
 const OCCLUDER_MARGIN_PX: usize = 2;
 /// Least fraction of a side seen when the board reaches the edge of the vertical field of view.
 const FOV_EDGE_MIN_VISIBLE_FRACTION: f64 = 0.3;
+/// Size fit credited to the cut side of a board at the edge of the field of view.
+const FOV_EDGE_SIZE_CREDIT: f64 = 0.7;
 /// Regions whose moments give a side this many times the board's are rejected before any fit.
-const QUICK_REJECT_SIDES: f64 = 3.0;
-/// The regrowth of a candidate stops at this many pixels (a wall would otherwise be regrown whole;
-/// far more than any board).
-const REGROW_MAX_PX: usize = 20_000;
+const QUICK_REJECT_SIDES: f64 = 2.0;
+/// The regrowth of a candidate stops at this multiple of the most returns a board can give (a wall
+/// would otherwise be regrown whole).
+const REGROW_MAX_FACTOR: usize = 2;
+/// Regions with more than this multiple of the most returns a board can give are not fitted.
+const QUICK_REJECT_PIXELS: usize = 3;
 /// A board spans at least this many beams (three rows pin a plane's tilt).
 const MIN_BEAMS: usize = 3;
 
@@ -256,6 +260,8 @@ pub struct Extractor {
     seeds: Vec<u32>,
     visit: Vec<u32>,
     visit_stamp: u32,
+    excl: Vec<u32>,
+    front: Vec<u32>,
     first_px: Vec<u32>,
 }
 
@@ -282,6 +288,8 @@ impl Extractor {
             seeds: Vec::new(),
             visit: Vec::new(),
             visit_stamp: 0,
+            excl: Vec::new(),
+            front: Vec::new(),
             first_px: Vec::new(),
         }
     }
@@ -585,6 +593,27 @@ impl Extractor {
             return Err(Reject::TooLarge);
         }
         let centroid0 = region.anchor + region.moments.mean();
+        // Most returns a board can give at this range (seen face-on): regions with several
+        // times more are walls, ground or box faces, rejected before any fit.
+        let r0 = centroid0.norm().max(cfg.min_range_m);
+        let row0 = (self.order[region.start] as usize / w).min(h - 1);
+        let footprint_min =
+            r0 * r0 * (std::f64::consts::TAU / w as f64) * self.row_gap_rad[row0].max(1e-4);
+        let max_board_px = (long * short / footprint_min).ceil() as usize + 64;
+        let max_board_px = max_board_px.min(w * h);
+        if region.end - region.start > QUICK_REJECT_PIXELS * max_board_px {
+            return Err(Reject::TooLarge);
+        }
+        // And regions far smaller than any visible part of a board (limbs, fragments): their
+        // second side, with a generous allowance for sparse sampling at steep incidence, falls
+        // short of half the least visible side.
+        let coarse_spacing = r0 * (std::f64::consts::TAU / w as f64).max(self.row_gap_rad[row0])
+            / MAX_BOARD_INCIDENCE_DEG.to_radians().cos();
+        if (12.0 * ev[1].max(0.0)).sqrt() + 2.0 * coarse_spacing
+            < 0.5 * FOV_EDGE_MIN_VISIBLE_FRACTION * short
+        {
+            return Err(Reject::TooSmall);
+        }
         if let Some(p) = prior
             && (axes0[2].dot(&p.plane.normal).abs().acos() > p.max_angle_rad
                 || (centroid0 - p.centre_m).norm() > p.radius_m)
@@ -634,6 +663,8 @@ impl Extractor {
         if self.visit.len() != n_px || self.visit_stamp > u32::MAX - 4 {
             self.visit.clear();
             self.visit.resize(n_px, 0);
+            self.excl.clear();
+            self.excl.resize(n_px, 0);
             self.visit_stamp = 0;
         }
         self.visit_stamp += 2;
@@ -650,7 +681,8 @@ impl Extractor {
         let tan_inc = MAX_INCIDENCE_DEG.to_radians().tan();
         let regrow_gate = OUTLIER_SIGMAS * cfg.range_sigma_m;
         let mut head = 0;
-        while head < self.first_px.len() && self.first_px.len() < REGROW_MAX_PX {
+        let regrow_max = REGROW_MAX_FACTOR * max_board_px;
+        while head < self.first_px.len() && self.first_px.len() < regrow_max {
             let p = self.first_px[head] as usize;
             head += 1;
             let rp = scan.range_m[p] as f64;
@@ -688,22 +720,52 @@ impl Extractor {
         self.kept_px.clear();
         self.kept_samples.clear();
         let gate = OCCLUDER_SIGMAS * cfg.range_sigma_m;
+        if self.excl.len() != n_px {
+            self.excl.clear();
+            self.excl.resize(n_px, 0);
+        }
+        // Occluders touching the candidate, then everything of it within the margin of them.
+        self.front.clear();
         for &p in &self.first_px {
             let p = p as usize;
             let (row, col) = (p / w, p % w);
-            let mut occluded = false;
-            'near: for r in
-                row.saturating_sub(OCCLUDER_MARGIN_PX)..=(row + OCCLUDER_MARGIN_PX).min(h - 1)
+            let left = if col > 0 { p - 1 } else { p + w - 1 };
+            let right = if col + 1 < w { p + 1 } else { p + 1 - w };
+            for q in [
+                Some(left),
+                Some(right),
+                (row > 0).then(|| p - w),
+                (row + 1 < h).then(|| p + w),
+            ]
+            .into_iter()
+            .flatten()
+            {
+                if self.visit[q] != member
+                    && self.excl[q] != tested
+                    && beam_residual(scan, &first.plane, q).is_some_and(|e| e > gate)
+                {
+                    self.excl[q] = tested;
+                    self.front.push(q as u32);
+                }
+            }
+        }
+        for &f in &self.front {
+            let f = f as usize;
+            let (row, col) = (f / w, f % w);
+            for r in row.saturating_sub(OCCLUDER_MARGIN_PX)..=(row + OCCLUDER_MARGIN_PX).min(h - 1)
             {
                 for dc in -(OCCLUDER_MARGIN_PX as isize)..=OCCLUDER_MARGIN_PX as isize {
                     let c = (col as isize + dc).rem_euclid(w as isize) as usize;
-                    if beam_residual(scan, &first.plane, r * w + c).is_some_and(|e| e > gate) {
-                        occluded = true;
-                        break 'near;
+                    let x = r * w + c;
+                    if self.visit[x] == member {
+                        self.excl[x] = member;
                     }
                 }
             }
-            if !occluded {
+        }
+        for &p in &self.first_px {
+            let p = p as usize;
+            if self.excl[p] != member {
                 let o = scan.beam_origin_m[p];
                 let u = scan.beam_dir[p];
                 self.kept_px.push(p as u32);
@@ -914,7 +976,13 @@ impl Extractor {
         let contrast = reflectivity_contrast(&refl);
 
         // Confidence: each factor is 1 for a clear board and falls towards 0 as the evidence weakens.
-        let size_score = (size_fit[0] * size_fit[1]).sqrt();
+        // A board cut by the field of view is not penalised for the side it cannot show.
+        let size_score = if at_fov_edge {
+            let (hi, lo) = (size_fit[0].max(size_fit[1]), size_fit[0].min(size_fit[1]));
+            (hi * lo.max(FOV_EDGE_SIZE_CREDIT)).sqrt()
+        } else {
+            (size_fit[0] * size_fit[1]).sqrt()
+        };
         let front_score = ((front - 0.2) / 0.3).clamp(0.0, 1.0);
         let fill_score = if fill < 0.6 {
             fill / 0.6
