@@ -436,3 +436,23 @@ fn explain_one() {
         }
     }
 }
+
+/// The target read as "≥ 30 beams (rows) hit the board": with 128 beams that is a board
+/// within ~2 m, so the board is drawn at 1–2 m.
+#[test]
+fn finds_the_held_board_on_30_beams_or_more() {
+    let near = SceneSpec {
+        board_range_m: (1.0, 2.0),
+        ..spec(true, true, HOLD)
+    };
+    let t = run(&os1_128(), &near, 0.01, 0..60, 51);
+    report("OS1-128 at 1-2 m", &t);
+    assert!(t.eligible_rows >= 20, "{t:?}");
+    assert!(
+        t.found_rows as f64 >= 0.98 * t.eligible_rows as f64,
+        "found {} of {}",
+        t.found_rows,
+        t.eligible_rows
+    );
+    assert_eq!(t.false_boards, 0);
+}
