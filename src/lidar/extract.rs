@@ -62,8 +62,10 @@ const OCCLUDER_MARGIN_PX: usize = 2;
 const FOV_EDGE_MIN_VISIBLE_FRACTION: f64 = 0.3;
 /// Size fit credited to the cut side of a board at the edge of the field of view.
 const FOV_EDGE_SIZE_CREDIT: f64 = 0.7;
+/// Margin on the incidence pre-check from a region's own plane, degrees.
+const QUICK_GRAZING_MARGIN_DEG: f64 = 5.0;
 /// Regions whose moments give a side this many times the board's are rejected before any fit.
-const QUICK_REJECT_SIDES: f64 = 2.0;
+const QUICK_REJECT_SIDES: f64 = 1.5;
 /// The regrowth of a candidate stops at this multiple of the most returns a board can give (a wall
 /// would otherwise be regrown whole).
 const REGROW_MAX_FACTOR: usize = 2;
@@ -621,6 +623,16 @@ impl Extractor {
             return Err(Reject::OutsidePrior);
         }
         let count = region.end - region.start;
+        // Grazing, judged on the region's own plane before any fit (with a few degrees' margin
+        // for that plane's error).
+        let cos0 = (axes0[2].dot(&centroid0) / centroid0.norm().max(1e-9)).abs();
+        if cos0
+            < (MAX_BOARD_INCIDENCE_DEG + QUICK_GRAZING_MARGIN_DEG)
+                .to_radians()
+                .cos()
+        {
+            return Err(Reject::Grazing);
+        }
 
         // Robust fit: RANSAC on a deterministic subsample, then the beam-residual refinement.
         self.samples.clear();

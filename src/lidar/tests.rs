@@ -456,3 +456,23 @@ fn finds_the_held_board_on_30_beams_or_more() {
     );
     assert_eq!(t.false_boards, 0);
 }
+
+#[test]
+#[ignore]
+fn reject_histogram() {
+    let b = os1_128();
+    let board = sim::a3_board();
+    let mut rng = SplitMix64(5);
+    let sc = Scene::random(&SceneSpec::default(), &board, &mut rng);
+    let s = sim::render(&sc, &board, &b, &SensorSpec::default(), &mut rng);
+    let mut ex = Extractor::new(&board, ExtractConfig::default());
+    let mut hist = std::collections::BTreeMap::new();
+    for (px, r) in ex.explain(&s.scan.view()).unwrap() {
+        let e = hist
+            .entry(format!("{:?}", r.map(|_| ())))
+            .or_insert((0usize, 0usize));
+        e.0 += 1;
+        e.1 += px.len();
+    }
+    eprintln!("{hist:?}");
+}
