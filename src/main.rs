@@ -41,6 +41,8 @@ enum Bench {
     Board(cli::bench_board::Args),
     /// Lens models (project, Jacobian, unproject) and the board pose.
     Camera(cli::bench_camera::Args),
+    /// LiDAR board extraction: ms per scan on one core.
+    Extract(cli::bench_extract::Args),
 }
 
 fn main() -> ExitCode {
@@ -58,6 +60,7 @@ fn main() -> ExitCode {
         Command::Bench(Bench::Lidar(a)) => cli::bench_lidar::run(a),
         Command::Bench(Bench::Board(a)) => cli::bench_board::run(a),
         Command::Bench(Bench::Camera(a)) => cli::bench_camera::run(a),
+        Command::Bench(Bench::Extract(a)) => cli::bench_extract::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

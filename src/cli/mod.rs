@@ -3,6 +3,7 @@
 
 pub mod bench_board;
 pub mod bench_camera;
+pub mod bench_extract;
 pub mod bench_lidar;
 pub mod inspect_board;
 pub mod inspect_lidar;
