@@ -1,5 +1,12 @@
 //! The reader on small hand-built captures: every container variant and link type, VLAN tags,
 //! IPv4 options, IPv6, non-UDP traffic, malformed headers, truncation and selection.
+// Test helpers outside #[test] functions are not covered by clippy.toml's allow-*-in-tests.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
 
 mod capture_util;
 

@@ -1,4 +1,11 @@
 //! IPv4 reassembly through the reader: order, duplicates, loss, overlap, memory bounds, mixing.
+// Test helpers outside #[test] functions are not covered by clippy.toml's allow-*-in-tests.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
 
 mod capture_util;
 

@@ -1,4 +1,11 @@
 //! Arbitrary and corrupted input never panics the reader: it returns datagrams, skips, or errors.
+// Test helpers outside #[test] functions are not covered by clippy.toml's allow-*-in-tests.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
 
 mod capture_util;
 
@@ -9,14 +16,9 @@ use proptest::prelude::*;
 fn drain(bytes: &[u8]) {
     if let Ok(mut r) = CaptureReader::from_bytes(bytes) {
         let mut n = 0u64;
-        loop {
-            match r.next() {
-                Ok(Some(d)) => {
-                    assert!(d.payload.len() <= 65_535);
-                    n += 1;
-                }
-                Ok(None) | Err(_) => break,
-            }
+        while let Ok(Some(d)) = r.next() {
+            assert!(d.payload.len() <= 65_535);
+            n += 1;
         }
         assert_eq!(r.counters().datagrams, n);
     }

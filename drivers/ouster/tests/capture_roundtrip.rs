@@ -1,5 +1,12 @@
 //! reader(writer(x)) == x, bit for bit, over payload sizes, MTUs, VLAN stacks and counts; and the
 //! writer's fragments look like a real host's (sizes, offsets, checksums).
+// Test helpers outside #[test] functions are not covered by clippy.toml's allow-*-in-tests.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
 
 mod capture_util;
 
@@ -89,7 +96,7 @@ fn fragments_are_cut_like_a_host_at_1500() {
         dst: "192.168.1.1:7502".parse().unwrap(),
         payload: vec![0xab; 24_896],
     };
-    let bytes = write(&[d.clone()], WriterOptions::default());
+    let bytes = write(std::slice::from_ref(&d), WriterOptions::default());
     // Walk the records by hand: 17 fragments, 1480 IP payload bytes each but the last.
     let mut at = 24;
     let mut offsets = Vec::new();

@@ -1,6 +1,13 @@
 //! The reader on the real Ouster captures in `shared/data/ouster/pcaps`, cross-checked against an
 //! independent count: a minimal legacy-pcap + Ethernet + IPv4 walk written here, which reads each
 //! UDP length from the first fragment and counts datagrams by their final fragment (MF = 0).
+// Test helpers outside #[test] functions are not covered by clippy.toml's allow-*-in-tests.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
 
 use std::path::PathBuf;
 

@@ -1,6 +1,13 @@
 //! Hand-built captures for the reader tests, written byte by byte from the format specs
 //! (pcap: draft-ietf-opsawg-pcap; pcapng: draft-ietf-opsawg-pcapng; Linux SLL/SLL2: the
 //! tcpdump.org link-type pages; IPv4: RFC 791; UDP: RFC 768) and independent of the crate's writer.
+// Test helpers outside #[test] functions are not covered by clippy.toml's allow-*-in-tests.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
 #![allow(dead_code)]
 
 use std::net::Ipv4Addr;
@@ -31,7 +38,7 @@ pub fn ipv4_with(
     options: &[u8],
     body: &[u8],
 ) -> Vec<u8> {
-    assert_eq!(options.len() % 4, 0);
+    assert!(options.len().is_multiple_of(4));
     let ihl = 5 + options.len() / 4;
     let total = ihl * 4 + body.len();
     let mut p = vec![(0x40 | ihl) as u8, 0];
@@ -62,7 +69,7 @@ pub fn fragments(
     payload: &[u8],
     chunk: usize,
 ) -> Vec<Vec<u8>> {
-    assert_eq!(chunk % 8, 0);
+    assert!(chunk.is_multiple_of(8));
     let body = udp(sport, dport, payload);
     let mut out = Vec::new();
     let mut at = 0;
@@ -211,7 +218,7 @@ impl PcapNg {
 
     fn block(&mut self, block_type: u32, body: &[u8]) {
         let mut body = body.to_vec();
-        while body.len() % 4 != 0 {
+        while !body.len().is_multiple_of(4) {
             body.push(0);
         }
         let len = (12 + body.len()) as u32;
