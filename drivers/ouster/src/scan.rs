@@ -401,6 +401,14 @@ impl ScanBatcher {
         }
     }
 
+    /// Forgets the stream so far (the scan in progress, a cached packet and the id of the last
+    /// finished frame), e.g. when a capture is replayed again from its start. Counters are kept.
+    pub fn reset(&mut self) {
+        self.st.in_progress = false;
+        self.st.has_cache = false;
+        self.st.finished_id = None;
+    }
+
     /// At the end of a stream: finishes the scan in progress (batching a cached packet first).
     /// Returns true when `scan` holds a scan; call until it returns false.
     pub fn flush(&mut self, scan: &mut LidarScan) -> bool {
