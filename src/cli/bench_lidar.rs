@@ -40,6 +40,13 @@ fn data_dir(args: &Args) -> PathBuf {
     }
 }
 
+/// CPU time of the calling thread, ns, from `/proc/thread-self/schedstat` (Linux); `None`
+/// elsewhere. The machine is shared, so wall time alone would measure the other tenants.
+fn thread_cpu_ns() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    s.split_whitespace().next()?.parse().ok()
+}
+
 struct Case {
     name: &'static str,
     pcap: &'static str,
@@ -57,6 +64,7 @@ fn run_case(dir: &std::path::Path, case: &Case, seconds: f64) -> anyhow::Result<
     let mut xyz = [Vec::new(), Vec::new(), Vec::new()];
     let budget = Duration::from_secs_f64(seconds.max(0.1));
     let start = Instant::now();
+    let cpu_start = thread_cpu_ns();
     let mut frames = 0u64;
     let mut passes = 0u64;
     let mut checksum = 0.0f64;
@@ -83,15 +91,22 @@ fn run_case(dir: &std::path::Path, case: &Case, seconds: f64) -> anyhow::Result<
         batcher.reset();
         passes += 1;
     }
-    let secs = start.elapsed().as_secs_f64();
+    let wall = start.elapsed().as_secs_f64();
+    let cpu = match (cpu_start, thread_cpu_ns()) {
+        (Some(a), Some(b)) if b > a => Some((b - a) as f64 * 1e-9),
+        _ => None,
+    };
     if frames == 0 {
         bail!("{}: no frames decoded", case.name);
     }
+    // Frames per second of CPU time on one core (wall time shown too: on a shared machine the
+    // thread gets only part of a core).
+    let secs = cpu.unwrap_or(wall);
     let fps = frames as f64 / secs;
     let st = batcher.stats();
     println!(
         "{:<34} {:>4}x{:<5} {:>9.0} frames/s  {:>7.3} ms/frame  {:>6.0}x real time ({} Hz)  {:>5.2}x SDK  \
-         [{} frames, {} passes, {} packets, {} dropped dup] (checksum {checksum:.3})",
+         [{} frames, {} passes, {} packets, {} dropped dup; cpu {:.2} s of wall {:.2} s] (checksum {checksum:.3})",
         case.name,
         info.pixels_per_column,
         info.columns_per_frame,
@@ -104,6 +119,8 @@ fn run_case(dir: &std::path::Path, case: &Case, seconds: f64) -> anyhow::Result<
         passes,
         st.lidar_packets,
         st.dropped_duplicate,
+        secs,
+        wall,
     );
     Ok(())
 }
@@ -130,7 +147,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         },
     ];
     println!(
-        "one core, capture in memory → scan → xyz (f32); SDK reference {SDK_REFERENCE_FRAMES_PER_S} frames/s \
+        "one core (frames per CPU-second of the decoding thread), capture in memory → scan → xyz (f32); SDK reference {SDK_REFERENCE_FRAMES_PER_S} frames/s \
          for 128-beam captures on this machine"
     );
     for c in &cases {

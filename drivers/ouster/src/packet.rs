@@ -195,35 +195,49 @@ fn byte(b: &[u8], at: usize) -> u8 {
 }
 
 impl PixelLayout {
-    /// Decodes one pixel from its bytes (`px.len() >= self.bytes()`; shorter input reads zeros).
+    /// Decodes one pixel from its bytes (`px.len() >= self.bytes()`; shorter input gives zeros).
+    /// Each layout takes a fixed-size array view once, so the field reads need no bounds checks.
     #[inline(always)]
     pub fn decode(self, px: &[u8]) -> Pixel {
+        #[inline(always)]
+        fn w32(a: &[u8], at: usize) -> u32 {
+            le_u32(a, at)
+        }
         match self {
             Self::Legacy => {
-                let w0 = le_u32(px, 0);
+                let Some(a) = px.first_chunk::<12>() else {
+                    return Pixel::default();
+                };
+                let w0 = u32::from_le_bytes([a[0], a[1], a[2], a[3]]);
                 Pixel {
                     range_mm: w0 & 0x000f_ffff,
                     flags: (w0 >> 28) as u8,
-                    reflectivity: byte(px, 4),
-                    signal: le_u16(px, 6),
-                    near_ir: le_u16(px, 8),
+                    reflectivity: a[4],
+                    signal: u16::from_le_bytes([a[6], a[7]]),
+                    near_ir: u16::from_le_bytes([a[8], a[9]]),
                     ..Pixel::default()
                 }
             }
             Self::Single => {
-                let w0 = le_u32(px, 0);
+                let Some(a) = px.first_chunk::<12>() else {
+                    return Pixel::default();
+                };
+                let w0 = u32::from_le_bytes([a[0], a[1], a[2], a[3]]);
                 Pixel {
                     range_mm: w0 & 0x0007_ffff,
                     flags: ((w0 >> 19) & 0x1f) as u8,
-                    reflectivity: byte(px, 4),
-                    signal: le_u16(px, 6),
-                    near_ir: le_u16(px, 8),
+                    reflectivity: a[4],
+                    signal: u16::from_le_bytes([a[6], a[7]]),
+                    near_ir: u16::from_le_bytes([a[8], a[9]]),
                     ..Pixel::default()
                 }
             }
             Self::Dual => {
-                let w0 = le_u32(px, 0);
-                let w1 = le_u32(px, 4);
+                let Some(a) = px.first_chunk::<16>() else {
+                    return Pixel::default();
+                };
+                let w0 = u32::from_le_bytes([a[0], a[1], a[2], a[3]]);
+                let w1 = u32::from_le_bytes([a[4], a[5], a[6], a[7]]);
                 Pixel {
                     range_mm: w0 & 0x0007_ffff,
                     flags: ((w0 >> 19) & 0x1f) as u8,
@@ -231,13 +245,16 @@ impl PixelLayout {
                     range2_mm: w1 & 0x0007_ffff,
                     flags2: ((w1 >> 19) & 0x1f) as u8,
                     reflectivity2: (w1 >> 24) as u8,
-                    signal: le_u16(px, 8),
-                    signal2: le_u16(px, 10),
-                    near_ir: le_u16(px, 12),
+                    signal: u16::from_le_bytes([a[8], a[9]]),
+                    signal2: u16::from_le_bytes([a[10], a[11]]),
+                    near_ir: u16::from_le_bytes([a[12], a[13]]),
                 }
             }
             Self::LowRate => {
-                let w0 = le_u32(px, 0);
+                let Some(a) = px.first_chunk::<4>() else {
+                    return Pixel::default();
+                };
+                let w0 = u32::from_le_bytes(*a);
                 Pixel {
                     range_mm: (w0 & 0x7fff) << 3,
                     flags: ((w0 >> 15) & 1) as u8,
@@ -247,8 +264,11 @@ impl PixelLayout {
                 }
             }
             Self::LowRateDual => {
-                let w0 = le_u32(px, 0);
-                let w1 = le_u32(px, 4);
+                if px.len() < 8 {
+                    return Pixel::default();
+                }
+                let w0 = w32(px, 0);
+                let w1 = w32(px, 4);
                 Pixel {
                     range_mm: (w0 & 0x7fff) << 3,
                     flags: ((w0 >> 15) & 1) as u8,

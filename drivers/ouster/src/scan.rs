@@ -638,35 +638,36 @@ fn store(scan: &mut LidarScan, i: usize, p: &Pixel) {
 fn batch_block(fmt: &PacketFormat, p: &LidarPacket<'_>, first: usize, scan: &mut LidarScan) {
     match fmt.pixel {
         PixelLayout::Legacy => {
-            block_impl::<false, true>(fmt, p, first, scan, |b| PixelLayout::Legacy.decode(b))
+            block_impl::<12, false, true>(fmt, p, first, scan, |b| PixelLayout::Legacy.decode(b))
         }
         PixelLayout::Single => {
-            block_impl::<false, true>(fmt, p, first, scan, |b| PixelLayout::Single.decode(b))
+            block_impl::<12, false, true>(fmt, p, first, scan, |b| PixelLayout::Single.decode(b))
         }
         PixelLayout::Dual => {
-            block_impl::<true, true>(fmt, p, first, scan, |b| PixelLayout::Dual.decode(b))
+            block_impl::<16, true, true>(fmt, p, first, scan, |b| PixelLayout::Dual.decode(b))
         }
         PixelLayout::LowRate => {
-            block_impl::<false, false>(fmt, p, first, scan, |b| PixelLayout::LowRate.decode(b))
+            block_impl::<4, false, false>(fmt, p, first, scan, |b| PixelLayout::LowRate.decode(b))
         }
-        PixelLayout::LowRateDual => {
-            block_impl::<true, false>(fmt, p, first, scan, |b| PixelLayout::LowRateDual.decode(b))
-        }
+        PixelLayout::LowRateDual => block_impl::<8, true, false>(fmt, p, first, scan, |b| {
+            PixelLayout::LowRateDual.decode(b)
+        }),
     }
 }
 
 /// Maximum columns per packet the block path handles (metadata allows up to 64).
 const MAX_BLOCK_COLUMNS: usize = 64;
 
+/// `N` = pixel bytes. One slice per channel and image row; each pixel is decoded once (in
+/// registers) and its fields stored straight into the row slices.
 #[inline(always)]
-fn block_impl<const DUAL: bool, const SIG: bool>(
+fn block_impl<const N: usize, const DUAL: bool, const SIG: bool>(
     fmt: &PacketFormat,
     p: &LidarPacket<'_>,
     first: usize,
     scan: &mut LidarScan,
     decode: impl Fn(&[u8]) -> Pixel,
 ) {
-    let n = fmt.pixel.bytes();
     let cpp = fmt.columns_per_packet.min(MAX_BLOCK_COLUMNS);
     let w = scan.width;
     let mut cols: [&[u8]; MAX_BLOCK_COLUMNS] = [&[]; MAX_BLOCK_COLUMNS];
@@ -685,44 +686,51 @@ fn block_impl<const DUAL: bool, const SIG: bool>(
         ) else {
             return;
         };
-        let off = r * n;
+        let mut sig = if SIG {
+            scan.signal.get_mut(start..end)
+        } else {
+            None
+        };
+        let (mut range2, mut refl2, mut sig2, mut flags2) = if DUAL {
+            (
+                scan.range2.get_mut(start..end),
+                scan.reflectivity2.get_mut(start..end),
+                scan.signal2.get_mut(start..end),
+                scan.flags2.get_mut(start..end),
+            )
+        } else {
+            (None, None, None, None)
+        };
+        let off = r * N;
         for (k, col) in cols.iter().enumerate() {
-            let px = decode(col.get(off..off + n).unwrap_or(&[]));
-            if let (Some(a), Some(b), Some(c), Some(d)) = (
-                range.get_mut(k),
-                refl.get_mut(k),
-                nir.get_mut(k),
-                flags.get_mut(k),
-            ) {
-                *a = px.range_mm;
-                *b = px.reflectivity;
-                *c = px.near_ir;
-                *d = px.flags;
+            let px = decode(col.get(off..off + N).unwrap_or(&[]));
+            set(range, k, px.range_mm);
+            set(refl, k, px.reflectivity);
+            set(nir, k, px.near_ir);
+            set(flags, k, px.flags);
+            if SIG && let Some(s) = sig.as_deref_mut() {
+                set(s, k, px.signal);
             }
-        }
-        if SIG && let Some(sig) = scan.signal.get_mut(start..end) {
-            for (k, col) in cols.iter().enumerate() {
-                let px = decode(col.get(off..off + n).unwrap_or(&[]));
-                if let Some(s) = sig.get_mut(k) {
-                    *s = px.signal;
+            if DUAL {
+                if let Some(s) = range2.as_deref_mut() {
+                    set(s, k, px.range2_mm);
                 }
-            }
-        }
-        if DUAL {
-            for (k, col) in cols.iter().enumerate() {
-                let px = decode(col.get(off..off + n).unwrap_or(&[]));
-                let i = start + k;
-                zero_safe_set(&mut scan.range2, i, px.range2_mm);
-                zero_safe_set(&mut scan.reflectivity2, i, px.reflectivity2);
-                zero_safe_set(&mut scan.signal2, i, px.signal2);
-                zero_safe_set(&mut scan.flags2, i, px.flags2);
+                if let Some(s) = refl2.as_deref_mut() {
+                    set(s, k, px.reflectivity2);
+                }
+                if let Some(s) = sig2.as_deref_mut() {
+                    set(s, k, px.signal2);
+                }
+                if let Some(s) = flags2.as_deref_mut() {
+                    set(s, k, px.flags2);
+                }
             }
         }
     }
 }
 
 #[inline(always)]
-fn zero_safe_set<T>(v: &mut [T], i: usize, x: T) {
+fn set<T>(v: &mut [T], i: usize, x: T) {
     if let Some(d) = v.get_mut(i) {
         *d = x;
     }

@@ -130,18 +130,38 @@ impl XyzLut {
     /// compiler vectorises them.
     pub fn cartesian_f32(&self, range_mm: &[u32], out: &mut [Vec<f32>; 3]) {
         let n = range_mm.len().min(self.width * self.height);
-        for (k, o) in out.iter_mut().enumerate() {
-            o.clear();
-            o.resize(n, 0.0);
-            let (Some(d), Some(f)) = (self.dir32[k].get(..n), self.off32[k].get(..n)) else {
-                continue;
-            };
-            let r = range_mm.get(..n).unwrap_or(&[]);
-            for (((o, r), d), f) in o.iter_mut().zip(r).zip(d).zip(f) {
-                let rm = *r as f32 * MM_TO_M as f32;
-                let v = rm * *d + *f;
-                *o = if *r == 0 { 0.0 } else { v };
+        for o in out.iter_mut() {
+            // Resize only when the shape changes: every element is overwritten below.
+            if o.len() != n {
+                o.clear();
+                o.resize(n, 0.0);
             }
+        }
+        let [ox, oy, oz] = out;
+        let (Some(dx), Some(dy), Some(dz), Some(fx), Some(fy), Some(fz), Some(r)) = (
+            self.dir32[0].get(..n),
+            self.dir32[1].get(..n),
+            self.dir32[2].get(..n),
+            self.off32[0].get(..n),
+            self.off32[1].get(..n),
+            self.off32[2].get(..n),
+            range_mm.get(..n),
+        ) else {
+            return;
+        };
+        // One pass: each range is read once; all slices have length n, so the zipped loop has
+        // no bounds checks and vectorises.
+        let dirs = dx.iter().zip(dy).zip(dz);
+        let offs = fx.iter().zip(fy).zip(fz);
+        let outs = ox.iter_mut().zip(oy.iter_mut()).zip(oz.iter_mut());
+        for ((((x, y), z), ((dx, dy), dz)), (((fx, fy), fz), r)) in outs.zip(dirs).zip(offs.zip(r))
+        {
+            // Ranges are below 2^20 mm, so the i32 conversion is exact (and vectorises).
+            let rm = (*r as i32) as f32 * MM_TO_M as f32;
+            let keep = *r != 0;
+            *x = if keep { rm * *dx + *fx } else { 0.0 };
+            *y = if keep { rm * *dy + *fy } else { 0.0 };
+            *z = if keep { rm * *dz + *fz } else { 0.0 };
         }
     }
 
