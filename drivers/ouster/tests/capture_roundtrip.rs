@@ -172,3 +172,18 @@ fn the_writer_rejects_what_it_cannot_write() {
         Err(WriteError::MtuTooSmall { mtu: 60 })
     ));
 }
+
+#[test]
+fn the_benchmark_capture_is_what_it_claims() {
+    use ouster::capture::bench::{DATAGRAM_BYTES, DATAGRAMS_PER_FRAME, synthetic_capture};
+    let bytes = synthetic_capture(2, 1500).unwrap();
+    let mut r = CaptureReader::from_bytes(&bytes).unwrap();
+    let mut n = 0;
+    while let Some(d) = r.next().unwrap() {
+        assert_eq!(d.payload.len(), DATAGRAM_BYTES);
+        n += 1;
+    }
+    assert_eq!(n, 2 * DATAGRAMS_PER_FRAME);
+    assert_eq!(r.counters().fragments, 17 * n as u64);
+    assert_eq!(r.counters().reassembled, n as u64);
+}

@@ -21,6 +21,7 @@
 //! Time: a datagram's `host_time_ns` is the capture time of the record that completed it — for a
 //! fragmented datagram, its last-arriving fragment, the time the receiving socket would have had it.
 
+pub mod bench;
 mod ip;
 mod link;
 mod reassembly;
@@ -41,8 +42,9 @@ use reassembly::{Added, FragmentKey, Reassembler};
 
 pub use reassembly::{DEFAULT_MAX_AGE_NS, DEFAULT_MAX_IN_FLIGHT};
 
-/// Bytes read from a file at a time.
-const READ_CHUNK_BYTES: usize = 4 << 20;
+/// Bytes read from a file at a time: small enough that the buffer stays in L2 cache between the
+/// read and the parse (measured: 1 MiB streams as fast as an in-memory capture, 4 MiB 30% slower).
+const READ_CHUNK_BYTES: usize = 1 << 20;
 /// The largest container record accepted (pcap-parser needs a record whole in memory).
 /// Ethernet jumbo frames are 9 KiB and loopback 64 KiB; anything near this is corruption.
 const MAX_RECORD_BYTES: usize = 16 << 20;
