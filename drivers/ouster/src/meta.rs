@@ -10,8 +10,9 @@
 //! The vendor SDK (`parse_and_validate_metadata`) converts flat to nested and then fills missing
 //! fields with defaults. We do the same, with these documented fallbacks (each is what the SDK does):
 //! - no `columns_per_frame`: taken from `lidar_mode` (e.g. `1024x10` → 1024);
-//! - no `pixels_per_column`: the beam count of `prod_line` (`OS-1-128` → 128), else the number of
-//!   beam altitude angles;
+//! - no `pixels_per_column`: the number of beam angles (the SDK takes the beam count of
+//!   `prod_line` first, but 16-beam sensors on firmware 1.x send 64 rows and 64 angles), else the
+//!   beam count of `prod_line` (`OS-1-128` → 128);
 //! - no `pixel_shift_by_row`: the SDK's default for the mode (`[18, 12, 6, 0]` repeated for 1024
 //!   columns, `[9, 6, 3, 0]` for 512, `[36, 24, 12, 0]` for 2048), cut or zero-padded to the beam
 //!   count;
@@ -19,7 +20,9 @@
 //! - no `lidar_to_sensor_transform` / `imu_to_sensor_transform`: the SDK's defaults;
 //! - no `lidar_origin_to_beam_origin_mm`: by product line (OS-0 27.67, OS-1 15.806, OS-2 13.762,
 //!   gen-1 12.163); no `beam_to_lidar_transform`: identity with that offset along x;
-//! - no `initialization_id`: 0 (firmware before 2.0 has none); no `calibration_status`: ignored
+//! - no `prod_sn` (Ouster Studio's reduced configs): serial 0 = unknown;
+//! - no `initialization_id`: 0 (firmware before 2.0 has none); an unknown (0) serial or init id is
+//!   not checked against packets; no `calibration_status`: ignored
 //!   (the SDK rejects a nested file without it, but nothing here needs it).
 //!
 //! Where the SDK only warns but the result would be wrong for calibration we refuse: all-zero beam
@@ -158,7 +161,7 @@ pub type Mat4Mm = [[f64; 4]; 4];
 /// Everything this crate needs to know about one sensor, from its metadata JSON.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SensorInfo {
-    /// Serial number (`prod_sn`).
+    /// Serial number (`prod_sn`); 0 when the metadata has none.
     pub serial: u64,
     /// Firmware revision string (`build_rev`), e.g. `v2.3.0` or a git hash on dev builds.
     pub firmware: String,
@@ -476,14 +479,18 @@ impl SensorInfo {
         }
 
         // sensor_info
-        let (sn_v, sn_path) = req(l.get("sensor_info", None, "prod_sn"))?;
-        let serial = match sn_v {
-            Value::String(s) => s.trim().parse::<u64>().ok(),
-            Value::Number(n) => n.as_u64(),
-            _ => None,
-        }
-        .filter(|s| *s < (1u64 << 40))
-        .ok_or_else(|| invalid(&sn_path, "a decimal serial number below 2^40", sn_v))?;
+        let serial = match opt(l.get("sensor_info", None, "prod_sn")) {
+            (Some(sn_v), sn_path) => match sn_v {
+                Value::String(s) => s.trim().parse::<u64>().ok(),
+                Value::Number(n) => n.as_u64(),
+                _ => None,
+            }
+            .filter(|s| *s < (1u64 << 40))
+            .ok_or_else(|| invalid(&sn_path, "a decimal serial number below 2^40", sn_v))?,
+            // Ouster Studio's reduced configs carry only the intrinsics: serial unknown (0), and
+            // packet identity is then not checked.
+            (None, _) => 0,
+        };
         let prod_line = match opt(l.get("sensor_info", None, "prod_line")) {
             (Some(v), p) => as_str(v, &p)?.to_owned(),
             (None, _) => String::new(),
@@ -581,8 +588,13 @@ impl SensorInfo {
                 }
                 h
             }
-            (None, _) => beams_of_prod_line(&prod_line)
-                .or_else(|| u32::try_from(alt.len()).ok())
+            // The rows the packets carry: the beam angle arrays (which must agree), else the
+            // product line's beam count. (The SDK takes the product line first, but 16-beam
+            // sensors on firmware 1.x send 64 rows with 64 angles, 48 of them zero.)
+            (None, _) => u32::try_from(alt.len().max(az.len()))
+                .ok()
+                .filter(|n| (1..=MAX_PIXELS_PER_COLUMN).contains(n))
+                .or_else(|| beams_of_prod_line(&prod_line))
                 .unwrap_or(64),
         };
         let rows = ppc as usize;

@@ -457,7 +457,10 @@ impl PacketFormat {
         let p = self.parse_unchecked_ids(buf)?;
         if !self.is_legacy() {
             let (serial, init_id) = (p.serial(), p.init_id());
-            if serial != self.serial || init_id != self.init_id {
+            // An identity the metadata does not know (0) is not checked.
+            let serial_bad = self.serial != 0 && serial != self.serial;
+            let init_bad = self.init_id != 0 && init_id != self.init_id;
+            if serial_bad || init_bad {
                 return Err(PacketError::IdMismatch {
                     serial,
                     init_id,
