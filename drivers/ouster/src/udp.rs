@@ -239,7 +239,9 @@ impl Batch {
             // `msg_namelen` bytes long, into the (zero-initialised) storage.
             let src = (name_len > 0)
                 .then(|| unsafe { SockAddr::new(storage, name_len) })
-                .and_then(|a| a.as_socket());
+                .and_then(|a| a.as_socket())
+                // A dual-stack IPv6 socket reports IPv4 senders as ::ffff:a.b.c.d.
+                .map(|a| SocketAddr::new(a.ip().to_canonical(), a.port()));
             *slot = Slot {
                 len: (header.msg_len as usize).min(MAX_DATAGRAM_BYTES),
                 src,
@@ -261,8 +263,9 @@ pub struct UdpReceiver {
     batch: Batch,
     filled: usize,
     next: usize,
-    /// The SO_RCVTIMEO currently set, to skip the system call when it has not changed.
-    read_timeout: Option<Duration>,
+    /// The SO_RCVTIMEO currently set (`Some(None)`: no limit; `None`: not set yet), to skip
+    /// the system call when it has not changed.
+    read_timeout: Option<Option<Duration>>,
     counters: UdpCounters,
 }
 
@@ -381,21 +384,21 @@ impl UdpReceiver {
     ///
     /// `host_time_ns` is the kernel's receive time; `dst` is the bound address.
     pub fn recv(&mut self, timeout: Duration) -> Result<Option<Datagram<'_>>, UdpError> {
-        let deadline = Instant::now() + timeout;
+        // A timeout too large to add to now (Duration::MAX) means: wait as long as it takes.
+        let deadline = Instant::now().checked_add(timeout);
         let index = loop {
             if let Some(index) = self.take_buffered() {
                 break index;
             }
-            let now = Instant::now();
-            let remaining = deadline.saturating_duration_since(now);
-            let flags = if remaining.is_zero() {
+            let remaining = deadline.map(|d| d.saturating_duration_since(Instant::now()));
+            let flags = if remaining.is_some_and(|r| r.is_zero()) {
                 libc::MSG_DONTWAIT
             } else {
-                // SO_RCVTIMEO has µs resolution; never set zero, which would mean "forever".
-                let wait = remaining.max(Duration::from_micros(1));
+                // SO_RCVTIMEO has µs resolution and zero means "forever": never set a zero.
+                let wait = remaining.map(|r| r.max(Duration::from_micros(1)));
                 if self.read_timeout != Some(wait) {
                     self.socket
-                        .set_read_timeout(Some(wait))
+                        .set_read_timeout(wait)
                         .map_err(|source| self.receive_error(source))?;
                     self.read_timeout = Some(wait);
                 }
@@ -416,7 +419,7 @@ impl UdpReceiver {
                 Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
                 Err(e) => return Err(self.receive_error(e)),
             }
-            if self.filled == 0 && Instant::now() >= deadline {
+            if self.filled == 0 && deadline.is_some_and(|d| Instant::now() >= d) {
                 return Ok(None);
             }
         };

@@ -379,3 +379,21 @@ fn streaming_from_a_reader_matches_memory_across_buffer_refills() {
     assert_eq!(n, 400);
     assert_eq!(r.counters().reassembled, 400);
 }
+
+#[test]
+fn pcapng_tsoffset_is_read_in_the_section_byte_order() {
+    for big_endian in [false, true] {
+        let mut ng = PcapNg::new(big_endian);
+        ng.interface_with_offset(1, Some(9), Some(1_700_000_000));
+        ng.packet(
+            0,
+            123_456_789,
+            &ethernet(0x0800, &[], &ipv4_udp(SRC, DST, 1, 2, b"t")),
+        );
+        let (got, _) = read_all(&ng.bytes);
+        assert_eq!(
+            got[0].host_time_ns, 1_700_000_000_123_456_789,
+            "big endian {big_endian}"
+        );
+    }
+}

@@ -133,3 +133,13 @@ fn binding_a_port_in_use_without_reuse_is_an_error_naming_it() {
     let err = UdpReceiver::bind(UdpConfig::new(addr)).unwrap_err();
     assert!(err.to_string().contains(&addr.to_string()), "{err}");
 }
+
+#[test]
+fn an_unbounded_timeout_waits_without_overflow() {
+    let mut rx = UdpReceiver::bind(UdpConfig::new(SocketAddr::new(LOCALHOST, 0))).unwrap();
+    let sender = UdpSocket::bind((LOCALHOST, 0)).unwrap();
+    sender.send_to(b"ping", rx.local_addr()).unwrap();
+    let d = rx.recv(Duration::MAX).unwrap().unwrap();
+    assert_eq!(d.payload, b"ping");
+    assert_eq!(d.src, sender.local_addr().unwrap());
+}

@@ -1027,10 +1027,25 @@ impl<'a> CaptureReader<'a> {
                         "capture interface has a link type that is not decoded; its packets are skipped"
                     );
                 }
+                // pcap-parser decodes if_tsoffset little-endian whatever the section's order;
+                // decode it in the section's byte order here.
+                let offset_s = idb
+                    .options
+                    .iter()
+                    .find(|o| o.code == pcap_parser::OptionCode::IfTsoffset)
+                    .and_then(|o| o.value().get(..8))
+                    .and_then(|v| <[u8; 8]>::try_from(v).ok())
+                    .map_or(0, |v| {
+                        if *big_endian {
+                            i64::from_be_bytes(v)
+                        } else {
+                            i64::from_le_bytes(v)
+                        }
+                    });
                 interfaces.push(Interface {
                     link,
                     unit,
-                    offset_s: idb.if_tsoffset,
+                    offset_s,
                 });
             }
             Block::EnhancedPacket(epb) => {

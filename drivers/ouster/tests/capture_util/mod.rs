@@ -241,6 +241,16 @@ impl PcapNg {
 
     /// An interface description block; `tsresol` None leaves the default (µs).
     pub fn interface(&mut self, linktype: u16, tsresol: Option<u8>) {
+        self.interface_with_offset(linktype, tsresol, None);
+    }
+
+    /// An interface description block with an `if_tsoffset` (seconds) option.
+    pub fn interface_with_offset(
+        &mut self,
+        linktype: u16,
+        tsresol: Option<u8>,
+        offset_s: Option<i64>,
+    ) {
         let mut body = Vec::new();
         body.extend_from_slice(&self.w16(linktype));
         body.extend_from_slice(&self.w16(0));
@@ -249,6 +259,18 @@ impl PcapNg {
             body.extend_from_slice(&self.w16(9)); // if_tsresol
             body.extend_from_slice(&self.w16(1));
             body.extend_from_slice(&[r, 0, 0, 0]);
+        }
+        if let Some(offset) = offset_s {
+            body.extend_from_slice(&self.w16(14)); // if_tsoffset
+            body.extend_from_slice(&self.w16(8));
+            let v = if self.big_endian {
+                offset.to_be_bytes()
+            } else {
+                offset.to_le_bytes()
+            };
+            body.extend_from_slice(&v);
+        }
+        if tsresol.is_some() || offset_s.is_some() {
             body.extend_from_slice(&self.w16(0)); // opt_endofopt
             body.extend_from_slice(&self.w16(0));
         }
