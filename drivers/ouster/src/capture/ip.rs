@@ -189,7 +189,7 @@ mod tests {
     use super::*;
 
     fn ipv4(ihl_words: u8, total: u16, payload_len: usize) -> Vec<u8> {
-        let mut p = vec![0u8; usize::from(ihl_words) * 4 + payload_len];
+        let mut p = vec![0u8; usize::from(ihl_words.max(5)) * 4 + payload_len];
         p[0] = 0x40 | ihl_words;
         p[2..4].copy_from_slice(&total.to_be_bytes());
         p[9] = PROTO_UDP;
