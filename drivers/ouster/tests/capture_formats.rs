@@ -397,3 +397,33 @@ fn pcapng_tsoffset_is_read_in_the_section_byte_order() {
         );
     }
 }
+
+#[test]
+fn an_absurd_record_length_is_bounded_not_buffered_whole() {
+    let mut bytes = pcap(1, true, false, &[]);
+    let mut record = [0u8; 16];
+    record[8..12].copy_from_slice(&0xffff_fff0u32.to_le_bytes());
+    record[12..16].copy_from_slice(&0xffff_fff0u32.to_le_bytes());
+    bytes.extend_from_slice(&record);
+    bytes.resize(bytes.len() + (20 << 20), 0);
+    // Streamed: the reader stops growing its buffer at its record limit and says why.
+    let mut r = CaptureReader::from_reader(
+        "huge.pcap",
+        std::io::Cursor::new(&bytes),
+        ReaderOptions::default(),
+    )
+    .unwrap();
+    let err = r.next().unwrap_err();
+    assert!(matches!(err, CaptureError::Corrupt { .. }), "{err:?}");
+    assert!(err.to_string().contains("huge.pcap"));
+    assert!(
+        r.next().unwrap().is_none(),
+        "the stream ends after an error"
+    );
+    // In memory the same rule applies: more than the limit present and still incomplete.
+    let mut r = CaptureReader::from_bytes(&bytes).unwrap();
+    assert!(matches!(r.next(), Err(CaptureError::Corrupt { .. })));
+    // A short capture whose last record claims more than is left is merely truncated.
+    let (got, c) = read_all(&bytes[..1000]);
+    assert!(got.is_empty() && c.truncated);
+}
