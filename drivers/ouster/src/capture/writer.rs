@@ -230,7 +230,10 @@ pub fn write_pcap_file<'d>(
     for d in datagrams {
         writer.write(&d)?;
     }
-    writer.into_inner()?.into_inner().map_err(|e| e.into_error())?;
+    writer
+        .into_inner()?
+        .into_inner()
+        .map_err(|e| e.into_error())?;
     Ok(())
 }
 
@@ -343,7 +346,9 @@ mod tests {
         // RFC 1071 style check: recomputing over the packet with its checksum in place gives 0.
         let src = Ipv4Addr::new(10, 0, 0, 1);
         let dst = Ipv4Addr::new(10, 0, 0, 2);
-        let mut udp = vec![0x1d, 0x4e, 0x1d, 0x4e, 0, 13, 0, 0, b'h', b'e', b'l', b'l', b'o'];
+        let mut udp = vec![
+            0x1d, 0x4e, 0x1d, 0x4e, 0, 13, 0, 0, b'h', b'e', b'l', b'l', b'o',
+        ];
         let c = udp_checksum(src, dst, &udp);
         udp[6..8].copy_from_slice(&c.to_be_bytes());
         let mut acc = sum16(&src.octets(), 0);
