@@ -735,3 +735,58 @@ fn set<T>(v: &mut [T], i: usize, x: T) {
         *d = x;
     }
 }
+
+/// Encodes `scan` back into lidar packet payloads, one per packet slot of the column window, in
+/// slot order starting at the window's first column (the order the sensor sends them). Column
+/// headers come from the scan (`timestamps_ns`, `status`; the measurement id is the column), pixels
+/// from its channels; `header` supplies the frame id and status bytes. `out` is reused.
+pub fn encode_scan(
+    fmt: &PacketFormat,
+    info: &SensorInfo,
+    scan: &LidarScan,
+    header: &crate::packet::PacketHeader,
+    out: &mut Vec<Vec<u8>>,
+) -> Result<(), PacketError> {
+    let cpp = fmt.columns_per_packet;
+    let w = fmt.columns_per_frame as usize;
+    if scan.width != w || scan.height != fmt.pixels_per_column {
+        return Err(PacketError::BadLayout(format!(
+            "scan is {}x{}, the format {}x{}",
+            scan.height, scan.width, fmt.pixels_per_column, w
+        )));
+    }
+    let slots = w / cpp;
+    let first_slot = info.column_window.0 as usize / cpp;
+    let mut n = 0;
+    let mut cols = Vec::with_capacity(cpp);
+    for k in 0..slots {
+        let slot = (first_slot + k) % slots;
+        let m0 = slot * cpp;
+        if !(m0..m0 + cpp).any(|m| info.in_window(m as u32)) {
+            continue;
+        }
+        cols.clear();
+        for m in m0..m0 + cpp {
+            cols.push(crate::packet::ColumnHeader {
+                timestamp_ns: scan.timestamps_ns.get(m).copied().unwrap_or(0),
+                measurement_id: m as u16,
+                status: scan.status.get(m).copied().unwrap_or(0),
+            });
+        }
+        if out.len() <= n {
+            out.push(Vec::new());
+        }
+        let Some(buf) = out.get_mut(n) else {
+            continue;
+        };
+        fmt.encode_packet(
+            header,
+            &cols,
+            |i, row| scan.pixel(row, m0 + i).unwrap_or_default(),
+            buf,
+        )?;
+        n += 1;
+    }
+    out.truncate(n);
+    Ok(())
+}
