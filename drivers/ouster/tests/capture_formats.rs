@@ -427,3 +427,27 @@ fn an_absurd_record_length_is_bounded_not_buffered_whole() {
     let (got, c) = read_all(&bytes[..1000]);
     assert!(got.is_empty() && c.truncated);
 }
+
+#[test]
+fn pcapng_simple_packets_take_interface_zero_and_the_previous_time() {
+    let mut ng = PcapNg::new(false);
+    ng.interface(276, Some(9));
+    let ip = ipv4_udp(SRC, DST, 1, 7502, b"simple");
+    ng.packet(
+        0,
+        T0,
+        &sll2(0x8100, &[&[0x00, 0x07, 0x08, 0x00][..], &ip].concat()),
+    );
+    ng.simple_packet(&sll2(0x0800, &ip));
+    let (got, c) = read_all(&ng.bytes);
+    assert_eq!(got, vec![expect(T0, 1, 7502, b"simple"); 2]);
+    assert_eq!(c.records, 2);
+}
+
+#[test]
+fn readers_and_receivers_can_move_to_another_thread() {
+    fn assert_send<T: Send>() {}
+    assert_send::<CaptureReader<'static>>();
+    assert_send::<ouster::udp::UdpReceiver>();
+    assert_send::<ouster::source::SyntheticSource>();
+}

@@ -104,9 +104,10 @@ pub(crate) fn network(kind: LinkKind, frame: &[u8]) -> Network<'_> {
             };
             let mut word = [0u8; 4];
             word.copy_from_slice(family);
-            // NULL is in the byte order of the machine that captured: accept either.
+            // LOOP is in network order; NULL in the byte order of the machine that captured, which
+            // the file does not say: accept either (the values cannot be confused).
             let candidates = if kind == LinkKind::Loop {
-                [u32::from_be_bytes(word), u32::from_be_bytes(word)]
+                [u32::from_be_bytes(word); 2]
             } else {
                 [u32::from_le_bytes(word), u32::from_be_bytes(word)]
             };

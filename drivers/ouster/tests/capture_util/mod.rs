@@ -289,6 +289,14 @@ impl PcapNg {
         self.block(6, &body);
     }
 
+    /// A simple packet block (no interface id, no timestamp).
+    pub fn simple_packet(&mut self, frame: &[u8]) {
+        let mut body = Vec::new();
+        body.extend_from_slice(&self.w32(frame.len() as u32));
+        body.extend_from_slice(frame);
+        self.block(3, &body);
+    }
+
     /// A block of a type the reader ignores (a name resolution block, empty).
     pub fn other(&mut self) {
         let end = [0u8; 4];
