@@ -1,6 +1,14 @@
 //! `planecal inspect lidar` on the shared captures, driven as a user would: every frame line
 //! matches the vendor SDK's reference exactly (xyz sums to 1e-4 m); bad inputs fail cleanly.
 
+// Test helpers outside #[test] functions are not covered by clippy.toml's allow-*-in-tests.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
+
 use serde_json::Value;
 use std::path::PathBuf;
 use std::process::Command;

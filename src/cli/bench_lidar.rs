@@ -53,6 +53,7 @@ struct Case {
     meta: &'static str,
 }
 
+#[allow(clippy::print_stdout)] // The benchmark's report is its output.
 fn run_case(dir: &std::path::Path, case: &Case, seconds: f64) -> anyhow::Result<()> {
     let info = SensorInfo::from_path(&dir.join(case.meta))
         .with_context(|| format!("reading metadata {}", case.meta))?;

@@ -466,15 +466,13 @@ impl SensorInfo {
             }
         }
         let l = Layout { root, nested };
-        fn req<'b>(
-            (v, path): (Option<&'b Value>, String),
-        ) -> Result<(&'b Value, String), MetaError> {
+        fn req((v, path): (Option<&Value>, String)) -> Result<(&Value, String), MetaError> {
             match v {
                 Some(v) if !v.is_null() => Ok((v, path)),
                 _ => Err(MetaError::Missing { field: path }),
             }
         }
-        fn opt<'b>((v, path): (Option<&'b Value>, String)) -> (Option<&'b Value>, String) {
+        fn opt((v, path): (Option<&Value>, String)) -> (Option<&Value>, String) {
             (v.filter(|x| !x.is_null()), path)
         }
 

@@ -73,13 +73,13 @@ impl XyzLut {
                 let d = [c_ea * cos_alt, s_ea * cos_alt, sin_alt];
                 let o = [c_e * b03 - d[0] * n, s_e * b03 - d[1] * n, -d[2] * n + b23];
                 let i = r * w + c;
-                for k in 0..3 {
-                    let rot = |v: &[f64; 3]| t[k][0] * v[0] + t[k][1] * v[1] + t[k][2] * v[2];
-                    if let Some(x) = dir64[k].get_mut(i) {
+                for ((dk, ok), tk) in dir64.iter_mut().zip(off64.iter_mut()).zip(t.iter()) {
+                    let rot = |v: &[f64; 3]| tk[0] * v[0] + tk[1] * v[1] + tk[2] * v[2];
+                    if let Some(x) = dk.get_mut(i) {
                         *x = rot(&d);
                     }
-                    if let Some(x) = off64[k].get_mut(i) {
-                        *x = (rot(&o) + t[k][3]) * MM_TO_M;
+                    if let Some(x) = ok.get_mut(i) {
+                        *x = (rot(&o) + tk[3]) * MM_TO_M;
                     }
                 }
             }
@@ -173,9 +173,9 @@ impl XyzLut {
         }
         let r = f64::from(range_mm);
         let mut p = [0.0; 3];
-        for (k, pk) in p.iter_mut().enumerate() {
-            let d = self.dir64[k].get(i).copied().unwrap_or(0.0);
-            let o = self.off64[k].get(i).copied().unwrap_or(0.0);
+        for ((pk, dk), ok) in p.iter_mut().zip(&self.dir64).zip(&self.off64) {
+            let d = dk.get(i).copied().unwrap_or(0.0);
+            let o = ok.get(i).copied().unwrap_or(0.0);
             // The SDK scales the direction by the range unit first, then multiplies by range.
             *pk = r * (d * MM_TO_M) + o;
         }

@@ -1,6 +1,14 @@
 //! Every shared Ouster capture decodes exactly as the vendor SDK (ouster-sdk 1.0.1) decoded it:
 //! `../shared/data/ouster/reference/<stem>.reference.json`.
 
+// Test helpers outside #[test] functions are not covered by clippy.toml's allow-*-in-tests.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
+
 use ouster::capture::CaptureReader;
 use ouster::meta::SensorInfo;
 use ouster::scan::{DatagramKind, LidarScan, ScanBatcher, classify};

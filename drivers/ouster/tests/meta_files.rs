@@ -2,6 +2,14 @@
 //! `SensorInfo`, and each malformed one either fails naming its field or takes the documented
 //! fallback.
 
+// Test helpers outside #[test] functions are not covered by clippy.toml's allow-*-in-tests.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
+
 use ouster::meta::{HeaderType, MetaError, SensorInfo, UdpProfile};
 use ouster::packet::{CrcPolicy, PacketFormat};
 use std::path::PathBuf;

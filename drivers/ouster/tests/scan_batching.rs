@@ -2,6 +2,14 @@
 //! reader) → batcher gives the scan back bit-exactly; lost, reordered, duplicated and foreign
 //! packets are handled as documented; arbitrary bytes never panic the parser or the batcher.
 
+// Test helpers outside #[test] functions are not covered by clippy.toml's allow-*-in-tests.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
+
 use ouster::capture::writer::{PcapWriter, WriterOptions};
 use ouster::capture::{CaptureReader, Datagram};
 use ouster::meta::{
@@ -94,7 +102,7 @@ fn random_scan(fmt: &PacketFormat, info: &SensorInfo, seed: u64) -> LidarScan {
         for r in 0..s.height {
             let i = r * s.width + m;
             // Some zero ranges (no return), as real data has.
-            let zero = rng.next() % 10 == 0;
+            let zero = rng.next().is_multiple_of(10);
             s.range[i] = if zero {
                 0
             } else {
