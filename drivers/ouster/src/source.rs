@@ -10,8 +10,11 @@
 //! | [`UdpReceiver`] (live) | up to the timeout, in the kernel | never: [`Next::Timeout`] |
 //! | [`CaptureReader`] (replay) | never (reads the file as fast as asked) | [`Next::End`] |
 //! | [`SyntheticSource`] | never | [`Next::End`] |
+//!
+//! [`Paced`] wraps a replay or synthetic source to deliver datagrams at the pace their
+//! timestamps say, for replays that must look live to the processes downstream.
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use crate::capture::{CaptureError, CaptureReader, Datagram, OwnedDatagram};
 use crate::udp::{UdpError, UdpReceiver};
@@ -125,5 +128,72 @@ impl PacketSource for SyntheticSource {
             datagrams: self.next as u64,
             dropped: 0,
         }
+    }
+}
+
+/// A gap in the recorded times longer than this is not waited out when pacing: the replay
+/// carries on at once (a recording paused, or clocks that jumped).
+pub const MAX_PACED_GAP: Duration = Duration::from_secs(2);
+
+/// Delivers another source's datagrams at the pace of their `host_time_ns`, scaled by `speed`
+/// (2.0 plays twice as fast). The wait happens before a datagram is returned and does not honour
+/// the caller's timeout (a replay has nothing else to wait for); gaps over [`MAX_PACED_GAP`] and
+/// times that go backwards are not waited for.
+#[derive(Debug)]
+pub struct Paced<S> {
+    inner: S,
+    speed: f64,
+    /// Wall-clock instant and recorded time that correspond.
+    origin: Option<(Instant, u64)>,
+}
+
+impl<S: PacketSource> Paced<S> {
+    /// Paces `inner` at `speed` times its recorded rate (values that are not finite and
+    /// positive mean 1).
+    pub fn new(inner: S, speed: f64) -> Self {
+        let speed = if speed.is_finite() && speed > 0.0 {
+            speed
+        } else {
+            1.0
+        };
+        Self {
+            inner,
+            speed,
+            origin: None,
+        }
+    }
+
+    /// The wrapped source.
+    pub fn into_inner(self) -> S {
+        self.inner
+    }
+}
+
+impl<S: PacketSource> PacketSource for Paced<S> {
+    fn next_datagram(&mut self, timeout: Duration) -> Result<Next<'_>, SourceError> {
+        let next = self.inner.next_datagram(timeout)?;
+        if let Next::Datagram(d) = &next {
+            let now = Instant::now();
+            match self.origin {
+                Some((wall, recorded)) if d.host_time_ns >= recorded => {
+                    let offset = Duration::from_secs_f64(
+                        (d.host_time_ns - recorded) as f64 / 1e9 / self.speed,
+                    );
+                    let due = wall + offset;
+                    let wait = due.saturating_duration_since(now);
+                    if wait > MAX_PACED_GAP {
+                        self.origin = Some((now, d.host_time_ns));
+                    } else if !wait.is_zero() {
+                        std::thread::sleep(wait);
+                    }
+                }
+                _ => self.origin = Some((now, d.host_time_ns)),
+            }
+        }
+        Ok(next)
+    }
+
+    fn counters(&self) -> SourceCounters {
+        self.inner.counters()
     }
 }

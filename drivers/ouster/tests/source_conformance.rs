@@ -173,3 +173,38 @@ fn every_source_gives_back_the_same_datagrams() {
         thread.join().unwrap();
     }
 }
+
+fn timed(times_ms: &[u64]) -> Vec<OwnedDatagram> {
+    times_ms
+        .iter()
+        .map(|&t| OwnedDatagram {
+            host_time_ns: 1_700_000_000_000_000_000 + t * 1_000_000,
+            src: "10.0.0.1:7502".parse().unwrap(),
+            dst: "10.0.0.2:7502".parse().unwrap(),
+            payload: t.to_le_bytes().to_vec(),
+        })
+        .collect()
+}
+
+#[test]
+fn paced_replay_follows_the_recorded_times() {
+    use ouster::source::Paced;
+    use std::time::Instant;
+    let expected = timed(&[0, 10, 30, 60]);
+    // At recorded speed the last datagram cannot come before 60 ms; at 4x not before 15 ms.
+    for (speed, at_least_ms) in [(1.0, 60), (4.0, 15)] {
+        let mut paced = Paced::new(SyntheticSource::new(expected.clone()), speed);
+        let start = Instant::now();
+        conformance("paced", &mut paced, &expected, false);
+        assert!(
+            start.elapsed() >= Duration::from_millis(at_least_ms),
+            "speed {speed}"
+        );
+    }
+    // A long gap is not waited out (the test would take 100 s otherwise).
+    let gap = timed(&[0, 100_000, 100_001]);
+    let mut paced = Paced::new(SyntheticSource::new(gap.clone()), 1.0);
+    let start = Instant::now();
+    conformance("paced with a gap", &mut paced, &gap, false);
+    assert!(start.elapsed() < Duration::from_secs(50));
+}
