@@ -16,7 +16,7 @@
 //! kernel discarded before the socket saw it.
 //!
 //! The `recvmmsg` call and the control-message walk are the crate's only `unsafe` code; both are
-//! in [`Batch::fill`] with the invariants they rely on written beside them.
+//! in `Batch::fill` with the invariants they rely on written beside them.
 
 use std::io;
 use std::net::{IpAddr, SocketAddr};

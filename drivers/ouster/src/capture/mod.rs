@@ -1,16 +1,17 @@
 //! Capture reader: UDP datagrams out of pcap and pcapng files.
 //!
-//! The container (pcap with µs or ns timestamps in either byte order, the "modified" pcap variant,
-//! pcapng with any number of sections and interfaces, each with its own link type and
-//! `if_tsresol`/`if_tsoffset`) is parsed by `pcap-parser`. This module decodes what is inside:
-//! the link layer ([`link`]: Ethernet, Linux SLL/SLL2, raw IP, BSD loopback, stacked VLAN tags),
-//! IPv4 (options allowed) and IPv6 ([`ip`]), and UDP; IPv4 fragments are reassembled with bounded
-//! memory ([`reassembly`]).
+//! The container (pcap with µs or ns timestamps in either byte order, the little-endian
+//! "modified" pcap variant, pcapng with any number of sections and interfaces, each with its own
+//! link type and `if_tsresol`/`if_tsoffset`) is parsed by `pcap-parser`. This module decodes what is inside:
+//! the link layer (`link.rs`: Ethernet, Linux SLL/SLL2, raw IP, BSD loopback, stacked VLAN tags),
+//! IPv4 (options allowed) and IPv6 (`ip.rs`), and UDP; IPv4 fragments are reassembled with bounded
+//! memory (`reassembly.rs`).
 //!
 //! [`CaptureReader::next`] is a lending iterator: the returned [`Datagram`] borrows the reader, so
 //! an unfragmented datagram is handed out straight from the read buffer and a fragmented one from
 //! a reused reassembly buffer, without a copy or an allocation per packet. Files are streamed
-//! through a buffer of a few MiB, so a recording of any length takes bounded memory.
+//! through a 1 MiB buffer (grown only for a larger record), so a recording of any length takes
+//! bounded memory.
 //!
 //! What is not a UDP datagram — non-IP frames, other IP protocols, malformed headers, fragments
 //! that never complete, traffic outside the [`Selection`] — is skipped and counted in
