@@ -2,10 +2,10 @@
 //!
 //! The container (pcap with µs or ns timestamps in either byte order, the little-endian
 //! "modified" pcap variant, pcapng with any number of sections and interfaces, each with its own
-//! link type and `if_tsresol`/`if_tsoffset`) is parsed by `pcap-parser`. This module decodes what is inside:
-//! the link layer (`link.rs`: Ethernet, Linux SLL/SLL2, raw IP, BSD loopback, stacked VLAN tags),
-//! IPv4 (options allowed) and IPv6 (`ip.rs`), and UDP; IPv4 fragments are reassembled with bounded
-//! memory (`reassembly.rs`).
+//! link type and `if_tsresol`/`if_tsoffset`) is parsed by `pcap-parser`. This module decodes
+//! what is inside: the link layer (`link.rs`: Ethernet, Linux SLL/SLL2, raw IP, BSD loopback,
+//! stacked VLAN tags), IPv4 (options allowed) and IPv6 (`ip.rs`), and UDP; IPv4 fragments are
+//! reassembled with bounded memory (`reassembly.rs`).
 //!
 //! [`CaptureReader::next`] is a lending iterator: the returned [`Datagram`] borrows the reader, so
 //! an unfragmented datagram is handed out straight from the read buffer and a fragmented one from
