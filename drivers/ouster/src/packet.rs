@@ -9,7 +9,7 @@
 //!                encoder u32 @12, status u32 in the column footer)
 //! STANDARD header: packet_type u16 @0, frame_id u16 @2, init_id u24 @4, serial u40 @7,
 //!                  alert_flags u8 @12, countdown_thermal @16, countdown_shot_limiting @17,
-//!                  thermal_shutdown low nibble @18, shot_limiting high nibble @19
+//!                  thermal_shutdown low nibble @18, shot_limiting low nibble @19
 //! FUSA header:     packet_type u8 @0, init_id u24 @1, frame_id u32 @4, alert_flags u8 @8,
 //!                  serial u40 @11, then as STANDARD from byte 16
 //! footer: CRC-64/XZ of every byte before the last 8, little-endian, in the last 8 bytes
@@ -567,9 +567,10 @@ impl<'a> LidarPacket<'a> {
     pub fn thermal_shutdown(&self) -> u8 {
         self.header_byte(18) & 0x0f
     }
-    /// Shot limiting status (0 = normal).
+    /// Shot limiting status (0 = normal): low nibble of byte 19 (bits 152..156, as the current SDK
+    /// reads it; an older SDK revision read bits 156..160).
     pub fn shot_limiting(&self) -> u8 {
-        self.header_byte(19) >> 4
+        self.header_byte(19) & 0x0f
     }
     /// The CRC stored in the footer (`None` for LEGACY).
     pub fn footer_crc(&self) -> Option<u64> {
@@ -736,7 +737,7 @@ impl PacketFormat {
             put(16, &[header.countdown_thermal_shutdown]);
             put(17, &[header.countdown_shot_limiting]);
             put(18, &[header.thermal_shutdown & 0x0f]);
-            put(19, &[(header.shot_limiting & 0x0f) << 4]);
+            put(19, &[header.shot_limiting & 0x0f]);
         }
         let n = self.pixel.bytes();
         for (i, ch) in columns.iter().enumerate() {

@@ -272,6 +272,13 @@ fn golden_crc_checked_capture() {
 #[test]
 fn golden_shot_limiting() {
     check("shot_limiting_test");
+    // The capture's one packet reports thermal shutdown imminent (status 1, 5 s countdown) and
+    // shot limiting active (status 1), alert flags 0x98.
+    let (_, scans) = decode("shot_limiting_test.pcap", "shot_limiting_test.json");
+    let s = &scans[0];
+    assert_eq!((s.thermal_shutdown, s.countdown_thermal_shutdown), (1, 5));
+    assert_eq!((s.shot_limiting, s.countdown_shot_limiting), (1, 0));
+    assert!(s.alert_flags.contains(&0x98));
 }
 
 #[test]
