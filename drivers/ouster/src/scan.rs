@@ -378,14 +378,27 @@ impl ScanBatcher {
     }
 
     fn queue_after_finish(&mut self, payload: &[u8], host_ns: u64) -> Result<bool, PacketError> {
-        // The cached packet completed a scan by itself; validate the new payload now and keep it
-        // for the next call.
+        // The cached packet completed a scan by itself (a one-packet window); the finished scan
+        // must be read first, so the new payload is checked now and kept for the next call —
+        // unless it is a duplicate or late packet of the frame just finished.
         match self.fmt.parse(payload) {
-            Ok(_) => {
-                self.st.cache.clear();
-                self.st.cache.extend_from_slice(payload);
-                self.st.cache_host_ns = host_ns;
-                self.st.has_cache = true;
+            Ok(p) => {
+                let fid = p.frame_id();
+                let st = &mut self.st;
+                if let Some(done) = st.finished_id {
+                    if done == fid {
+                        st.stats.dropped_duplicate += 1;
+                        return Ok(true);
+                    }
+                    if u64::from(done) == (u64::from(fid) + 1) % (st.max_frame_id + 1) {
+                        st.stats.dropped_reordered += 1;
+                        return Ok(true);
+                    }
+                }
+                st.cache.clear();
+                st.cache.extend_from_slice(payload);
+                st.cache_host_ns = host_ns;
+                st.has_cache = true;
                 Ok(true)
             }
             Err(e) => {

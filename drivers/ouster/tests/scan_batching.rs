@@ -330,6 +330,34 @@ fn lost_reordered_and_duplicated_packets_over_many_seeds() {
 }
 
 #[test]
+fn one_packet_windows_finish_per_packet_and_drop_duplicates() {
+    for (profile, htype) in PROFILES {
+        let info = info(profile.clone(), htype, 128, 16, (0, 15));
+        let mut b = ScanBatcher::new(&info).unwrap();
+        let mut stream = Vec::new();
+        let mut truths = Vec::new();
+        for f in 0..3u32 {
+            let t = random_scan(b.format(), &info, 500 + u64::from(f));
+            let mut ps = Vec::new();
+            encode_scan(b.format(), &info, &t, &header(20 + f), &mut ps).unwrap();
+            assert_eq!(ps.len(), 1);
+            stream.push(ps[0].clone());
+            if f < 2 {
+                stream.push(ps[0].clone());
+            }
+            truths.push(t);
+        }
+        let scans = batch_all(&mut b, &stream);
+        assert_eq!(scans.len(), 3, "{profile:?}");
+        for (s, t) in scans.iter().zip(&truths) {
+            same_pixels(s, t);
+            assert!(s.complete);
+        }
+        assert_eq!(b.stats().dropped_duplicate, 2, "{profile:?}");
+    }
+}
+
+#[test]
 fn foreign_and_corrupt_packets_are_rejected_and_counted() {
     let info = info(
         UdpProfile::Rng19Rfl8Sig16Nir16,
