@@ -72,11 +72,7 @@ impl PacketSource for CaptureReader<'_> {
         let c = CaptureReader::counters(self);
         SourceCounters {
             datagrams: c.datagrams,
-            dropped: c.filtered
-                + c.malformed
-                + c.reassembly_dropped
-                + c.ipv6_fragments_skipped
-                + c.unsupported_link,
+            dropped: c.filtered + c.malformed + c.reassembly_dropped + c.unsupported_link,
         }
     }
 }

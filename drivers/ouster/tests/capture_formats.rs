@@ -196,7 +196,7 @@ fn non_udp_and_ipv6_are_skipped_or_parsed_never_errors() {
             ethernet(
                 0x86dd,
                 &[],
-                &ipv6_udp(1000, 7502, b"v6 fragment", Some((0, true))),
+                &ipv6_udp(1000, 7502, b"v6 fragment 1234", Some((0, true))),
             ),
         ),
         (
@@ -210,7 +210,9 @@ fn non_udp_and_ipv6_are_skipped_or_parsed_never_errors() {
     assert_eq!(got[0].src, "[fe80::1]:1000".parse().unwrap());
     assert_eq!(got[1].payload, b"v4");
     assert_eq!(c.non_udp_skipped, 3);
-    assert_eq!(c.ipv6_fragments_skipped, 1);
+    // The lone first IPv6 fragment (24 bytes, a multiple of 8) waits for the rest, which never
+    // comes.
+    assert_eq!((c.fragments, c.reassembly_dropped), (1, 1));
     assert_eq!(c.records, 6);
 }
 

@@ -50,8 +50,9 @@ fn payload(len: usize, seed: u8) -> Vec<u8> {
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(64))]
 
-    /// Any order, with any fragments repeated: one datagram, bit-exact, dated by the record that
-    /// completed it.
+    /// Any order, with any fragments repeated: the datagram bit-exact, dated by the record that
+    /// completed it, once per complete set of fragments (as a socket would see it), against a
+    /// simple model of the rules.
     #[test]
     fn any_order_with_duplicates(
         len in 1usize..6000,
@@ -78,37 +79,42 @@ proptest! {
             let which = order[d.index(n)];
             order.insert(at, which);
         }
-        // The record that completes the datagram: the first at which all fragments were seen.
-        let mut seen = vec![false; n];
-        let mut remaining = n;
-        let mut complete_at = 0;
-        for (i, &f) in order.iter().enumerate() {
-            if !seen[f] {
-                seen[f] = true;
-                remaining -= 1;
-                if remaining == 0 {
-                    complete_at = i;
-                    break;
-                }
-            }
-        }
+        // The model: fragments gather until all are present, which emits the datagram (dated by
+        // the completing record) and starts afresh; a fragment already gathered is a duplicate;
+        // whatever is gathered at the end is dropped. Unfragmented, every copy is a datagram.
         let bytes = pcap(1, true, false, &eth(order.iter().map(|&i| frags[i].clone())));
         let (got, c) = read_all(&bytes);
-        let fragmented = n > 1;
-        if fragmented {
-            // Copies arriving after completion open a new datagram that never completes.
-            let late_copies = order.len() - 1 - complete_at;
-            prop_assert_eq!(got.len(), 1);
-            prop_assert_eq!(&got[0].payload, &data);
-            prop_assert_eq!(got[0].host_time_ns, T0 + complete_at as u64 * 1000);
-            prop_assert_eq!(c.reassembled, 1);
-            prop_assert_eq!(c.fragments as usize, order.len());
-            prop_assert_eq!(c.reassembly_dropped, u64::from(late_copies > 0));
-        } else {
-            // Not fragmented: every copy is a datagram of its own, as a socket would see it.
-            prop_assert_eq!(got.len(), order.len());
-            prop_assert!(got.iter().all(|d| d.payload == data));
+        let mut gathered = vec![false; n];
+        let mut emitted = Vec::new();
+        let mut duplicates = 0u64;
+        for (i, &f) in order.iter().enumerate() {
+            if n == 1 {
+                emitted.push(i);
+                continue;
+            }
+            if gathered[f] {
+                duplicates += 1;
+                continue;
+            }
+            gathered[f] = true;
+            if gathered.iter().all(|&g| g) {
+                emitted.push(i);
+                gathered.iter_mut().for_each(|g| *g = false);
+            }
         }
+        let dropped = u64::from(gathered.iter().any(|&g| g));
+        prop_assert!(!emitted.is_empty());
+        prop_assert_eq!(got.len(), emitted.len());
+        for (d, &at) in got.iter().zip(&emitted) {
+            prop_assert_eq!(&d.payload, &data);
+            prop_assert_eq!(d.host_time_ns, T0 + at as u64 * 1000);
+        }
+        if n > 1 {
+            prop_assert_eq!(c.reassembled as usize, emitted.len());
+            prop_assert_eq!(c.fragments as usize, order.len());
+        }
+        prop_assert_eq!(c.duplicate_fragments, duplicates);
+        prop_assert_eq!(c.reassembly_dropped, dropped);
     }
 }
 
@@ -257,5 +263,33 @@ fn interleaved_datagrams_from_two_sources_with_the_same_id() {
     assert_eq!(from(a).payload, da);
     assert_eq!(from(b).payload, db);
     assert_eq!(got.len(), 2 + fa.len().max(fb.len()));
+    assert_eq!((c.reassembled, c.reassembly_dropped), (2, 0));
+}
+
+#[test]
+fn ipv6_fragments_reassemble_and_do_not_mix_with_ipv4() {
+    let d6 = payload(4000, 6);
+    let d4 = payload(4000, 4);
+    let mut f6 = ipv6_fragments(42, 7502, 7502, &d6, 1232);
+    f6.reverse();
+    let f4 = fragments(SRC, DST, 42, 7502, 7502, &d4, 1480);
+    let mut packets = Vec::new();
+    for i in 0..f6.len().max(f4.len()) {
+        packets.extend(f6.get(i).cloned());
+        packets.extend(f4.get(i).cloned());
+    }
+    // An atomic fragment (offset 0, no more fragments) is a whole datagram.
+    packets.push(ipv6_udp(1, 2, b"atomic", Some((0, false))));
+    let (got, c) = read_all(&pcap(1, true, false, &eth(packets)));
+    assert_eq!(got.len(), 3);
+    let v6 = got
+        .iter()
+        .find(|d| d.src.is_ipv6() && d.payload.len() == 4000)
+        .unwrap();
+    assert_eq!(v6.payload, d6);
+    assert_eq!(v6.src, "[fe80::1]:7502".parse().unwrap());
+    let v4 = got.iter().find(|d| d.src.is_ipv4()).unwrap();
+    assert_eq!(v4.payload, d4);
+    assert_eq!(got[2].payload, b"atomic");
     assert_eq!((c.reassembled, c.reassembly_dropped), (2, 0));
 }

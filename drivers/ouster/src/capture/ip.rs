@@ -102,13 +102,23 @@ pub(crate) fn parse_ipv4(b: &[u8]) -> Result<Ipv4Packet<'_>, Malformed> {
 pub(crate) struct Ipv6Packet<'a> {
     pub src: Ipv6Addr,
     pub dst: Ipv6Addr,
-    /// The upper-layer protocol after the extension headers.
+    /// The upper-layer protocol after the extension headers (for a fragment: of the datagram).
     pub protocol: u8,
-    /// True when a fragment header says this is one piece of a larger datagram (not reassembled:
-    /// Ouster sensors speak IPv4; such packets are counted and skipped).
-    pub fragmented: bool,
-    /// The upper-layer payload.
+    /// Set when a fragment header says this is one piece of a larger datagram.
+    pub fragment: Option<Ipv6Fragment>,
+    /// The upper-layer payload, or for a fragment the fragment's data.
     pub payload: &'a [u8],
+}
+
+/// The fragment header of an IPv6 fragment.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Ipv6Fragment {
+    /// Identification.
+    pub id: u32,
+    /// Offset in bytes.
+    pub offset: usize,
+    /// More-fragments flag.
+    pub more: bool,
 }
 
 /// Parses an IPv6 header and walks hop-by-hop, routing, destination-options, fragment and AH
@@ -134,15 +144,26 @@ pub(crate) fn parse_ipv6(b: &[u8]) -> Result<Ipv6Packet<'_>, Malformed> {
             .ok_or(Malformed::Short)?;
         Ok(Ipv6Addr::from(bytes))
     };
-    let mut fragmented = false;
+    let mut fragment = None;
     // Each extension header is at least 8 bytes, so the walk ends with the packet.
     loop {
         let ext_len = match next {
             0 | 43 | 60 => (usize::from(*rest.get(1).ok_or(Malformed::Short)?) + 1) * 8,
             44 => {
                 let offset_flags = be16(rest, 2)?;
-                if offset_flags & 0xfff9 != 0 {
-                    fragmented = true;
+                let id = match rest.get(4..8) {
+                    Some(&[a, b2, c, d]) => u32::from_be_bytes([a, b2, c, d]),
+                    _ => return Err(Malformed::Short),
+                };
+                let offset = usize::from(offset_flags & 0xfff8);
+                let more = offset_flags & 1 != 0;
+                // An "atomic" fragment (offset 0, no more) is a whole datagram: walk on.
+                if offset != 0 || more {
+                    fragment = Some(Ipv6Fragment { id, offset, more });
+                    // What follows is fragment data, not headers.
+                    next = *rest.first().ok_or(Malformed::Short)?;
+                    rest = rest.get(8..).ok_or(Malformed::Length)?;
+                    break;
                 }
                 8
             }
@@ -156,7 +177,7 @@ pub(crate) fn parse_ipv6(b: &[u8]) -> Result<Ipv6Packet<'_>, Malformed> {
         src: addr(8)?,
         dst: addr(24)?,
         protocol: next,
-        fragmented,
+        fragment,
         payload: rest,
     })
 }

@@ -4,8 +4,8 @@
 //! "modified" pcap variant, pcapng with any number of sections and interfaces, each with its own
 //! link type and `if_tsresol`/`if_tsoffset`) is parsed by `pcap-parser`. This module decodes
 //! what is inside: the link layer (`link.rs`: Ethernet, Linux SLL/SLL2, raw IP, BSD loopback,
-//! stacked VLAN tags), IPv4 (options allowed) and IPv6 (`ip.rs`), and UDP; IPv4 fragments are
-//! reassembled with bounded memory (`reassembly.rs`).
+//! stacked VLAN tags), IPv4 (options allowed) and IPv6 (`ip.rs`, extension headers walked), and
+//! UDP; IPv4 and IPv6 fragments are reassembled with bounded memory (`reassembly.rs`).
 //!
 //! [`CaptureReader::next`] is a lending iterator: the returned [`Datagram`] borrows the reader, so
 //! an unfragmented datagram is handed out straight from the read buffer and a fragmented one from
@@ -168,7 +168,8 @@ pub struct CaptureCounters {
     pub records: u64,
     /// UDP datagrams returned.
     pub datagrams: u64,
-    /// IPv4 fragments seen (records that were one piece of a larger datagram).
+    /// IPv4 and IPv6 fragments of UDP datagrams seen (records that were one piece of a larger
+    /// datagram).
     pub fragments: u64,
     /// Datagrams completed from fragments (included in `datagrams` unless deselected).
     pub reassembled: u64,
@@ -179,8 +180,6 @@ pub struct CaptureCounters {
     pub duplicate_fragments: u64,
     /// Records that are not UDP: other link protocols (ARP, LLDP, ...) and other IP protocols.
     pub non_udp_skipped: u64,
-    /// UDP over IPv6 that is fragmented (not reassembled; Ouster sensors send IPv4).
-    pub ipv6_fragments_skipped: u64,
     /// Records whose link, IP or UDP header failed a sanity check (bad lengths, bad IHL, UDP
     /// length beyond the payload, packets cut by the capture's snap length).
     pub malformed: u64,
@@ -416,7 +415,7 @@ impl Decoder {
         self.counters.records += 1;
         let found = match link::network(link, frame) {
             Network::Ipv4(packet) => self.ipv4(time_ns, packet),
-            Network::Ipv6(packet) => self.ipv6(packet),
+            Network::Ipv6(packet) => self.ipv6(time_ns, packet),
             Network::Other => {
                 self.counters.non_udp_skipped += 1;
                 None
@@ -483,20 +482,32 @@ impl Decoder {
                 at: At::Record(udp.payload),
             });
         }
-        self.counters.fragments += 1;
         let key = FragmentKey {
-            src: ip.src,
-            dst: ip.dst,
+            src: IpAddr::V4(ip.src),
+            dst: IpAddr::V4(ip.dst),
             protocol: ip.protocol,
-            id: ip.id,
+            id: u32::from(ip.id),
         };
-        match self.reassembler.add(
+        self.fragment(
             key,
             time_ns,
             ip.fragment_offset,
             ip.more_fragments,
             ip.payload,
-        ) {
+        )
+    }
+
+    /// Adds an IPv4 or IPv6 fragment; the datagram when it completes.
+    fn fragment<'f>(
+        &mut self,
+        key: FragmentKey,
+        time_ns: u64,
+        offset: usize,
+        more: bool,
+        data: &[u8],
+    ) -> Option<Found<'f>> {
+        self.counters.fragments += 1;
+        match self.reassembler.add(key, time_ns, offset, more, data) {
             Added::Complete { slot, len } => {
                 self.counters.reassembled += 1;
                 let whole = self.reassembler.payload(slot, len);
@@ -507,8 +518,8 @@ impl Decoder {
                         return None;
                     }
                 };
-                let src = SocketAddr::new(IpAddr::V4(ip.src), src_port);
-                let dst = SocketAddr::new(IpAddr::V4(ip.dst), dst_port);
+                let src = SocketAddr::new(key.src, src_port);
+                let dst = SocketAddr::new(key.dst, dst_port);
                 self.select(src, dst).then_some(Found {
                     src,
                     dst,
@@ -531,7 +542,7 @@ impl Decoder {
         }
     }
 
-    fn ipv6<'f>(&mut self, packet: &'f [u8]) -> Option<Found<'f>> {
+    fn ipv6<'f>(&mut self, time_ns: u64, packet: &'f [u8]) -> Option<Found<'f>> {
         let ip = match ip::parse_ipv6(packet) {
             Ok(ip) => ip,
             Err(why) => {
@@ -543,9 +554,22 @@ impl Decoder {
             self.counters.non_udp_skipped += 1;
             return None;
         }
-        if ip.fragmented {
-            self.counters.ipv6_fragments_skipped += 1;
+        if self
+            .selection
+            .src_ip
+            .is_some_and(|want| want != IpAddr::V6(ip.src))
+        {
+            self.counters.filtered += 1;
             return None;
+        }
+        if let Some(fragment) = ip.fragment {
+            let key = FragmentKey {
+                src: IpAddr::V6(ip.src),
+                dst: IpAddr::V6(ip.dst),
+                protocol: ip.protocol,
+                id: fragment.id,
+            };
+            return self.fragment(key, time_ns, fragment.offset, fragment.more, ip.payload);
         }
         let udp = match ip::parse_udp(ip.payload) {
             Ok(udp) => udp,

@@ -1,7 +1,7 @@
-//! IPv4 fragment reassembly with bounded memory.
+//! IP fragment reassembly with bounded memory.
 //!
-//! Fragments are keyed by (source, destination, protocol, identification), as RFC 791 defines a
-//! datagram. Each datagram in flight owns a reusable 64 KiB buffer and a sorted list of the byte
+//! Fragments are keyed by (source, destination, protocol, identification), as RFC 791 (IPv4)
+//! and RFC 8200 (IPv6, 32-bit identification) define a datagram. Each datagram in flight owns a reusable 64 KiB buffer and a sorted list of the byte
 //! ranges received, so fragments may arrive in any order, more than once, or overlapping:
 //!
 //! - a fragment entirely inside data already received is a duplicate and is ignored;
@@ -19,7 +19,7 @@
 //! when a receiving socket would have had it (Linux stamps the reassembled packet with its last
 //! fragment's time), so replay and live timing agree.
 
-use std::net::Ipv4Addr;
+use std::net::IpAddr;
 
 use super::ip::IPV4_MAX_PAYLOAD_BYTES;
 
@@ -29,13 +29,13 @@ pub const DEFAULT_MAX_IN_FLIGHT: usize = 64;
 /// within microseconds of each other; a second without completion means a fragment was lost.
 pub const DEFAULT_MAX_AGE_NS: u64 = 1_000_000_000;
 
-/// What identifies one IPv4 datagram's fragments.
+/// What identifies one datagram's fragments.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) struct FragmentKey {
-    pub src: Ipv4Addr,
-    pub dst: Ipv4Addr,
+    pub src: IpAddr,
+    pub dst: IpAddr,
     pub protocol: u8,
-    pub id: u16,
+    pub id: u32,
 }
 
 #[derive(Debug)]
@@ -67,7 +67,7 @@ pub(crate) enum Added {
     Conflict,
 }
 
-/// Reassembles IPv4 datagrams from fragments.
+/// Reassembles IP datagrams from fragments.
 #[derive(Debug)]
 pub(crate) struct Reassembler {
     slots: Vec<Slot>,
@@ -269,8 +269,8 @@ mod tests {
     use super::*;
 
     const KEY: FragmentKey = FragmentKey {
-        src: Ipv4Addr::new(10, 0, 0, 1),
-        dst: Ipv4Addr::new(10, 0, 0, 2),
+        src: IpAddr::V4(std::net::Ipv4Addr::new(10, 0, 0, 1)),
+        dst: IpAddr::V4(std::net::Ipv4Addr::new(10, 0, 0, 2)),
         protocol: 17,
         id: 7,
     };

@@ -116,6 +116,38 @@ pub fn ipv6_udp(
     p
 }
 
+/// The IPv6 fragments (RFC 8200 fragment header) of one UDP datagram, `chunk` bytes of
+/// fragmentable part each (multiple of 8).
+pub fn ipv6_fragments(
+    id: u32,
+    sport: u16,
+    dport: u16,
+    payload: &[u8],
+    chunk: usize,
+) -> Vec<Vec<u8>> {
+    assert!(chunk.is_multiple_of(8));
+    let body = udp(sport, dport, payload);
+    let mut out = Vec::new();
+    let mut at = 0;
+    while at < body.len() {
+        let end = (at + chunk).min(body.len());
+        let more = end < body.len();
+        let mut ext = vec![17, 0];
+        ext.extend_from_slice(&((at as u16) | u16::from(more)).to_be_bytes());
+        ext.extend_from_slice(&id.to_be_bytes());
+        ext.extend_from_slice(&body[at..end]);
+        let mut p = vec![0x60, 0, 0, 0];
+        p.extend_from_slice(&(ext.len() as u16).to_be_bytes());
+        p.extend_from_slice(&[44, 64]);
+        p.extend_from_slice(&[0xfe, 0x80, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1]);
+        p.extend_from_slice(&[0xfe, 0x80, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 2]);
+        p.extend_from_slice(&ext);
+        out.push(p);
+        at = end;
+    }
+    out
+}
+
 /// An Ethernet frame, with VLAN tags given as (TPID, VID), outermost first; padded to 60 bytes.
 pub fn ethernet(ethertype: u16, tags: &[(u16, u16)], packet: &[u8]) -> Vec<u8> {
     let mut f = vec![
