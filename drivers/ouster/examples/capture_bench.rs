@@ -41,6 +41,12 @@ fn report(what: &str, r: &ReaderBench) {
         r.frames_per_s(),
         r.real_time_ratio()
     );
+    if let (Some(cpu), Some(per_cpu_s)) = (r.reader_cpu, r.frames_per_cpu_s()) {
+        println!(
+            "    CPU time of the reading thread: {:.1} ms = {per_cpu_s:.0} frames per CPU-second",
+            cpu.as_secs_f64() * 1e3
+        );
+    }
     println!(
         "    reference memcpy of the capture: {:.1} ms; reader / memcpy = {:.2}",
         r.memcpy.as_secs_f64() * 1e3,

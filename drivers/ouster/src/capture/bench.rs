@@ -60,16 +60,24 @@ pub struct ReaderBench {
     pub datagrams: u64,
     /// Payload bytes read per pass.
     pub payload_bytes: u64,
-    /// Best time of one pass of the reader.
+    /// Best wall time of one pass of the reader.
     pub reader: Duration,
+    /// Best CPU time of the reading thread for one pass (Linux `schedstat`), when available:
+    /// on a shared machine wall time includes waiting for a core.
+    pub reader_cpu: Option<Duration>,
     /// Best time of one `memcpy` of the capture (the reference).
     pub memcpy: Duration,
 }
 
 impl ReaderBench {
-    /// Datagrams per second.
+    /// Datagrams per second (of wall time).
     pub fn datagrams_per_s(&self) -> f64 {
         self.datagrams as f64 / self.reader.as_secs_f64()
+    }
+    /// 128 × 1024 frames per CPU-second of the reading thread.
+    pub fn frames_per_cpu_s(&self) -> Option<f64> {
+        self.reader_cpu
+            .map(|cpu| self.datagrams as f64 / DATAGRAMS_PER_FRAME as f64 / cpu.as_secs_f64())
     }
     /// Payload MB (10^6 bytes) per second.
     pub fn payload_mb_per_s(&self) -> f64 {
@@ -91,7 +99,7 @@ impl ReaderBench {
 
 /// Times the reader over `capture` in memory (best of `passes`), and the memcpy reference.
 pub fn bench_reader(capture: &[u8], passes: usize) -> Result<ReaderBench, CaptureError> {
-    let (reader, datagrams, payload_bytes) = time_passes(passes, || {
+    let (reader, reader_cpu, datagrams, payload_bytes) = time_passes(passes, || {
         CaptureReader::from_bytes_with("bench", capture, ReaderOptions::default())
     })?;
     Ok(ReaderBench {
@@ -99,6 +107,7 @@ pub fn bench_reader(capture: &[u8], passes: usize) -> Result<ReaderBench, Captur
         datagrams,
         payload_bytes,
         reader,
+        reader_cpu,
         memcpy: memcpy_time(capture, passes),
     })
 }
@@ -110,12 +119,14 @@ pub fn bench_reader_file(
     capture: &[u8],
     passes: usize,
 ) -> Result<ReaderBench, CaptureError> {
-    let (reader, datagrams, payload_bytes) = time_passes(passes, || CaptureReader::open(path))?;
+    let (reader, reader_cpu, datagrams, payload_bytes) =
+        time_passes(passes, || CaptureReader::open(path))?;
     Ok(ReaderBench {
         capture_bytes: capture.len(),
         datagrams,
         payload_bytes,
         reader,
+        reader_cpu,
         memcpy: memcpy_time(capture, passes),
     })
 }
@@ -123,11 +134,13 @@ pub fn bench_reader_file(
 fn time_passes<'a>(
     passes: usize,
     mut open: impl FnMut() -> Result<CaptureReader<'a>, CaptureError>,
-) -> Result<(Duration, u64, u64), CaptureError> {
+) -> Result<(Duration, Option<Duration>, u64, u64), CaptureError> {
     let mut best = Duration::MAX;
+    let mut best_cpu: Option<Duration> = None;
     let mut datagrams = 0;
     let mut payload_bytes = 0;
     for _ in 0..passes.max(1) {
+        let cpu_start = thread_cpu_ns();
         let start = Instant::now();
         let mut reader = open()?;
         let mut n = 0u64;
@@ -140,10 +153,24 @@ fn time_passes<'a>(
             bytes += d.payload.len() as u64;
         }
         best = best.min(start.elapsed());
+        if let (Some(a), Some(b)) = (cpu_start, thread_cpu_ns()) {
+            let cpu = Duration::from_nanos(b.saturating_sub(a));
+            best_cpu = Some(best_cpu.map_or(cpu, |c| c.min(cpu)));
+        }
         datagrams = n;
         payload_bytes = bytes;
     }
-    Ok((best, datagrams, payload_bytes))
+    Ok((best, best_cpu, datagrams, payload_bytes))
+}
+
+/// CPU time of the calling thread in ns, from `/proc/thread-self/schedstat` (Linux).
+fn thread_cpu_ns() -> Option<u64> {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
 }
 
 fn memcpy_time(capture: &[u8], passes: usize) -> Duration {
