@@ -682,70 +682,92 @@ fn block_impl<const N: usize, const DUAL: bool, const SIG: bool>(
     decode: impl Fn(&[u8]) -> Pixel,
 ) {
     let cpp = fmt.columns_per_packet.min(MAX_BLOCK_COLUMNS);
-    let w = scan.width;
     let mut cols: [&[u8]; MAX_BLOCK_COLUMNS] = [&[]; MAX_BLOCK_COLUMNS];
     for (slot, c) in cols.iter_mut().zip(p.columns()) {
         *slot = c.pixel_bytes();
     }
+    let h = scan.height;
+    let n = scan.width * h;
+    let sizes_ok = cols.iter().take(cpp).all(|c| c.len() == h * N)
+        && first + cpp <= scan.width
+        && scan.range.len() == n
+        && scan.reflectivity.len() == n
+        && scan.near_ir.len() == n
+        && scan.flags.len() == n
+        && (!SIG || scan.signal.len() == n)
+        && (!DUAL
+            || (scan.range2.len() == n
+                && scan.reflectivity2.len() == n
+                && scan.flags2.len() == n
+                && (!SIG || scan.signal2.len() == n)));
+    if cpp == 16 && sizes_ok {
+        let mut c16: [&[u8]; 16] = [&[]; 16];
+        for (d, c) in c16.iter_mut().zip(cols.iter()) {
+            *d = c;
+        }
+        block16::<N, DUAL, SIG>(&c16, first, scan, decode);
+        return;
+    }
+    let w = scan.width;
     let cols = cols.get(..cpp).unwrap_or(&[]);
-    for r in 0..scan.height {
+    for r in 0..h {
         let start = r * w + first;
-        let end = start + cpp;
-        let (Some(range), Some(refl), Some(nir), Some(flags)) = (
-            scan.range.get_mut(start..end),
-            scan.reflectivity.get_mut(start..end),
-            scan.near_ir.get_mut(start..end),
-            scan.flags.get_mut(start..end),
-        ) else {
-            return;
-        };
-        let mut sig = if SIG {
-            scan.signal.get_mut(start..end)
-        } else {
-            None
-        };
-        let (mut range2, mut refl2, mut sig2, mut flags2) = if DUAL {
-            (
-                scan.range2.get_mut(start..end),
-                scan.reflectivity2.get_mut(start..end),
-                scan.signal2.get_mut(start..end),
-                scan.flags2.get_mut(start..end),
-            )
-        } else {
-            (None, None, None, None)
-        };
         let off = r * N;
         for (k, col) in cols.iter().enumerate() {
             let px = decode(col.get(off..off + N).unwrap_or(&[]));
-            set(range, k, px.range_mm);
-            set(refl, k, px.reflectivity);
-            set(nir, k, px.near_ir);
-            set(flags, k, px.flags);
-            if SIG && let Some(s) = sig.as_deref_mut() {
-                set(s, k, px.signal);
-            }
-            if DUAL {
-                if let Some(s) = range2.as_deref_mut() {
-                    set(s, k, px.range2_mm);
-                }
-                if let Some(s) = refl2.as_deref_mut() {
-                    set(s, k, px.reflectivity2);
-                }
-                if let Some(s) = sig2.as_deref_mut() {
-                    set(s, k, px.signal2);
-                }
-                if let Some(s) = flags2.as_deref_mut() {
-                    set(s, k, px.flags2);
-                }
-            }
+            store(scan, start + k, &px);
         }
     }
 }
 
+/// The common case, 16 columns per packet, with every size checked by the caller: column `k`
+/// holds `height × N` bytes, each channel `width × height` entries, `first + 16 <= width`.
 #[inline(always)]
-fn set<T>(v: &mut [T], i: usize, x: T) {
-    if let Some(d) = v.get_mut(i) {
-        *d = x;
+#[allow(clippy::indexing_slicing)] // Sizes validated by the caller (see above): indices are in range.
+fn block16<const N: usize, const DUAL: bool, const SIG: bool>(
+    cols: &[&[u8]; 16],
+    first: usize,
+    scan: &mut LidarScan,
+    decode: impl Fn(&[u8]) -> Pixel,
+) {
+    let w = scan.width;
+    for r in 0..scan.height {
+        let s = r * w + first;
+        let off = r * N;
+        let range = &mut scan.range[s..s + 16];
+        let refl = &mut scan.reflectivity[s..s + 16];
+        let nir = &mut scan.near_ir[s..s + 16];
+        let flags = &mut scan.flags[s..s + 16];
+        for k in 0..16 {
+            let px = decode(&cols[k][off..off + N]);
+            range[k] = px.range_mm;
+            refl[k] = px.reflectivity;
+            nir[k] = px.near_ir;
+            flags[k] = px.flags;
+        }
+        if SIG {
+            let sig = &mut scan.signal[s..s + 16];
+            for k in 0..16 {
+                sig[k] = decode(&cols[k][off..off + N]).signal;
+            }
+        }
+        if DUAL {
+            let range2 = &mut scan.range2[s..s + 16];
+            let refl2 = &mut scan.reflectivity2[s..s + 16];
+            let flags2 = &mut scan.flags2[s..s + 16];
+            for k in 0..16 {
+                let px = decode(&cols[k][off..off + N]);
+                range2[k] = px.range2_mm;
+                refl2[k] = px.reflectivity2;
+                flags2[k] = px.flags2;
+            }
+            if SIG {
+                let sig2 = &mut scan.signal2[s..s + 16];
+                for k in 0..16 {
+                    sig2[k] = decode(&cols[k][off..off + N]).signal2;
+                }
+            }
+        }
     }
 }
 

@@ -138,31 +138,13 @@ impl XyzLut {
             }
         }
         let [ox, oy, oz] = out;
-        let (Some(dx), Some(dy), Some(dz), Some(fx), Some(fy), Some(fz), Some(r)) = (
-            self.dir32[0].get(..n),
-            self.dir32[1].get(..n),
-            self.dir32[2].get(..n),
-            self.off32[0].get(..n),
-            self.off32[1].get(..n),
-            self.off32[2].get(..n),
-            range_mm.get(..n),
-        ) else {
-            return;
-        };
-        // One pass: each range is read once; all slices have length n, so the zipped loop has
-        // no bounds checks and vectorises.
-        let dirs = dx.iter().zip(dy).zip(dz);
-        let offs = fx.iter().zip(fy).zip(fz);
-        let outs = ox.iter_mut().zip(oy.iter_mut()).zip(oz.iter_mut());
-        for ((((x, y), z), ((dx, dy), dz)), (((fx, fy), fz), r)) in outs.zip(dirs).zip(offs.zip(r))
-        {
-            // Ranges are below 2^20 mm, so the i32 conversion is exact (and vectorises).
-            let rm = (*r as i32) as f32 * MM_TO_M as f32;
-            let keep = *r != 0;
-            *x = if keep { rm * *dx + *fx } else { 0.0 };
-            *y = if keep { rm * *dy + *fy } else { 0.0 };
-            *z = if keep { rm * *dz + *fz } else { 0.0 };
-        }
+        cartesian_kernel(
+            n,
+            range_mm,
+            [&self.dir32[0], &self.dir32[1], &self.dir32[2]],
+            [&self.off32[0], &self.off32[1], &self.off32[2]],
+            [ox, oy, oz],
+        );
     }
 
     /// xyz (m, f64) of pixel `i` with range `range_mm` (zero range gives zero).
@@ -192,5 +174,49 @@ impl XyzLut {
             s[2] += p[2];
         }
         s
+    }
+}
+
+/// `out = range·dir + off` over `n` pixels (zero where the range is zero), as one plain indexed
+/// loop over slices all cut to the same length, so the compiler drops the bounds checks and
+/// vectorises (checked: packed `mulps` on the baseline x86-64 target). The zero-range case is a
+/// multiply by a 0/1 mask rather than a branch, which keeps the loop vectorisable.
+#[allow(clippy::indexing_slicing)] // Every slice is cut to the common length m first.
+fn cartesian_kernel(
+    n: usize,
+    range_mm: &[u32],
+    dir: [&[f32]; 3],
+    off: [&[f32]; 3],
+    out: [&mut Vec<f32>; 3],
+) {
+    let [ox, oy, oz] = out;
+    let m = [
+        n,
+        range_mm.len(),
+        dir[0].len(),
+        dir[1].len(),
+        dir[2].len(),
+        off[0].len(),
+        off[1].len(),
+        off[2].len(),
+        ox.len(),
+        oy.len(),
+        oz.len(),
+    ]
+    .into_iter()
+    .min()
+    .unwrap_or(0);
+    let r = &range_mm[..m];
+    let (dx, dy, dz) = (&dir[0][..m], &dir[1][..m], &dir[2][..m]);
+    let (fx, fy, fz) = (&off[0][..m], &off[1][..m], &off[2][..m]);
+    let (ox, oy, oz) = (&mut ox[..m], &mut oy[..m], &mut oz[..m]);
+    let scale = MM_TO_M as f32;
+    for i in 0..m {
+        // Ranges are below 2^20 mm, so the i32 conversion is exact (and vectorises).
+        let rm = (r[i] as i32) as f32 * scale;
+        let keep = if r[i] != 0 { 1.0f32 } else { 0.0 };
+        ox[i] = (rm * dx[i] + fx[i]) * keep;
+        oy[i] = (rm * dy[i] + fy[i]) * keep;
+        oz[i] = (rm * dz[i] + fz[i]) * keep;
     }
 }
