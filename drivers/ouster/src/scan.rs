@@ -731,6 +731,9 @@ fn block16<const N: usize, const DUAL: bool, const SIG: bool>(
     decode: impl Fn(&[u8]) -> Pixel,
 ) {
     let w = scan.width;
+    // Channels a profile lacks write into these scratch rows, so one loop serves every profile.
+    let (mut d16, mut d32, mut d8a, mut d8b) = ([0u16; 16], [0u32; 16], [0u8; 16], [0u8; 16]);
+    let mut d16b = [0u16; 16];
     for r in 0..scan.height {
         let s = r * w + first;
         let off = r * N;
@@ -738,33 +741,40 @@ fn block16<const N: usize, const DUAL: bool, const SIG: bool>(
         let refl = &mut scan.reflectivity[s..s + 16];
         let nir = &mut scan.near_ir[s..s + 16];
         let flags = &mut scan.flags[s..s + 16];
+        let sig: &mut [u16] = if SIG {
+            &mut scan.signal[s..s + 16]
+        } else {
+            &mut d16
+        };
+        let (range2, refl2, flags2): (&mut [u32], &mut [u8], &mut [u8]) = if DUAL {
+            (
+                &mut scan.range2[s..s + 16],
+                &mut scan.reflectivity2[s..s + 16],
+                &mut scan.flags2[s..s + 16],
+            )
+        } else {
+            (&mut d32, &mut d8a, &mut d8b)
+        };
+        let sig2: &mut [u16] = if DUAL && SIG {
+            &mut scan.signal2[s..s + 16]
+        } else {
+            &mut d16b
+        };
         for k in 0..16 {
             let px = decode(&cols[k][off..off + N]);
             range[k] = px.range_mm;
             refl[k] = px.reflectivity;
             nir[k] = px.near_ir;
             flags[k] = px.flags;
-        }
-        if SIG {
-            let sig = &mut scan.signal[s..s + 16];
-            for k in 0..16 {
-                sig[k] = decode(&cols[k][off..off + N]).signal;
+            if SIG {
+                sig[k] = px.signal;
             }
-        }
-        if DUAL {
-            let range2 = &mut scan.range2[s..s + 16];
-            let refl2 = &mut scan.reflectivity2[s..s + 16];
-            let flags2 = &mut scan.flags2[s..s + 16];
-            for k in 0..16 {
-                let px = decode(&cols[k][off..off + N]);
+            if DUAL {
                 range2[k] = px.range2_mm;
                 refl2[k] = px.reflectivity2;
                 flags2[k] = px.flags2;
-            }
-            if SIG {
-                let sig2 = &mut scan.signal2[s..s + 16];
-                for k in 0..16 {
-                    sig2[k] = decode(&cols[k][off..off + N]).signal2;
+                if SIG {
+                    sig2[k] = px.signal2;
                 }
             }
         }
