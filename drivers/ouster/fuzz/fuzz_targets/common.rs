@@ -2,6 +2,8 @@
 //! found (so seeds from those captures reach deep into the batcher), else none.
 
 use ouster::meta::SensorInfo;
+use ouster::scan::{LidarScan, ScanBatcher};
+use std::cell::RefCell;
 use std::path::PathBuf;
 use std::sync::OnceLock;
 
@@ -39,4 +41,32 @@ pub fn infos() -> &'static [SensorInfo] {
             .filter_map(|(_, m)| SensorInfo::from_path(&dir.join(m)).ok())
             .collect()
     })
+}
+
+thread_local! {
+    /// One batcher and scan per metadata, reset between inputs: allocating a 128×1024 scan per
+    /// input would dominate the fuzzing time.
+    static BATCHERS: RefCell<Vec<Option<(ScanBatcher, LidarScan)>>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` with the (reset) batcher and scan of metadata `i`; nothing if that metadata has no
+/// decodable profile.
+pub fn with_batcher(i: usize, f: impl FnOnce(&SensorInfo, &mut ScanBatcher, &mut LidarScan)) {
+    let infos = infos();
+    let Some(info) = infos.get(i) else { return };
+    BATCHERS.with(|cell| {
+        let mut v = cell.borrow_mut();
+        if v.is_empty() {
+            v.extend(infos.iter().map(|inf| {
+                ScanBatcher::new(inf).ok().map(|b| {
+                    let s = b.new_scan();
+                    (b, s)
+                })
+            }));
+        }
+        if let Some(Some((b, s))) = v.get_mut(i) {
+            b.reset();
+            f(info, b, s);
+        }
+    });
 }
