@@ -9,10 +9,22 @@ use std::sync::OnceLock;
 
 /// Capture and metadata pairs of the shared data.
 pub const PAIRS: [(&str, &str); 8] = [
-    ("OS-1-32-G_v2.1.1_1024x10.pcap", "OS-1-32-G_v2.1.1_1024x10.json"),
-    ("OS-2-128-U1_v2.3.0_1024x10.pcap", "OS-2-128-U1_v2.3.0_1024x10.json"),
-    ("OS-0-32-U1_v2.2.0_1024x10.pcap", "OS-0-32-U1_v2.2.0_1024x10.json"),
-    ("OS-1-128_v2.3.0_1024x10_lb_n3.pcap", "OS-1-128_v2.3.0_1024x10.json"),
+    (
+        "OS-1-32-G_v2.1.1_1024x10.pcap",
+        "OS-1-32-G_v2.1.1_1024x10.json",
+    ),
+    (
+        "OS-2-128-U1_v2.3.0_1024x10.pcap",
+        "OS-2-128-U1_v2.3.0_1024x10.json",
+    ),
+    (
+        "OS-0-32-U1_v2.2.0_1024x10.pcap",
+        "OS-0-32-U1_v2.2.0_1024x10.json",
+    ),
+    (
+        "OS-1-128_v2.3.0_1024x10_lb_n3.pcap",
+        "OS-1-128_v2.3.0_1024x10.json",
+    ),
     (
         "OS-1-128_767798045_1024x10_20230712_120049.pcap",
         "OS-1-128_767798045_1024x10_20230712_120049.json",
@@ -27,8 +39,15 @@ pub fn pcaps_dir() -> PathBuf {
     if let Ok(d) = std::env::var("OUSTER_FUZZ_PCAPS") {
         return PathBuf::from(d);
     }
-    let local = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../../shared/data/ouster/pcaps"));
-    if local.is_dir() { local } else { PathBuf::from("/work/shared/data/ouster/pcaps") }
+    let local = PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../../../shared/data/ouster/pcaps"
+    ));
+    if local.is_dir() {
+        local
+    } else {
+        PathBuf::from("/work/shared/data/ouster/pcaps")
+    }
 }
 
 /// Every metadata of [`PAIRS`] that parses.

@@ -17,9 +17,20 @@ fuzz_target!(|data: &[u8]| {
         let fmt = batcher.format().clone();
         if let Ok(p) = fmt.parse_unchecked_ids(payload) {
             for c in p.columns() {
-                let _ = (c.timestamp_ns(), c.measurement_id(), c.is_valid(), c.pixel(0));
+                let _ = (
+                    c.timestamp_ns(),
+                    c.measurement_id(),
+                    c.is_valid(),
+                    c.pixel(0),
+                );
             }
-            let _ = (p.frame_id(), p.serial(), p.init_id(), p.check_crc(), p.shot_limiting());
+            let _ = (
+                p.frame_id(),
+                p.serial(),
+                p.init_id(),
+                p.check_crc(),
+                p.shot_limiting(),
+            );
         }
         for chunk in payload.chunks(fmt.packet_bytes.max(1)) {
             let _ = batcher.push(chunk, 0, scan);

@@ -20,7 +20,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let cut = bytes.get(..bytes.len().min(64 * 1024)).unwrap_or(&bytes);
         std::fs::write(root.join("capture").join(pcap), cut)?;
         let info = SensorInfo::from_path(&dir.join(meta))?;
-        let Some(sel) = infos.iter().position(|i| *i == info) else { continue };
+        let Some(sel) = infos.iter().position(|i| *i == info) else {
+            continue;
+        };
         let mut reader = CaptureReader::from_bytes(&bytes)?;
         let mut k = 0;
         while let Some(d) = reader.next()? {
@@ -33,6 +35,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             }
         }
     }
-    println!("wrote {n} packet seeds and {} capture seeds under {}", common::PAIRS.len(), root.display());
+    println!(
+        "wrote {n} packet seeds and {} capture seeds under {}",
+        common::PAIRS.len(),
+        root.display()
+    );
     Ok(())
 }
