@@ -70,6 +70,7 @@ thread_local! {
 
 /// Runs `f` with the (reset) batcher and scan of metadata `i`; nothing if that metadata has no
 /// decodable profile.
+#[allow(dead_code)] // The seed generator shares this module but does not batch.
 pub fn with_batcher(i: usize, f: impl FnOnce(&SensorInfo, &mut ScanBatcher, &mut LidarScan)) {
     let infos = infos();
     let Some(info) = infos.get(i) else { return };
