@@ -29,5 +29,6 @@ pub mod board;
 pub mod camera;
 pub mod cli;
 pub mod geometry;
+pub mod ipc;
 pub mod lidar;
 pub mod solve;
