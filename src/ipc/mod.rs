@@ -52,7 +52,9 @@ pub use payload::{
     MessageHeader, ObservationHeader, PAYLOAD_ALIGNMENT_BYTES, SliceHeader, StatusHeader,
     WireMessage,
 };
-pub use wait::{CONTROL_SERVICE, Flow, RunEnd, StopSender, Waiter, WakeSource, Woken};
+pub use wait::{
+    CONTROL_SERVICE, Flow, RunEnd, SIGNAL_CHECK_INTERVAL, StopSender, Waiter, WakeSource, Woken,
+};
 
 use iceoryx2::config::Config;
 use iceoryx2::node::{NodeView, NodeWaitFailure};

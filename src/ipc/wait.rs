@@ -17,6 +17,12 @@ pub const CONTROL_SERVICE: &str = "planecal/Control";
 /// Event id of a stop request on [`CONTROL_SERVICE`].
 const STOP_EVENT_ID: usize = 1;
 
+/// Longest time the WaitSet sleeps without checking for a termination signal. A process-directed
+/// SIGTERM interrupts `epoll_wait` only if the kernel delivers it to the waiting thread; in a
+/// process with other threads it may land elsewhere, and iceoryx2 then only notices it the next
+/// time the wait returns. Five checks a second cost nothing measurable and bound the stop delay.
+pub const SIGNAL_CHECK_INTERVAL: Duration = Duration::from_millis(200);
+
 mod private {
     pub trait Sealed {
         fn listener(&self) -> &super::Listener<super::Svc>;
@@ -102,7 +108,8 @@ fn wait_err(e: impl std::fmt::Display) -> IpcError {
 impl Waiter {
     /// Blocks until an event arrives on any source, the interval elapses, or a stop is requested,
     /// and calls `on_wake` for each; repeats until `on_wake` returns [`Flow::Stop`] or a stop is
-    /// requested. Never polls: between events the thread sleeps in `epoll_wait`.
+    /// requested. Never polls for data: between events the thread sleeps in `epoll_wait`, waking
+    /// on its own only every [`SIGNAL_CHECK_INTERVAL`] to look for a termination signal.
     ///
     /// Listener notifications are consumed before `on_wake` is called, so a callback that receives
     /// until `None` never misses a sample (a sample sent after the drain comes with a new event).
@@ -136,37 +143,40 @@ impl Waiter {
         }
         loop {
             let mut end = None;
-            let result = self.waitset.wait_and_process_once(|id| {
-                if id.has_event_from(&control_guard) {
-                    let mut stop = false;
-                    drain(&self.control, |event_id| stop |= event_id == STOP_EVENT_ID);
-                    if stop {
-                        self.stop.set();
-                        end = Some(RunEnd::StopRequested);
-                        return CallbackProgression::Stop;
+            let result = self.waitset.wait_and_process_once_with_timeout(
+                |id| {
+                    if id.has_event_from(&control_guard) {
+                        let mut stop = false;
+                        drain(&self.control, |event_id| stop |= event_id == STOP_EVENT_ID);
+                        if stop {
+                            self.stop.set();
+                            end = Some(RunEnd::StopRequested);
+                            return CallbackProgression::Stop;
+                        }
+                        return CallbackProgression::Continue;
                     }
-                    return CallbackProgression::Continue;
-                }
-                if let Some(t) = &tick_guard
-                    && id.has_event_from(t)
-                {
-                    if on_wake(Woken::Tick) == Flow::Stop {
-                        end = Some(RunEnd::Stopped);
-                        return CallbackProgression::Stop;
-                    }
-                    return CallbackProgression::Continue;
-                }
-                for (i, (guard, source)) in guards.iter().zip(sources).enumerate() {
-                    if id.has_event_from(guard) {
-                        drain(source.listener(), |_| {});
-                        if on_wake(Woken::Ready(i)) == Flow::Stop {
+                    if let Some(t) = &tick_guard
+                        && id.has_event_from(t)
+                    {
+                        if on_wake(Woken::Tick) == Flow::Stop {
                             end = Some(RunEnd::Stopped);
                             return CallbackProgression::Stop;
                         }
+                        return CallbackProgression::Continue;
                     }
-                }
-                CallbackProgression::Continue
-            });
+                    for (i, (guard, source)) in guards.iter().zip(sources).enumerate() {
+                        if id.has_event_from(guard) {
+                            drain(source.listener(), |_| {});
+                            if on_wake(Woken::Ready(i)) == Flow::Stop {
+                                end = Some(RunEnd::Stopped);
+                                return CallbackProgression::Stop;
+                            }
+                        }
+                    }
+                    CallbackProgression::Continue
+                },
+                SIGNAL_CHECK_INTERVAL,
+            );
             match result.map_err(wait_err)? {
                 WaitSetRunResult::TerminationRequest => {
                     tracing::info!("termination requested");
