@@ -88,6 +88,25 @@ struct Fixture {
     root: tempfile::TempDir,
 }
 
+impl Drop for Fixture {
+    fn drop(&mut self) {
+        remove_shm_of(&self.instance);
+    }
+}
+
+/// iceoryx2 keeps a 16-byte global management segment per prefix in /dev/shm after the last node
+/// is gone; a test's instance name is unique per run, so remove what the run left.
+fn remove_shm_of(instance: &str) {
+    let prefix = format!("planecal_{instance}_");
+    if let Ok(dir) = std::fs::read_dir("/dev/shm") {
+        for e in dir.flatten() {
+            if e.file_name().to_string_lossy().starts_with(&prefix) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+}
+
 impl Fixture {
     fn new(tag: &str) -> Self {
         Self {
@@ -188,6 +207,17 @@ fn cpu_time() -> Duration {
         0
     );
     Duration::new(ts.tv_sec as u64, ts.tv_nsec as u32)
+}
+
+/// Removes the instances' shared-memory leftovers when dropped; declare it before the `Ipc`s.
+struct ShmCleanup(Vec<String>);
+
+impl Drop for ShmCleanup {
+    fn drop(&mut self) {
+        for i in &self.0 {
+            remove_shm_of(i);
+        }
+    }
 }
 
 // ---------------------------------------------------------------- tests ----
@@ -299,6 +329,8 @@ fn two_instances_side_by_side_do_not_see_each_other() {
     let root = tempfile::tempdir().unwrap();
     let pid = std::process::id();
     let cfg = |name: &str| IpcConfig::new(&format!("t{pid}{name}")).with_root(root.path());
+    // Declared first, so dropped last, after every node of the two instances is gone.
+    let _cleanup = ShmCleanup(vec![format!("t{pid}iso_a"), format!("t{pid}iso_b")]);
     let a = Ipc::open(&cfg("iso_a"), planecal::ipc::Role::Camera).unwrap();
     let b = Ipc::open(&cfg("iso_b"), planecal::ipc::Role::Camera).unwrap();
     let mut pub_a = a.camera_publisher(16).unwrap();

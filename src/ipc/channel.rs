@@ -3,8 +3,8 @@
 
 use super::payload::{CODEC_POSTCARD, MessageHeader, SliceHeader, WireMessage};
 use super::{
-    CameraFrameHeader, Delivery, Ipc, IpcError, LOSSLESS_DELIVERY_TIMEOUT, LidarScanHeader,
-    LidarScanView, ObservationHeader, PAYLOAD_ALIGNMENT_BYTES, StatusHeader, StopFlag, Svc, now_ns,
+    CameraFrameHeader, Delivery, Ipc, IpcError, LidarScanHeader, LidarScanView, ObservationHeader,
+    PAYLOAD_ALIGNMENT_BYTES, StatusHeader, StopFlag, Svc, now_ns,
 };
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -132,6 +132,7 @@ struct Sender<H: ZeroCopySend + core::fmt::Debug> {
     _event: EventFactory<Svc>,
     notifier: Notifier<Svc>,
     lossless: bool,
+    lossless_timeout: std::time::Duration,
 }
 
 impl<H: ZeroCopySend + core::fmt::Debug + Default> Sender<H> {
@@ -144,6 +145,7 @@ impl<H: ZeroCopySend + core::fmt::Debug + Default> Sender<H> {
         let factory = open_pubsub::<H>(ipc, service, sizing)?;
         let event = open_event(ipc, service)?;
         let lossless = !sizing.safe_overflow;
+        let lossless_timeout = ipc.config().lossless_timeout;
         let port_err = |detail: String| IpcError::Port { service, detail };
         let builder = factory
             .publisher_builder()
@@ -158,7 +160,7 @@ impl<H: ZeroCopySend + core::fmt::Debug + Default> Sender<H> {
                 // Bounded wait: a stuck or dead subscriber becomes an error, not a hang, and a
                 // stop request ends the wait at once.
                 .set_backpressure_handler(move |info: &BackpressureInfo| {
-                    if stop.is_set() || info.elapsed_time > LOSSLESS_DELIVERY_TIMEOUT {
+                    if stop.is_set() || info.elapsed_time > lossless_timeout {
                         BackpressureAction::DiscardDataAndFail
                     } else {
                         BackpressureAction::Retry
@@ -182,6 +184,7 @@ impl<H: ZeroCopySend + core::fmt::Debug + Default> Sender<H> {
             _event: event,
             notifier,
             lossless,
+            lossless_timeout,
         })
     }
 
@@ -189,7 +192,7 @@ impl<H: ZeroCopySend + core::fmt::Debug + Default> Sender<H> {
         match e {
             SendError::UnableToDeliver if self.lossless => IpcError::DeliveryTimeout {
                 service: self.service,
-                timeout: LOSSLESS_DELIVERY_TIMEOUT,
+                timeout: self.lossless_timeout,
             },
             e => IpcError::Send {
                 service: self.service,

@@ -74,7 +74,7 @@ type Svc = ipc::Service;
 /// Root directory of the node and service files in production (systemd `RuntimeDirectory=planecal`).
 pub const DEFAULT_ROOT_DIR: &str = "/run/planecal";
 
-/// How long a lossless publisher waits for a full subscriber before it gives up with an error. A
+/// Default of how long a lossless publisher waits for a full subscriber before it gives up. A
 /// healthy detector takes tens of milliseconds per frame; ten seconds means it is stuck or dead.
 pub const LOSSLESS_DELIVERY_TIMEOUT: Duration = Duration::from_secs(10);
 
@@ -143,7 +143,8 @@ pub enum IpcError {
         /// The iceoryx2 failure.
         detail: String,
     },
-    /// Lossless delivery gave up: a subscriber did not make room in time.
+    /// Lossless delivery gave up: a subscriber did not make room in time (or a stop was requested
+    /// while waiting). The sample was not delivered to that subscriber.
     #[error(
         "sending on service {service}: a subscriber did not take a sample within {timeout:?} (lossless delivery)"
     )]
@@ -224,11 +225,15 @@ impl Role {
 pub enum Delivery {
     /// Newest wins: the oldest unread sample is overwritten.
     Live,
-    /// Nothing is dropped: the publisher waits for room (bounded by [`LOSSLESS_DELIVERY_TIMEOUT`]).
+    /// Nothing is dropped: the publisher waits for room (bounded by [`IpcConfig::lossless_timeout`]).
     Lossless,
 }
 
 /// Settings of one IPC instance.
+///
+/// The instance name is what separates instances: shared-memory objects live in `/dev/shm`
+/// whatever the root directory, named with the prefix `planecal_<instance>_`. Two instances on one
+/// machine need different names; a different root alone is not enough.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct IpcConfig {
     /// Instance name; part of every resource name (`planecal_<instance>_`).
@@ -237,6 +242,8 @@ pub struct IpcConfig {
     pub root_dir: PathBuf,
     /// Delivery mode shared by all processes of the instance.
     pub delivery: Delivery,
+    /// How long a lossless publisher waits for a full subscriber ([`LOSSLESS_DELIVERY_TIMEOUT`]).
+    pub lossless_timeout: Duration,
 }
 
 impl IpcConfig {
@@ -246,6 +253,7 @@ impl IpcConfig {
             instance: instance.to_owned(),
             root_dir: PathBuf::from(DEFAULT_ROOT_DIR),
             delivery: Delivery::Live,
+            lossless_timeout: LOSSLESS_DELIVERY_TIMEOUT,
         }
     }
 
@@ -258,6 +266,12 @@ impl IpcConfig {
     /// The same with another delivery mode.
     pub fn with_delivery(mut self, delivery: Delivery) -> Self {
         self.delivery = delivery;
+        self
+    }
+
+    /// The same with another lossless delivery timeout.
+    pub fn with_lossless_timeout(mut self, timeout: Duration) -> Self {
+        self.lossless_timeout = timeout;
         self
     }
 
