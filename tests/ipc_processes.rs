@@ -126,13 +126,17 @@ impl Fixture {
     }
 
     fn spawn(&self, role: &str, seed: u64) -> ChildGuard {
-        let _ = std::fs::remove_file(self.out());
+        self.spawn_to(role, seed, &self.out())
+    }
+
+    fn spawn_to(&self, role: &str, seed: u64, out: &Path) -> ChildGuard {
+        let _ = std::fs::remove_file(out);
         let child = Command::new(std::env::current_exe().unwrap())
             .args(["--exact", "child_entry", "--nocapture", "--test-threads=1"])
             .env(CHILD_ROLE_ENV, role)
             .env(INSTANCE_ENV, &self.instance)
             .env(ROOT_ENV, self.root.path())
-            .env(OUT_ENV, self.out())
+            .env(OUT_ENV, out)
             .env(SEED_ENV, seed.to_string())
             .spawn()
             .unwrap();
@@ -455,6 +459,53 @@ fn publisher_rejects_a_header_that_does_not_describe_the_slice() {
     assert_eq!(publisher.sent(), 0);
 }
 
+fn wait_for_file(path: &Path, text: &str, child: &mut ChildGuard) {
+    let start = Instant::now();
+    while std::fs::read_to_string(path).unwrap_or_default().trim() != text {
+        assert!(child.0.try_wait().unwrap().is_none(), "child died early");
+        assert!(
+            start.elapsed() < CHILD_DEADLINE,
+            "child never wrote {text:?}"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+#[test]
+fn camera_killed_mid_run_and_restarted_reaches_the_running_detector() {
+    let fx = Fixture::new("restart");
+    let dir = fx.root.path();
+    let (sub_out, p1_out, p2_out) = (dir.join("sub.out"), dir.join("p1.out"), dir.join("p2.out"));
+    let mut detector = fx.spawn_to("counting_subscriber", 0, &sub_out);
+    wait_for_file(&sub_out, "subscribed", &mut detector);
+
+    let mut camera1 = fx.spawn_to("looping_publisher", 1, &p1_out);
+    wait_for_file(&p1_out, "ready removed=0", &mut camera1);
+    std::thread::sleep(Duration::from_millis(150));
+    camera1.signal(libc::SIGKILL);
+    assert!(!camera1.wait_exit(CHILD_DEADLINE).success());
+
+    // The restarted camera cleans its dead predecessor and takes the single publisher slot.
+    let mut camera2 = fx.spawn_to("looping_publisher", 2, &p2_out);
+    wait_for_file(&p2_out, "ready removed=1", &mut camera2);
+    std::thread::sleep(Duration::from_millis(150));
+    detector.signal(libc::SIGTERM);
+    let status = detector.wait_exit(CHILD_DEADLINE);
+    let out = std::fs::read_to_string(&sub_out).unwrap();
+    assert!(status.success(), "{out}");
+    let counts: Vec<u64> = out
+        .trim()
+        .strip_prefix("generations ")
+        .unwrap_or_else(|| panic!("{out}"))
+        .split(',')
+        .map(|c| c.parse().unwrap())
+        .collect();
+    assert_eq!(counts.len(), 3, "{out}");
+    assert!(counts[1] > 0, "no frames from the first camera: {out}");
+    assert!(counts[2] > 0, "no frames from the restarted camera: {out}");
+    assert_eq!(counts[0], 0, "frames of an unknown generation: {out}");
+}
+
 // ------------------------------------------------------------ children ----
 
 /// Entry point of the child processes: does nothing unless spawned by a test with a role.
@@ -496,6 +547,8 @@ fn run_child(role: &str) -> Result<String, String> {
         "idle_subscriber" => child_idle_subscriber().map_err(|e| e.to_string()),
         "late_status" => child_late_status(),
         "publish_then_hang" => child_publish_then_hang().map_err(|e| e.to_string()),
+        "counting_subscriber" => child_counting_subscriber().map_err(|e| e.to_string()),
+        "looping_publisher" => child_looping_publisher(seed).map_err(|e| e.to_string()),
         other => Err(format!("unknown role {other}")),
     }
 }
@@ -643,5 +696,74 @@ fn child_publish_then_hang() -> Result<String, IpcError> {
     })?;
     write_atomic(&PathBuf::from(std::env::var(OUT_ENV).unwrap()), "ready");
     std::thread::sleep(CHILD_DEADLINE);
+    Ok("not killed".into())
+}
+
+/// Counts frames per publisher generation (carried in `capture_time_ns`) until SIGTERM.
+fn child_counting_subscriber() -> Result<String, IpcError> {
+    let ipc = Ipc::open(&child_config(Delivery::Live), planecal::ipc::Role::Detector)?;
+    let sub = ipc.camera_subscriber()?;
+    let waiter = ipc.waiter()?;
+    write_atomic(
+        &PathBuf::from(std::env::var(OUT_ENV).unwrap()),
+        "subscribed",
+    );
+    let mut counts = [0u64; 3];
+    let start = Instant::now();
+    let mut error = None;
+    waiter.run(&[&sub], None, |_| {
+        loop {
+            match sub.receive() {
+                Ok(Some(s)) => {
+                    let g = usize::try_from(s.header().capture_time_ns).unwrap_or(0);
+                    counts[if g < 3 { g } else { 0 }] += 1;
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    error = Some(e);
+                    return Flow::Stop;
+                }
+            }
+        }
+        if start.elapsed() > CHILD_DEADLINE {
+            Flow::Stop
+        } else {
+            Flow::Continue
+        }
+    })?;
+    if let Some(e) = error {
+        return Err(e);
+    }
+    let c: Vec<String> = counts.iter().map(|c| c.to_string()).collect();
+    Ok(format!("generations {}", c.join(",")))
+}
+
+/// Publishes a small frame every 5 ms, tagged with its generation, until killed.
+fn child_looping_publisher(generation: u64) -> Result<String, IpcError> {
+    let ipc = Ipc::open(&child_config(Delivery::Live), planecal::ipc::Role::Camera)?;
+    let removed = ipc.cleanup_report().removed;
+    let mut publisher = ipc.camera_publisher(16)?;
+    let out = PathBuf::from(std::env::var(OUT_ENV).unwrap());
+    let start = Instant::now();
+    let mut seq = 0u64;
+    while start.elapsed() < CHILD_DEADLINE && ipc.keep_running() {
+        publisher.publish_with(16, |h, bytes| {
+            *h = CameraFrameHeader {
+                capture_time_ns: generation,
+                sequence: seq,
+                width: 4,
+                height: 4,
+                grey_stride: 4,
+                ..Default::default()
+            };
+            bytes.fill(generation as u8);
+            Ok::<(), IpcError>(())
+        })?;
+        if seq == 3 {
+            write_atomic(&out, &format!("ready removed={removed}"));
+        }
+        seq += 1;
+        std::thread::sleep(Duration::from_millis(5));
+    }
     Ok("not killed".into())
 }
