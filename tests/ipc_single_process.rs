@@ -229,6 +229,9 @@ fn control_stop_event_ends_every_waiter_of_the_instance() {
         }
     });
     let supervisor = Ipc::open(&cfg, Role::Supervisor).unwrap();
+    // A driver that blocks in its own reads and checks `keep_running` between them.
+    let driver = Ipc::open(&cfg, Role::Lidar).unwrap();
+    assert!(driver.keep_running());
     // A stop sent on another instance must not reach this one.
     let stranger = Ipc::open(&config("ctl2", &other_root), Role::Supervisor).unwrap();
     let stop_elsewhere = stranger.stop_sender().unwrap();
@@ -244,4 +247,77 @@ fn control_stop_event_ends_every_waiter_of_the_instance() {
     let (end, flag) = handle.join().unwrap();
     assert_eq!(end, RunEnd::StopRequested);
     assert!(flag);
+    assert!(!driver.keep_running());
+    assert!(driver.stop_flag().is_set());
+}
+
+#[test]
+fn waiter_reports_which_of_several_sources_woke_it() {
+    let _shm = ShmCleanup(&["multi"]);
+    let root = tempfile::tempdir().unwrap();
+    let cfg = config("multi", &root);
+    let ipc = Ipc::open(&cfg, Role::Detector).unwrap();
+    let camera = ipc.camera_subscriber().unwrap();
+    let lidar = ipc.lidar_subscriber().unwrap();
+    let waiter = ipc.waiter().unwrap();
+    let sender = std::thread::spawn({
+        let cfg = cfg.clone();
+        move || {
+            let ipc = Ipc::open(&cfg, Role::Camera).unwrap();
+            let mut cam = ipc.camera_publisher(16).unwrap();
+            let mut lid = ipc.lidar_publisher(64).unwrap();
+            let scan = LidarScanHeader {
+                height: 1,
+                width: 2,
+                frame_id: 42,
+                ..Default::default()
+            };
+            // Scan first, then frame, with pauses so each is a separate wake-up.
+            std::thread::sleep(Duration::from_millis(100));
+            lid.publish_with(scan.payload_len().unwrap(), |h, b| {
+                *h = scan;
+                b.fill(0);
+                Ok::<(), IpcError>(())
+            })
+            .unwrap();
+            std::thread::sleep(Duration::from_millis(100));
+            cam.publish_with(16, |h, b| {
+                h.sequence = 7;
+                h.width = 4;
+                h.height = 4;
+                h.grey_stride = 4;
+                b.fill(0);
+                Ok::<(), IpcError>(())
+            })
+            .unwrap();
+            // Stay alive until the frame is read (the segments belong to this publisher).
+            std::thread::sleep(Duration::from_millis(300));
+        }
+    });
+    let mut events = Vec::new();
+    let start = Instant::now();
+    waiter
+        .run(&[&camera, &lidar], None, |woken| {
+            match woken {
+                planecal::ipc::Woken::Ready(0) => {
+                    while let Some(f) = camera.receive().unwrap() {
+                        events.push(format!("camera {}", f.header().sequence));
+                    }
+                }
+                planecal::ipc::Woken::Ready(1) => {
+                    while let Some(s) = lidar.receive().unwrap() {
+                        events.push(format!("lidar {}", s.header().frame_id));
+                    }
+                }
+                other => panic!("unexpected {other:?}"),
+            }
+            if events.len() == 2 || start.elapsed() > Duration::from_secs(20) {
+                Flow::Stop
+            } else {
+                Flow::Continue
+            }
+        })
+        .unwrap();
+    sender.join().unwrap();
+    assert_eq!(events, vec!["lidar 42".to_string(), "camera 7".to_string()]);
 }

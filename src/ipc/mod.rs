@@ -361,9 +361,13 @@ pub struct CleanupReport {
     pub failed: u64,
 }
 
-/// One process's connection to an IPC instance.
+/// One process's connection to an IPC instance. Not `Send`: iceoryx2's single-threaded port
+/// flavour is used (cheaper); a thread that needs IPC opens its own.
 #[derive(Debug)]
 pub struct Ipc {
+    // Field order is drop order: ports before the node that owns them.
+    control: iceoryx2::port::listener::Listener<Svc>,
+    _control_service: iceoryx2::service::port_factory::event::PortFactory<Svc>,
     node: Node<Svc>,
     config: IpcConfig,
     role: Role,
@@ -393,7 +397,11 @@ impl Ipc {
                 role: role.as_str(),
                 detail: e.to_string(),
             })?;
+        let control_service = wait::control_service(&node)?;
+        let control = wait::control_listener(&control_service)?;
         let ipc = Self {
+            control,
+            _control_service: control_service,
             node,
             config: config.clone(),
             role,
@@ -432,10 +440,14 @@ impl Ipc {
         self.stop.clone()
     }
 
-    /// Checks for a pending termination signal without blocking; returns whether the process should
-    /// go on. For loops that block elsewhere (a driver's `read`) rather than in a [`Waiter`].
+    /// Checks for a pending termination signal or control stop request without blocking; returns
+    /// whether the process should go on. For loops that block elsewhere (a driver's `read` with a
+    /// timeout) rather than in a [`Waiter`].
     pub fn keep_running(&self) -> bool {
         self.poll_signals();
+        if wait::stop_requested(&self.control) {
+            self.stop.set();
+        }
         !self.stop.is_set()
     }
 

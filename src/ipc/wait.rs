@@ -6,7 +6,7 @@ use super::payload::{MessageHeader, SliceHeader, WireMessage};
 use super::{Ipc, IpcError, StopFlag, Svc};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
-use iceoryx2::prelude::{CallbackProgression, EventId, ServiceName, WaitSet, WaitSetBuilder};
+use iceoryx2::prelude::{CallbackProgression, EventId, Node, ServiceName, WaitSet, WaitSetBuilder};
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::waitset::WaitSetRunResult;
 use std::time::Duration;
@@ -84,14 +84,17 @@ pub struct Waiter {
     stop: StopFlag,
 }
 
-fn control_service(ipc: &Ipc) -> Result<EventFactory<Svc>, IpcError> {
+/// Listeners on the control service: every process has one in its [`Ipc`] and one per [`Waiter`].
+const CONTROL_MAX_LISTENERS: usize = 64;
+
+pub(crate) fn control_service(node: &Node<Svc>) -> Result<EventFactory<Svc>, IpcError> {
     let name = ServiceName::new(CONTROL_SERVICE).map_err(|e| IpcError::ServiceOpen {
         service: CONTROL_SERVICE,
         detail: format!("{e:?}"),
     })?;
-    ipc.node()
-        .service_builder(&name)
+    node.service_builder(&name)
         .event()
+        .max_listeners(CONTROL_MAX_LISTENERS)
         .open_or_create()
         .map_err(|e| IpcError::ServiceOpen {
             service: CONTROL_SERVICE,
@@ -208,6 +211,24 @@ fn drain(listener: &Listener<Svc>, mut on_id: impl FnMut(usize)) {
     }
 }
 
+/// Drains a control listener; whether a stop request was among its events.
+pub(crate) fn stop_requested(control: &Listener<Svc>) -> bool {
+    let mut stop = false;
+    drain(control, |event_id| stop |= event_id == STOP_EVENT_ID);
+    stop
+}
+
+/// Creates a listener on the control service.
+pub(crate) fn control_listener(service: &EventFactory<Svc>) -> Result<Listener<Svc>, IpcError> {
+    service
+        .listener_builder()
+        .create()
+        .map_err(|e| IpcError::Port {
+            service: CONTROL_SERVICE,
+            detail: e.to_string(),
+        })
+}
+
 /// Sends stop requests to every [`Waiter`] of the instance.
 #[derive(Debug)]
 pub struct StopSender {
@@ -232,14 +253,8 @@ impl Ipc {
     /// The event loop of this process. It also listens for control stop requests.
     pub fn waiter(&self) -> Result<Waiter, IpcError> {
         let waitset = WaitSetBuilder::new().create::<Svc>().map_err(wait_err)?;
-        let control_service = control_service(self)?;
-        let control = control_service
-            .listener_builder()
-            .create()
-            .map_err(|e| IpcError::Port {
-                service: CONTROL_SERVICE,
-                detail: e.to_string(),
-            })?;
+        let control_service = control_service(self.node())?;
+        let control = control_listener(&control_service)?;
         Ok(Waiter {
             waitset,
             _control: control_service,
@@ -250,7 +265,7 @@ impl Ipc {
 
     /// A sender of stop requests to all processes of the instance (the supervisor's).
     pub fn stop_sender(&self) -> Result<StopSender, IpcError> {
-        let control_service = control_service(self)?;
+        let control_service = control_service(self.node())?;
         let notifier = control_service
             .notifier_builder()
             .create()
