@@ -30,5 +30,6 @@ pub mod camera;
 pub mod cli;
 pub mod config;
 pub mod geometry;
+pub mod ipc;
 pub mod lidar;
 pub mod solve;
