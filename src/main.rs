@@ -23,6 +23,8 @@ enum Command {
     /// Benchmarks, runnable on the target computer.
     #[command(subcommand)]
     Bench(Bench),
+    /// Write extrinsic.json in another tool's format (ros, autoware, opencv, kalibr).
+    Export(cli::export::Args),
 }
 
 #[derive(Debug, Subcommand)]
@@ -58,6 +60,7 @@ fn main() -> ExitCode {
         Command::Bench(Bench::Lidar(a)) => cli::bench_lidar::run(a),
         Command::Bench(Bench::Board(a)) => cli::bench_board::run(a),
         Command::Bench(Bench::Camera(a)) => cli::bench_camera::run(a),
+        Command::Export(a) => cli::export::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -4,5 +4,6 @@
 pub mod bench_board;
 pub mod bench_camera;
 pub mod bench_lidar;
+pub mod export;
 pub mod inspect_board;
 pub mod inspect_lidar;

@@ -1,0 +1,13 @@
+//! The result files: `extrinsic.json` (the one result, written atomically with its history), its
+//! exports to other tools' formats, and the solver's append-only observation log.
+
+pub mod export;
+pub mod extrinsic;
+pub mod obslog;
+
+pub use export::{ExportFormat, export};
+pub use extrinsic::{
+    Extrinsic, ExtrinsicError, Mode, Provenance, Residuals, SCHEMA, WriteOutcome, WritePolicy,
+    read_extrinsic, write_extrinsic,
+};
+pub use obslog::{ObsLog, ObsLogError, Record};
