@@ -2,6 +2,9 @@
 //! detection, arbitrary bytes, and a writer SIGKILLed mid-append that must lose no acknowledged
 //! record.
 
+// Test helpers outside `#[test]` functions are test code too (clippy.toml allows these in tests).
+#![allow(clippy::unwrap_used, clippy::panic, clippy::indexing_slicing)]
+
 use nalgebra::{Matrix4, Matrix6, Vector2, Vector3};
 use planecal::output::obslog::{ObsLog, ObsLogError, Record, ScanEnd};
 use planecal::solve::synth::{PinholeCamera, SceneConfig, SynthRng, random_extrinsic, simulate};
@@ -314,7 +317,7 @@ fn child_appender() {
 }
 
 /// Spawns the test binary itself as the child, returns the acknowledged ids after a SIGKILL at a
-/// random time once at least `min_acks` were seen.
+/// random delay after the first acknowledgement.
 fn run_and_kill(test: &str, env: (&str, &Path), delay: Duration) -> Vec<u64> {
     let mut child = Command::new(std::env::current_exe().unwrap())
         .args([
@@ -359,8 +362,7 @@ fn run_and_kill(test: &str, env: (&str, &Path), delay: Duration) -> Vec<u64> {
     child.kill().unwrap(); // SIGKILL on Unix
     child.wait().unwrap();
     reader.join().unwrap();
-    let acks = acks.lock().unwrap().clone();
-    acks
+    acks.lock().unwrap().clone()
 }
 
 #[test]
