@@ -154,12 +154,25 @@ fn ros(ex: &Extrinsic) -> String {
     out
 }
 
-/// Fixed-axis roll, pitch, yaw (`R = Rz(yaw)·Ry(pitch)·Rx(roll)`) of the file's rotation.
+/// Fixed-axis roll, pitch, yaw (`R = Rz(yaw)·Ry(pitch)·Rx(roll)`) of the file's rotation, with
+/// pitch in [−π/2, π/2].
+///
+/// Stable at and near the singularity (pitch → ±90°): pitch and yaw come from `atan2`, and roll
+/// from the residual rotation `Ry(pitch)ᵀ·Rz(yaw)ᵀ·R`, which is an x-rotation that absorbs the
+/// ill-conditioned part of yaw, so the three angles always rebuild `R` to round-off (a plain
+/// `asin`/`atan2` extraction loses ~1e-9 there).
 pub fn roll_pitch_yaw(ex: &Extrinsic) -> (f64, f64, f64) {
     let [qx, qy, qz, qw] = ex.quaternion_xyzw;
     let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(qw, qx, qy, qz));
-    // nalgebra's euler_angles are exactly this convention (from_euler_angles = Rz·Ry·Rx).
-    q.euler_angles()
+    let r = q.to_rotation_matrix().into_inner();
+    let (r00, r10, r20) = (r.m11, r.m21, r.m31);
+    let pitch = (-r20).atan2(r00.hypot(r10));
+    let yaw = r10.atan2(r00);
+    let ry = nalgebra::Rotation3::from_axis_angle(&nalgebra::Vector3::y_axis(), pitch);
+    let rz = nalgebra::Rotation3::from_axis_angle(&nalgebra::Vector3::z_axis(), yaw);
+    let m = (ry.inverse() * rz.inverse()).into_inner() * r;
+    let roll = m.m32.atan2(m.m22);
+    (roll, pitch, yaw)
 }
 
 fn autoware(ex: &Extrinsic) -> String {
