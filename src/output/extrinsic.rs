@@ -253,6 +253,26 @@ impl Extrinsic {
         }
     }
 
+    /// Builds the record from the solver's ML solution (`observations` = board holds used).
+    pub fn from_ml(
+        solution: &crate::solve::ml::MlSolution,
+        observations: u32,
+        created: SystemTime,
+        provenance: Provenance,
+    ) -> Self {
+        Self::new(
+            &solution.camera_from_lidar,
+            &solution.covariance,
+            observations,
+            Residuals {
+                camera_rms_px: solution.camera_rms_px,
+                lidar_rms_m: solution.lidar_rms_m,
+            },
+            created,
+            provenance,
+        )
+    }
+
     /// `camera_from_lidar` as an isometry (from `T_camera_lidar`, re-orthonormalised). Call
     /// [`Extrinsic::validate`] first on untrusted values.
     pub fn camera_from_lidar(&self) -> Option<Isometry3<f64>> {
@@ -442,6 +462,48 @@ impl Extrinsic {
         // rather than panic if serde_json ever says otherwise.
         serde_json::to_string_pretty(self).unwrap_or_default() + "\n"
     }
+}
+
+/// The `provenance.input` digest of a set of input files: SHA-256 (hex) over, for each file in the
+/// order given, `u64 LE length of its file name, the file name (no directory), u64 LE length of
+/// its contents, the contents`. Names without directories make the digest the same wherever the
+/// recording is copied; the lengths make the concatenation unambiguous.
+pub fn input_digest(files: &[PathBuf]) -> Result<String, ExtrinsicError> {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    for f in files {
+        let name = f
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let io = |source| ExtrinsicError::Io {
+            path: f.clone(),
+            op: "hashing an input",
+            source,
+        };
+        let mut file = File::open(f).map_err(io)?;
+        let len = file.metadata().map_err(io)?.len();
+        h.update((name.len() as u64).to_le_bytes());
+        h.update(name.as_bytes());
+        h.update(len.to_le_bytes());
+        // Streamed: recordings are large.
+        let mut buf = vec![0u8; 1 << 16];
+        let mut seen = 0u64;
+        loop {
+            let n = std::io::Read::read(&mut file, &mut buf).map_err(io)?;
+            if n == 0 {
+                break;
+            }
+            h.update(buf.get(..n).unwrap_or(&[]));
+            seen += n as u64;
+        }
+        if seen != len {
+            return Err(io(std::io::Error::other(format!(
+                "file changed while hashing ({len} bytes announced, {seen} read)"
+            ))));
+        }
+    }
+    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
 }
 
 /// Reads and validates an `extrinsic.json`.
@@ -798,6 +860,26 @@ mod tests {
             let s = rfc3339_utc(UNIX_EPOCH + Duration::from_secs(secs as u64));
             assert_eq!(parse_rfc3339_utc(&s), Some(secs), "{s}");
         }
+    }
+
+    #[test]
+    fn input_digest_matches_an_independent_implementation() {
+        // Reference from Python's hashlib over the documented byte layout.
+        let dir = tempfile::tempdir().unwrap();
+        let a = dir.path().join("lidar.json");
+        let b = dir.path().join("camera.yaml");
+        std::fs::write(&a, b"{\"a\": 1}\n").unwrap();
+        std::fs::write(&b, b"x: 2\n").unwrap();
+        let d = input_digest(&[a.clone(), b.clone()]).unwrap();
+        assert_eq!(
+            d,
+            "d65ef5e4d931167dd5c28664d66705116183d0b82ac93313ff1f06d7215182cf"
+        );
+        // Order matters; a missing file names itself.
+        assert_ne!(input_digest(&[b, a]).unwrap(), d);
+        let missing = dir.path().join("nope.pcap");
+        let e = input_digest(&[missing]).unwrap_err().to_string();
+        assert!(e.contains("nope.pcap"), "{e}");
     }
 
     #[test]

@@ -8,6 +8,6 @@ pub mod obslog;
 pub use export::{ExportFormat, export};
 pub use extrinsic::{
     Extrinsic, ExtrinsicError, Mode, Provenance, Residuals, SCHEMA, WriteOutcome, WritePolicy,
-    read_extrinsic, write_extrinsic,
+    input_digest, read_extrinsic, write_extrinsic,
 };
 pub use obslog::{ObsLog, ObsLogError, Record};
