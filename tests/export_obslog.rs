@@ -397,3 +397,16 @@ fn a_writer_killed_mid_append_loses_no_acknowledged_record() {
     }
     assert!(total_acked >= 6);
 }
+
+#[test]
+fn a_second_writer_is_refused_while_the_first_holds_the_log() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("locked.log");
+    let (first, _) = ObsLog::open(&path).unwrap();
+    match ObsLog::open(&path) {
+        Err(ObsLogError::Locked { path: p }) => assert_eq!(p, path),
+        other => panic!("{other:?}"),
+    }
+    drop(first);
+    ObsLog::open(&path).unwrap();
+}

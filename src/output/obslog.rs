@@ -122,6 +122,12 @@ pub enum ObsLogError {
         /// Records before it that are intact.
         valid_records: usize,
     },
+    /// Another process (another solver) has the log open.
+    #[error("{path}: the observation log is in use by another process")]
+    Locked {
+        /// The file.
+        path: PathBuf,
+    },
     /// A record to append could not be encoded (non-finite numbers have no JSON form).
     #[error("{path}: cannot encode the record: {source}")]
     Encode {
@@ -191,6 +197,24 @@ impl ObsLog {
             .truncate(false)
             .open(path)
             .map_err(io("opening"))?;
+        // One writer per log: a second solver appending to the same file would interleave
+        // records. The advisory lock (flock) is released when the file is closed or the process
+        // dies, so a SIGKILLed solver never leaves it held.
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                return Err(ObsLogError::Locked {
+                    path: path.to_path_buf(),
+                });
+            }
+            Err(std::fs::TryLockError::Error(source)) => {
+                return Err(ObsLogError::Io {
+                    path: path.to_path_buf(),
+                    op: "locking",
+                    source,
+                });
+            }
+        }
         let mut bytes = Vec::new();
         file.read_to_end(&mut bytes).map_err(io("reading"))?;
 
