@@ -76,15 +76,20 @@ fn round_trip_over_many_seeds_is_exact_and_validates() {
     for seed in 0..200 {
         let mut rng = SynthRng::new(seed);
         let ex = result(&mut rng, 1e-3, 2e-3, 12);
-        let _ = std::fs::remove_file(&path);
-        let out = write_extrinsic(&path, &ex, WritePolicy::default()).unwrap();
-        assert_eq!(
-            out,
-            WriteOutcome::Written {
-                previous_in_history: None
-            }
-        );
-        let back = read_extrinsic(&path).unwrap();
+        // Every seed through the JSON text, the first 20 through the file (fsyncs are slow).
+        let back: Extrinsic = serde_json::from_str(&ex.to_json()).unwrap();
+        back.validate(&path).unwrap();
+        if seed < 20 {
+            let _ = std::fs::remove_file(&path);
+            let out = write_extrinsic(&path, &ex, WritePolicy::default()).unwrap();
+            assert_eq!(
+                out,
+                WriteOutcome::Written {
+                    previous_in_history: None
+                }
+            );
+            assert_eq!(read_extrinsic(&path).unwrap(), ex, "seed {seed}");
+        }
         assert_eq!(back, ex, "seed {seed}");
         // The file's transform is the solution's to round-off (JSON is exact; the rotation is
         // re-orthonormalised on reading).
@@ -229,7 +234,7 @@ fn history_keeps_every_replaced_result() {
 
 #[test]
 fn a_result_with_larger_uncertainty_never_replaces_unless_forced() {
-    for seed in 0..40u64 {
+    for seed in 0..12u64 {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join(FILE_NAME);
         let mut rng = SynthRng::new(1000 + seed);

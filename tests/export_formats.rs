@@ -70,11 +70,14 @@ fn poses() -> Vec<Isometry3<f64>> {
     v
 }
 
-/// Writes the result, reads it back as a user of the file would, and exports that.
-fn through_file(dir: &Path, ex: &Extrinsic) -> Extrinsic {
-    let path = dir.join(FILE_NAME);
-    write_extrinsic(&path, ex, WritePolicy { force: true }).unwrap();
-    read_extrinsic(&path).unwrap()
+/// The result as a reader of the file sees it: its JSON text parsed back and validated (the file
+/// I/O itself is covered by the extrinsic tests and the CLI test below; fsyncs here would only
+/// slow the sweep down).
+fn through_file(_dir: &Path, ex: &Extrinsic) -> Extrinsic {
+    let back: Extrinsic = serde_json::from_str(&ex.to_json()).unwrap();
+    back.validate(Path::new("memory")).unwrap();
+    assert_eq!(&back, ex);
+    back
 }
 
 fn load(text: &str) -> Yaml {
@@ -269,8 +272,10 @@ fn cli_export_writes_what_the_library_renders() {
     let dir = tempfile::tempdir().unwrap();
     let mut rng = SynthRng::new(6);
     let pose = random_extrinsic(&mut rng);
-    let ex = through_file(dir.path(), &result(&pose, &mut rng));
+    let ex = result(&pose, &mut rng);
     let input = dir.path().join(FILE_NAME);
+    write_extrinsic(&input, &ex, WritePolicy::default()).unwrap();
+    assert_eq!(read_extrinsic(&input).unwrap(), ex);
     let bin = env!("CARGO_BIN_EXE_planecal");
     for f in ExportFormat::ALL {
         let out = dir.path().join(format!("out.{}.yaml", f.name()));

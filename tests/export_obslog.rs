@@ -273,13 +273,14 @@ proptest::proptest! {
     /// Arbitrary bytes, raw or behind a valid header, never panic the scanner.
     #[test]
     fn arbitrary_bytes_never_panic(tail in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..600), with_header: bool) {
-        let mut bytes = Vec::new();
-        if with_header {
+        static HEADER: std::sync::OnceLock<Vec<u8>> = std::sync::OnceLock::new();
+        let header = HEADER.get_or_init(|| {
             let dir = tempfile::tempdir().unwrap();
             let p = dir.path().join("h.log");
             drop(ObsLog::open(&p).unwrap());
-            bytes = std::fs::read(&p).unwrap();
-        }
+            std::fs::read(&p).unwrap()
+        });
+        let mut bytes = if with_header { header.clone() } else { Vec::new() };
         bytes.extend_from_slice(&tail);
         let _ = ObsLog::scan(&bytes, Path::new("fuzz.log"));
     }
@@ -288,15 +289,21 @@ proptest::proptest! {
     /// records come back, or the scan says where it stopped.
     #[test]
     fn garbage_after_records_keeps_the_prefix(tail in proptest::collection::vec(proptest::prelude::any::<u8>(), 1..200)) {
-        let dir = tempfile::tempdir().unwrap();
-        let p = dir.path().join("g.log");
-        let mut rng = SynthRng::new(5);
-        let records: Vec<Record> = (0..2).map(|i| record(&mut rng, i)).collect();
-        write_log(&p, &records);
-        let mut bytes = std::fs::read(&p).unwrap();
+        // Two records written once through a real log; each case appends garbage in memory.
+        static BASE: std::sync::OnceLock<(Vec<u8>, Vec<Record>)> = std::sync::OnceLock::new();
+        let (base, records) = BASE.get_or_init(|| {
+            let dir = tempfile::tempdir().unwrap();
+            let p = dir.path().join("g.log");
+            let mut rng = SynthRng::new(5);
+            let records: Vec<Record> = (0..2).map(|i| record(&mut rng, i)).collect();
+            write_log(&p, &records);
+            (std::fs::read(&p).unwrap(), records)
+        });
+        let mut bytes = base.clone();
         bytes.extend_from_slice(&tail);
-        let scan = ObsLog::scan(&bytes, &p).unwrap();
+        let scan = ObsLog::scan(&bytes, Path::new("g.log")).unwrap();
         proptest::prop_assert_eq!(&scan.records[..2], &records[..]);
+        proptest::prop_assert!(scan.valid_len as usize >= base.len());
     }
 }
 
