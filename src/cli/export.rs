@@ -23,8 +23,7 @@ pub struct Args {
 pub fn run(args: &Args) -> anyhow::Result<()> {
     let format = ExportFormat::from_name(&args.format)
         .with_context(|| format!("unknown export format {:?}", args.format))?;
-    let ex = read_extrinsic(&args.extrinsic)
-        .with_context(|| format!("reading {}", args.extrinsic.display()))?;
+    let ex = read_extrinsic(&args.extrinsic).context("reading the result to export")?;
     let text = export(&ex, format);
     match &args.out {
         Some(out) => {

@@ -146,22 +146,22 @@ pub struct Extrinsic {
 #[derive(Debug, thiserror::Error)]
 pub enum ExtrinsicError {
     /// The file could not be read, written, renamed or synced.
-    #[error("{path}: {op}: {source}")]
+    #[error("{path}: {op}: {error}")]
     Io {
         /// The file or directory.
         path: PathBuf,
         /// What was being done.
         op: &'static str,
-        /// The OS error.
-        source: std::io::Error,
+        /// The OS error (in the message, not chained, so `{:#}` chains do not print it twice).
+        error: std::io::Error,
     },
     /// The file is not JSON of the expected shape (missing or unknown field, wrong type).
-    #[error("{path}: not a {SCHEMA} file: {source}")]
+    #[error("{path}: not a {SCHEMA} file: {error}")]
     Json {
         /// The file.
         path: PathBuf,
-        /// The parser's message (it names the line, column and field).
-        source: serde_json::Error,
+        /// The parser's message (it names the line, column and field); in the message, not chained.
+        error: serde_json::Error,
     },
     /// A field has a value that is inconsistent or out of range.
     #[error("{path}: field `{field}`: expected {expected}, found {found}")]
@@ -476,10 +476,10 @@ pub fn input_digest(files: &[PathBuf]) -> Result<String, ExtrinsicError> {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default();
-        let io = |source| ExtrinsicError::Io {
+        let io = |error| ExtrinsicError::Io {
             path: f.clone(),
             op: "hashing an input",
-            source,
+            error,
         };
         let mut file = File::open(f).map_err(io)?;
         let len = file.metadata().map_err(io)?.len();
@@ -508,14 +508,14 @@ pub fn input_digest(files: &[PathBuf]) -> Result<String, ExtrinsicError> {
 
 /// Reads and validates an `extrinsic.json`.
 pub fn read_extrinsic(path: &Path) -> Result<Extrinsic, ExtrinsicError> {
-    let text = fs::read_to_string(path).map_err(|source| ExtrinsicError::Io {
+    let text = fs::read_to_string(path).map_err(|error| ExtrinsicError::Io {
         path: path.to_path_buf(),
         op: "reading",
-        source,
+        error,
     })?;
-    let ex: Extrinsic = serde_json::from_str(&text).map_err(|source| ExtrinsicError::Json {
+    let ex: Extrinsic = serde_json::from_str(&text).map_err(|error| ExtrinsicError::Json {
         path: path.to_path_buf(),
-        source,
+        error,
     })?;
     ex.validate(path)?;
     Ok(ex)
@@ -549,11 +549,7 @@ fn write_with_fault(
     ex.validate(Path::new("<new result>"))?;
     let io = |p: &Path, op: &'static str| {
         let p = p.to_path_buf();
-        move |source| ExtrinsicError::Io {
-            path: p,
-            op,
-            source,
-        }
+        move |error| ExtrinsicError::Io { path: p, op, error }
     };
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
@@ -587,19 +583,19 @@ fn write_with_fault(
         .write_all(ex.to_json().as_bytes())
         .and_then(|()| tmp.sync_all());
     drop(tmp);
-    if let Err(source) = written {
+    if let Err(error) = written {
         let _ = fs::remove_file(&tmp_path);
         return Err(ExtrinsicError::Io {
             path: tmp_path,
             op: "writing the temp file",
-            source,
+            error,
         });
     }
     if fail == FailPoint::BeforeRename {
         return Err(ExtrinsicError::Io {
             path: tmp_path,
             op: "injected failure before rename",
-            source: std::io::Error::other("fault injection"),
+            error: std::io::Error::other("fault injection"),
         });
     }
 
@@ -612,12 +608,12 @@ fn write_with_fault(
     } else {
         None
     };
-    if let Err(source) = fs::rename(&tmp_path, path) {
+    if let Err(error) = fs::rename(&tmp_path, path) {
         let _ = fs::remove_file(&tmp_path);
         return Err(ExtrinsicError::Io {
             path: path.to_path_buf(),
             op: "renaming the temp file over the result",
-            source,
+            error,
         });
     }
     sync_dir(&dir)?;
@@ -667,11 +663,11 @@ fn create_temp(dir: &Path, file_name: &str) -> Result<(PathBuf, File), Extrinsic
         match OpenOptions::new().write(true).create_new(true).open(&p) {
             Ok(f) => return Ok((p, f)),
             Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists && n < 10_000 => n += 1,
-            Err(source) => {
+            Err(error) => {
                 return Err(ExtrinsicError::Io {
                     path: p,
                     op: "creating the temp file",
-                    source,
+                    error,
                 });
             }
         }
@@ -683,11 +679,7 @@ fn create_temp(dir: &Path, file_name: &str) -> Result<(PathBuf, File), Extrinsic
 fn keep_in_history(path: &Path, history: &Path, stamp: &str) -> Result<PathBuf, ExtrinsicError> {
     let io = |p: &Path, op: &'static str| {
         let p = p.to_path_buf();
-        move |source| ExtrinsicError::Io {
-            path: p,
-            op,
-            source,
-        }
+        move |error| ExtrinsicError::Io { path: p, op, error }
     };
     fs::create_dir_all(history).map_err(io(history, "creating the history directory"))?;
     for n in 0..100_000u32 {
@@ -705,11 +697,11 @@ fn keep_in_history(path: &Path, history: &Path, stamp: &str) -> Result<PathBuf, 
                 let mut f = match OpenOptions::new().write(true).create_new(true).open(&dest) {
                     Ok(f) => f,
                     Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
-                    Err(source) => {
+                    Err(error) => {
                         return Err(ExtrinsicError::Io {
                             path: dest,
                             op: "creating the history copy",
-                            source,
+                            error,
                         });
                     }
                 };
@@ -724,7 +716,7 @@ fn keep_in_history(path: &Path, history: &Path, stamp: &str) -> Result<PathBuf, 
     Err(ExtrinsicError::Io {
         path: history.to_path_buf(),
         op: "finding a free history name",
-        source: std::io::Error::other("100000 history entries with the same time stamp"),
+        error: std::io::Error::other("100000 history entries with the same time stamp"),
     })
 }
 
@@ -732,10 +724,10 @@ fn keep_in_history(path: &Path, history: &Path, stamp: &str) -> Result<PathBuf, 
 fn sync_dir(dir: &Path) -> Result<(), ExtrinsicError> {
     File::open(dir)
         .and_then(|d| d.sync_all())
-        .map_err(|source| ExtrinsicError::Io {
+        .map_err(|error| ExtrinsicError::Io {
             path: dir.to_path_buf(),
             op: "syncing the directory",
-            source,
+            error,
         })
 }
 

@@ -81,14 +81,14 @@ struct QuarantinedPayload {
 #[derive(Debug, thiserror::Error)]
 pub enum ObsLogError {
     /// The OS refused an operation.
-    #[error("{path}: {op}: {source}")]
+    #[error("{path}: {op}: {error}")]
     Io {
         /// The log file.
         path: PathBuf,
         /// What was being done.
         op: &'static str,
-        /// The OS error.
-        source: std::io::Error,
+        /// The OS error (in the message, not chained, so `{:#}` chains do not print it twice).
+        error: std::io::Error,
     },
     /// The file is not an observation log (wrong magic).
     #[error(
@@ -129,12 +129,12 @@ pub enum ObsLogError {
         path: PathBuf,
     },
     /// A record to append could not be encoded (non-finite numbers have no JSON form).
-    #[error("{path}: cannot encode the record: {source}")]
+    #[error("{path}: cannot encode the record: {error}")]
     Encode {
         /// The file.
         path: PathBuf,
-        /// The serializer's message.
-        source: serde_json::Error,
+        /// The serializer's message (in the message, not chained).
+        error: serde_json::Error,
     },
     /// A record to append is larger than [`MAX_RECORD_BYTES`].
     #[error("{path}: record of {len} bytes exceeds the limit of {MAX_RECORD_BYTES} bytes")]
@@ -188,7 +188,7 @@ impl ObsLog {
     pub fn open(path: &Path) -> Result<(Self, Vec<Record>), ObsLogError> {
         let io = |op: &'static str| {
             let path = path.to_path_buf();
-            move |source| ObsLogError::Io { path, op, source }
+            move |error| ObsLogError::Io { path, op, error }
         };
         let mut file = OpenOptions::new()
             .read(true)
@@ -207,11 +207,11 @@ impl ObsLog {
                     path: path.to_path_buf(),
                 });
             }
-            Err(std::fs::TryLockError::Error(source)) => {
+            Err(std::fs::TryLockError::Error(error)) => {
                 return Err(ObsLogError::Io {
                     path: path.to_path_buf(),
                     op: "locking",
-                    source,
+                    error,
                 });
             }
         }
@@ -363,9 +363,9 @@ impl ObsLog {
             })
             .map(|p| (KIND_QUARANTINED, p)),
         };
-        let (kind, payload) = encoded.map_err(|source| ObsLogError::Encode {
+        let (kind, payload) = encoded.map_err(|error| ObsLogError::Encode {
             path: self.path.clone(),
-            source,
+            error,
         })?;
         let len = u32::try_from(payload.len())
             .ok()
@@ -384,7 +384,7 @@ impl ObsLog {
 
         let io = |op: &'static str| {
             let path = self.path.clone();
-            move |source| ObsLogError::Io { path, op, source }
+            move |error| ObsLogError::Io { path, op, error }
         };
         // One write of the whole record at the known end; on failure cut back to the last intact
         // record so a later append does not land after garbage.
@@ -508,9 +508,9 @@ fn sync_parent(path: &Path) -> Result<(), ObsLogError> {
     };
     File::open(dir)
         .and_then(|d| d.sync_all())
-        .map_err(|source| ObsLogError::Io {
+        .map_err(|error| ObsLogError::Io {
             path: dir.to_path_buf(),
             op: "syncing the directory",
-            source,
+            error,
         })
 }
