@@ -26,12 +26,15 @@
 //!
 //! A record that fails its checksum **with further bytes after it**, a record header that fails its
 //! checksum with anything but zeros after it, or a record intact by its checksum that does not
-//! decode, is **corruption** (media or
-//! external damage, not a crash). Opening then stops with [`ObsLogError::Corrupt`], naming the file,
-//! the offset and what was expected, and leaves the file untouched: after a damaged record the
-//! following lengths cannot be trusted, so skipping would be guessing, and truncating would destroy
-//! acknowledged data. An operator can move the file aside (the solver then starts a new log) or
-//! salvage it with [`ObsLog::scan`], which reports the valid prefix without modifying anything.
+//! decode, is **corruption** (media or external damage, not a crash). Opening then stops with
+//! [`ObsLogError::Corrupt`], naming the file, the offset and what was expected, and leaves the file
+//! untouched: after a damaged record the following lengths cannot be trusted, so skipping would be
+//! guessing, and truncating would destroy acknowledged data. An operator can move the file aside
+//! (the solver then starts a new log) or salvage it with [`ObsLog::scan`], which reports the valid
+//! prefix without modifying anything.
+//!
+//! The one case the format cannot tell apart: media damage inside the payload of the *last* record
+//! looks like an interrupted append and is truncated (with a warning naming the offset).
 
 use crate::solve::Observation;
 use crc::{CRC_32_ISCSI, Crc};
