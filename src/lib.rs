@@ -32,4 +32,5 @@ pub mod config;
 pub mod geometry;
 pub mod ipc;
 pub mod lidar;
+pub mod output;
 pub mod solve;

@@ -5,5 +5,6 @@ pub mod bench_board;
 pub mod bench_camera;
 pub mod bench_extract;
 pub mod bench_lidar;
+pub mod export;
 pub mod inspect_board;
 pub mod inspect_lidar;
