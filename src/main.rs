@@ -41,6 +41,8 @@ enum Bench {
     Board(cli::bench_board::Args),
     /// Lens models (project, Jacobian, unproject) and the board pose.
     Camera(cli::bench_camera::Args),
+    /// Estimator accuracy on simulated scenes: error, bound, ratio, reported σ, solve time.
+    Accuracy(cli::bench_accuracy::Args),
 }
 
 fn main() -> ExitCode {
@@ -58,6 +60,7 @@ fn main() -> ExitCode {
         Command::Bench(Bench::Lidar(a)) => cli::bench_lidar::run(a),
         Command::Bench(Bench::Board(a)) => cli::bench_board::run(a),
         Command::Bench(Bench::Camera(a)) => cli::bench_camera::run(a),
+        Command::Bench(Bench::Accuracy(a)) => cli::bench_accuracy::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,6 +1,7 @@
 //! The binary's subcommands. Each submodule turns parsed arguments into work and output; the
 //! computation itself lives in the library modules so tests can drive it without a process.
 
+pub mod bench_accuracy;
 pub mod bench_board;
 pub mod bench_camera;
 pub mod bench_lidar;

@@ -18,6 +18,7 @@ pub mod coverage;
 pub mod ml;
 pub mod model;
 pub mod observation;
+pub mod pairing;
 pub mod plane;
 pub mod synth;
 
