@@ -15,6 +15,7 @@ pub mod bench;
 pub mod bound;
 pub mod closed_form;
 pub mod coverage;
+pub mod hold;
 pub mod ml;
 pub mod model;
 pub mod observation;

@@ -113,6 +113,10 @@ impl Default for ClockConfig {
     }
 }
 
+/// A sample this many windows older than the newest is a jump of the sensor clock (reboot,
+/// time-source change), not a late packet.
+const MAX_LATE_WINDOWS: u64 = 2;
+
 /// One point of the lower envelope: the smallest `host − sensor` of a window.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct EnvelopePoint {
@@ -190,7 +194,15 @@ impl ClockOffsetEstimator {
         let below = self
             .line
             .is_some_and(|l| point.offset_rel_ns < l.at(sensor_ns) - self.config.step_tolerance_ns);
-        let backwards = self.current.is_some_and(|(w, _)| window < w);
+        // A packet late by a window or two (reordering, or fed twice) is no news; the sensor
+        // clock jumping far back is a reboot or a time-source change.
+        let late = self.current.is_some_and(|(w, _)| window < w);
+        let backwards = self
+            .current
+            .is_some_and(|(w, _)| window + MAX_LATE_WINDOWS < w);
+        if late && !backwards && !below {
+            return;
+        }
         if below || backwards {
             tracing::debug!(
                 sensor_ns,

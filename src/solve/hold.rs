@@ -1,0 +1,588 @@
+//! Holds: the stretches of the camera stream where the technician held the board still, and one
+//! [`Observation`] per hold from the frames and scans inside it.
+//!
+//! The camera sees the board 30 times a second with a pose and covariance (planar PnP); a LiDAR
+//! scan sweeps it in a few milliseconds once every 100 ms. A hold is a run of frames whose poses
+//! stay, relative to the run's mean, within the PnP's own uncertainty plus a tremor allowance
+//! (a hand-held board shakes by a millimetre or so); it must last [`HoldConfig::min_hold_ns`].
+//! Only scans whose board columns were measured (sensor clock, mapped to the host clock by the
+//! [`ClockOffsetEstimator`]) between two still frames of the hold are used: a board that moved
+//! during a scan is thereby skipped, since the frames around that scan disagree and end the hold.
+//!
+//! The observation is emitted once the hold has ended (motion, a gap in the detections, or
+//! [`HoldConfig::max_hold_ns`] reached: then the rest of the hold is ignored, so a hold gives one
+//! observation, not a stream of near-duplicates) and the LiDAR stream has passed its end.
+//!
+//! # The camera side of a hold
+//!
+//! Corners are averaged per index over the frames around the scans used, and the pose is the
+//! mean on SE(3) of the frames' poses. Averaging N frames shrinks only the part of the corner
+//! noise that changes from frame to frame: a still board gives nearly the same image every
+//! frame, so much of a detector's error (the pattern, the lighting, the lens model) repeats. The
+//! frame-to-frame part is measured from the corners' scatter across the hold, `s²`; whatever the
+//! detector's σ claims beyond it is taken as fixed and kept whole, never less than
+//! [`HoldConfig::systematic_variance_fraction`] of it:
+//! `σ_mean² = max(σ² − s², f·σ²) + s²/N`. The pose covariance is the frames' mean covariance
+//! scaled by `σ_mean²/σ²` (it is `σ²(JᵀJ)⁻¹` and `J` barely changes within a hold).
+//!
+//! # The LiDAR side
+//!
+//! The board returns of the scans used are concatenated and the plane refitted
+//! ([`fit_lidar_plane`]) with the scans' range σ; its covariance gets the hold's tremor added
+//! ([`HoldConfig::lidar_tremor_sigma_m`]): thousands of returns pin the plane at each scan's
+//! instant to a fraction of a millimetre, finer than the board stays still.
+
+use crate::board::Board;
+use crate::geometry::{left_delta, perturb_left, skew};
+use nalgebra::{Isometry3, Matrix3, Matrix6, Point3, SMatrix, Vector2, Vector3, Vector6};
+use std::collections::{BTreeMap, VecDeque};
+
+use super::pairing::{
+    CameraDetection, ClockConfig, ClockOffsetEstimator, FrameBoard, LidarBoardScan, PacketTime,
+};
+use super::plane::fit_lidar_plane;
+use super::{Corner, LidarPoint, Observation};
+
+/// χ²₃ at 99.9 %: a pose change (rotation, or the board centre's displacement) whose Mahalanobis
+/// distance² exceeds this is motion.
+pub const STILL_CHI2_3DOF: f64 = 16.27;
+
+/// Consecutive frames off a run's pose that make motion (see `HoldTracker::add_frame`).
+pub const MOTION_CONFIRM_FRAMES: usize = 2;
+
+/// SE(3) mean iterations (the poses of a hold are within millimetres of each other: two suffice,
+/// the third is for safety).
+const MEAN_ITERATIONS: usize = 3;
+
+/// Scans kept waiting for their hold (10 s at 10 Hz): bounds memory when no hold ends.
+const MAX_BUFFERED_SCANS: usize = 100;
+
+/// Fewest corners kept after averaging (a homography's worth); fewer, and the best frame is used.
+const MIN_AVERAGED_CORNERS: usize = 4;
+
+/// Thresholds of the hold tracker.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HoldConfig {
+    /// Tremor allowed in a still hold: displacement of the board's centre, metres.
+    pub tremor_translation_m: f64,
+    /// Tremor allowed in a still hold: rotation, radians.
+    pub tremor_rotation_rad: f64,
+    /// Shortest hold that gives an observation, ns.
+    pub min_hold_ns: u64,
+    /// A hold that lasts this long gives its observation and the rest of it is ignored, ns.
+    pub max_hold_ns: u64,
+    /// Longest gap between frames with the board inside one hold (dropped detections), ns.
+    pub max_frame_gap_ns: u64,
+    /// Fewest LiDAR returns over the scans of a hold.
+    pub min_lidar_points: usize,
+    /// The board's tremor within a hold left in the LiDAR plane, 1σ along the normal, metres.
+    /// The LiDAR samples the board once per scan for a few ms; a hand's 6–12 Hz tremor is
+    /// aliased by 10 Hz scans rather than averaged, so the plane carries it while the camera's
+    /// 30 fps mean does not. Added to the refitted plane's `d` variance.
+    pub lidar_tremor_sigma_m: f64,
+    /// The same for the normal's direction, radians (added to the tangent variance of `n`).
+    pub lidar_tremor_sigma_rad: f64,
+    /// Smallest fraction of a frame's corner variance taken as systematic (not reduced by
+    /// averaging frames), see the module docs.
+    pub systematic_variance_fraction: f64,
+    /// The LiDAR clock offset estimator's settings.
+    pub clock: ClockConfig,
+}
+
+impl Default for HoldConfig {
+    fn default() -> Self {
+        HoldConfig {
+            tremor_translation_m: 0.002,
+            tremor_rotation_rad: 0.1_f64.to_radians(),
+            min_hold_ns: 500_000_000,
+            max_hold_ns: 4_000_000_000,
+            max_frame_gap_ns: 250_000_000,
+            min_lidar_points: 30,
+            lidar_tremor_sigma_m: 0.0003,
+            lidar_tremor_sigma_rad: 0.0003,
+            systematic_variance_fraction: 0.1,
+            clock: ClockConfig::default(),
+        }
+    }
+}
+
+/// Counts of what the tracker did, for logs and status.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct HoldStats {
+    /// Holds that lasted long enough.
+    pub holds: usize,
+    /// Observations emitted.
+    pub observations: usize,
+    /// Holds without a scan of the board fully inside them.
+    pub holds_without_lidar: usize,
+    /// Holds whose scans had too few returns or no plane.
+    pub holds_with_too_few_returns: usize,
+    /// Scans with the board that straddled a hold's start or end (the board moved during them).
+    pub scans_straddling_motion: usize,
+    /// Camera frames whose pose was ambiguous (treated as frames without the board).
+    pub ambiguous_frames: usize,
+}
+
+#[derive(Debug, Clone)]
+struct TimedFrame {
+    t_ns: u64,
+    board: FrameBoard,
+}
+
+/// The run of still frames being tracked.
+#[derive(Debug, Clone)]
+struct Run {
+    frames: Vec<TimedFrame>,
+    anchor: Isometry3<f64>,
+    delta_sum: Vector6<f64>,
+    count: usize,
+    first_ns: u64,
+    last_ns: u64,
+    /// Already handed over (it reached `max_hold_ns`): the rest of it is ignored.
+    emitted: bool,
+    /// A frame off the run's pose, not yet confirmed as motion by the next one.
+    suspect: Option<TimedFrame>,
+}
+
+impl Run {
+    fn start(frame: TimedFrame) -> Run {
+        Run {
+            anchor: frame.board.pose.camera_from_board,
+            delta_sum: Vector6::zeros(),
+            count: 1,
+            first_ns: frame.t_ns,
+            last_ns: frame.t_ns,
+            frames: vec![frame],
+            emitted: false,
+            suspect: None,
+        }
+    }
+
+    fn mean(&self) -> Isometry3<f64> {
+        perturb_left(&self.anchor, &(self.delta_sum / self.count.max(1) as f64))
+    }
+
+    fn add(&mut self, frame: TimedFrame) {
+        self.delta_sum += left_delta(&self.anchor, &frame.board.pose.camera_from_board);
+        self.count += 1;
+        self.last_ns = frame.t_ns;
+        if !self.emitted {
+            self.frames.push(frame);
+        }
+    }
+}
+
+/// A hold that ended, waiting for the LiDAR stream to pass its end.
+#[derive(Debug, Clone)]
+struct ClosedHold {
+    frames: Vec<TimedFrame>,
+    start_ns: u64,
+    end_ns: u64,
+}
+
+/// Segments the camera stream into holds and makes one [`Observation`] per hold from the frames
+/// and the LiDAR scans inside it. Feed both streams in arrival order; observations come out of
+/// the push calls and [`HoldTracker::finish`].
+#[derive(Debug, Clone)]
+pub struct HoldTracker {
+    config: HoldConfig,
+    centre_in_board: Point3<f64>,
+    clock: ClockOffsetEstimator,
+    run: Option<Run>,
+    pending: Vec<ClosedHold>,
+    scans: VecDeque<LidarBoardScan>,
+    /// Host time (mapped from the sensor clock) of the first column of the newest scan: the
+    /// LiDAR stream has delivered everything before it.
+    lidar_progress_host_ns: Option<u64>,
+    stats: HoldStats,
+}
+
+impl HoldTracker {
+    /// A tracker for `board` (its outline's centre is the point whose motion is measured).
+    pub fn new(board: &Board, config: HoldConfig) -> Self {
+        let [x0, y0, x1, y1] = board.outline();
+        HoldTracker {
+            config,
+            centre_in_board: Point3::new(0.5 * (x0 + x1), 0.5 * (y0 + y1), 0.0),
+            clock: ClockOffsetEstimator::new(config.clock),
+            run: None,
+            pending: Vec::new(),
+            scans: VecDeque::new(),
+            lidar_progress_host_ns: None,
+            stats: HoldStats::default(),
+        }
+    }
+
+    /// The LiDAR clock offset estimator (fed with every packet time seen).
+    pub fn clock(&self) -> &ClockOffsetEstimator {
+        &self.clock
+    }
+
+    /// What the tracker did so far.
+    pub fn stats(&self) -> HoldStats {
+        self.stats
+    }
+
+    /// A packet's times, for the clock offset (the driver may feed every packet; the scans'
+    /// first and last packets are fed by [`HoldTracker::push_scan`] anyway).
+    pub fn observe_packet(&mut self, packet: PacketTime) {
+        self.clock.push(packet.sensor_ns, packet.host_ns);
+    }
+
+    /// A camera frame, with or without the board. Returns the observations that became complete.
+    pub fn push_camera(&mut self, detection: CameraDetection) -> Vec<Observation> {
+        let t = detection.host_time_ns;
+        let board = match detection.board {
+            Some(b) if b.pose.is_ambiguous() => {
+                // The pose may be the mirror one: not a measurement, and not evidence of motion.
+                self.stats.ambiguous_frames += 1;
+                None
+            }
+            other => other,
+        };
+        let gap_exceeded = self
+            .run
+            .as_ref()
+            .is_some_and(|r| t.saturating_sub(r.last_ns) > self.config.max_frame_gap_ns);
+        if gap_exceeded {
+            self.close_run();
+        }
+        if let Some(board) = board {
+            self.add_frame(TimedFrame { t_ns: t, board });
+            self.check_max_hold();
+        }
+        self.emit_ready()
+    }
+
+    /// Motion is a pose change confirmed by [`MOTION_CONFIRM_FRAMES`] consecutive frames: the
+    /// PnP's covariance is a linearisation with heavier tails than it says, so a single frame
+    /// off the run is dropped rather than allowed to split a hold.
+    fn add_frame(&mut self, frame: TimedFrame) {
+        let Some(run) = &self.run else {
+            self.run = Some(Run::start(frame));
+            return;
+        };
+        if self.is_still(run, &frame) {
+            if let Some(run) = &mut self.run {
+                run.suspect = None;
+                run.add(frame);
+            }
+            return;
+        }
+        let confirmed = run.suspect.is_some() || MOTION_CONFIRM_FRAMES <= 1;
+        if !confirmed {
+            if let Some(run) = &mut self.run {
+                run.suspect = Some(frame);
+            }
+            return;
+        }
+        let suspect = self.run.as_mut().and_then(|r| r.suspect.take());
+        self.close_run();
+        match suspect {
+            Some(first_moving) => {
+                let mut new = Run::start(first_moving);
+                if self.is_still(&new, &frame) {
+                    new.add(frame);
+                    self.run = Some(new);
+                } else {
+                    self.run = Some(Run::start(frame));
+                }
+            }
+            None => self.run = Some(Run::start(frame)),
+        }
+    }
+
+    /// A LiDAR scan, with or without the board. Returns the observations that became complete.
+    pub fn push_scan(&mut self, scan: LidarBoardScan) -> Vec<Observation> {
+        self.observe_packet(scan.first_packet);
+        self.observe_packet(scan.last_packet);
+        if let Some(first) = self.clock.to_host_ns(scan.first_packet.sensor_ns) {
+            self.lidar_progress_host_ns =
+                Some(self.lidar_progress_host_ns.map_or(first, |p| p.max(first)));
+        }
+        if scan.board.is_some() {
+            self.scans.push_back(scan);
+            while self.scans.len() > MAX_BUFFERED_SCANS {
+                self.scans.pop_front();
+            }
+        }
+        self.emit_ready()
+    }
+
+    /// The end of both streams: closes the current hold and emits every pending observation.
+    pub fn finish(&mut self) -> Vec<Observation> {
+        self.close_run();
+        let pending = std::mem::take(&mut self.pending);
+        let out = pending
+            .into_iter()
+            .filter_map(|h| self.observe_hold(&h))
+            .collect();
+        self.scans.clear();
+        out
+    }
+
+    /// Whether a frame is within the noise and the tremor allowance of the run's mean pose.
+    fn is_still(&self, run: &Run, frame: &TimedFrame) -> bool {
+        let mean = run.mean();
+        let pose = &frame.board.pose.camera_from_board;
+        // The mean of n frames has about 1/n of a frame's covariance.
+        let cov = frame.board.pose.covariance * (1.0 + 1.0 / run.count.max(1) as f64);
+        let delta = left_delta(&mean, pose);
+        let omega = delta.fixed_rows::<3>(0).into_owned();
+        // Tremor as a covariance whose 99.9 % bound is the allowance.
+        let tremor_rot = self.config.tremor_rotation_rad.powi(2) / STILL_CHI2_3DOF;
+        let tremor_t = self.config.tremor_translation_m.powi(2) / STILL_CHI2_3DOF;
+        let rot_cov = cov.fixed_view::<3, 3>(0, 0).into_owned() + Matrix3::identity() * tremor_rot;
+        // The board centre's displacement, δp = −[p]× ω + t to first order.
+        let p = (pose * self.centre_in_board).coords;
+        let displacement = (pose * self.centre_in_board) - (mean * self.centre_in_board);
+        let mut j = SMatrix::<f64, 3, 6>::zeros();
+        j.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-skew(&p)));
+        j.fixed_view_mut::<3, 3>(0, 3)
+            .copy_from(&Matrix3::identity());
+        let centre_cov = j * cov * j.transpose() + Matrix3::identity() * tremor_t;
+        mahalanobis2(&omega, &rot_cov).is_some_and(|m| m <= STILL_CHI2_3DOF)
+            && mahalanobis2(&displacement, &centre_cov).is_some_and(|m| m <= STILL_CHI2_3DOF)
+    }
+
+    fn check_max_hold(&mut self) {
+        let reached = self.run.as_ref().is_some_and(|r| {
+            !r.emitted && r.last_ns.saturating_sub(r.first_ns) >= self.config.max_hold_ns
+        });
+        if reached && let Some(run) = &mut self.run {
+            let frames = std::mem::take(&mut run.frames);
+            run.emitted = true;
+            self.stats.holds += 1;
+            self.pending.push(ClosedHold {
+                frames,
+                start_ns: run.first_ns,
+                end_ns: run.last_ns,
+            });
+        }
+    }
+
+    fn close_run(&mut self) {
+        let Some(run) = self.run.take() else {
+            return;
+        };
+        if !run.emitted && run.last_ns.saturating_sub(run.first_ns) >= self.config.min_hold_ns {
+            self.stats.holds += 1;
+            self.pending.push(ClosedHold {
+                start_ns: run.first_ns,
+                end_ns: run.last_ns,
+                frames: run.frames,
+            });
+        }
+    }
+
+    /// Observations of the closed holds the LiDAR stream has passed; prunes scans no hold needs.
+    fn emit_ready(&mut self) -> Vec<Observation> {
+        let progress = self.lidar_progress_host_ns;
+        let (ready, waiting): (Vec<ClosedHold>, Vec<ClosedHold>) =
+            std::mem::take(&mut self.pending)
+                .into_iter()
+                .partition(|h| progress.is_some_and(|p| p > h.end_ns));
+        self.pending = waiting;
+        let out: Vec<Observation> = ready.iter().filter_map(|h| self.observe_hold(h)).collect();
+        // Scans before the oldest hold still open (or waiting) are of no further use.
+        let oldest = self
+            .pending
+            .iter()
+            .map(|h| h.start_ns)
+            .chain(self.run.as_ref().map(|r| r.first_ns))
+            .min();
+        if let Some(oldest) = oldest {
+            while self.scans.front().is_some_and(|s| {
+                self.clock
+                    .to_host_ns(s.last_packet.sensor_ns)
+                    .is_some_and(|end| end < oldest)
+            }) {
+                self.scans.pop_front();
+            }
+        }
+        out
+    }
+
+    /// The host-time span of a scan's board columns.
+    fn board_span_host(&self, scan: &LidarBoardScan) -> Option<(u64, u64)> {
+        let board = scan.board.as_ref()?;
+        let lo = board.column_sensor_ns.iter().min()?;
+        let hi = board.column_sensor_ns.iter().max()?;
+        Some((self.clock.to_host_ns(*lo)?, self.clock.to_host_ns(*hi)?))
+    }
+
+    fn observe_hold(&mut self, hold: &ClosedHold) -> Option<Observation> {
+        let mut points: Vec<LidarPoint> = Vec::new();
+        let mut edge_points: Vec<LidarPoint> = Vec::new();
+        let mut variance_sum = 0.0;
+        let mut used = 0usize;
+        let (mut first_hit, mut last_hit) = (u64::MAX, 0u64);
+        let mut straddling = 0usize;
+        for scan in &self.scans {
+            let (Some((lo, hi)), Some(board)) = (self.board_span_host(scan), scan.board.as_ref())
+            else {
+                continue;
+            };
+            if lo >= hold.start_ns && hi <= hold.end_ns {
+                points.extend_from_slice(&board.points);
+                edge_points.extend_from_slice(&board.edge_points);
+                variance_sum += board.sigma_range_m * board.sigma_range_m;
+                used += 1;
+                first_hit = first_hit.min(lo);
+                last_hit = last_hit.max(hi);
+            } else if lo <= hold.end_ns && hi >= hold.start_ns {
+                straddling += 1;
+            }
+        }
+        self.stats.scans_straddling_motion += straddling;
+        if used == 0 {
+            self.stats.holds_without_lidar += 1;
+            tracing::debug!(
+                start_ns = hold.start_ns,
+                end_ns = hold.end_ns,
+                "hold without a whole scan of the board"
+            );
+            return None;
+        }
+        let sigma_range_m = (variance_sum / used as f64).sqrt();
+        let plane = (points.len() >= self.config.min_lidar_points)
+            .then(|| fit_lidar_plane(&points, sigma_range_m))
+            .flatten();
+        let Some(mut lidar_plane) = plane else {
+            self.stats.holds_with_too_few_returns += 1;
+            tracing::debug!(points = points.len(), "hold with too few board returns");
+            return None;
+        };
+        let n = lidar_plane.normal;
+        let tangent = Matrix3::identity() - n * n.transpose();
+        let mut tremor = nalgebra::Matrix4::zeros();
+        tremor
+            .fixed_view_mut::<3, 3>(0, 0)
+            .copy_from(&(tangent * self.config.lidar_tremor_sigma_rad.powi(2)));
+        tremor.m44 = self.config.lidar_tremor_sigma_m.powi(2);
+        lidar_plane.covariance += tremor;
+        // The frames around the scans: the last at or before the first hit to the first at or
+        // after the last hit, so the camera averages over the same stretch the LiDAR saw.
+        let t_lo = hold
+            .frames
+            .iter()
+            .map(|f| f.t_ns)
+            .filter(|&t| t <= first_hit)
+            .max()
+            .unwrap_or(hold.start_ns);
+        let t_hi = hold
+            .frames
+            .iter()
+            .map(|f| f.t_ns)
+            .filter(|&t| t >= last_hit)
+            .min()
+            .unwrap_or(hold.end_ns);
+        let frames: Vec<&TimedFrame> = hold
+            .frames
+            .iter()
+            .filter(|f| f.t_ns >= t_lo && f.t_ns <= t_hi)
+            .collect();
+        let camera = average_frames(&frames, self.config.systematic_variance_fraction)?;
+        self.stats.observations += 1;
+        Some(Observation {
+            host_time_ns: t_lo + (t_hi - t_lo) / 2,
+            corners: camera.corners,
+            sigma_px: camera.sigma_px,
+            camera_from_board: camera.camera_from_board,
+            camera_from_board_covariance: camera.covariance,
+            lidar_points: points,
+            lidar_edge_points: edge_points,
+            lidar_plane,
+            sigma_range_m,
+        })
+    }
+}
+
+/// `vᵀ Σ⁻¹ v`, `None` when Σ is not positive definite.
+fn mahalanobis2(v: &Vector3<f64>, cov: &Matrix3<f64>) -> Option<f64> {
+    let chol = cov.cholesky()?;
+    Some(v.dot(&chol.solve(v)))
+}
+
+/// The camera side of a hold.
+#[derive(Debug, Clone, PartialEq)]
+struct AveragedCamera {
+    corners: Vec<Corner>,
+    sigma_px: f64,
+    camera_from_board: Isometry3<f64>,
+    covariance: Matrix6<f64>,
+}
+
+/// Mean pose on SE(3), per-index mean corners and the honest σ of the mean (module docs).
+fn average_frames(frames: &[&TimedFrame], systematic_fraction: f64) -> Option<AveragedCamera> {
+    let middle = frames.get(frames.len() / 2)?;
+    let n = frames.len();
+    let best_frame = || AveragedCamera {
+        corners: middle.board.corners.clone(),
+        sigma_px: middle.board.pose.sigma_px,
+        camera_from_board: middle.board.pose.camera_from_board,
+        covariance: middle.board.pose.covariance,
+    };
+    let mut mean = middle.board.pose.camera_from_board;
+    for _ in 0..MEAN_ITERATIONS {
+        let d = frames
+            .iter()
+            .map(|f| left_delta(&mean, &f.board.pose.camera_from_board))
+            .sum::<Vector6<f64>>()
+            / n as f64;
+        mean = perturb_left(&mean, &d);
+    }
+    // Corners seen in every frame, averaged per index.
+    let mut sums: BTreeMap<[u32; 2], (Vector2<f64>, usize)> = BTreeMap::new();
+    for f in frames {
+        for c in &f.board.corners {
+            let e = sums.entry(c.index).or_insert((Vector2::zeros(), 0));
+            e.0 += c.pixel;
+            e.1 += 1;
+        }
+    }
+    let means: BTreeMap<[u32; 2], Vector2<f64>> = sums
+        .into_iter()
+        .filter(|(_, (_, k))| *k == n)
+        .map(|(i, (s, k))| (i, s / k as f64))
+        .collect();
+    if n < 2 || means.len() < MIN_AVERAGED_CORNERS {
+        return Some(best_frame());
+    }
+    let mut scatter = 0.0;
+    for f in frames {
+        for c in &f.board.corners {
+            if let Some(m) = means.get(&c.index) {
+                scatter += (c.pixel - m).norm_squared();
+            }
+        }
+    }
+    let s2 = scatter / (2 * means.len() * (n - 1)) as f64;
+    let sigma2 = frames
+        .iter()
+        .map(|f| f.board.pose.sigma_px * f.board.pose.sigma_px)
+        .sum::<f64>()
+        / n as f64;
+    if sigma2 <= 0.0 || !sigma2.is_finite() {
+        return Some(best_frame());
+    }
+    let sigma_mean2 = (sigma2 - s2).max(systematic_fraction * sigma2) + s2 / n as f64;
+    let covariance = frames
+        .iter()
+        .map(|f| f.board.pose.covariance)
+        .sum::<Matrix6<f64>>()
+        / n as f64
+        * (sigma_mean2 / sigma2);
+    Some(AveragedCamera {
+        corners: means
+            .into_iter()
+            .map(|(index, pixel)| Corner { index, pixel })
+            .collect(),
+        sigma_px: sigma_mean2.sqrt(),
+        camera_from_board: mean,
+        covariance,
+    })
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,482 @@
+//! Hold tracker on synthetic streams with known truth: a motion timeline of holds (with hand
+//! tremor) and moves, a 30 fps camera through the real planar PnP, a 10 Hz 128-beam LiDAR
+//! ray-cast column by column at each column's time, a drifting LiDAR clock with exponential
+//! network delays, dropouts in both sensors.
+
+use super::*;
+use crate::camera::Projection;
+use crate::camera::pnp::{PixelNoise, estimate_board_pose};
+use crate::solve::model::{MIN_BEAM_INCIDENCE_COS, inside_outline};
+use crate::solve::pairing::ScanBoard;
+use crate::solve::synth::{
+    BeamModel, PinholeCamera, SceneConfig, SynthRng, a3_board, random_extrinsic, simulate,
+};
+
+const HOST_T0_NS: u64 = 1_780_000_000_000_000_000;
+const FRAME_PERIOD_NS: u64 = 33_333_333;
+const SCAN_PERIOD_NS: u64 = 100_000_000;
+const COLUMNS: usize = 1024;
+const COLUMNS_PER_PACKET: usize = 16;
+const SIGMA_PX: f64 = 0.2;
+const SIGMA_RANGE_M: f64 = 0.01;
+const MIN_DELAY_NS: f64 = 200_000.0;
+const MEAN_EXTRA_DELAY_NS: f64 = 300_000.0;
+const DRIFT: f64 = 50e-6;
+/// Tremor amplitudes per axis (a steady hand): 0.4 mm and 0.02°.
+const TREMOR_M: f64 = 0.0004;
+const TREMOR_RAD: f64 = 0.00035;
+
+#[derive(Debug, Clone)]
+struct Segment {
+    start_ns: u64,
+    end_ns: u64,
+    from: Isometry3<f64>,
+    to: Isometry3<f64>,
+    hold: bool,
+}
+
+struct Timeline {
+    segments: Vec<Segment>,
+    tremor_phase: [f64; 6],
+    tremor_hz: [f64; 6],
+}
+
+impl Timeline {
+    fn pose(&self, t_ns: u64) -> Option<Isometry3<f64>> {
+        let s = self
+            .segments
+            .iter()
+            .find(|s| t_ns >= s.start_ns && t_ns < s.end_ns)?;
+        if s.hold {
+            let ts = (t_ns - HOST_T0_NS) as f64 * 1e-9;
+            let mut d = Vector6::zeros();
+            for k in 0..6 {
+                let amp = if k < 3 { TREMOR_RAD } else { TREMOR_M };
+                d[k] = amp
+                    * (2.0 * std::f64::consts::PI * self.tremor_hz[k] * ts + self.tremor_phase[k])
+                        .sin();
+            }
+            // Tremor about the board's own origin (a hand shakes the board, not the camera).
+            Some(s.from * perturb_left(&Isometry3::identity(), &d))
+        } else {
+            let u = (t_ns - s.start_ns) as f64 / (s.end_ns - s.start_ns) as f64;
+            let e = u * u * (3.0 - 2.0 * u);
+            Some(perturb_left(&s.from, &(left_delta(&s.from, &s.to) * e)))
+        }
+    }
+}
+
+struct Stream {
+    camera: Vec<CameraDetection>,
+    /// (arrival ns, scan, every packet of it).
+    scans: Vec<(u64, LidarBoardScan, Vec<PacketTime>)>,
+    holds: Vec<Segment>,
+    camera_from_lidar: Isometry3<f64>,
+    sensor_s0: u64,
+    offset0_ns: i128,
+}
+
+impl Stream {
+    fn true_offset(&self, sensor_ns: u64) -> i128 {
+        self.offset0_ns + (DRIFT * (sensor_ns - self.sensor_s0) as f64) as i128
+    }
+}
+
+fn project_corners(
+    camera: &PinholeCamera,
+    pose: &Isometry3<f64>,
+    rng: &mut SynthRng,
+) -> Option<Vec<Corner>> {
+    let board = a3_board();
+    let [w, h] = camera.image_size();
+    let mut out = Vec::new();
+    for r in 0..board.inner_corners[1] {
+        for c in 0..board.inner_corners[0] {
+            let uv = camera.project(&(pose * board.corner(c, r)).coords)?;
+            if uv.x < 10.0
+                || uv.y < 10.0
+                || uv.x > f64::from(w) - 11.0
+                || uv.y > f64::from(h) - 11.0
+            {
+                return None;
+            }
+            out.push(Corner {
+                index: [c as u32, r as u32],
+                pixel: uv + Vector2::new(rng.normal(), rng.normal()) * SIGMA_PX,
+            });
+        }
+    }
+    Some(out)
+}
+
+fn detect(camera: &PinholeCamera, pose: &Isometry3<f64>, rng: &mut SynthRng) -> Option<FrameBoard> {
+    let corners = project_corners(camera, pose, rng)?;
+    let board = a3_board();
+    let points: Vec<Point3<f64>> = corners
+        .iter()
+        .map(|c| board.corner(c.index[0] as usize, c.index[1] as usize))
+        .collect();
+    let pixels: Vec<Vector2<f64>> = corners.iter().map(|c| c.pixel).collect();
+    let pose = estimate_board_pose(camera, &points, &pixels, PixelNoise::SigmaPx(SIGMA_PX)).ok()?;
+    Some(FrameBoard { corners, pose })
+}
+
+/// Ray-casts one column at the board pose of that column's time.
+fn cast_column(
+    beams: &BeamModel,
+    column: usize,
+    lidar_from_board: &Isometry3<f64>,
+    rng: &mut SynthRng,
+    out: &mut Vec<LidarPoint>,
+) -> bool {
+    let outline = a3_board().outline();
+    let n = lidar_from_board.rotation * Vector3::z();
+    let d = n.dot(&lidar_from_board.translation.vector);
+    let board_from_lidar = lidar_from_board.inverse();
+    let a = beams.azimuth(column);
+    let mut hit = false;
+    for &alt in &beams.altitudes_rad {
+        let (o, b) = beams.beam(alt, a);
+        let c = n.dot(&b);
+        if c.abs() < MIN_BEAM_INCIDENCE_COS {
+            continue;
+        }
+        let rho = (d - n.dot(&o)) / c;
+        if rho <= 0.0 {
+            continue;
+        }
+        if !inside_outline(
+            &(board_from_lidar * Point3::from(o + b * rho)),
+            &outline,
+            0.0,
+        ) {
+            continue;
+        }
+        let range = rho + rng.normal() * SIGMA_RANGE_M;
+        out.push(LidarPoint {
+            p_in_lidar: o + b * range,
+            beam_origin_in_lidar: o,
+            beam_direction_in_lidar: b,
+            range_m: range,
+        });
+        hit = true;
+    }
+    hit
+}
+
+/// Holds of 1–3 s, moves of 0.5–2 s between them, from the solver's synthetic scene poses.
+fn make_stream(seed: u64, holds: usize, hold_s: [f64; 2]) -> Stream {
+    let mut rng = SynthRng::new(seed);
+    let camera = PinholeCamera::default_automotive();
+    let truth = random_extrinsic(&mut rng);
+    let cfg = SceneConfig {
+        poses: holds,
+        distance_m: [1.0, 3.0],
+        ..SceneConfig::a3_default()
+    };
+    let scene = simulate(&cfg, &camera, &truth, &mut rng).unwrap();
+    let mut segments = Vec::new();
+    let mut t = HOST_T0_NS;
+    let poses = &scene.camera_from_board;
+    for (i, pose) in poses.iter().enumerate() {
+        let dur = (rng.range(hold_s[0], hold_s[1]) * 1e9) as u64;
+        segments.push(Segment {
+            start_ns: t,
+            end_ns: t + dur,
+            from: *pose,
+            to: *pose,
+            hold: true,
+        });
+        t += dur;
+        let next = poses.get(i + 1).unwrap_or(&poses[0]);
+        let dur = (rng.range(0.5, 2.0) * 1e9) as u64;
+        segments.push(Segment {
+            start_ns: t,
+            end_ns: t + dur,
+            from: *pose,
+            to: *next,
+            hold: false,
+        });
+        t += dur;
+    }
+    let end = t;
+    let timeline = Timeline {
+        segments: segments.clone(),
+        tremor_phase: std::array::from_fn(|_| rng.range(0.0, std::f64::consts::TAU)),
+        tremor_hz: std::array::from_fn(|_| rng.range(6.0, 12.0)),
+    };
+    // Camera: 30 fps with a little jitter, 5 % of frames without a detection.
+    let mut camera_frames = Vec::new();
+    let mut tf = HOST_T0_NS;
+    while tf < end {
+        let t_frame = tf + (rng.uniform() * 1e6) as u64;
+        let board = match timeline.pose(t_frame) {
+            Some(p) if rng.uniform() > 0.05 => detect(&camera, &p, &mut rng),
+            _ => None,
+        };
+        camera_frames.push(CameraDetection {
+            host_time_ns: t_frame,
+            board,
+        });
+        tf += FRAME_PERIOD_NS;
+    }
+    // LiDAR: the sensor clock started a while ago; host = sensor + offset0 + drift·(s − s0).
+    let sensor_s0 = (rng.range(5.0, 5000.0) * 1e9) as u64;
+    let offset0_ns = i128::from(HOST_T0_NS) - i128::from(sensor_s0) + rng.range(-1e7, 1e7) as i128;
+    let host_of = |s: u64| -> u64 {
+        (i128::from(s) + offset0_ns + (DRIFT * (s - sensor_s0) as f64) as i128) as u64
+    };
+    let beams = BeamModel::ouster_like_128();
+    let column_ns = SCAN_PERIOD_NS as f64 / COLUMNS as f64;
+    let mut scans = Vec::new();
+    let mut s_scan = sensor_s0;
+    while host_of(s_scan) < end {
+        let col_sensor = |c: usize| s_scan + (c as f64 * column_ns) as u64;
+        // Columns near the board: those whose azimuth is within 25° of the board centre's at
+        // mid-scan (the A3 sheet spans < 25° from 1 m).
+        let mid = timeline.pose(host_of(col_sensor(COLUMNS / 2)));
+        let mut points = Vec::new();
+        let mut cols = Vec::new();
+        if let Some(mid) = mid {
+            let centre = truth.inverse() * (mid * Point3::new(0.14, 0.08, 0.0));
+            let az = centre.y.atan2(centre.x);
+            for c in 0..COLUMNS {
+                let da = (beams.azimuth(c) - az + std::f64::consts::PI)
+                    .rem_euclid(2.0 * std::f64::consts::PI)
+                    - std::f64::consts::PI;
+                if da.abs() > 25_f64.to_radians() {
+                    continue;
+                }
+                let Some(pose) = timeline.pose(host_of(col_sensor(c))) else {
+                    continue;
+                };
+                if cast_column(&beams, c, &(truth.inverse() * pose), &mut rng, &mut points) {
+                    cols.push(col_sensor(c));
+                }
+            }
+        }
+        let packets: Vec<PacketTime> = (0..COLUMNS / COLUMNS_PER_PACKET)
+            .map(|p| {
+                let s = col_sensor(p * COLUMNS_PER_PACKET + COLUMNS_PER_PACKET - 1);
+                let delay = MIN_DELAY_NS - MEAN_EXTRA_DELAY_NS * (1.0 - rng.uniform()).ln();
+                let spike = if rng.uniform() < 0.01 {
+                    rng.range(5e6, 50e6)
+                } else {
+                    0.0
+                };
+                PacketTime {
+                    sensor_ns: s,
+                    host_ns: host_of(s) + (delay + spike) as u64,
+                }
+            })
+            .collect();
+        // 3 % of scans lose the board in the extractor.
+        let board = (points.len() >= 3 && rng.uniform() > 0.03)
+            .then(|| fit_lidar_plane(&points, SIGMA_RANGE_M))
+            .flatten()
+            .map(|plane| ScanBoard {
+                column_sensor_ns: cols,
+                points,
+                edge_points: Vec::new(),
+                plane,
+                sigma_range_m: SIGMA_RANGE_M,
+            });
+        let (Some(first), Some(last)) = (packets.first().copied(), packets.last().copied()) else {
+            unreachable!()
+        };
+        // The extractor hands the scan over 5 ms after its last packet.
+        scans.push((
+            last.host_ns + 5_000_000,
+            LidarBoardScan {
+                first_packet: first,
+                last_packet: last,
+                board,
+            },
+            packets,
+        ));
+        s_scan += SCAN_PERIOD_NS;
+    }
+    Stream {
+        camera: camera_frames,
+        scans,
+        holds: segments.into_iter().filter(|s| s.hold).collect(),
+        camera_from_lidar: truth,
+        sensor_s0,
+        offset0_ns,
+    }
+}
+
+/// Feeds both streams in arrival order; every packet goes to the clock before its scan.
+fn run_tracker(stream: &Stream, config: HoldConfig) -> (Vec<Observation>, HoldTracker) {
+    let mut tracker = HoldTracker::new(&a3_board(), config);
+    let mut out = Vec::new();
+    let mut scans = stream.scans.iter().peekable();
+    for frame in &stream.camera {
+        while let Some((arrival, scan, packets)) = scans.peek() {
+            if *arrival > frame.host_time_ns {
+                break;
+            }
+            for p in packets {
+                tracker.observe_packet(*p);
+            }
+            out.extend(tracker.push_scan(scan.clone()));
+            scans.next();
+        }
+        out.extend(tracker.push_camera(frame.clone()));
+    }
+    for (_, scan, packets) in scans {
+        for p in packets {
+            tracker.observe_packet(*p);
+        }
+        out.extend(tracker.push_scan(scan.clone()));
+    }
+    out.extend(tracker.finish());
+    (out, tracker)
+}
+
+/// `eᵀ Σ⁻¹ e` for a 6-vector.
+fn nees6(e: &Vector6<f64>, cov: &Matrix6<f64>) -> f64 {
+    e.dot(&(cov.try_inverse().unwrap() * e))
+}
+
+#[test]
+fn one_observation_per_hold_matching_the_truth() {
+    let mut camera_nees = Vec::new();
+    let mut lidar_nees = Vec::new();
+    let mut sigma_ratio = Vec::new();
+    for seed in 0..12u64 {
+        let stream = make_stream(seed, 4, [1.0, 3.0]);
+        let (obs, tracker) = run_tracker(&stream, HoldConfig::default());
+        if obs.len() != stream.holds.len() {
+            for o in &obs {
+                eprintln!("obs at {:.3}", (o.host_time_ns - HOST_T0_NS) as f64 * 1e-9);
+            }
+            for h in &stream.holds {
+                eprintln!(
+                    "hold {:.3}..{:.3}",
+                    (h.start_ns - HOST_T0_NS) as f64 * 1e-9,
+                    (h.end_ns - HOST_T0_NS) as f64 * 1e-9
+                );
+            }
+        }
+        assert_eq!(
+            obs.len(),
+            stream.holds.len(),
+            "seed {seed}: {} observations for {} holds ({:?})",
+            obs.len(),
+            stream.holds.len(),
+            tracker.stats()
+        );
+        for (o, hold) in obs.iter().zip(&stream.holds) {
+            // Each observation lies inside its hold (so none came from a move).
+            assert!(
+                o.host_time_ns >= hold.start_ns && o.host_time_ns < hold.end_ns,
+                "seed {seed}: observation at {} outside its hold {}..{}",
+                o.host_time_ns,
+                hold.start_ns,
+                hold.end_ns
+            );
+            // Camera side: within its covariance of the hold's pose (tremor is zero-mean
+            // over the hold and well inside the allowance).
+            let e = left_delta(&hold.from, &o.camera_from_board);
+            camera_nees.push(nees6(&e, &o.camera_from_board_covariance));
+            sigma_ratio.push(o.sigma_px / SIGMA_PX);
+            // LiDAR side: the refitted plane against the true one, in the plane's tangent
+            // coordinates (two normal angles and d).
+            let lidar_from_board = stream.camera_from_lidar.inverse() * hold.from;
+            let n_true = lidar_from_board.rotation * Vector3::z();
+            let d_true = n_true.dot(&lidar_from_board.translation.vector);
+            let (n_true, d_true) = if d_true < 0.0 {
+                (-n_true, -d_true)
+            } else {
+                (n_true, d_true)
+            };
+            let p = &o.lidar_plane;
+            let (e1, e2) = crate::solve::plane::tangent_basis(&p.normal);
+            let r = Vector3::new(
+                (n_true - p.normal).dot(&e1),
+                (n_true - p.normal).dot(&e2),
+                d_true - p.d_m,
+            );
+            let mut m = nalgebra::Matrix4x3::zeros();
+            m.fixed_view_mut::<3, 1>(0, 0).copy_from(&e1);
+            m.fixed_view_mut::<3, 1>(0, 1).copy_from(&e2);
+            m.m43 = 1.0;
+            let cov3 = m.transpose() * p.covariance * m;
+            lidar_nees.push(r.dot(&(cov3.try_inverse().unwrap() * r)));
+        }
+        // The clock: within the minimum delay's scale of offset + delay_min at the end.
+        let last_sensor = stream.scans.last().unwrap().1.last_packet.sensor_ns;
+        let err = tracker.clock().offset_ns(last_sensor).unwrap() - stream.true_offset(last_sensor);
+        assert!(
+            (err as f64 - MIN_DELAY_NS).abs() < 0.25 * MIN_DELAY_NS,
+            "seed {seed}: offset error {err} ns (min delay {MIN_DELAY_NS} ns), drift {} ppm, steps {}, samples {}",
+            tracker.clock().drift_ppm(),
+            tracker.clock().steps_detected(),
+            tracker.clock().samples()
+        );
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let max = |v: &[f64]| v.iter().copied().fold(0.0, f64::max);
+    eprintln!(
+        "camera NEES/6 mean {:.2} max {:.2}; lidar NEES/3 mean {:.2} max {:.2}; σ_mean/σ mean {:.3}",
+        mean(&camera_nees) / 6.0,
+        max(&camera_nees) / 6.0,
+        mean(&lidar_nees) / 3.0,
+        max(&lidar_nees) / 3.0,
+        mean(&sigma_ratio)
+    );
+    // 99.99 % points of χ²₆ and χ²₃ per observation, and the means not above 1 by more than the
+    // tremor explains.
+    assert!(max(&camera_nees) < 27.9, "camera NEES {camera_nees:?}");
+    assert!(max(&lidar_nees) < 21.1, "lidar NEES {lidar_nees:?}");
+    assert!(
+        mean(&camera_nees) / 6.0 < 1.5,
+        "camera NEES {camera_nees:?}"
+    );
+    assert!(mean(&lidar_nees) / 3.0 < 1.5, "lidar NEES {lidar_nees:?}");
+    // Averaging did shrink the corner σ (30+ frames), but not below the systematic floor.
+    assert!(mean(&sigma_ratio) < 0.6);
+    assert!(
+        sigma_ratio
+            .iter()
+            .all(|&r| r >= HoldConfig::default().systematic_variance_fraction.sqrt() - 1e-12)
+    );
+}
+
+#[test]
+fn holds_shorter_than_the_minimum_give_nothing() {
+    for seed in 20..24u64 {
+        let stream = make_stream(seed, 3, [0.2, 0.4]);
+        let (obs, tracker) = run_tracker(&stream, HoldConfig::default());
+        assert!(obs.is_empty(), "seed {seed}: {:?}", tracker.stats());
+    }
+}
+
+#[test]
+fn a_hold_the_lidar_never_saw_gives_nothing() {
+    let mut stream = make_stream(30, 3, [1.0, 2.0]);
+    let hold = stream.holds[1].clone();
+    // The extractor lost the board for the whole second hold.
+    for (_, scan, _) in &mut stream.scans {
+        if scan.first_packet.host_ns > hold.start_ns - 200_000_000
+            && scan.last_packet.host_ns < hold.end_ns + 200_000_000
+        {
+            scan.board = None;
+        }
+    }
+    let (obs, tracker) = run_tracker(&stream, HoldConfig::default());
+    assert_eq!(obs.len(), 2, "{:?}", tracker.stats());
+    assert!(
+        obs.iter()
+            .all(|o| o.host_time_ns < hold.start_ns || o.host_time_ns > hold.end_ns)
+    );
+    assert_eq!(tracker.stats().holds_without_lidar, 1);
+}
+
+#[test]
+fn a_long_hold_gives_one_observation() {
+    let stream = make_stream(40, 2, [9.0, 10.0]);
+    let (obs, tracker) = run_tracker(&stream, HoldConfig::default());
+    assert_eq!(obs.len(), 2, "{:?}", tracker.stats());
+}
