@@ -418,6 +418,10 @@ mod tests {
                 step: None,
             };
             let (worst, est) = run(&clocks, seed, 90.0, 640.0, 5.0);
+            eprintln!(
+                "seed {seed}: worst |error − delay_min| {worst:.0} ns, drift {:.3} ppm",
+                est.drift_ppm()
+            );
             // The error is on the scale of the minimum delay: the envelope sits within a few µs
             // of offset + delay_min (the minimum of 640 exponential delays per window), far below
             // the 150 µs minimum delay itself.
@@ -448,6 +452,7 @@ mod tests {
             };
             // An upward step needs `step_confirm_windows` windows to be believed.
             let (worst, est) = run(&clocks, seed, 80.0, 640.0, 6.0);
+            eprintln!("step {step_ns} ns: worst |error − delay_min| {worst:.0} ns");
             assert!(
                 worst < 0.2 * MIN_DELAY_NS,
                 "step {step_ns}: worst {worst} ns"
@@ -478,6 +483,32 @@ mod tests {
             }
         }
         assert_eq!(est.steps_detected(), 0);
+    }
+
+    #[test]
+    fn late_packets_are_ignored_and_a_reboot_restarts() {
+        let mut est = ClockOffsetEstimator::default();
+        let offset: u64 = 1_780_000_000_000_000_000;
+        let mut rng = SynthRng::new(11);
+        let mut delay = || (MIN_DELAY_NS - MEAN_EXTRA_DELAY_NS * (1.0 - rng.uniform()).ln()) as u64;
+        for k in 0..(10 * 640u64) {
+            let sensor = 50_000_000_000 + k * 1_562_500;
+            est.push(sensor, sensor + offset + delay());
+            // Every tenth packet is also seen again 1.5 s late (reordered, or fed twice).
+            if k % 10 == 0 && k > 1000 {
+                let old = sensor - 1_500_000_000;
+                est.push(old, old + offset + delay() + 1_500_000_000);
+            }
+        }
+        assert_eq!(est.steps_detected(), 0);
+        // The sensor reboots: its clock restarts near zero, the offset jumps by 50 s.
+        for k in 0..(10 * 640u64) {
+            let sensor = 1_000_000 + k * 1_562_500;
+            est.push(sensor, sensor + offset + 50_000_000_000 + delay());
+        }
+        assert_eq!(est.steps_detected(), 1);
+        let e = est.offset_ns(10_000_000_000).unwrap() - i128::from(offset + 50_000_000_000);
+        assert!((e as f64 - MIN_DELAY_NS).abs() < 0.2 * MIN_DELAY_NS, "{e}");
     }
 
     #[test]

@@ -344,6 +344,7 @@ fn one_observation_per_hold_matching_the_truth() {
     let mut camera_nees = Vec::new();
     let mut lidar_nees = Vec::new();
     let mut sigma_ratio = Vec::new();
+    let mut straddling = 0;
     for seed in 0..12u64 {
         let stream = make_stream(seed, 4, [1.0, 3.0]);
         let (obs, tracker) = run_tracker(&stream, HoldConfig::default());
@@ -405,6 +406,7 @@ fn one_observation_per_hold_matching_the_truth() {
             let cov3 = m.transpose() * p.covariance * m;
             lidar_nees.push(r.dot(&(cov3.try_inverse().unwrap() * r)));
         }
+        straddling += tracker.stats().scans_straddling_motion;
         // The clock: within the minimum delay's scale of offset + delay_min at the end.
         let last_sensor = stream.scans.last().unwrap().1.last_packet.sensor_ns;
         let err = tracker.clock().offset_ns(last_sensor).unwrap() - stream.true_offset(last_sensor);
@@ -426,6 +428,9 @@ fn one_observation_per_hold_matching_the_truth() {
         max(&lidar_nees) / 3.0,
         mean(&sigma_ratio)
     );
+    // Scans during motion at the holds' ends were met and left out (the LiDAR NEES below
+    // shows they were not used).
+    assert!(straddling > 0);
     // 99.99 % points of χ²₆ and χ²₃ per observation, and the means not above 1 by more than the
     // tremor explains.
     assert!(max(&camera_nees) < 27.9, "camera NEES {camera_nees:?}");
@@ -479,4 +484,59 @@ fn a_long_hold_gives_one_observation() {
     let stream = make_stream(40, 2, [9.0, 10.0]);
     let (obs, tracker) = run_tracker(&stream, HoldConfig::default());
     assert_eq!(obs.len(), 2, "{:?}", tracker.stats());
+}
+
+/// A frame of the board with the given corner pixels and a PnP on them.
+fn frame_with(camera: &PinholeCamera, t_ns: u64, corners: Vec<Corner>) -> TimedFrame {
+    let board = a3_board();
+    let points: Vec<Point3<f64>> = corners
+        .iter()
+        .map(|c| board.corner(c.index[0] as usize, c.index[1] as usize))
+        .collect();
+    let pixels: Vec<Vector2<f64>> = corners.iter().map(|c| c.pixel).collect();
+    let pose =
+        estimate_board_pose(camera, &points, &pixels, PixelNoise::SigmaPx(SIGMA_PX)).unwrap();
+    TimedFrame {
+        t_ns,
+        board: FrameBoard { corners, pose },
+    }
+}
+
+#[test]
+fn averaging_shrinks_only_the_noise_that_changes_between_frames() {
+    let camera = PinholeCamera::default_automotive();
+    let pose = Isometry3::new(
+        Vector3::new(-0.14, -0.08, 2.0),
+        Vector3::new(0.3, -0.2, 0.05),
+    );
+    let floor = HoldConfig::default().systematic_variance_fraction;
+    for seed in 0..6u64 {
+        let mut rng = SynthRng::new(500 + seed);
+        // Fully systematic: the detector makes the same error in every frame.
+        let fixed = project_corners(&camera, &pose, &mut rng).unwrap();
+        let same: Vec<TimedFrame> = (0..30)
+            .map(|k| frame_with(&camera, k * FRAME_PERIOD_NS, fixed.clone()))
+            .collect();
+        let refs: Vec<&TimedFrame> = same.iter().collect();
+        let avg = average_frames(&refs, floor).unwrap();
+        assert!((avg.sigma_px - SIGMA_PX).abs() < 1e-9, "{}", avg.sigma_px);
+        // Independent per frame: σ²/N plus the systematic floor.
+        let fresh: Vec<TimedFrame> = (0..30)
+            .map(|k| {
+                let c = project_corners(&camera, &pose, &mut rng).unwrap();
+                frame_with(&camera, k * FRAME_PERIOD_NS, c)
+            })
+            .collect();
+        let refs: Vec<&TimedFrame> = fresh.iter().collect();
+        let avg = average_frames(&refs, floor).unwrap();
+        let expected = SIGMA_PX * (floor + 1.0 / 30.0).sqrt();
+        assert!(
+            (avg.sigma_px / expected - 1.0).abs() < 0.15,
+            "seed {seed}: σ_mean {} expected ≈ {expected}",
+            avg.sigma_px
+        );
+        // The mean pose is closer to the truth than a typical frame, within its covariance.
+        let e = left_delta(&pose, &avg.camera_from_board);
+        assert!(nees6(&e, &avg.covariance) < 22.5, "seed {seed}");
+    }
 }
