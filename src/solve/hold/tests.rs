@@ -540,3 +540,34 @@ fn averaging_shrinks_only_the_noise_that_changes_between_frames() {
         assert!(nees6(&e, &avg.covariance) < 22.5, "seed {seed}");
     }
 }
+
+/// End to end: the tracker's observations through the closed form and the ML adjustment give
+/// the true extrinsic within the reported covariance. (The ML re-estimates the corner noise at
+/// ≈ 0.4× the observations' σ here: the simulated corner noise is independent per frame, so the
+/// systematic floor of `average_frames` is conservative for it.)
+#[test]
+fn observations_from_streams_solve_to_the_true_extrinsic() {
+    use crate::solve::closed_form::closed_form;
+    use crate::solve::ml::{MlConfig, solve_ml};
+    let camera = PinholeCamera::default_automotive();
+    let mut nees = Vec::new();
+    for seed in 60..64u64 {
+        let stream = make_stream(seed, 8, [1.0, 2.0]);
+        let (obs, tracker) = run_tracker(&stream, HoldConfig::default());
+        assert_eq!(obs.len(), 8, "seed {seed}: {:?}", tracker.stats());
+        let start = closed_form(&obs).unwrap();
+        let ml = solve_ml(&camera, &a3_board(), &obs, &start, &MlConfig::default()).unwrap();
+        let e = left_delta(&stream.camera_from_lidar, &ml.camera_from_lidar);
+        let n = nees6(&e, &ml.covariance);
+        eprintln!(
+            "seed {seed}: rot err {:.4}°, trans err {:.2} mm, NEES/6 {:.2}, noise factors cam {:.2} lidar {:.2}",
+            e.fixed_rows::<3>(0).norm().to_degrees(),
+            e.fixed_rows::<3>(3).norm() * 1e3,
+            n / 6.0,
+            ml.camera_noise_factor,
+            ml.lidar_noise_factor
+        );
+        nees.push(n);
+    }
+    assert!(nees.iter().all(|&n| n < 27.9), "{nees:?}");
+}
