@@ -45,6 +45,8 @@ enum Bench {
     Camera(cli::bench_camera::Args),
     /// LiDAR board extraction: ms per scan on one core.
     Extract(cli::bench_extract::Args),
+    /// Estimator accuracy on simulated scenes: error, bound, ratio, reported σ, solve time.
+    Accuracy(cli::bench_accuracy::Args),
 }
 
 fn main() -> ExitCode {
@@ -64,6 +66,7 @@ fn main() -> ExitCode {
         Command::Bench(Bench::Camera(a)) => cli::bench_camera::run(a),
         Command::Bench(Bench::Extract(a)) => cli::bench_extract::run(a),
         Command::Export(a) => cli::export::run(a),
+        Command::Bench(Bench::Accuracy(a)) => cli::bench_accuracy::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -15,9 +15,11 @@ pub mod bench;
 pub mod bound;
 pub mod closed_form;
 pub mod coverage;
+pub mod hold;
 pub mod ml;
 pub mod model;
 pub mod observation;
+pub mod pairing;
 pub mod plane;
 pub mod synth;
 
