@@ -30,4 +30,5 @@ pub mod camera;
 pub mod cli;
 pub mod geometry;
 pub mod lidar;
+pub mod sim;
 pub mod solve;

@@ -1,6 +1,8 @@
 //! The calibration board: its geometry (from `board.toml`, DESIGN.md) and, in submodules, finding it
 //! in camera images.
 
+pub mod detect;
+
 use nalgebra::{Point2, Point3};
 use serde::Deserialize;
 use std::path::Path;

@@ -1,10 +1,430 @@
-//! `planecal bench board`.
+//! `planecal bench board`: checkerboard detection time per image and corner error, on the shared
+//! real images and on renders with exact truth, against OpenCV (the reference times shipped with the
+//! data and, with `--opencv-python`, OpenCV timed on this machine in the same run).
+
+use crate::board::Board;
+use crate::board::detect::{self, Detection, DetectorConfig, GreyImage};
+use crate::camera::CameraModel;
+use crate::sim::render::{self, Appearance, Scene};
+use anyhow::Context;
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 /// Arguments of `planecal bench board`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// The shared checkerboard data folder (default: `../shared/data/checkerboards` beside the
+    /// workspace, else `/work/shared/data/checkerboards`).
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Timed runs per image (the median is reported).
+    #[arg(long, default_value_t = 7)]
+    pub repeats: usize,
+    /// A Python interpreter with `opencv-python-headless` and numpy: OpenCV is then timed on the
+    /// same images (and renders) in this run, on this machine.
+    #[arg(long)]
+    pub opencv_python: Option<PathBuf>,
+}
 
-/// Runs the subcommand.
-pub fn run(_args: &Args) -> anyhow::Result<()> {
-    anyhow::bail!("bench board is not built yet")
+/// The checkerboard folder of the shared data.
+pub fn shared_checkerboards() -> PathBuf {
+    let beside = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/checkerboards");
+    if beside.is_dir() {
+        beside
+    } else {
+        PathBuf::from("/work/shared/data/checkerboards")
+    }
+}
+
+/// The board of the OpenCV sample images: 9 × 6 inner corners, 25 mm.
+pub fn opencv_sample_board() -> Board {
+    Board {
+        inner_corners: [9, 6],
+        square_m: 0.025,
+        outline_m: None,
+    }
+}
+
+/// The ACFR board: 5 × 7 inner corners, 95 mm squares, 610 × 850 mm (squares centred).
+pub fn acfr_board() -> Board {
+    let s = 0.095;
+    let (mx, my) = ((0.610 - 6.0 * s) / 2.0, (0.850 - 8.0 * s) / 2.0);
+    Board {
+        inner_corners: [5, 7],
+        square_m: s,
+        outline_m: Some([-s - mx, -s - my, 5.0 * s + mx, 7.0 * s + my]),
+    }
+}
+
+/// The DESIGN.md A3 board.
+pub fn a3_board() -> Board {
+    Board {
+        inner_corners: [8, 5],
+        square_m: 0.040,
+        outline_m: Some([-0.070, -0.0685, 0.350, 0.2285]),
+    }
+}
+
+struct Case {
+    name: String,
+    image: GreyImage,
+    board: Board,
+    /// Reference corners (OpenCV classic + cornerSubPix from the JSON, or the render's truth).
+    truth: Option<Vec<[f64; 2]>>,
+    truth_is_exact: bool,
+    reference_ms: Option<(f64, f64)>,
+}
+
+const OPENCV_SCRIPT: &str = r#"
+import sys, json, time, cv2, numpy as np
+cv2.setNumThreads(2)
+out = {}
+for line in sys.stdin:
+    path, cols, rows = line.split()
+    img = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
+    ps = (int(cols), int(rows))
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.001)
+    def classic():
+        ok, c = cv2.findChessboardCorners(img, ps, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+        if ok:
+            c = cv2.cornerSubPix(img, c, (11, 11), (-1, -1), crit)
+        return ok, c
+    def sb():
+        return cv2.findChessboardCornersSB(img, ps)
+    res = {}
+    for name, f in (("classic", classic), ("sb", sb)):
+        ts = []
+        for _ in range(3):
+            t = time.perf_counter(); ok, c = f(); ts.append((time.perf_counter() - t) * 1e3)
+        ts.sort()
+        res[name] = {"found": bool(ok), "ms": ts[1], "corners": c.reshape(-1, 2).tolist() if ok else []}
+    out[path] = res
+json.dump(out, sys.stdout)
+"#;
+
+/// Runs the benchmark.
+pub fn run(args: &Args) -> anyhow::Result<()> {
+    let data = args.data.clone().unwrap_or_else(shared_checkerboards);
+    let mut cases = shared_cases(&data)?;
+    cases.extend(render_cases()?);
+    let cfg = DetectorConfig::default();
+    let repeats = args.repeats.max(1);
+    let tmp = tempfile_dir()?;
+    let opencv = match &args.opencv_python {
+        Some(py) => Some(run_opencv(py, &cases, &tmp)?),
+        None => None,
+    };
+    let mut stdout = std::io::stdout().lock();
+    writeln!(
+        stdout,
+        "{:<28} {:>5} {:>5} {:>8} {:>9} {:>9} {:>7} {:>7} {:>9} {:>9} {:>8} {:>8}",
+        "image",
+        "found",
+        "n",
+        "ms",
+        "ref_cls",
+        "ref_SB",
+        "vsCls",
+        "vsSB",
+        "rms_px",
+        "ocv_rms",
+        "ocv_ms",
+        "ocvSB_ms"
+    )?;
+    let (mut sum_ours, mut sum_cls, mut sum_sb) = (0.0, 0.0, 0.0);
+    for case in &cases {
+        let view = case.image.view()?;
+        let mut times = Vec::with_capacity(repeats);
+        let mut last: Option<Detection> = None;
+        for _ in 0..repeats {
+            let t0 = Instant::now();
+            last = detect::detect(&view, &case.board, &cfg)?;
+            times.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+        times.sort_by(f64::total_cmp);
+        let ms = times.get(times.len() / 2).copied().unwrap_or(0.0);
+        let n = last.as_ref().map_or(0, |d| d.corners.len());
+        let rms = match (&last, &case.truth) {
+            (Some(d), Some(t)) => corner_rms(d, t, &case.board),
+            _ => None,
+        };
+        let ocv = opencv.as_ref().and_then(|o| o.get(&case.name));
+        let (ocv_ms, ocv_sb_ms, ocv_rms) = match ocv {
+            Some(r) => (
+                Some(r.classic_ms),
+                Some(r.sb_ms),
+                match (&r.classic_corners, &case.truth) {
+                    (Some(c), Some(t)) if case.truth_is_exact => nearest_rms(c, t),
+                    _ => None,
+                },
+            ),
+            None => (None, None, None),
+        };
+        // Ratios against the same-machine OpenCV run when there is one, else the shipped times.
+        let (cls, sb) = match (ocv_ms, ocv_sb_ms, case.reference_ms) {
+            (Some(a), Some(b), _) => (Some(a), Some(b)),
+            (_, _, Some((a, b))) => (Some(a), Some(b)),
+            _ => (None, None),
+        };
+        if let (Some(a), Some(b)) = (cls, sb) {
+            sum_ours += ms;
+            sum_cls += a;
+            sum_sb += b;
+        }
+        let f = |v: Option<f64>, p: usize| v.map_or("-".to_string(), |x| format!("{x:.p$}"));
+        writeln!(
+            stdout,
+            "{:<28} {:>5} {:>5} {:>8.2} {:>9} {:>9} {:>7} {:>7} {:>9} {:>9} {:>8} {:>8}",
+            case.name,
+            last.is_some(),
+            n,
+            ms,
+            f(case.reference_ms.map(|r| r.0), 2),
+            f(case.reference_ms.map(|r| r.1), 2),
+            f(cls.map(|c| c / ms), 2),
+            f(sb.map(|s| s / ms), 2),
+            f(rms, 3),
+            f(ocv_rms, 3),
+            f(ocv_ms, 2),
+            f(ocv_sb_ms, 2),
+        )?;
+    }
+    writeln!(
+        stdout,
+        "\ntotal: ours {sum_ours:.1} ms, OpenCV classic+cornerSubPix {sum_cls:.1} ms ({:.2}x ours), \
+         findChessboardCornersSB {sum_sb:.1} ms ({:.2}x ours); reference = {}",
+        sum_cls / sum_ours.max(1e-9),
+        sum_sb / sum_ours.max(1e-9),
+        if opencv.is_some() {
+            "OpenCV timed in this run"
+        } else {
+            "times shipped in opencv_reference_corners.json (2-core machine)"
+        }
+    )?;
+    writeln!(
+        stdout,
+        "columns: ms = our median; ref_* = shipped OpenCV times; vsCls/vsSB = OpenCV time / ours; \
+         rms_px = our corners against the OpenCV classic+cornerSubPix corners (real images) or the \
+         exact truth (renders); ocv_rms = OpenCV classic+cornerSubPix against the exact truth"
+    )?;
+    let _ = std::fs::remove_dir_all(&tmp);
+    Ok(())
+}
+
+fn tempfile_dir() -> anyhow::Result<PathBuf> {
+    let dir = std::env::temp_dir().join(format!("planecal-bench-board-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    Ok(dir)
+}
+
+fn shared_cases(data: &Path) -> anyhow::Result<Vec<Case>> {
+    let ref_path = data.join("opencv_reference_corners.json");
+    let text = std::fs::read_to_string(&ref_path)
+        .with_context(|| format!("reading {}", ref_path.display()))?;
+    let json: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", ref_path.display()))?;
+    let images = json
+        .get("images")
+        .and_then(|v| v.as_object())
+        .with_context(|| format!("{}: no `images` object", ref_path.display()))?;
+    let mut out = Vec::new();
+    for (name, entry) in images {
+        let det = entry.get("detectors");
+        let get = |d: &str| det.and_then(|x| x.get(d));
+        let ms = |d: &str| {
+            get(d)
+                .and_then(|x| x.get("time_ms"))
+                .and_then(|v| v.as_f64())
+        };
+        let corners = get("findChessboardCorners+cornerSubPix")
+            .and_then(|x| x.get("corners"))
+            .and_then(|c| c.as_array())
+            .map(|a| {
+                a.iter()
+                    .filter_map(|p| Some([p.get(0)?.as_f64()?, p.get(1)?.as_f64()?]))
+                    .collect::<Vec<_>>()
+            })
+            .filter(|v| !v.is_empty());
+        let board = if name.starts_with("acfr") {
+            acfr_board()
+        } else {
+            opencv_sample_board()
+        };
+        let image = crate::cli::inspect_board::load_grey(&data.join(name))?;
+        out.push(Case {
+            name: name.clone(),
+            image,
+            board,
+            truth: corners,
+            truth_is_exact: false,
+            reference_ms: ms("findChessboardCorners+cornerSubPix")
+                .zip(ms("findChessboardCornersSB")),
+        });
+    }
+    Ok(out)
+}
+
+fn render_cases() -> anyhow::Result<Vec<Case>> {
+    let board = a3_board();
+    let mut out = Vec::new();
+    for (w, h, f) in [(1280u32, 800u32, 1000.0), (1920, 1200, 1500.0)] {
+        let lens = CameraModel::plumb_bob(
+            w,
+            h,
+            f,
+            f,
+            f64::from(w) / 2.0 - 0.3,
+            f64::from(h) / 2.0 + 0.2,
+            [-0.25, 0.08, 0.0005, -0.0003, -0.01],
+        )?;
+        for with_board in [true, false] {
+            let pose = Isometry3::from_parts(
+                Translation3::new(-0.12, -0.08, if with_board { 1.0 } else { -1.0 }),
+                UnitQuaternion::from_scaled_axis(Vector3::new(0.3, -0.25, 0.1)),
+            );
+            let look = Appearance {
+                noise_sigma: 2.0,
+                defocus_sigma_px: 0.8,
+                light_gradient: [0.4, -0.2],
+                vignetting: 0.2,
+                supersampling: 8,
+                seed: 7,
+                ..Appearance::default()
+            }
+            .with_random_clutter([w, h], 40, 25.0, 11);
+            let r = render::render(
+                &Scene {
+                    board: &board,
+                    camera_from_board: pose,
+                    lens: &lens,
+                },
+                &look,
+            )?;
+            let truth: Vec<[f64; 2]> = r
+                .corners
+                .iter()
+                .filter(|c| c.visible)
+                .filter_map(|c| c.pixel.map(|p| [p.x, p.y]))
+                .collect();
+            out.push(Case {
+                name: format!(
+                    "render {w}x{h} {}",
+                    if with_board { "board" } else { "empty" }
+                ),
+                image: r.image,
+                board: board.clone(),
+                truth: with_board.then_some(truth),
+                truth_is_exact: true,
+                reference_ms: None,
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// RMS distance from our corners to the reference corners, matched by nearest neighbour (the
+/// OpenCV ordering is one of two 180° turns of ours; nearest neighbour needs neither).
+fn corner_rms(d: &Detection, truth: &[[f64; 2]], _board: &Board) -> Option<f64> {
+    let ours: Vec<[f64; 2]> = d.corners.iter().map(|c| [c.pixel.x, c.pixel.y]).collect();
+    nearest_rms(&ours, truth)
+}
+
+fn nearest_rms(ours: &[[f64; 2]], truth: &[[f64; 2]]) -> Option<f64> {
+    if ours.is_empty() {
+        return None;
+    }
+    let mut acc = 0.0;
+    for p in ours {
+        let d2 = truth
+            .iter()
+            .map(|t| (t[0] - p[0]).powi(2) + (t[1] - p[1]).powi(2))
+            .fold(f64::INFINITY, f64::min);
+        acc += d2;
+    }
+    Some((acc / ours.len() as f64).sqrt())
+}
+
+struct OpenCvResult {
+    classic_ms: f64,
+    sb_ms: f64,
+    classic_corners: Option<Vec<[f64; 2]>>,
+}
+
+fn run_opencv(
+    python: &Path,
+    cases: &[Case],
+    tmp: &Path,
+) -> anyhow::Result<std::collections::HashMap<String, OpenCvResult>> {
+    let mut list = String::new();
+    let mut names = std::collections::HashMap::new();
+    for (k, case) in cases.iter().enumerate() {
+        let path = tmp.join(format!("case{k}.pgm"));
+        image::GrayImage::from_raw(
+            case.image.width as u32,
+            case.image.height as u32,
+            case.image.data.clone(),
+        )
+        .context("image buffer")?
+        .save(&path)
+        .with_context(|| format!("writing {}", path.display()))?;
+        list.push_str(&format!(
+            "{} {} {}\n",
+            path.display(),
+            case.board.inner_corners[0],
+            case.board.inner_corners[1]
+        ));
+        names.insert(path.display().to_string(), case.name.clone());
+    }
+    let mut child = std::process::Command::new(python)
+        .arg("-c")
+        .arg(OPENCV_SCRIPT)
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .with_context(|| format!("starting {}", python.display()))?;
+    child
+        .stdin
+        .take()
+        .context("python stdin")?
+        .write_all(list.as_bytes())?;
+    let output = child.wait_with_output()?;
+    anyhow::ensure!(
+        output.status.success(),
+        "{} failed (is opencv-python-headless installed?)",
+        python.display()
+    );
+    let json: serde_json::Value =
+        serde_json::from_slice(&output.stdout).context("parsing the OpenCV timings")?;
+    let mut out = std::collections::HashMap::new();
+    if let Some(obj) = json.as_object() {
+        for (path, v) in obj {
+            let Some(name) = names.get(path) else {
+                continue;
+            };
+            let ms = |k: &str| v.get(k).and_then(|x| x.get("ms")).and_then(|x| x.as_f64());
+            let corners = v
+                .get("classic")
+                .filter(|c| c.get("found").and_then(|f| f.as_bool()) == Some(true))
+                .and_then(|c| c.get("corners"))
+                .and_then(|c| c.as_array())
+                .map(|a| {
+                    a.iter()
+                        .filter_map(|p| Some([p.get(0)?.as_f64()?, p.get(1)?.as_f64()?]))
+                        .collect()
+                });
+            if let (Some(c), Some(s)) = (ms("classic"), ms("sb")) {
+                out.insert(
+                    name.clone(),
+                    OpenCvResult {
+                        classic_ms: c,
+                        sb_ms: s,
+                        classic_corners: corners,
+                    },
+                );
+            }
+        }
+    }
+    Ok(out)
 }

@@ -1,0 +1,237 @@
+//! Finding the checkerboard in an 8-bit grey image: inner corners with subpixel positions and their
+//! board indices [c, r], for whole and partial boards, without a lens model.
+//!
+//! Pipeline (each stage in its own file):
+//! 1. [`response`]: on a working level (the image, or a 2×/4× box-downsampled copy for large images),
+//!    the ChESS X-corner response (Bennett & Lasenby 2014) on a 16-sample ring, non-maximum
+//!    suppression, and for each candidate the two edge directions through it (sign changes of the
+//!    intensity on a ring).
+//! 2. [`grid`]: grid growing from seeds — a seed is a candidate with neighbours along both of its edge
+//!    directions and the diagonal; the grid grows cell by cell, each new corner predicted by
+//!    quadratic/linear extrapolation along rows and columns and by the parallelogram rule, so the
+//!    prediction follows strong barrel and fisheye distortion.
+//! 3. [`refine`]: subpixel refinement at full resolution by the gradient-orthogonality criterion
+//!    (as `cv::cornerSubPix`), with a window sized to the local square size.
+//! 4. [`label`]: validation (smoothness of rows and columns, alternating square colours) and labelling:
+//!    the rotation and offset of the detected grid on the board, from the colour of the squares
+//!    (which fixes the parity of c + r) and the board's outer edge (one more square, then the white
+//!    margin). A detection whose labelling is not unique is refused.
+//!
+//! # Labelling of 180°-symmetric boards
+//! A board whose inner-corner counts sum to an even number (e.g. 5 × 7 inner corners, 6 × 8 squares)
+//! looks the same turned by 180°, colours included; its labelling is defined only up to that turn. For
+//! such boards the detector returns the labelling in which corner (0, 0) is the higher in the image
+//! (smaller v; ties: smaller u) of the two candidates, and sets [`Detection::ambiguous_180`]. Boards
+//! with an odd sum (the project's 8 × 5, OpenCV's 9 × 6) are labelled uniquely: the square in the
+//! (+c, +r) quadrant of corner (c, r) is black when c + r is even (DESIGN.md).
+
+mod grid;
+mod label;
+mod refine;
+mod response;
+
+use crate::board::Board;
+use nalgebra::Vector2;
+
+/// A borrowed 8-bit grey image: `height` rows of `width` pixels, rows `stride` bytes apart.
+#[derive(Debug, Clone, Copy)]
+pub struct GreyView<'a> {
+    width: usize,
+    height: usize,
+    stride: usize,
+    data: &'a [u8],
+}
+
+/// Smallest image side the detector accepts, pixels.
+const MIN_IMAGE_SIDE_PX: usize = 16;
+
+/// Why an image was refused (not: why no board was found — that is `Ok(None)`).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DetectError {
+    /// The image is smaller than the detector can work on.
+    #[error("image {width}x{height} is too small (each side at least {min} px)")]
+    TooSmall {
+        width: usize,
+        height: usize,
+        min: usize,
+    },
+    /// The stride is smaller than the width.
+    #[error("stride {stride} is smaller than the width {width}")]
+    Stride { stride: usize, width: usize },
+    /// The buffer is too short for the given size and stride.
+    #[error(
+        "image buffer has {len} bytes, {needed} needed for {width}x{height} at stride {stride}"
+    )]
+    BufferTooShort {
+        len: usize,
+        needed: usize,
+        width: usize,
+        height: usize,
+        stride: usize,
+    },
+}
+
+impl<'a> GreyView<'a> {
+    /// A view of `data`, checked against the size and stride.
+    pub fn new(
+        width: usize,
+        height: usize,
+        stride: usize,
+        data: &'a [u8],
+    ) -> Result<Self, DetectError> {
+        if width < MIN_IMAGE_SIDE_PX || height < MIN_IMAGE_SIDE_PX {
+            return Err(DetectError::TooSmall {
+                width,
+                height,
+                min: MIN_IMAGE_SIDE_PX,
+            });
+        }
+        if stride < width {
+            return Err(DetectError::Stride { stride, width });
+        }
+        let needed = stride * (height - 1) + width;
+        if data.len() < needed {
+            return Err(DetectError::BufferTooShort {
+                len: data.len(),
+                needed,
+                width,
+                height,
+                stride,
+            });
+        }
+        Ok(GreyView {
+            width,
+            height,
+            stride,
+            data,
+        })
+    }
+
+    /// Width in pixels.
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    /// Height in pixels.
+    pub fn height(&self) -> usize {
+        self.height
+    }
+
+    /// Row `y` (`width` bytes), or an empty slice past the end.
+    pub fn row(&self, y: usize) -> &'a [u8] {
+        let start = y * self.stride;
+        self.data.get(start..start + self.width).unwrap_or(&[])
+    }
+}
+
+/// An owned 8-bit grey image, rows packed (stride = width).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct GreyImage {
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// `height` rows of `width` bytes.
+    pub data: Vec<u8>,
+}
+
+impl GreyImage {
+    /// The image as a view.
+    pub fn view(&self) -> Result<GreyView<'_>, DetectError> {
+        GreyView::new(self.width, self.height, self.width, &self.data)
+    }
+}
+
+/// Tuning of the detector. The defaults are meant to work on every camera; change them only with
+/// evidence.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DetectorConfig {
+    /// Images whose larger side exceeds this are searched on a 2× (or 4×) downsampled level; the
+    /// corners are always refined at full resolution.
+    pub max_working_side_px: usize,
+    /// Smallest grey-level contrast between black and white squares accepted.
+    pub min_contrast: f64,
+    /// Fewest corners a detection must have (a partial board with fewer is not reported).
+    pub min_corners: usize,
+    /// Most seeds tried before giving up (strongest responses first).
+    pub max_seeds: usize,
+}
+
+impl Default for DetectorConfig {
+    fn default() -> Self {
+        DetectorConfig {
+            max_working_side_px: 1100,
+            min_contrast: 20.0,
+            min_corners: 6,
+            max_seeds: 24,
+        }
+    }
+}
+
+/// One detected inner corner.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DetectedCorner {
+    /// Board index [c, r].
+    pub index: [usize; 2],
+    /// Subpixel position, pixels ((0, 0) = centre of the top-left pixel).
+    pub pixel: Vector2<f64>,
+    /// ChESS response at the working level (grey levels; larger is a clearer X-junction).
+    pub response: f64,
+    /// Estimated standard deviation of the position from the refinement's structure tensor and the
+    /// image noise, pixels: a relative quality figure, comparable between corners of one image.
+    pub sigma_px: f64,
+}
+
+/// A board found in an image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Detection {
+    /// The visible corners, sorted by (r, c).
+    pub corners: Vec<DetectedCorner>,
+    /// Whether every inner corner of the board was found.
+    pub complete: bool,
+    /// The board is 180°-symmetric and the labelling follows the convention in the module docs.
+    pub ambiguous_180: bool,
+    /// The print's colours are the opposite of DESIGN.md's (white square at the origin); only
+    /// whole boards are labelled then, and the turn follows the colours as if they were inverted.
+    pub opposite_colours: bool,
+    /// Black/white contrast of the board, grey levels.
+    pub contrast: f64,
+}
+
+/// Finds `board` in `image`. `Ok(None)`: no board, or no board whose labelling could be made sure of.
+pub fn detect(
+    image: &GreyView<'_>,
+    board: &Board,
+    config: &DetectorConfig,
+) -> Result<Option<Detection>, DetectError> {
+    let level = response::WorkingLevel::new(image, config.max_working_side_px);
+    let candidates = response::candidates(&level, config.min_contrast);
+    tracing::debug!(
+        candidates = candidates.len(),
+        scale = level.scale,
+        "checkerboard candidates"
+    );
+    if candidates.len() < config.min_corners {
+        return Ok(None);
+    }
+    let full = refine::FloatImage::from_view(image);
+    let grids = grid::grow_grids(
+        &candidates,
+        config.max_seeds,
+        config.min_corners,
+        board.corner_count(),
+    );
+    for g in grids {
+        let scaled = g.scaled(level.scale);
+        let Some(refined) = refine::refine_grid(&full, &scaled) else {
+            continue;
+        };
+        match label::validate_and_label(&full, &refined, board, config) {
+            Ok(det) => return Ok(Some(det)),
+            Err(reason) => {
+                tracing::debug!(%reason, corners = refined.len(), "grid refused");
+            }
+        }
+    }
+    Ok(None)
+}

@@ -1,0 +1,257 @@
+//! Subpixel corner refinement at full resolution: the gradient-orthogonality criterion of
+//! `cv::cornerSubPix` (Förstner & Gülch 1987): at the corner q, every image gradient g at x in the
+//! window is orthogonal to x − q, so q solves Σ w·g·gᵀ · q = Σ w·g·gᵀ · x.
+
+use super::GreyView;
+use super::grid::Grid;
+use nalgebra::{Matrix2, Vector2};
+use std::collections::HashMap;
+
+/// Refinement window half-size as a fraction of the local square size (stays inside the four squares
+/// around the corner), and its bounds in pixels.
+const WINDOW_FRAC_OF_STEP: f64 = 0.35;
+const MIN_WINDOW_HALF_PX: f64 = 2.0;
+const MAX_WINDOW_HALF_PX: f64 = 15.0;
+/// Iterations and the shift below which the refinement has converged, pixels.
+const MAX_ITERATIONS: usize = 20;
+const CONVERGED_SHIFT_PX: f64 = 1e-3;
+/// A corner whose refinement moved it further than this fraction of the local step from the
+/// grid's estimate is dropped (it slid to another feature).
+const MAX_SHIFT_FRAC_OF_STEP: f64 = 0.25;
+
+/// Full-resolution float copy of the image, for bilinear sampling.
+#[derive(Debug)]
+pub(crate) struct FloatImage {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<f32>,
+}
+
+impl FloatImage {
+    pub fn from_view(v: &GreyView<'_>) -> Self {
+        let mut data = Vec::with_capacity(v.width() * v.height());
+        for y in 0..v.height() {
+            data.extend(v.row(y).iter().map(|&p| f32::from(p)));
+        }
+        FloatImage {
+            width: v.width(),
+            height: v.height(),
+            data,
+        }
+    }
+
+    fn at(&self, x: isize, y: isize) -> f32 {
+        let xc = x.clamp(0, self.width as isize - 1) as usize;
+        let yc = y.clamp(0, self.height as isize - 1) as usize;
+        self.data.get(yc * self.width + xc).copied().unwrap_or(0.0)
+    }
+
+    /// Bilinear sample, clamped at the border.
+    pub fn sample(&self, x: f64, y: f64) -> f64 {
+        let (x0, y0) = (x.floor(), y.floor());
+        let (fx, fy) = ((x - x0) as f32, (y - y0) as f32);
+        let (xi, yi) = (x0 as isize, y0 as isize);
+        f64::from(
+            (self.at(xi, yi) * (1.0 - fx) + self.at(xi + 1, yi) * fx) * (1.0 - fy)
+                + (self.at(xi, yi + 1) * (1.0 - fx) + self.at(xi + 1, yi + 1) * fx) * fy,
+        )
+    }
+
+    /// Mean over a small disc of radius `r` (13 bilinear samples).
+    pub fn patch_mean(&self, x: f64, y: f64, r: f64) -> f64 {
+        let mut acc = self.sample(x, y);
+        for k in 0..12 {
+            let a = k as f64 * std::f64::consts::TAU / 12.0;
+            let rr = if k % 2 == 0 { r } else { 0.5 * r };
+            acc += self.sample(x + rr * a.cos(), y + rr * a.sin());
+        }
+        acc / 13.0
+    }
+
+    pub fn contains(&self, x: f64, y: f64, margin: f64) -> bool {
+        x >= margin
+            && y >= margin
+            && x <= self.width as f64 - 1.0 - margin
+            && y <= self.height as f64 - 1.0 - margin
+    }
+}
+
+/// A refined corner of a grid.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct RefinedCorner {
+    pub i: i32,
+    pub j: i32,
+    pub pixel: Vector2<f64>,
+    pub response: f32,
+    pub sigma_px: f64,
+    /// Distance to the nearest grid neighbour, pixels.
+    pub step_px: f64,
+}
+
+/// Refines every corner of `grid` (full-resolution positions); drops corners that do not converge.
+pub(crate) fn refine_grid(img: &FloatImage, grid: &Grid) -> Option<Vec<RefinedCorner>> {
+    let at: HashMap<(i32, i32), (f64, f64)> = grid
+        .corners
+        .iter()
+        .map(|c| ((c.i, c.j), (c.x, c.y)))
+        .collect();
+    let mut out = Vec::with_capacity(grid.corners.len());
+    for c in &grid.corners {
+        let nb = |di: i32, dj: i32| {
+            at.get(&(c.i + di, c.j + dj))
+                .map(|&(x, y)| Vector2::new(x - c.x, y - c.y))
+        };
+        let step = [(1, 0), (-1, 0), (0, 1), (0, -1)]
+            .iter()
+            .filter_map(|&(di, dj)| nb(di, dj))
+            .map(|d| d.norm())
+            .fold(f64::INFINITY, f64::min);
+        if !step.is_finite() {
+            continue;
+        }
+        // Under strong foreshortening a square is a thin parallelogram: its height (area over the
+        // longer side), not its side, bounds the window that stays inside the four squares.
+        let mut size = step;
+        for (a, b) in [
+            ((1, 0), (0, 1)),
+            ((0, 1), (-1, 0)),
+            ((-1, 0), (0, -1)),
+            ((0, -1), (1, 0)),
+        ] {
+            if let (Some(u), Some(v)) = (nb(a.0, a.1), nb(b.0, b.1)) {
+                let area = (u.x * v.y - u.y * v.x).abs();
+                size = size.min(area / u.norm().max(v.norm()).max(1e-9));
+            }
+        }
+        let hw = (WINDOW_FRAC_OF_STEP * size).clamp(MIN_WINDOW_HALF_PX, MAX_WINDOW_HALF_PX);
+        let start = Vector2::new(c.x, c.y);
+        let Some((pixel, sigma_px)) = corner_subpix(img, start, hw.round() as isize) else {
+            continue;
+        };
+        if (pixel - start).norm() > MAX_SHIFT_FRAC_OF_STEP * step
+            || !img.contains(pixel.x, pixel.y, 0.0)
+        {
+            continue;
+        }
+        out.push(RefinedCorner {
+            i: c.i,
+            j: c.j,
+            pixel,
+            response: c.response,
+            sigma_px,
+            step_px: step,
+        });
+    }
+    Some(out)
+}
+
+/// Iterated gradient-orthogonality refinement from `start` with a (2·hw + 1)² window, Gaussian
+/// weighted (σ = hw/√2 as OpenCV's). Returns the corner and its standard deviation estimate.
+///
+/// Each iteration resamples a (2·hw + 3)² patch centred on the current estimate (one bilinear
+/// interpolation with constant weights, since the whole patch shares the subpixel offset) and takes
+/// central-difference gradients on it, as `cv::cornerSubPix` does.
+#[allow(clippy::indexing_slicing)] // patch indices are within 0..side by construction of the loops
+pub(crate) fn corner_subpix(
+    img: &FloatImage,
+    start: Vector2<f64>,
+    hw: isize,
+) -> Option<(Vector2<f64>, f64)> {
+    let side = (2 * hw + 3) as usize;
+    let win = (2 * hw + 1) as usize;
+    let hw2 = (hw * hw) as f64;
+    let weights: Vec<f64> = (0..win * win)
+        .map(|k| {
+            let (dx, dy) = ((k % win) as isize - hw, (k / win) as isize - hw);
+            (-((dx * dx + dy * dy) as f64) / hw2).exp()
+        })
+        .collect();
+    let mut patch = vec![0.0f32; side * side];
+    let mut q = start;
+    let mut result = None;
+    for _ in 0..MAX_ITERATIONS {
+        // Patch pixel (a, b) samples the image at q + (a − hw − 1, b − hw − 1).
+        let (x0, y0) = ((q.x - (hw + 1) as f64), (q.y - (hw + 1) as f64));
+        let (fx0, fy0) = (x0.floor(), y0.floor());
+        let (fx, fy) = ((x0 - fx0) as f32, (y0 - fy0) as f32);
+        let (ix, iy) = (fx0 as isize, fy0 as isize);
+        let (w00, w10, w01, w11) = (
+            (1.0 - fx) * (1.0 - fy),
+            fx * (1.0 - fy),
+            (1.0 - fx) * fy,
+            fx * fy,
+        );
+        let inside = ix >= 0
+            && iy >= 0
+            && ix + side as isize + 1 < img.width as isize
+            && iy + side as isize + 1 < img.height as isize;
+        for b in 0..side {
+            for a in 0..side {
+                let (xx, yy) = (ix + a as isize, iy + b as isize);
+                patch[b * side + a] = if inside {
+                    let i = yy as usize * img.width + xx as usize;
+                    let d = &img.data;
+                    w00 * d[i]
+                        + w10 * d[i + 1]
+                        + w01 * d[i + img.width]
+                        + w11 * d[i + img.width + 1]
+                } else {
+                    w00 * img.at(xx, yy)
+                        + w10 * img.at(xx + 1, yy)
+                        + w01 * img.at(xx, yy + 1)
+                        + w11 * img.at(xx + 1, yy + 1)
+                };
+            }
+        }
+        let (mut a11, mut a12, mut a22, mut b1, mut b2) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        for wy in 0..win {
+            for wx in 0..win {
+                let (a, b) = (wx + 1, wy + 1);
+                let gx = 0.5 * f64::from(patch[b * side + a + 1] - patch[b * side + a - 1]);
+                let gy = 0.5 * f64::from(patch[(b + 1) * side + a] - patch[(b - 1) * side + a]);
+                let w = weights[wy * win + wx];
+                let (dx, dy) = (wx as f64 - hw as f64, wy as f64 - hw as f64);
+                let (gxx, gxy, gyy) = (w * gx * gx, w * gx * gy, w * gy * gy);
+                a11 += gxx;
+                a12 += gxy;
+                a22 += gyy;
+                // Relative to q: solving for the shift keeps the sums well conditioned.
+                b1 += gxx * dx + gxy * dy;
+                b2 += gxy * dx + gyy * dy;
+            }
+        }
+        let a = Matrix2::new(a11, a12, a12, a22);
+        let inv = a.try_inverse()?;
+        let shift = inv * Vector2::new(b1, b2);
+        if !shift.x.is_finite() || !shift.y.is_finite() {
+            return None;
+        }
+        let next = q + shift;
+        // Residual of the criterion at the new estimate, for the uncertainty.
+        let mut ss = 0.0;
+        for wy in 0..win {
+            for wx in 0..win {
+                let (a, b) = (wx + 1, wy + 1);
+                let gx = 0.5 * f64::from(patch[b * side + a + 1] - patch[b * side + a - 1]);
+                let gy = 0.5 * f64::from(patch[(b + 1) * side + a] - patch[(b - 1) * side + a]);
+                let (dx, dy) = (
+                    wx as f64 - hw as f64 - shift.x,
+                    wy as f64 - hw as f64 - shift.y,
+                );
+                let r = gx * dx + gy * dy;
+                ss += weights[wy * win + wx] * r * r;
+            }
+        }
+        let n = (win * win) as f64;
+        let s2 = ss / (n - 2.0).max(1.0);
+        result = Some((next, (s2 * 0.5 * inv.trace()).max(0.0).sqrt()));
+        q = next;
+        if shift.norm() < CONVERGED_SHIFT_PX {
+            break;
+        }
+        if (q - start).norm() > 2.0 * hw as f64 {
+            return None;
+        }
+    }
+    result
+}
