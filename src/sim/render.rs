@@ -308,10 +308,15 @@ pub fn render(scene: &Scene<'_>, look: &Appearance) -> Result<Rendered, RenderEr
             ];
             let (uc, vc) = (u as f64, v as f64);
             let pix = v * w + u;
-            let mixed = !q.iter().all(|p| p.ok)
-                || !same_region(&shader, &q)
-                || shader.near.get(pix).copied().unwrap_or(true);
-            let value = if !mixed {
+            let all_on = q.iter().all(|p| p.ok);
+            let none_on = q.iter().all(|p| !p.ok);
+            let near = shader.near.get(pix).copied().unwrap_or(true);
+            // A pixel whose four corners all miss the plane (board behind the camera, sky) is
+            // background; one with some on and some off straddles the horizon.
+            let mixed = (!all_on && !none_on) || (all_on && !same_region(&shader, &q)) || near;
+            let value = if !mixed && none_on {
+                shader.shade_centre(pix, None)
+            } else if !mixed {
                 // All four pixel corners in one region: the value at the centre is the pixel's.
                 let (x, y) = (
                     0.25 * (q[0].x + q[1].x + q[2].x + q[3].x),
@@ -324,8 +329,10 @@ pub fn render(scene: &Scene<'_>, look: &Appearance) -> Result<Rendered, RenderEr
                     let fy = (sj as f64 + 0.5) * inv_s;
                     for si in 0..s {
                         let fx = (si as f64 + 0.5) * inv_s;
-                        let plane = if q.iter().all(|p| p.ok) {
+                        let plane = if all_on {
                             Some(bilinear(&q, fx, fy))
+                        } else if none_on {
+                            None
                         } else {
                             // Near the horizon or the lens's domain edge: the sample's own ray.
                             sample_plane(scene, uc - 0.5 + fx, vc - 0.5 + fy)

@@ -40,7 +40,7 @@ struct Placement {
 
 /// Validates `corners` and labels them on `board`; `Err` says why the grid was refused.
 pub(crate) fn validate_and_label(
-    img: &FloatImage,
+    img: &FloatImage<'_>,
     corners: &[RefinedCorner],
     board: &Board,
     config: &DetectorConfig,
@@ -210,7 +210,7 @@ fn check_separation(at: &HashMap<Cell, RefinedCorner>) -> Result<(), String> {
 
 /// Mean intensity at the centre of every square whose four corners were found, keyed by its
 /// minimum corner.
-fn square_colours(img: &FloatImage, at: &HashMap<Cell, RefinedCorner>) -> HashMap<Cell, f64> {
+fn square_colours(img: &FloatImage<'_>, at: &HashMap<Cell, RefinedCorner>) -> HashMap<Cell, f64> {
     let mut out = HashMap::new();
     for (&(i, j), c) in at {
         let (Some(a), Some(b), Some(d)) = (
@@ -274,7 +274,7 @@ struct Evidence {
 }
 
 fn edge_evidence(
-    img: &FloatImage,
+    img: &FloatImage<'_>,
     at: &HashMap<Cell, RefinedCorner>,
     colours: &HashMap<Cell, f64>,
     dark_even: bool,

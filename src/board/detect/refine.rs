@@ -19,31 +19,31 @@ const CONVERGED_SHIFT_PX: f64 = 1e-3;
 /// grid's estimate is dropped (it slid to another feature).
 const MAX_SHIFT_FRAC_OF_STEP: f64 = 0.25;
 
-/// Full-resolution float copy of the image, for bilinear sampling.
+/// The full-resolution image, sampled in place (no copy: only a few hundred windows are read).
 #[derive(Debug)]
-pub(crate) struct FloatImage {
+pub(crate) struct FloatImage<'a> {
     pub width: usize,
     pub height: usize,
-    pub data: Vec<f32>,
+    stride: usize,
+    data: &'a [u8],
 }
 
-impl FloatImage {
-    pub fn from_view(v: &GreyView<'_>) -> Self {
-        let mut data = Vec::with_capacity(v.width() * v.height());
-        for y in 0..v.height() {
-            data.extend(v.row(y).iter().map(|&p| f32::from(p)));
-        }
+impl<'a> FloatImage<'a> {
+    pub fn from_view(v: &GreyView<'a>) -> Self {
         FloatImage {
             width: v.width(),
             height: v.height(),
-            data,
+            stride: v.stride,
+            data: v.data,
         }
     }
 
     fn at(&self, x: isize, y: isize) -> f32 {
         let xc = x.clamp(0, self.width as isize - 1) as usize;
         let yc = y.clamp(0, self.height as isize - 1) as usize;
-        self.data.get(yc * self.width + xc).copied().unwrap_or(0.0)
+        self.data
+            .get(yc * self.stride + xc)
+            .map_or(0.0, |&p| f32::from(p))
     }
 
     /// Bilinear sample, clamped at the border.
@@ -89,7 +89,7 @@ pub(crate) struct RefinedCorner {
 }
 
 /// Refines every corner of `grid` (full-resolution positions); drops corners that do not converge.
-pub(crate) fn refine_grid(img: &FloatImage, grid: &Grid) -> Option<Vec<RefinedCorner>> {
+pub(crate) fn refine_grid(img: &FloatImage<'_>, grid: &Grid) -> Option<Vec<RefinedCorner>> {
     let at: HashMap<(i32, i32), (f64, f64)> = grid
         .corners
         .iter()
@@ -153,7 +153,7 @@ pub(crate) fn refine_grid(img: &FloatImage, grid: &Grid) -> Option<Vec<RefinedCo
 /// central-difference gradients on it, as `cv::cornerSubPix` does.
 #[allow(clippy::indexing_slicing)] // patch indices are within 0..side by construction of the loops
 pub(crate) fn corner_subpix(
-    img: &FloatImage,
+    img: &FloatImage<'_>,
     start: Vector2<f64>,
     hw: isize,
 ) -> Option<(Vector2<f64>, f64)> {
@@ -189,12 +189,11 @@ pub(crate) fn corner_subpix(
             for a in 0..side {
                 let (xx, yy) = (ix + a as isize, iy + b as isize);
                 patch[b * side + a] = if inside {
-                    let i = yy as usize * img.width + xx as usize;
-                    let d = &img.data;
-                    w00 * d[i]
-                        + w10 * d[i + 1]
-                        + w01 * d[i + img.width]
-                        + w11 * d[i + img.width + 1]
+                    let (i, st, d) = (yy as usize * img.stride + xx as usize, img.stride, img.data);
+                    w00 * f32::from(d[i])
+                        + w10 * f32::from(d[i + 1])
+                        + w01 * f32::from(d[i + st])
+                        + w11 * f32::from(d[i + st + 1])
                 } else {
                     w00 * img.at(xx, yy)
                         + w10 * img.at(xx + 1, yy)
