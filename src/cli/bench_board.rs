@@ -294,6 +294,7 @@ fn render_cases() -> anyhow::Result<Vec<Case>> {
                 ..Appearance::default()
             }
             .with_random_clutter([w, h], 40, 25.0, 11);
+            let t0 = Instant::now();
             let r = render::render(
                 &Scene {
                     board: &board,
@@ -302,6 +303,13 @@ fn render_cases() -> anyhow::Result<Vec<Case>> {
                 },
                 &look,
             )?;
+            tracing::info!(
+                width = w,
+                height = h,
+                with_board,
+                ms = t0.elapsed().as_secs_f64() * 1e3,
+                "rendered"
+            );
             let truth: Vec<[f64; 2]> = r
                 .corners
                 .iter()
