@@ -25,6 +25,16 @@
 //! with an odd sum (the project's 8 × 5, OpenCV's 9 × 6) are labelled uniquely: the square in the
 //! (+c, +r) quadrant of corner (c, r) is black when c + r is even (DESIGN.md).
 
+//! # Why not `calib-targets` / `chess-corners`
+//! Evaluated (calib-targets 0.16.1 with chess-corners 2.1, default chessboard parameters) on the
+//! shared images: it found every OpenCV sample and both ACFR fisheye views in ~8 ms (640×480) and
+//! ~90 ms (1920×1208) on the shared 2-core VM, but its grid indices are rebased to the visible
+//! bounding box (no board indices for partial boards, no use of square colours or the board edge),
+//! it returned spurious extra corners on left12 (55 of 54) and pose10 (37 of 35), and its corners
+//! were 0.13–0.34 px RMS from OpenCV's where ours are 0.01–0.07 px (outside the images where OpenCV
+//! itself is off). It also pulls in rayon, image with its default codecs, and eight workspace crates.
+//! Labelling partial boards correctly is the requirement here, so the detector is our own.
+
 mod grid;
 mod label;
 mod refine;
