@@ -2,17 +2,17 @@
 //! board indices [c, r], for whole and partial boards, without a lens model.
 //!
 //! Pipeline (each stage in its own file):
-//! 1. [`response`]: on a working level (the image, or a 2×/4× box-downsampled copy for large images),
+//! 1. `response`: on a working level (the image, or a 2×/4× box-downsampled copy for large images),
 //!    the ChESS X-corner response (Bennett & Lasenby 2014) on a 16-sample ring, non-maximum
 //!    suppression, and for each candidate the two edge directions through it (sign changes of the
 //!    intensity on a ring).
-//! 2. [`grid`]: grid growing from seeds — a seed is a candidate with neighbours along both of its edge
+//! 2. `grid`: grid growing from seeds — a seed is a candidate with neighbours along both of its edge
 //!    directions and the diagonal; the grid grows cell by cell, each new corner predicted by
 //!    quadratic/linear extrapolation along rows and columns and by the parallelogram rule, so the
 //!    prediction follows strong barrel and fisheye distortion.
-//! 3. [`refine`]: subpixel refinement at full resolution by the gradient-orthogonality criterion
+//! 3. `refine`: subpixel refinement at full resolution by the gradient-orthogonality criterion
 //!    (as `cv::cornerSubPix`), with a window sized to the local square size.
-//! 4. [`label`]: validation (smoothness of rows and columns, alternating square colours) and labelling:
+//! 4. `label`: validation (smoothness of rows and columns, alternating square colours) and labelling:
 //!    the rotation and offset of the detected grid on the board, from the colour of the squares
 //!    (which fixes the parity of c + r) and the board's outer edge (one more square, then the white
 //!    margin). A detection whose labelling is not unique is refused.
