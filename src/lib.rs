@@ -33,4 +33,5 @@ pub mod geometry;
 pub mod ipc;
 pub mod lidar;
 pub mod output;
+pub mod sim;
 pub mod solve;
