@@ -20,6 +20,9 @@ pub struct Args {
     /// Seconds to spend on each measurement.
     #[arg(long, default_value_t = 0.5)]
     pub seconds: f64,
+    /// Timed runs per pixel-format conversion case (the median is reported).
+    #[arg(long, default_value_t = 30)]
+    pub conversion_repeats: u32,
 }
 
 /// Frame period the pose has to fit in, seconds (a 30 fps camera).
@@ -167,6 +170,16 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             pnp_time.as_secs_f64() / (j.as_secs_f64() * f64::from(n)),
         );
     }
+    // The driver's pixel-format conversions to grey, against a memcpy of the grey plane and the
+    // 30 fps frame period.
+    println!();
+    println!(
+        "pixel-format conversion to 8-bit grey (camera driver), median of {} runs",
+        args.conversion_repeats
+    );
+    let rows = camera::bench::bench_conversions(args.conversion_repeats.max(1))
+        .context("benchmarking the camera driver's conversions")?;
+    print!("{}", camera::bench::format_table(&rows));
     Ok(())
 }
 
