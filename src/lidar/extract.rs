@@ -265,6 +265,11 @@ pub struct Extractor {
     excl: Vec<u32>,
     front: Vec<u32>,
     first_px: Vec<u32>,
+    /// Per pixel: its range where [`Extractor::valid`] holds, else 0 (one load and compare in the
+    /// growth loops instead of the range window and the prior's ball).
+    eff_range: Vec<f32>,
+    rows_seen: Vec<bool>,
+    refl: Vec<u16>,
 }
 
 impl Extractor {
@@ -293,6 +298,9 @@ impl Extractor {
             excl: Vec::new(),
             front: Vec::new(),
             first_px: Vec::new(),
+            eff_range: Vec::new(),
+            rows_seen: Vec::new(),
+            refl: Vec::new(),
         }
     }
 
@@ -388,11 +396,29 @@ impl Extractor {
         self.row_gap_rad.clear();
         self.col_has_return.clear();
         self.col_has_return.resize(w, false);
-        for (i, &r) in scan.range_m.iter().enumerate() {
-            if r > 0.0 {
-                self.col_has_return[i % w] = true;
+        for row in scan.range_m.chunks_exact(w) {
+            for (c, &r) in self.col_has_return.iter_mut().zip(row) {
+                *c |= r > 0.0;
             }
         }
+        // Validity once per pixel: the growth tests each pixel up to four times.
+        let mut eff = std::mem::take(&mut self.eff_range);
+        eff.clear();
+        let (lo, hi) = (self.config.min_range_m, self.config.max_range_m);
+        match prior {
+            None => eff.extend(scan.range_m.iter().map(|&r| {
+                let rf = r as f64;
+                if rf >= lo && rf <= hi { r } else { 0.0 }
+            })),
+            Some(_) => eff.extend((0..n).map(|i| {
+                if self.valid(scan, i, prior) {
+                    scan.range_m[i]
+                } else {
+                    0.0
+                }
+            })),
+        }
+        self.eff_range = eff;
         // Angular gap to the next row, measured on the LUT at column 0 (beam spacing is not uniform
         // on every sensor).
         for r in 0..h {
@@ -412,6 +438,8 @@ impl Extractor {
         let base_jump = 4.0 * sigma;
         let tol_sigma2 = 9.0 * sigma * sigma;
         let max_scatter = (SEED_MAX_RMS_SIGMAS * sigma).powi(2);
+        let huge_var = (QUICK_REJECT_SIDES * (self.sides_m[0] + self.config.size_margin_m)).powi(2);
+        let w32 = w as u32;
         let mut id = 0u32;
         let xyz = |i: usize| {
             let p = scan.xyz_m[i];
@@ -427,7 +455,7 @@ impl Extractor {
         for r in (SEED_HALF_ROWS..h.saturating_sub(SEED_HALF_ROWS)).step_by(SEED_ROW_STEP) {
             for c in (SEED_HALF_COLS..w.saturating_sub(SEED_HALF_COLS)).step_by(SEED_COL_STEP) {
                 let i = r * w + c;
-                if self.valid(scan, i, prior) {
+                if self.eff_range[i] > 0.0 {
                     self.seeds.push(i as u32);
                 }
             }
@@ -437,11 +465,11 @@ impl Extractor {
             .into_iter()
             .flat_map(|strict| seeds.iter().map(move |&i| (i as usize, strict)));
         for (seed, strict) in order {
-            if self.label[seed] != 0 || !self.valid(scan, seed, prior) {
+            if self.label[seed] != 0 || self.eff_range[seed] <= 0.0 {
                 continue;
             }
             let anchor = xyz(seed);
-            let Some(patch) = self.seed_patch(scan, seed, anchor, prior, strict) else {
+            let Some(patch) = self.seed_patch(scan, seed, anchor, strict) else {
                 continue;
             };
             id += 1;
@@ -455,31 +483,34 @@ impl Extractor {
             let mut plane = patch;
             let mut next_fit = (plane.n as usize).max(8);
             let mut head = start;
+            let mut frozen = false;
             while head < self.order.len() {
                 let p = self.order[head] as usize;
                 head += 1;
                 let rp = scan.range_m[p] as f64;
-                let (row, col) = (p / w, p % w);
+                // 32-bit division: several times faster than 64-bit, and h·w < 2³² (validated).
+                let (row, col) = ((p as u32 / w32) as usize, (p as u32 % w32) as usize);
                 let jump_h = base_jump + rp * col_gap * tan_inc;
                 let jump_v = base_jump + rp * self.row_gap_rad[row] * tan_inc;
                 let left = if col > 0 { p - 1 } else { p + w - 1 };
                 let right = if col + 1 < w { p + 1 } else { p + 1 - w };
+                // Neighbours without `Option`s: a missing row neighbour repeats `left`, which
+                // the `tested` stamp then skips.
+                let up = if row > 0 { p - w } else { left };
+                let down = if row + 1 < h { p + w } else { left };
                 let nbrs = [
-                    (Some(left), jump_h),
-                    (Some(right), jump_h),
-                    ((row > 0).then(|| p - w), jump_v),
-                    ((row + 1 < h).then(|| p + w), jump_v),
+                    (left, jump_h),
+                    (right, jump_h),
+                    (up, jump_v),
+                    (down, jump_v),
                 ];
                 for (q, jump) in nbrs {
-                    let Some(q) = q else { continue };
                     if self.label[q] != 0 || self.tested[q] == id {
                         continue;
                     }
                     self.tested[q] = id;
-                    if !self.valid(scan, q, prior) {
-                        continue;
-                    }
-                    if (scan.range_m[q] as f64 - rp).abs() > jump {
+                    let rq = self.eff_range[q];
+                    if rq <= 0.0 || (rq as f64 - rp).abs() > jump {
                         continue;
                     }
                     let x = xyz(q) - anchor;
@@ -488,6 +519,9 @@ impl Extractor {
                     }
                     self.label[q] = id;
                     self.order.push(q as u32);
+                    if frozen {
+                        continue;
+                    }
                     m.add(&x);
                     if m.n >= next_fit {
                         if let Some((gp, ev)) = GrowPlane::from_moments(&m) {
@@ -501,6 +535,10 @@ impl Extractor {
                                 head = self.order.len();
                                 break;
                             }
+                            // Far larger than the board (a wall, the ground): `evaluate` rejects
+                            // it from these moments, so stop updating them and the plane (now
+                            // known from thousands of points) and only claim what lies on it.
+                            frozen = 12.0 * ev[0] > huge_var;
                         }
                         next_fit = (m.n * 5 / 4).max(m.n + 4);
                     }
@@ -528,7 +566,6 @@ impl Extractor {
         scan: &ScanView,
         seed: usize,
         anchor: Vector3<f64>,
-        prior: Option<&BoardPrior>,
         strict: bool,
     ) -> Option<GrowPlane> {
         let w = scan.width;
@@ -543,11 +580,12 @@ impl Extractor {
         for r in row - SEED_HALF_ROWS..=row + SEED_HALF_ROWS {
             for c in col - SEED_HALF_COLS..=col + SEED_HALF_COLS {
                 let q = r * w + c;
-                if !self.valid(scan, q, prior) {
+                let rq = self.eff_range[q];
+                if rq <= 0.0 {
                     continue;
                 }
                 let allowed = jump_h * c.abs_diff(col) as f64 + jump_v * r.abs_diff(row) as f64;
-                if (scan.range_m[q] as f64 - r0).abs() > allowed {
+                if (rq as f64 - r0).abs() > allowed {
                     continue;
                 }
                 let x = scan.xyz_m[q];
@@ -715,8 +753,9 @@ impl Extractor {
                     continue;
                 }
                 self.visit[q] = tested;
-                if !self.valid(scan, q, prior)
-                    || (scan.range_m[q] as f64 - rp).abs() > jump
+                let rq = self.eff_range[q];
+                if rq <= 0.0
+                    || (rq as f64 - rp).abs() > jump
                     || !beam_residual(scan, &first.plane, q).is_some_and(|e| e.abs() <= regrow_gate)
                 {
                     continue;
@@ -800,10 +839,13 @@ impl Extractor {
 
         // Inliers: their centroid, in-plane principal axes, beams, time and reflectivity.
         let mut inliers = Vec::with_capacity(fit.inliers);
-        let mut rows_seen = vec![false; h];
+        let mut rows_seen = std::mem::take(&mut self.rows_seen);
+        rows_seen.clear();
+        rows_seen.resize(h, false);
         let mut mom = Moments::default();
         let mut t_sum = 0u128;
-        let mut refl: Vec<u16> = Vec::new();
+        let mut refl = std::mem::take(&mut self.refl);
+        refl.clear();
         for (&p, &k) in self.kept_px.iter().zip(&self.keep) {
             if !k {
                 continue;
@@ -822,6 +864,9 @@ impl Extractor {
         let beams_hit = rows_seen.iter().filter(|&&b| b).count();
         let at_fov_edge = rows_seen.first().copied().unwrap_or(false)
             || rows_seen.last().copied().unwrap_or(false);
+        self.rows_seen = rows_seen;
+        let contrast = reflectivity_contrast(&refl);
+        self.refl = refl;
         if ni < cfg.min_board_returns || beams_hit < MIN_BEAMS {
             return Err(Reject::TooFewInliers);
         }
@@ -985,7 +1030,6 @@ impl Extractor {
         if front < cfg.min_front_edge_fraction {
             return Err(Reject::NotInFront);
         }
-        let contrast = reflectivity_contrast(&refl);
 
         // Confidence: each factor is 1 for a clear board and falls towards 0 as the evidence weakens.
         // A board cut by the field of view is not penalised for the side it cannot show.

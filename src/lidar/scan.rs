@@ -42,6 +42,14 @@ impl ScanView<'_> {
                 len: usize::MAX,
                 expected: 0,
             })?;
+        // Pixel indices are kept as u32 (region lists, inliers).
+        if n > u32::MAX as usize {
+            return Err(LidarError::BadShape {
+                field: "height×width",
+                len: n,
+                expected: u32::MAX as usize,
+            });
+        }
         if self.height < 2 || self.width < 2 {
             return Err(LidarError::BadShape {
                 field: "height×width",
