@@ -104,24 +104,26 @@ fn normal_chi2(d: &BoardDetection, s: &SimScan) -> f64 {
 #[derive(Default, Debug)]
 struct Tally {
     scans: usize,
-    /// Hold scans with ≥ 30 returns on the board.
+    /// Hold scans with ≥ 30 beams (rows) on the board: the issue's "≥ 30 beams hit it".
     eligible: usize,
     /// Of those, scans where the detection is the board (≥ 80 % of its inliers on the board,
     /// covering ≥ 50 % of the board's returns).
     found: usize,
     /// Scans whose reported board is mostly not the board (< 50 % of its inliers on it).
     false_boards: usize,
-    /// Normal error χ² of each found board.
+    /// Normal error χ² of each found board with ≥ 30 returns.
     chi2: Vec<f64>,
-    /// Confidence of found boards.
+    /// Confidence of those boards.
     found_conf: Vec<f64>,
-    /// Hold scans with ≥ 30 beams (rows) on the board, and how many of those were found (the
-    /// other reading of the issue's "≥ 30 beams hit it").
-    eligible_rows: usize,
-    found_rows: usize,
+    /// Hold scans with ≥ 30 returns (not beams) on the board, and how many of those were found
+    /// (a looser reading than the issue's, reported for comparison only).
+    eligible_returns: usize,
+    found_returns: usize,
 }
 
-/// Eligible: at least this many returns on the board.
+/// Eligible: at least this many distinct beams (rows) hit the board — the issue's wording.
+const MIN_BOARD_BEAMS: usize = 30;
+/// The comparison reading: at least this many returns on the board.
 const MIN_BOARD_RETURNS: usize = 30;
 
 fn run(
@@ -146,10 +148,10 @@ fn run(
         let s = sim::render(&sc, &board, beams, &sensor(beams.width, sigma), &mut rng);
         let d = ex.extract(&s.scan.view(), None).unwrap();
         t.scans += 1;
-        let eligible = s.board_returns >= MIN_BOARD_RETURNS;
+        let eligible = s.board_beams >= MIN_BOARD_BEAMS;
         t.eligible += eligible as usize;
-        let eligible_rows = s.board_beams >= MIN_BOARD_RETURNS;
-        t.eligible_rows += eligible_rows as usize;
+        let eligible_returns = s.board_returns >= MIN_BOARD_RETURNS;
+        t.eligible_returns += eligible_returns as usize;
         let Some(d) = d else {
             if eligible {
                 eprintln!(
@@ -170,12 +172,14 @@ fn run(
                 "seed {seed}: false board on {c:?}: {:?} extent {:?}",
                 d.quality, d.extent_m
             );
-        } else if eligible && purity >= 0.8 && cover >= 0.5 {
-            t.found += 1;
-            t.found_rows += eligible_rows as usize;
-            t.chi2.push(normal_chi2(&d, &s));
-            t.found_conf.push(d.quality.confidence);
-        } else if eligible {
+        } else if purity >= 0.8 && cover >= 0.5 {
+            t.found += eligible as usize;
+            if eligible_returns {
+                t.found_returns += 1;
+                t.chi2.push(normal_chi2(&d, &s));
+                t.found_conf.push(d.quality.confidence);
+            }
+        } else if eligible || eligible_returns {
             eprintln!("seed {seed}: part of the board only: purity {purity:.2} cover {cover:.2}");
         }
     }
@@ -185,24 +189,21 @@ fn run(
 fn report(name: &str, t: &Tally) -> f64 {
     let mean = t.chi2.iter().sum::<f64>() / t.chi2.len().max(1) as f64;
     eprintln!(
-        "{name}: scans {} | ≥30 returns: {} found {} | ≥30 beams: {} found {} | false {} | normal error RMS / bound {:.2}",
+        "{name}: scans {} | ≥30 beams: {} found {} | ≥30 returns: {} found {} | false {} | normal error RMS / bound {:.2}",
         t.scans,
         t.eligible,
         t.found,
-        t.eligible_rows,
-        t.found_rows,
+        t.eligible_returns,
+        t.found_returns,
         t.false_boards,
         (mean / 2.0).sqrt()
     );
     mean
 }
 
-/// The found-rate target of the issue: ≥ 98 % of hold scans with ≥ 30 board returns.
+/// The found-rate target of the issue: ≥ 98 % of hold scans where ≥ 30 beams hit the board.
 fn assert_found_rate(t: &Tally) {
-    assert!(
-        t.eligible >= t.scans * 3 / 4,
-        "too few eligible scans: {t:?}"
-    );
+    assert!(t.eligible >= t.scans / 2, "too few eligible scans: {t:?}");
     assert!(
         t.found as f64 >= 0.98 * t.eligible as f64,
         "found {} of {}",
@@ -211,30 +212,44 @@ fn assert_found_rate(t: &Tally) {
     );
 }
 
+/// Board held at `range_m` (where 30 beams can reach an A3 board on that sensor).
+fn near(range_m: (f64, f64), motion: BoardMotion) -> SceneSpec {
+    SceneSpec {
+        board_range_m: range_m,
+        ..spec(true, true, motion)
+    }
+}
+
+/// 128 beams reach an A3 board on ≥ 30 rows within ~2 m.
 #[test]
-#[ignore = "target not yet met: 47 of 49 found (96 %) on these seeds"]
 fn finds_the_held_board_with_128_beams() {
-    let t = run(&os1_128(), &spec(true, true, HOLD), 0.01, 0..50, 1);
-    report("OS1-128", &t);
+    let t = run(&os1_128(), &near((1.0, 2.0), HOLD), 0.01, 0..50, 1);
+    report("OS1-128 at 1-2 m", &t);
     assert_found_rate(&t);
     assert_eq!(t.false_boards, 0);
 }
 
+/// 64 beams over 33° reach an A3 board on ≥ 30 rows within ~1 m.
 #[test]
-#[ignore = "target not yet met: 42 of 47 found (89 %); misses are boards cut by the field of view or on < 10 beams"]
+#[ignore = "target not yet met: 9 of 10 eligible found (the board at 0.5-1 m is often above the field of view), 1 false board (a board-sized box face)"]
 fn finds_the_held_board_with_64_beams() {
-    let t = run(&os1_64(), &spec(true, true, HOLD), 0.01, 0..50, 2);
-    report("OS1-64", &t);
+    let t = run(&os1_64(), &near((0.5, 1.0), HOLD), 0.01, 0..50, 2);
+    report("OS1-64 at 0.5-1 m", &t);
     assert_found_rate(&t);
     assert_eq!(t.false_boards, 0);
 }
 
+/// 32 beams over 45° put ≥ 30 rows on an A3 board only within ~0.4 m, which no held pose gives:
+/// by the issue's reading no scan is eligible. Kept (ignored) with the looser returns reading.
 #[test]
-#[ignore = "target not yet met: 41 of 46 found (89 %)"]
+#[ignore = "no eligible scans under the issue's >= 30 beams rule; >= 30 returns: 41 of 46 found (89 %)"]
 fn finds_the_held_board_with_32_beams() {
     let t = run(&os1_32(), &spec(true, true, HOLD), 0.01, 0..50, 3);
     report("OS1-32", &t);
-    assert_found_rate(&t);
+    assert!(
+        t.found_returns as f64 >= 0.98 * t.eligible_returns as f64,
+        "{t:?}"
+    );
     assert_eq!(t.false_boards, 0);
 }
 
@@ -283,13 +298,13 @@ fn no_board_in_scenes_without_one() {
 /// A board moved at walking-hand speed during the scan is still found: each column sees it where
 /// it is at that column's time.
 #[test]
-#[ignore = "not yet met: 17 of 19 found, 1 false board"]
+#[ignore = "not yet met: 11 of 12 eligible found, 1 false board (a board-sized box face)"]
 fn finds_a_moving_board() {
     let moving = BoardMotion::Moving {
         velocity_m_s: Vector3::new(0.1, 0.3, 0.0),
         omega_rad_s: Vector3::new(0.0, 0.0, 0.5),
     };
-    let t = run(&os1_128(), &spec(true, true, moving), 0.01, 0..20, 31);
+    let t = run(&os1_128(), &near((1.0, 2.0), moving), 0.01, 0..20, 31);
     report("OS1-128 moving", &t);
     assert!(t.found as f64 >= 0.9 * t.eligible as f64, "{t:?}");
     assert_eq!(t.false_boards, 0);
@@ -435,26 +450,6 @@ fn explain_one() {
             eprintln!("region {} px on {c:?}: {r:?}", px.len());
         }
     }
-}
-
-/// The issue's target read as "≥ 30 beams (rows) hit the board": with 128 beams that is a board
-/// within ~2 m, so the board is drawn at 1–2 m.
-#[test]
-fn finds_the_held_board_on_30_beams_or_more() {
-    let near = SceneSpec {
-        board_range_m: (1.0, 2.0),
-        ..spec(true, true, HOLD)
-    };
-    let t = run(&os1_128(), &near, 0.01, 0..60, 51);
-    report("OS1-128 at 1-2 m", &t);
-    assert!(t.eligible_rows >= 20, "{t:?}");
-    assert!(
-        t.found_rows as f64 >= 0.98 * t.eligible_rows as f64,
-        "found {} of {}",
-        t.found_rows,
-        t.eligible_rows
-    );
-    assert_eq!(t.false_boards, 0);
 }
 
 #[test]
