@@ -71,6 +71,11 @@ const QUICK_REJECT_SIDES: f64 = 1.5;
 const REGROW_MAX_FACTOR: usize = 2;
 /// Regions with more than this multiple of the most returns a board can give are not fitted.
 const QUICK_REJECT_PIXELS: usize = 3;
+/// Where the scan has reflectivity, a checkerboard's returns split into a bright and a dark level
+/// at least this far apart (ratio of the means; printed black and white squares give ≫ 2, a
+/// painted box face or a wall ≈ 1.2 from the reflectivity noise alone). Below it the candidate is
+/// a uniform surface of the board's size, not the board.
+const MIN_CHECKER_CONTRAST: f64 = 1.5;
 /// A board spans at least this many beams (three rows pin a plane's tilt).
 const MIN_BEAMS: usize = 3;
 
@@ -231,6 +236,8 @@ pub enum Reject {
     TooFewInliers,
     /// Seen too close to grazing for a board.
     Grazing,
+    /// Its reflectivity shows no black and white squares.
+    Uniform,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -867,6 +874,9 @@ impl Extractor {
         self.rows_seen = rows_seen;
         let contrast = reflectivity_contrast(&refl);
         self.refl = refl;
+        if contrast.is_some_and(|c| c < MIN_CHECKER_CONTRAST) {
+            return Err(Reject::Uniform);
+        }
         if ni < cfg.min_board_returns || beams_hit < MIN_BEAMS {
             return Err(Reject::TooFewInliers);
         }
@@ -1052,7 +1062,7 @@ impl Extractor {
         let fit_score = (1.5 / rms_ratio.max(1e-9)).min(1.0);
         let inlier_score = (first.inliers as f64 / count as f64 / 0.4).min(1.0);
         let refl_score = match contrast {
-            Some(c) => 0.7 + 0.3 * ((c - 1.5) / 3.0).clamp(0.0, 1.0),
+            Some(c) => 0.7 + 0.3 * ((c - MIN_CHECKER_CONTRAST) / 3.0).clamp(0.0, 1.0),
             None => 1.0,
         };
         let confidence =

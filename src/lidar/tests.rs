@@ -231,7 +231,7 @@ fn finds_the_held_board_with_128_beams() {
 
 /// 64 beams over 33° reach an A3 board on ≥ 30 rows within ~1 m.
 #[test]
-#[ignore = "target not yet met: 9 of 10 eligible found (the board at 0.5-1 m is often above the field of view), 1 false board (a board-sized box face)"]
+#[ignore = "target not yet met: 9 of 10 eligible found (the board at 0.5-1 m is mostly cut by the field of view, so few scans are eligible)"]
 fn finds_the_held_board_with_64_beams() {
     let t = run(&os1_64(), &near((0.5, 1.0), HOLD), 0.01, 0..50, 2);
     report("OS1-64 at 0.5-1 m", &t);
@@ -298,7 +298,6 @@ fn no_board_in_scenes_without_one() {
 /// A board moved at walking-hand speed during the scan is still found: each column sees it where
 /// it is at that column's time.
 #[test]
-#[ignore = "not yet met: 11 of 12 eligible found, 1 false board (a board-sized box face)"]
 fn finds_a_moving_board() {
     let moving = BoardMotion::Moving {
         velocity_m_s: Vector3::new(0.1, 0.3, 0.0),
