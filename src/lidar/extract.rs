@@ -182,7 +182,8 @@ struct GrowPlane {
     centroid: Vector3<f64>,
     axes: [Vector3<f64>; 2],
     inv_var: [f64; 2],
-    n: f64,
+    inv_n: f64,
+    n: usize,
 }
 
 impl GrowPlane {
@@ -195,7 +196,8 @@ impl GrowPlane {
                 centroid: c,
                 axes: [axes[0], axes[1]],
                 inv_var: [1.0 / ev[0].max(1e-8), 1.0 / ev[1].max(1e-8)],
-                n: m.n as f64,
+                inv_n: 1.0 / m.n.max(1) as f64,
+                n: m.n,
             },
             ev,
         ))
@@ -206,11 +208,15 @@ impl GrowPlane {
     /// capped at `cap2`.
     fn admits(&self, x: &Vector3<f64>, tol_sigma2: f64, cap2: f64) -> bool {
         let v = x - self.centroid;
-        let dist = self.normal.dot(&v);
+        let dist2 = self.normal.dot(&v).powi(2);
+        // The plane's own variance only widens the gate: most points pass without it.
+        if dist2 <= tol_sigma2.min(cap2) {
+            return true;
+        }
         let a1 = v.dot(&self.axes[0]);
         let a2 = v.dot(&self.axes[1]);
-        let grow = (1.0 + a1 * a1 * self.inv_var[0] + a2 * a2 * self.inv_var[1]) / self.n;
-        dist * dist <= (tol_sigma2 * (1.0 + grow.min(MAX_PLANE_VARIANCE_RATIO))).min(cap2)
+        let grow = (1.0 + a1 * a1 * self.inv_var[0] + a2 * a2 * self.inv_var[1]) * self.inv_n;
+        dist2 <= (tol_sigma2 * (1.0 + grow.min(MAX_PLANE_VARIANCE_RATIO))).min(cap2)
     }
 }
 
@@ -488,7 +494,7 @@ impl Extractor {
             // Running plane in anchor-relative coordinates: normal, offset, centroid, the smaller
             // in-plane variance and the count it was fitted on; first from the seed's patch.
             let mut plane = patch;
-            let mut next_fit = (plane.n as usize).max(8);
+            let mut next_fit = plane.n.max(8);
             let mut head = start;
             let mut frozen = false;
             while head < self.order.len() {
