@@ -44,6 +44,10 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         b.median_ms / b.reference_ms.max(1e-9),
         b.reference_ms
     );
+    println!(
+        "  median thread CPU time {:.2} ms per scan (wall time above also counts other processes on the core)",
+        b.median_cpu_ms
+    );
     println!("  board found in {} of {} scans", b.found, b.scans);
     Ok(())
 }

@@ -19,6 +19,9 @@ pub struct ExtractBench {
     pub p90_ms: f64,
     /// Slowest, ms.
     pub max_ms: f64,
+    /// Median CPU time of the extracting thread per scan, ms: on a shared machine the wall time
+    /// also counts the time other processes held the core; this does not.
+    pub median_cpu_ms: f64,
     /// A reference pass on the same scans: one sweep over every pixel computing its range
     /// difference to its right and lower neighbours (the least any range-image segmentation does),
     /// median ms. The ratio to it is comparable across machines.
@@ -34,6 +37,7 @@ pub fn bench_extract(beams: &BeamModel, scans: usize, seed: u64) -> ExtractBench
     let mut rng = SplitMix64(seed);
     let mut ex = Extractor::new(&board, ExtractConfig::default());
     let mut times = Vec::with_capacity(scans);
+    let mut cpu = Vec::with_capacity(scans);
     let mut refs = Vec::with_capacity(scans);
     let mut found = 0;
     for _ in 0..scans.max(1) {
@@ -42,9 +46,11 @@ pub fn bench_extract(beams: &BeamModel, scans: usize, seed: u64) -> ExtractBench
         let view = s.scan.view();
         // Warm the buffers (the first call sizes them).
         let _ = ex.extract(&view, None);
+        let c0 = thread_cpu_ms();
         let t0 = Instant::now();
         let r = ex.extract(&view, None);
         times.push(t0.elapsed().as_secs_f64() * 1e3);
+        cpu.push(thread_cpu_ms() - c0);
         if matches!(r, Ok(Some(_))) {
             found += 1;
         }
@@ -64,6 +70,7 @@ pub fn bench_extract(beams: &BeamModel, scans: usize, seed: u64) -> ExtractBench
         median_ms: pct(&mut times, 0.5),
         p90_ms: pct(&mut times, 0.9),
         max_ms: pct(&mut times, 1.0),
+        median_cpu_ms: pct(&mut cpu, 0.5),
         reference_ms: pct(&mut refs, 0.5),
         found,
     }
@@ -78,4 +85,17 @@ fn reference_pass(range: &[f32], width: usize) -> f32 {
         acc += (a - b).abs();
     }
     acc
+}
+
+/// CPU time of the calling thread, ms.
+fn thread_cpu_ms() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec and CLOCK_THREAD_CPUTIME_ID exists on Linux.
+    unsafe {
+        libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts);
+    }
+    ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 * 1e-6
 }
