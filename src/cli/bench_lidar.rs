@@ -1,6 +1,9 @@
 //! `planecal bench lidar`: decoding throughput on one core, capture bytes → scan → xyz, for the
 //! shared 128×1024 RNG19 capture and the 32×1024 LEGACY one, looped in memory.
 //!
+//! The 128-beam captures are decoded twice: with every channel (what the SDK decodes) and with
+//! the channels the board detector uses (range, reflectivity; see `ouster::scan::Channels`).
+//!
 //! Printed: frames/s, the ratio to the sensor's real-time frame rate, and the ratio to the vendor
 //! SDK's rate measured on the same 2-core machine for the 128-beam captures (~550–750 frames/s,
 //! taken as 650).
@@ -8,7 +11,7 @@
 use anyhow::{Context, bail};
 use ouster::capture::CaptureReader;
 use ouster::meta::SensorInfo;
-use ouster::scan::{DatagramKind, ScanBatcher, classify};
+use ouster::scan::{Channels, DatagramKind, ScanBatcher, classify};
 use ouster::xyz::XyzLut;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -49,6 +52,8 @@ fn thread_cpu_ns() -> Option<u64> {
 
 struct Case {
     name: &'static str,
+    /// Channels decoded: all (as the SDK), or the detector's (range, reflectivity).
+    channels: Channels,
     pcap: &'static str,
     meta: &'static str,
 }
@@ -59,7 +64,7 @@ fn run_case(dir: &std::path::Path, case: &Case, seconds: f64) -> anyhow::Result<
         .with_context(|| format!("reading metadata {}", case.meta))?;
     let bytes =
         std::fs::read(dir.join(case.pcap)).with_context(|| format!("reading {}", case.pcap))?;
-    let mut batcher = ScanBatcher::new(&info)?;
+    let mut batcher = ScanBatcher::with_channels(&info, case.channels)?;
     let lut = XyzLut::new(&info);
     let mut scan = batcher.new_scan();
     let mut xyz = [Vec::new(), Vec::new(), Vec::new()];
@@ -106,7 +111,7 @@ fn run_case(dir: &std::path::Path, case: &Case, seconds: f64) -> anyhow::Result<
     let fps = frames as f64 / secs;
     let st = batcher.stats();
     println!(
-        "{:<34} {:>4}x{:<5} {:>9.0} frames/s  {:>7.3} ms/frame  {:>6.0}x real time ({} Hz)  {:>5.2}x SDK  \
+        "{:<44} {:>4}x{:<5} {:>9.0} frames/s  {:>7.3} ms/frame  {:>6.0}x real time ({} Hz)  {:>5.2}x SDK  \
          [{} frames, {} passes, {} packets, {} dropped dup; cpu {:.2} s of wall {:.2} s] (checksum {checksum:.3})",
         case.name,
         info.pixels_per_column,
@@ -130,19 +135,35 @@ fn run_case(dir: &std::path::Path, case: &Case, seconds: f64) -> anyhow::Result<
 #[allow(clippy::print_stdout)] // The benchmark's report is its output.
 pub fn run(args: &Args) -> anyhow::Result<()> {
     let dir = data_dir(args);
+    let rng19 = |name, channels| Case {
+        name,
+        channels,
+        pcap: "OS-2-128-U1_v2.3.0_1024x10.pcap",
+        meta: "OS-2-128-U1_v2.3.0_1024x10.json",
+    };
+    let rng15 = |name, channels| Case {
+        name,
+        channels,
+        pcap: "OS-1-128_v2.3.0_1024x10_lb_n3.pcap",
+        meta: "OS-1-128_v2.3.0_1024x10.json",
+    };
     let cases = [
+        rng19(
+            "RNG19 single (OS-2-128 fw 2.3), all channels",
+            Channels::ALL,
+        ),
+        rng19(
+            "RNG19 single, range+reflectivity (detector)",
+            Channels::RANGE_REFLECTIVITY,
+        ),
+        rng15("RNG15 low rate (OS-1-128 fw 2.3), all", Channels::ALL),
+        rng15(
+            "RNG15 low rate, range+reflectivity",
+            Channels::RANGE_REFLECTIVITY,
+        ),
         Case {
-            name: "RNG19 single (OS-2-128 fw 2.3)",
-            pcap: "OS-2-128-U1_v2.3.0_1024x10.pcap",
-            meta: "OS-2-128-U1_v2.3.0_1024x10.json",
-        },
-        Case {
-            name: "RNG15 low rate (OS-1-128 fw 2.3)",
-            pcap: "OS-1-128_v2.3.0_1024x10_lb_n3.pcap",
-            meta: "OS-1-128_v2.3.0_1024x10.json",
-        },
-        Case {
-            name: "LEGACY (OS-1-32 fw 2.1)",
+            name: "LEGACY (OS-1-32 fw 2.1), all channels",
+            channels: Channels::ALL,
             pcap: "OS-1-32-G_v2.1.1_1024x10.pcap",
             meta: "OS-1-32-G_v2.1.1_1024x10.json",
         },

@@ -18,5 +18,5 @@ pub mod udp;
 pub mod xyz;
 
 pub use meta::SensorInfo;
-pub use scan::{LidarScan, ScanBatcher};
+pub use scan::{Channels, LidarScan, ScanBatcher};
 pub use xyz::XyzLut;

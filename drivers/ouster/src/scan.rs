@@ -33,7 +33,7 @@ pub struct LidarScan {
     pub range: Vec<u32>,
     /// Reflectivity.
     pub reflectivity: Vec<u8>,
-    /// Signal photons (empty when the profile has none).
+    /// Signal photons (empty when the profile has none or it is not kept, see [`Channels`]).
     pub signal: Vec<u16>,
     /// Near-infrared photons.
     pub near_ir: Vec<u16>,
@@ -69,14 +69,60 @@ pub struct LidarScan {
     pub packets: u32,
 }
 
+/// Which per-pixel channels a scan keeps, beyond range and reflectivity (always kept). A channel
+/// not kept is an empty `Vec` in the [`LidarScan`] and is never decoded, which is most of the
+/// decoding cost: the board detector needs only range (for xyz) and reflectivity.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Channels {
+    /// SIGNAL (and SIGNAL2), when the profile has it.
+    pub signal: bool,
+    /// NEAR_IR.
+    pub near_ir: bool,
+    /// FLAGS (and FLAGS2).
+    pub flags: bool,
+    /// The second return's range, reflectivity, signal and flags, when the profile has one.
+    pub second_return: bool,
+}
+
+impl Channels {
+    /// Every channel the profile has (the default; what the golden tests compare to the SDK).
+    pub const ALL: Self = Self {
+        signal: true,
+        near_ir: true,
+        flags: true,
+        second_return: true,
+    };
+    /// Range and reflectivity only: what the board detector uses.
+    pub const RANGE_REFLECTIVITY: Self = Self {
+        signal: false,
+        near_ir: false,
+        flags: false,
+        second_return: false,
+    };
+}
+
+impl Default for Channels {
+    fn default() -> Self {
+        Self::ALL
+    }
+}
+
 impl LidarScan {
-    /// An empty scan of the right shape and channels for `fmt`.
+    /// An empty scan of the right shape and of every channel of `fmt`.
     pub fn new(fmt: &PacketFormat) -> Self {
+        Self::with_channels(fmt, Channels::ALL)
+    }
+
+    /// An empty scan of the right shape for `fmt`, keeping `keep`'s channels (the others are
+    /// empty vectors).
+    pub fn with_channels(fmt: &PacketFormat, keep: Channels) -> Self {
         let w = fmt.columns_per_frame as usize;
         let h = fmt.pixels_per_column;
         let n = w * h;
-        let dual = fmt.pixel.has_second_return();
-        let sig = fmt.pixel.has_signal();
+        let dual = fmt.pixel.has_second_return() && keep.second_return;
+        let sig = fmt.pixel.has_signal() && keep.signal;
+        let plane = |on: bool| if on { vec![0; n] } else { Vec::new() };
+        let plane8 = |on: bool| if on { vec![0u8; n] } else { Vec::new() };
         let slots = w.div_ceil(fmt.columns_per_packet.max(1));
         Self {
             width: w,
@@ -85,13 +131,13 @@ impl LidarScan {
             complete: false,
             range: vec![0; n],
             reflectivity: vec![0; n],
-            signal: if sig { vec![0; n] } else { Vec::new() },
-            near_ir: vec![0; n],
-            flags: vec![0; n],
+            signal: plane(sig),
+            near_ir: plane(keep.near_ir),
+            flags: plane8(keep.flags),
             range2: if dual { vec![0; n] } else { Vec::new() },
-            reflectivity2: if dual { vec![0; n] } else { Vec::new() },
-            signal2: if dual && sig { vec![0; n] } else { Vec::new() },
-            flags2: if dual { vec![0; n] } else { Vec::new() },
+            reflectivity2: plane8(dual),
+            signal2: plane(dual && sig),
+            flags2: plane8(dual && keep.flags),
             timestamps_ns: vec![0; w],
             measurement_ids: vec![0; w],
             status: vec![0; w],
@@ -246,6 +292,7 @@ struct State {
     cache_host_ns: u64,
     has_cache: bool,
     stats: BatchStats,
+    keep: Channels,
 }
 
 /// Assembles packets into scans (see the module docs for the rules).
@@ -256,8 +303,14 @@ pub struct ScanBatcher {
 }
 
 impl ScanBatcher {
-    /// A batcher for `info`'s packets.
+    /// A batcher for `info`'s packets, decoding every channel.
     pub fn new(info: &SensorInfo) -> Result<Self, PacketError> {
+        Self::with_channels(info, Channels::ALL)
+    }
+
+    /// A batcher for `info`'s packets whose scans keep only `keep`'s channels (range and
+    /// reflectivity always): channels not kept are not decoded.
+    pub fn with_channels(info: &SensorInfo, keep: Channels) -> Result<Self, PacketError> {
         let fmt = PacketFormat::new(info)?;
         let w = fmt.columns_per_frame as usize;
         let cpp = fmt.columns_per_packet;
@@ -291,6 +344,7 @@ impl ScanBatcher {
                 cache_host_ns: 0,
                 has_cache: false,
                 stats: BatchStats::default(),
+                keep,
             },
             fmt,
         })
@@ -303,7 +357,12 @@ impl ScanBatcher {
 
     /// A scan with the right shape for this batcher (allocate once, reuse).
     pub fn new_scan(&self) -> LidarScan {
-        LidarScan::new(&self.fmt)
+        LidarScan::with_channels(&self.fmt, self.st.keep)
+    }
+
+    /// The channels this batcher's scans keep.
+    pub fn channels(&self) -> Channels {
+        self.st.keep
     }
 
     /// Counters so far.
@@ -453,7 +512,7 @@ fn start_scan(fmt: &PacketFormat, st: &mut State, p: &LidarPacket<'_>, scan: &mu
     st.slot_seen.iter_mut().for_each(|s| *s = false);
     st.written.iter_mut().for_each(|w| *w = false);
     if scan.width != fmt.columns_per_frame as usize || scan.height != fmt.pixels_per_column {
-        *scan = LidarScan::new(fmt);
+        *scan = LidarScan::with_channels(fmt, st.keep);
     }
     scan.frame_id = p.frame_id();
     scan.complete = false;
@@ -649,20 +708,61 @@ fn store(scan: &mut LidarScan, i: usize, p: &Pixel) {
 /// Decodes a packet of `cpp` consecutive valid columns starting at `first` row by row, so writes
 /// are contiguous along each image row.
 fn batch_block(fmt: &PacketFormat, p: &LidarPacket<'_>, first: usize, scan: &mut LidarScan) {
+    // Which block kernel fits the scan's channels: every channel of the profile, or range and
+    // reflectivity only (the other planes empty). Any other mix takes the per-pixel path, which
+    // stores into whatever planes exist.
+    let n = scan.width * scan.height;
+    let lean = scan.range.len() == n
+        && scan.reflectivity.len() == n
+        && [
+            scan.signal.is_empty(),
+            scan.near_ir.is_empty(),
+            scan.flags.is_empty(),
+            scan.range2.is_empty(),
+            scan.reflectivity2.is_empty(),
+            scan.signal2.is_empty(),
+            scan.flags2.is_empty(),
+        ]
+        .iter()
+        .all(|e| *e);
+    if lean {
+        match fmt.pixel {
+            PixelLayout::Legacy => block_impl::<12, false, true, false>(fmt, p, first, scan, |b| {
+                PixelLayout::Legacy.decode(b)
+            }),
+            PixelLayout::Single => block_impl::<12, false, true, false>(fmt, p, first, scan, |b| {
+                PixelLayout::Single.decode(b)
+            }),
+            PixelLayout::Dual => block_impl::<16, true, true, false>(fmt, p, first, scan, |b| {
+                PixelLayout::Dual.decode(b)
+            }),
+            PixelLayout::LowRate => {
+                block_impl::<4, false, false, false>(fmt, p, first, scan, |b| {
+                    PixelLayout::LowRate.decode(b)
+                })
+            }
+            PixelLayout::LowRateDual => {
+                block_impl::<8, true, false, false>(fmt, p, first, scan, |b| {
+                    PixelLayout::LowRateDual.decode(b)
+                })
+            }
+        }
+        return;
+    }
     match fmt.pixel {
-        PixelLayout::Legacy => {
-            block_impl::<12, false, true>(fmt, p, first, scan, |b| PixelLayout::Legacy.decode(b))
-        }
-        PixelLayout::Single => {
-            block_impl::<12, false, true>(fmt, p, first, scan, |b| PixelLayout::Single.decode(b))
-        }
+        PixelLayout::Legacy => block_impl::<12, false, true, true>(fmt, p, first, scan, |b| {
+            PixelLayout::Legacy.decode(b)
+        }),
+        PixelLayout::Single => block_impl::<12, false, true, true>(fmt, p, first, scan, |b| {
+            PixelLayout::Single.decode(b)
+        }),
         PixelLayout::Dual => {
-            block_impl::<16, true, true>(fmt, p, first, scan, |b| PixelLayout::Dual.decode(b))
+            block_impl::<16, true, true, true>(fmt, p, first, scan, |b| PixelLayout::Dual.decode(b))
         }
-        PixelLayout::LowRate => {
-            block_impl::<4, false, false>(fmt, p, first, scan, |b| PixelLayout::LowRate.decode(b))
-        }
-        PixelLayout::LowRateDual => block_impl::<8, true, false>(fmt, p, first, scan, |b| {
+        PixelLayout::LowRate => block_impl::<4, false, false, true>(fmt, p, first, scan, |b| {
+            PixelLayout::LowRate.decode(b)
+        }),
+        PixelLayout::LowRateDual => block_impl::<8, true, false, true>(fmt, p, first, scan, |b| {
             PixelLayout::LowRateDual.decode(b)
         }),
     }
@@ -672,9 +772,10 @@ fn batch_block(fmt: &PacketFormat, p: &LidarPacket<'_>, first: usize, scan: &mut
 const MAX_BLOCK_COLUMNS: usize = 64;
 
 /// `N` = pixel bytes. One slice per channel and image row; each pixel is decoded once (in
-/// registers) and its fields stored straight into the row slices.
+/// registers) and its fields stored straight into the row slices. `ALL`: the scan has every
+/// channel of the profile; else only range and reflectivity (the caller checked which).
 #[inline(always)]
-fn block_impl<const N: usize, const DUAL: bool, const SIG: bool>(
+fn block_impl<const N: usize, const DUAL: bool, const SIG: bool, const ALL: bool>(
     fmt: &PacketFormat,
     p: &LidarPacket<'_>,
     first: usize,
@@ -692,20 +793,17 @@ fn block_impl<const N: usize, const DUAL: bool, const SIG: bool>(
         && first + cpp <= scan.width
         && scan.range.len() == n
         && scan.reflectivity.len() == n
-        && scan.near_ir.len() == n
-        && scan.flags.len() == n
-        && (!SIG || scan.signal.len() == n)
-        && (!DUAL
-            || (scan.range2.len() == n
-                && scan.reflectivity2.len() == n
-                && scan.flags2.len() == n
-                && (!SIG || scan.signal2.len() == n)));
+        && (!ALL || all_planes_sized::<DUAL, SIG>(scan, n));
     if cpp == 16 && sizes_ok {
         let mut c16: [&[u8]; 16] = [&[]; 16];
         for (d, c) in c16.iter_mut().zip(cols.iter()) {
             *d = c;
         }
-        block16::<N, DUAL, SIG>(&c16, first, scan, decode);
+        if ALL {
+            block16::<N, DUAL, SIG>(&c16, first, scan, decode);
+        } else {
+            block16_lean::<N>(&c16, first, scan, decode);
+        }
         return;
     }
     let w = scan.width;
@@ -716,6 +814,42 @@ fn block_impl<const N: usize, const DUAL: bool, const SIG: bool>(
         for (k, col) in cols.iter().enumerate() {
             let px = decode(col.get(off..off + N).unwrap_or(&[]));
             store(scan, start + k, &px);
+        }
+    }
+}
+
+/// Whether every plane of a profile with (`DUAL`, `SIG`) holds `n` entries.
+fn all_planes_sized<const DUAL: bool, const SIG: bool>(scan: &LidarScan, n: usize) -> bool {
+    scan.near_ir.len() == n
+        && scan.flags.len() == n
+        && (!SIG || scan.signal.len() == n)
+        && (!DUAL
+            || (scan.range2.len() == n
+                && scan.reflectivity2.len() == n
+                && scan.flags2.len() == n
+                && (!SIG || scan.signal2.len() == n)))
+}
+
+/// As [`block16`] for a scan of range and reflectivity only: the other fields are never
+/// computed, and each row is two contiguous 16-entry stores.
+#[inline(always)]
+#[allow(clippy::indexing_slicing)] // Sizes validated by the caller (see block_impl): indices are in range.
+fn block16_lean<const N: usize>(
+    cols: &[&[u8]; 16],
+    first: usize,
+    scan: &mut LidarScan,
+    decode: impl Fn(&[u8]) -> Pixel,
+) {
+    let w = scan.width;
+    for r in 0..scan.height {
+        let s = r * w + first;
+        let off = r * N;
+        let range = &mut scan.range[s..s + 16];
+        let refl = &mut scan.reflectivity[s..s + 16];
+        for k in 0..16 {
+            let px = decode(&cols[k][off..off + N]);
+            range[k] = px.range_mm;
+            refl[k] = px.reflectivity;
         }
     }
 }

@@ -11,7 +11,7 @@
 
 use ouster::capture::CaptureReader;
 use ouster::meta::SensorInfo;
-use ouster::scan::{DatagramKind, LidarScan, ScanBatcher, classify};
+use ouster::scan::{Channels, DatagramKind, LidarScan, ScanBatcher, classify};
 use ouster::xyz::XyzLut;
 use serde_json::Value;
 use sha2::{Digest, Sha256};
@@ -36,9 +36,14 @@ fn sha_u32(v: &[u32]) -> String {
 
 /// Decodes a capture into scans (all of them, cloned).
 fn decode(pcap: &str, meta: &str) -> (SensorInfo, Vec<LidarScan>) {
+    decode_with(pcap, meta, Channels::ALL)
+}
+
+/// Decodes a capture into scans keeping `keep`'s channels.
+fn decode_with(pcap: &str, meta: &str, keep: Channels) -> (SensorInfo, Vec<LidarScan>) {
     let dir = data_dir().join("ouster/pcaps");
     let info = SensorInfo::from_path(&dir.join(meta)).unwrap();
-    let mut batcher = ScanBatcher::new(&info).unwrap();
+    let mut batcher = ScanBatcher::with_channels(&info, keep).unwrap();
     let mut scan = batcher.new_scan();
     let mut out = Vec::new();
     let mut reader = CaptureReader::open(dir.join(pcap)).unwrap();
@@ -58,10 +63,71 @@ fn decode(pcap: &str, meta: &str) -> (SensorInfo, Vec<LidarScan>) {
     (info, out)
 }
 
+/// Decoding with fewer channels gives exactly the kept channels of the full decode (itself checked
+/// against the SDK) and empty planes for the others: for the detector's set (the lean block
+/// kernel) and for a mix (the per-pixel path).
+fn check_channel_subsets(pcap: &str, meta: &str, full: &[LidarScan]) {
+    let mixed = Channels {
+        signal: true,
+        near_ir: false,
+        flags: true,
+        second_return: true,
+    };
+    for keep in [Channels::RANGE_REFLECTIVITY, mixed] {
+        let (_, scans) = decode_with(pcap, meta, keep);
+        assert_eq!(scans.len(), full.len(), "{pcap} {keep:?} scan count");
+        for (s, f) in scans.iter().zip(full) {
+            let pick = |on: bool, v: &Vec<u16>| if on { v.clone() } else { Vec::new() };
+            let pick8 = |on: bool, v: &Vec<u8>| if on { v.clone() } else { Vec::new() };
+            let pick32 = |on: bool, v: &Vec<u32>| if on { v.clone() } else { Vec::new() };
+            assert_eq!(s.range, f.range, "{pcap} {keep:?} range");
+            assert_eq!(
+                s.reflectivity, f.reflectivity,
+                "{pcap} {keep:?} reflectivity"
+            );
+            assert_eq!(
+                s.signal,
+                pick(keep.signal, &f.signal),
+                "{pcap} {keep:?} signal"
+            );
+            assert_eq!(
+                s.near_ir,
+                pick(keep.near_ir, &f.near_ir),
+                "{pcap} {keep:?} nir"
+            );
+            assert_eq!(
+                s.flags,
+                pick8(keep.flags, &f.flags),
+                "{pcap} {keep:?} flags"
+            );
+            assert_eq!(s.range2, pick32(keep.second_return, &f.range2));
+            assert_eq!(s.reflectivity2, pick8(keep.second_return, &f.reflectivity2));
+            assert_eq!(
+                s.signal2,
+                pick(keep.second_return && keep.signal, &f.signal2)
+            );
+            assert_eq!(s.flags2, pick8(keep.second_return && keep.flags, &f.flags2));
+            assert_eq!(
+                (&s.timestamps_ns, &s.measurement_ids, &s.status),
+                (&f.timestamps_ns, &f.measurement_ids, &f.status)
+            );
+            assert_eq!(
+                (s.frame_id, s.complete, s.packets),
+                (f.frame_id, f.complete, f.packets)
+            );
+        }
+    }
+}
+
 fn check(stem: &str) {
     let refp = data_dir().join(format!("ouster/reference/{stem}.reference.json"));
     let r: Value = serde_json::from_str(&std::fs::read_to_string(&refp).unwrap()).unwrap();
     let (info, scans) = decode(r["pcap"].as_str().unwrap(), r["metadata"].as_str().unwrap());
+    check_channel_subsets(
+        r["pcap"].as_str().unwrap(),
+        r["metadata"].as_str().unwrap(),
+        &scans,
+    );
 
     // Metadata against the reference.
     assert_eq!(info.serial, r["serial"].as_u64().unwrap(), "{stem} serial");
