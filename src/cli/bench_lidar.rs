@@ -29,6 +29,9 @@ pub struct Args {
     /// Seconds to run each case.
     #[arg(long, default_value_t = 3.0)]
     pub seconds: f64,
+    /// Run only the cases whose name contains this text (e.g. under callgrind).
+    #[arg(long)]
+    pub only: Option<String>,
 }
 
 fn data_dir(args: &Args) -> PathBuf {
@@ -173,6 +176,9 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
          for 128-beam captures on this machine"
     );
     for c in &cases {
+        if args.only.as_deref().is_some_and(|o| !c.name.contains(o)) {
+            continue;
+        }
         run_case(&dir, c, args.seconds)?;
     }
     Ok(())
