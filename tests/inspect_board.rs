@@ -140,8 +140,10 @@ fn check_image(name: &str, camera: &Path, board_path: &Path, board: &Board) {
     );
     let ours = json["reprojection_rms_px"].as_f64().unwrap();
     let lens = planecal::camera::load_intrinsics(camera).unwrap().model;
-    let (_, theirs) =
-        planecal::cli::inspect_board::fit_pose(&lens, board, &opencv_detection(&r, board)).unwrap();
+    let theirs =
+        planecal::cli::inspect_board::fit_detection(&lens, board, &opencv_detection(&r, board))
+            .unwrap()
+            .reprojection_rms_px;
     let label = median_label_distance(&json, &r, board);
     eprintln!(
         "{name}: {n} corners, residual ours {ours:.3} px, OpenCV {theirs:.3} px, label distance {label:.3} px"
