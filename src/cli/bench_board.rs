@@ -369,14 +369,12 @@ fn run_opencv(
     let mut names = std::collections::HashMap::new();
     for (k, case) in cases.iter().enumerate() {
         let path = tmp.join(format!("case{k}.pgm"));
-        image::GrayImage::from_raw(
-            case.image.width as u32,
-            case.image.height as u32,
-            case.image.data.clone(),
-        )
-        .context("image buffer")?
-        .save(&path)
-        .with_context(|| format!("writing {}", path.display()))?;
+        let (w, h) = (
+            u32::try_from(case.image.width).context("image width")?,
+            u32::try_from(case.image.height).context("image height")?,
+        );
+        std::fs::write(&path, camera::pgm::write_pgm(w, h, &case.image.data))
+            .with_context(|| format!("writing {}", path.display()))?;
         list.push_str(&format!(
             "{} {} {}\n",
             path.display(),

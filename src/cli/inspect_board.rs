@@ -10,7 +10,7 @@ use std::time::Instant;
 /// Arguments of `planecal inspect board`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// The image (PNG, JPEG or PGM/PPM; colour is converted to grey).
+    /// The image (PNG, JPEG or binary PGM; colour is converted to grey).
     pub image: PathBuf,
     /// Camera intrinsics (ROS camera_info YAML or OpenCV FileStorage YAML).
     #[arg(long)]
@@ -20,21 +20,35 @@ pub struct Args {
     pub board: PathBuf,
 }
 
-/// Decodes an image file into 8-bit grey (ITU-R 601 luma for colour images, as OpenCV's
-/// `IMREAD_GRAYSCALE`).
+/// Decodes an image file into 8-bit grey with the camera driver's still-image decoder (the one
+/// decoder in the product: PNG, JPEG, binary PGM; colour reduced with BT.601 luma, as OpenCV's
+/// `IMREAD_GRAYSCALE`). The format comes from the file's magic bytes, else its extension.
 pub fn load_grey(path: &Path) -> anyhow::Result<GreyImage> {
-    let img = image::ImageReader::open(path)
-        .with_context(|| format!("opening image {}", path.display()))?
-        .with_guessed_format()
-        .with_context(|| format!("reading image {}", path.display()))?
-        .decode()
+    use camera::still::{StillFormat, decode_still};
+    let bytes = std::fs::read(path).with_context(|| format!("reading image {}", path.display()))?;
+    let format = if bytes.starts_with(b"\x89PNG") {
+        Some(StillFormat::Png)
+    } else if bytes.starts_with(&[0xFF, 0xD8]) {
+        Some(StillFormat::Jpeg)
+    } else if bytes.starts_with(b"P5") {
+        Some(StillFormat::Pgm)
+    } else {
+        path.extension()
+            .and_then(|e| e.to_str())
+            .and_then(StillFormat::from_extension)
+    };
+    let format = format.with_context(|| {
+        format!(
+            "image {}: not a PNG, JPEG or binary PGM (by content or extension)",
+            path.display()
+        )
+    })?;
+    let img = decode_still(format, &bytes, false)
         .with_context(|| format!("decoding image {}", path.display()))?;
-    let grey = img.to_luma8();
-    let (w, h) = grey.dimensions();
     Ok(GreyImage {
-        width: w as usize,
-        height: h as usize,
-        data: grey.into_raw(),
+        width: img.width as usize,
+        height: img.height as usize,
+        data: img.grey,
     })
 }
 
