@@ -33,6 +33,8 @@ enum Inspect {
     Lidar(cli::inspect_lidar::Args),
     /// Find the checkerboard in one image and print its corners and pose.
     Board(cli::inspect_board::Args),
+    /// The LiDAR board extractor on every frame of a capture: one JSON object per frame.
+    Scan(cli::inspect_scan::Args),
 }
 
 #[derive(Debug, Subcommand)]
@@ -61,6 +63,7 @@ fn main() -> ExitCode {
     let result = match &cli.command {
         Command::Inspect(Inspect::Lidar(a)) => cli::inspect_lidar::run(a),
         Command::Inspect(Inspect::Board(a)) => cli::inspect_board::run(a),
+        Command::Inspect(Inspect::Scan(a)) => cli::inspect_scan::run(a),
         Command::Bench(Bench::Lidar(a)) => cli::bench_lidar::run(a),
         Command::Bench(Bench::Board(a)) => cli::bench_board::run(a),
         Command::Bench(Bench::Camera(a)) => cli::bench_camera::run(a),

@@ -9,6 +9,7 @@
 //! - [`sim`]: a scene simulator (Ouster beam model, analytic ray casting) for tests and benchmarks.
 //! - [`bench`]: the `planecal bench extract` measurement.
 
+pub mod adapter;
 pub mod bench;
 pub mod extract;
 pub mod plane;
