@@ -328,3 +328,111 @@ fn bad_inputs_fail_with_one_line_naming_the_file() {
     assert!(ok, "{stderr}");
     assert!(stdout.is_empty());
 }
+
+/// A simulated held board rendered through the beams of a real metadata file, converted to the
+/// driver's staggered scan (ranges rounded to the profile's mm), encoded into lidar packets,
+/// batched, adapted and extracted: the adapter's scan is the simulator's (its own destaggering,
+/// independent of the adapter's) and the plane agrees with the truth within its reported covariance.
+#[test]
+fn simulated_board_survives_packets_and_the_adapter() {
+    use ouster::packet::PacketHeader;
+    use ouster::scan::encode_scan;
+    use planecal::lidar::plane::{Plane, SplitMix64};
+    use planecal::lidar::sim::{self, BeamModel, BoardMotion, Scene, SceneSpec, SensorSpec};
+    use planecal::lidar::{ExtractConfig, Extractor};
+
+    let meta = pcaps().join("OS-1-32-G_v2.1.1_1024x10.json");
+    let info = SensorInfo::from_path(&meta).unwrap();
+    let beams =
+        BeamModel::from_metadata_json(&std::fs::read_to_string(&meta).unwrap(), "meta").unwrap();
+    let lut = XyzLut::new(&info);
+    let mut adapter = Adapter::new(&info, &lut).unwrap();
+    let board = sim::a3_board();
+    let mut ex = Extractor::new(&board, ExtractConfig::default());
+    let (w, h) = (lut.width, lut.height);
+    let spec = SceneSpec {
+        board: true,
+        person: true,
+        board_range_m: (1.0, 2.5),
+        motion: BoardMotion::Hold { tremor_m: 0.0 },
+        ..SceneSpec::default()
+    };
+    let (mut found, mut eligible, mut chi2) = (0, 0, Vec::new());
+    for seed in 0..12u64 {
+        let mut rng = SplitMix64(seed * 7919 + 5);
+        let scene = Scene::random(&spec, &board, &mut rng);
+        let sensor = SensorSpec {
+            columns: Some((w / 2 - w / 6, w / 2 + w / 6)),
+            ..SensorSpec::default()
+        };
+        let s = sim::render(&scene, &board, &beams, &sensor, &mut rng);
+        let mut b = ScanBatcher::new(&info).unwrap();
+        let mut ls = b.new_scan();
+        for v in 0..w {
+            ls.timestamps_ns[v] = s.scan.column_time_ns[v];
+            ls.measurement_ids[v] = v as u16;
+            ls.status[v] = 0xffff_ffff;
+            for r in 0..h {
+                let c = beams.destaggered_column(r, v);
+                ls.range[r * w + v] = (s.scan.range_m[r * w + c] as f64 * 1000.0).round() as u32;
+                ls.reflectivity[r * w + v] =
+                    s.scan.reflectivity.as_ref().unwrap()[r * w + c].min(255) as u8;
+            }
+        }
+        let header = PacketHeader {
+            frame_id: 9,
+            shot_limiting: 0,
+            thermal_shutdown: 0,
+            countdown_shot_limiting: 0,
+            countdown_thermal_shutdown: 0,
+            alert_flags: 0,
+        };
+        let mut packets = Vec::new();
+        encode_scan(b.format(), &info, &ls, &header, &mut packets).unwrap();
+        let mut got = b.new_scan();
+        let mut n = 0;
+        for (k, p) in packets.iter().enumerate() {
+            n += b.push(p, k as u64, &mut got).unwrap() as usize;
+        }
+        n += b.flush(&mut got) as usize;
+        assert_eq!(n, 1);
+        let view = adapter.adapt(&got).unwrap();
+        for i in 0..w * h {
+            assert!(
+                (view.range_m[i] - s.scan.range_m[i]).abs() <= 0.0005 + 1e-6,
+                "{i}"
+            );
+            for k in 0..3 {
+                assert!((view.beam_dir[i][k] - s.scan.beam_dir[i][k]).abs() < 1e-6);
+                assert!((view.beam_origin_m[i][k] - s.scan.beam_origin_m[i][k]).abs() < 1e-6);
+            }
+        }
+        assert_eq!(view.column_time_ns, &s.scan.column_time_ns[..]);
+        if s.board_returns < 30 {
+            continue;
+        }
+        eligible += 1;
+        let Some(d) = ex.extract(&view, None).unwrap() else {
+            continue;
+        };
+        found += 1;
+        let pose = s.board_in_sensor.unwrap();
+        let nz = pose.rotation * nalgebra::Vector3::z();
+        let truth = Plane::oriented(nz, nz.dot(&pose.translation.vector));
+        let (b1, b2) = d.fit.plane.tangent_basis();
+        let e = nalgebra::Vector3::new(
+            truth.normal.dot(&b1),
+            truth.normal.dot(&b2),
+            truth.d - d.fit.plane.d,
+        );
+        let x = (e.transpose() * d.fit.tangent_covariance.try_inverse().unwrap() * e)[0];
+        chi2.push(x);
+    }
+    eprintln!("found {found} of {eligible}; chi2 {chi2:?}");
+    assert!(eligible >= 8, "{eligible}");
+    assert!(found * 4 >= eligible * 3, "found {found} of {eligible}");
+    // χ²(3): mean 3; 16.3 is its 99.9 % quantile.
+    let mean = chi2.iter().sum::<f64>() / chi2.len() as f64;
+    assert!(mean < 6.0, "mean χ² {mean}");
+    assert!(chi2.iter().all(|&x| x < 16.3), "{chi2:?}");
+}
