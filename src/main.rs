@@ -25,6 +25,8 @@ enum Command {
     Bench(Bench),
     /// Write extrinsic.json in another tool's format (ros, autoware, opencv, kalibr).
     Export(cli::export::Args),
+    /// Write a synthetic recording (and its truth, outside the recording).
+    Simulate(cli::simulate::Args),
 }
 
 #[derive(Debug, Subcommand)]
@@ -66,6 +68,7 @@ fn main() -> ExitCode {
         Command::Bench(Bench::Camera(a)) => cli::bench_camera::run(a),
         Command::Bench(Bench::Extract(a)) => cli::bench_extract::run(a),
         Command::Export(a) => cli::export::run(a),
+        Command::Simulate(a) => cli::simulate::run(a),
         Command::Bench(Bench::Accuracy(a)) => cli::bench_accuracy::run(a),
     };
     match result {

@@ -9,3 +9,4 @@ pub mod bench_lidar;
 pub mod export;
 pub mod inspect_board;
 pub mod inspect_lidar;
+pub mod simulate;

@@ -1,6 +1,7 @@
 //! Synthetic sensor data with exact truth: camera images of the board (`render`). Pure: no I/O, no
 //! clock; every random choice comes from an explicit seed.
 
+pub mod recording;
 pub mod render;
 
 /// SplitMix64: a small, fast, well-distributed generator, enough for noise and scene layout.

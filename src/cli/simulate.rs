@@ -1,0 +1,166 @@
+//! `planecal simulate --out <dir> --truth <file>`: a synthetic recording (DESIGN.md layout) with its
+//! truth written outside it. The work is `planecal::sim::recording::simulate`.
+
+use crate::board::Board;
+use crate::sim::recording::{LensKind, Profile, Settings, simulate};
+use anyhow::{Context, bail};
+use std::path::PathBuf;
+
+/// Real metadata files shipped under `config/ouster/` (small; see its README).
+const META_32: &str = include_str!("../../config/ouster/os1-32_v2.1.1_1024x10.json");
+const META_64: &str = include_str!("../../config/ouster/os1-64_v2.1.2_1024x10.json");
+const META_128: &str = include_str!("../../config/ouster/os1-128_v2.4.0_1024x10.json");
+
+/// Arguments of `planecal simulate`.
+///
+/// Size: a 64-beam RNG19 scan is ~0.8 MB of pcap, so by default only the scans in the central
+/// 0.5 s of each hold and the one in the middle of each move are written (`--every-scan` writes all
+/// 10 Hz scans); camera frames are written at `--fps` over the whole timeline. The default
+/// recording (10 holds, 64 beams, 1280x800 at 10 fps) stays under ~60 MB.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// The recording directory to write (created; must not exist or be empty).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Where to write the truth JSON (must be outside the recording).
+    #[arg(long)]
+    pub truth: PathBuf,
+    /// Seed of every random choice; the same seed gives byte-identical files.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Number of still board poses.
+    #[arg(long, default_value_t = 10)]
+    pub holds: usize,
+    /// LiDAR beams: 32, 64 or 128 (the beam angles of a real sensor's metadata).
+    #[arg(long, default_value_t = 64, value_parser = parse_beams)]
+    pub beams: u32,
+    /// Use this Ouster metadata JSON for the beam geometry instead of the shipped one.
+    #[arg(long)]
+    pub lidar_meta: Option<PathBuf>,
+    /// LiDAR UDP profile.
+    #[arg(long, default_value = "rng19", value_parser = ["rng19", "legacy"])]
+    pub profile: String,
+    /// All boards nearly parallel (a degenerate pose set, for tests of the coverage rule).
+    #[arg(long)]
+    pub degenerate: bool,
+    /// Camera lens model.
+    #[arg(long, default_value = "pinhole", value_parser = ["pinhole", "fisheye"])]
+    pub camera_model: String,
+    /// Camera frame rate, Hz.
+    #[arg(long, default_value_t = 10.0)]
+    pub fps: f64,
+    /// Image size, WxH.
+    #[arg(long, default_value = "1280x800")]
+    pub size: String,
+    /// No person holding the board.
+    #[arg(long)]
+    pub no_person: bool,
+    /// No walls, boxes or image background clutter (the ground stays).
+    #[arg(long)]
+    pub no_clutter: bool,
+    /// Write every 10 Hz LiDAR scan (large: ~8 MB/s at 64 beams).
+    #[arg(long)]
+    pub every_scan: bool,
+    /// Range noise, 1σ, metres.
+    #[arg(long, default_value_t = 0.01)]
+    pub range_sigma_m: f64,
+    /// Image noise, 1σ, grey levels.
+    #[arg(long, default_value_t = 2.0)]
+    pub image_noise: f64,
+}
+
+fn parse_beams(s: &str) -> Result<u32, String> {
+    match s {
+        "32" => Ok(32),
+        "64" => Ok(64),
+        "128" => Ok(128),
+        _ => Err(format!("{s:?}: expected 32, 64 or 128")),
+    }
+}
+
+fn parse_size(s: &str) -> anyhow::Result<[u32; 2]> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .with_context(|| format!("--size {s:?}: expected WxH, e.g. 1280x800"))?;
+    let w: u32 = w.parse().with_context(|| format!("--size {s:?}: width"))?;
+    let h: u32 = h.parse().with_context(|| format!("--size {s:?}: height"))?;
+    if !(16..=8192).contains(&w) || !(16..=8192).contains(&h) {
+        bail!("--size {s:?}: each side must be 16..=8192 pixels");
+    }
+    Ok([w, h])
+}
+
+/// Runs the subcommand.
+pub fn run(args: &Args) -> anyhow::Result<()> {
+    let out_abs = std::path::absolute(&args.out).context("resolving --out")?;
+    let truth_abs = std::path::absolute(&args.truth).context("resolving --truth")?;
+    if truth_abs.starts_with(&out_abs) {
+        bail!(
+            "--truth {} is inside the recording {}: the truth must stay outside it",
+            args.truth.display(),
+            args.out.display()
+        );
+    }
+    if args.out.exists()
+        && std::fs::read_dir(&args.out)
+            .with_context(|| format!("reading {}", args.out.display()))?
+            .next()
+            .is_some()
+    {
+        bail!("--out {} exists and is not empty", args.out.display());
+    }
+    let (meta, origin) = match &args.lidar_meta {
+        Some(p) => (
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+            p.display().to_string(),
+        ),
+        None => {
+            let (text, name) = match args.beams {
+                32 => (META_32, "config/ouster/os1-32_v2.1.1_1024x10.json"),
+                128 => (META_128, "config/ouster/os1-128_v2.4.0_1024x10.json"),
+                _ => (META_64, "config/ouster/os1-64_v2.1.2_1024x10.json"),
+            };
+            (text.to_string(), name.to_string())
+        }
+    };
+    let settings = Settings {
+        seed: args.seed,
+        holds: args.holds,
+        profile: if args.profile == "legacy" {
+            Profile::Legacy
+        } else {
+            Profile::Rng19
+        },
+        degenerate: args.degenerate,
+        lens: if args.camera_model == "fisheye" {
+            LensKind::Fisheye
+        } else {
+            LensKind::Pinhole
+        },
+        fps: args.fps,
+        size: parse_size(&args.size)?,
+        person: !args.no_person,
+        clutter: !args.no_clutter,
+        lidar_window_s: if args.every_scan { None } else { Some(0.5) },
+        range_sigma_m: args.range_sigma_m,
+        image_noise: args.image_noise,
+        ..Settings::default()
+    };
+    let board = Board::from_toml_str(
+        include_str!("../../config/boards/a3_9x6_40mm.toml"),
+        "config/boards/a3_9x6_40mm.toml",
+    )
+    .context("reading the default board")?;
+    let sim = simulate(&settings, &meta, &origin, &board, &args.out)
+        .with_context(|| format!("simulating into {}", args.out.display()))?;
+    let text = serde_json::to_string_pretty(&sim.truth).context("serialising the truth")?;
+    std::fs::write(&args.truth, text)
+        .with_context(|| format!("writing the truth {}", args.truth.display()))?;
+    tracing::info!(
+        out = %args.out.display(),
+        frames = sim.frames,
+        holds = settings.holds,
+        "recording written"
+    );
+    Ok(())
+}

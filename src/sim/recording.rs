@@ -1,0 +1,1018 @@
+//! A whole synthetic recording with exact truth, written through the real drivers' writers.
+//!
+//! The scene is the LiDAR simulator's ([`crate::lidar::sim`]: ground, walls, boxes, a person holding
+//! the board); the board is held still at N poses (hand tremor) and moved between them at constant
+//! velocity. Every LiDAR column sees the board where it is at that column's time; every camera frame
+//! is rendered through the lens at its capture time ([`crate::sim::render`]). The LiDAR packets go
+//! through `ouster::scan::encode_scan` and the pcap writer (IPv4 fragments at a 1500-byte MTU), the
+//! metadata is a real sensor's file with the profile set, frames are 8-bit grey PNGs.
+//!
+//! Clocks: host time starts at 2026-01-01T00:00:00Z plus a seed-derived jitter; the LiDAR's clock is
+//! `sensor = boot_ns + (host − host_start)·(1 + drift_ppm·1e-6)`, which the column timestamps carry;
+//! a packet's pcap time is the host time of its last column plus a small network delay.
+//!
+//! Size: a 64-beam 1024-column RNG19 scan is ~0.8 MB of pcap. By default LiDAR scans are written
+//! only inside the central [`Settings::lidar_window_s`] seconds of each hold plus one scan in the
+//! middle of each move, and camera frames at [`Settings::fps`]; the truth file records the choice.
+//!
+//! Deterministic: every random choice comes from `seed` (byte-identical output per seed).
+
+use crate::board::Board;
+use crate::camera::Projection;
+use crate::camera::lens::CameraModel;
+use crate::lidar::plane::SplitMix64;
+use crate::lidar::sim::{BeamModel, BoardMotion, Scene, SceneSpec, SensorSpec, Surface};
+use crate::sim::render;
+use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// 2026-01-01T00:00:00Z, ns since the unix epoch: where the host clock of every recording starts.
+pub const HOST_EPOCH_NS: u64 = 1_767_225_600_000_000_000;
+/// Scan period at 10 Hz, ns.
+const SCAN_PERIOD_NS: u64 = 100_000_000;
+/// Duration of a move between holds, s.
+const MOVE_S: f64 = 1.0;
+/// Hold durations are drawn in this interval, s (rounded to whole scans).
+const HOLD_S: (f64, f64) = (1.5, 3.0);
+/// Network delay of a packet after its last column fired: drawn in this interval, ns.
+const PACKET_DELAY_NS: (f64, f64) = (150_000.0, 900_000.0);
+/// A board pose is accepted when every outline corner projects at least this far inside the image.
+const VISIBLE_MARGIN_PX: f64 = 20.0;
+/// Tries at drawing a visible board pose before giving up.
+const MAX_POSE_TRIES: usize = 2000;
+/// Tremor amplitude of the hand-held board, m.
+const TREMOR_M: f64 = 0.001;
+/// Tremor frequency, Hz.
+const TREMOR_HZ: f64 = 9.0;
+
+/// The LiDAR UDP profile to write.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Profile {
+    /// RNG19_RFL8_SIG16_NIR16 (single return).
+    Rng19,
+    /// LEGACY.
+    Legacy,
+}
+
+impl Profile {
+    /// The metadata's `udp_profile_lidar` name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Profile::Rng19 => "RNG19_RFL8_SIG16_NIR16",
+            Profile::Legacy => "LEGACY",
+        }
+    }
+}
+
+/// The lens model of the simulated camera.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LensKind {
+    /// ROS `plumb_bob` with mild barrel distortion.
+    Pinhole,
+    /// ROS `equidistant` (OpenCV fisheye).
+    Fisheye,
+}
+
+/// What to simulate.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    /// Seed of every random choice.
+    pub seed: u64,
+    /// Number of holds (still board poses).
+    pub holds: usize,
+    /// Profile of the LiDAR packets.
+    pub profile: Profile,
+    /// All boards nearly parallel (a degenerate set: rotation about the normal unobservable).
+    pub degenerate: bool,
+    /// Camera lens.
+    pub lens: LensKind,
+    /// Camera frame rate, Hz.
+    pub fps: f64,
+    /// Image size, pixels.
+    pub size: [u32; 2],
+    /// A person holds the board.
+    pub person: bool,
+    /// Walls and boxes (the ground is always there).
+    pub clutter: bool,
+    /// LiDAR scans are written in this central window of each hold, s (plus one per move); `None`
+    /// writes every scan.
+    pub lidar_window_s: Option<f64>,
+    /// Range noise, 1σ, m.
+    pub range_sigma_m: f64,
+    /// Probability that a return is lost.
+    pub dropout: f64,
+    /// Image noise, 1σ, grey levels.
+    pub image_noise: f64,
+    /// Defocus blur, σ in pixels.
+    pub defocus_px: f64,
+    /// Keep the decoded-equivalent LiDAR truth per written scan in memory (for tests).
+    pub keep_scan_truth: bool,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Settings {
+            seed: 1,
+            holds: 10,
+            profile: Profile::Rng19,
+            degenerate: false,
+            lens: LensKind::Pinhole,
+            fps: 10.0,
+            size: [1280, 800],
+            person: true,
+            clutter: true,
+            lidar_window_s: Some(0.5),
+            range_sigma_m: 0.01,
+            dropout: 0.01,
+            image_noise: 2.0,
+            defocus_px: 0.6,
+            keep_scan_truth: false,
+        }
+    }
+}
+
+/// Why a recording could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordingError {
+    /// The LiDAR metadata could not be used.
+    #[error("metadata {origin}: {message}")]
+    Metadata {
+        /// The file.
+        origin: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// A setting is out of range.
+    #[error("setting `{field}`: {expected}")]
+    Setting {
+        /// The setting.
+        field: &'static str,
+        /// What was expected.
+        expected: &'static str,
+    },
+    /// No board pose visible in both sensors was found.
+    #[error("no board pose visible in the camera after {MAX_POSE_TRIES} tries (hold {hold})")]
+    NoVisiblePose {
+        /// The hold.
+        hold: usize,
+    },
+    /// Writing a file failed.
+    #[error("writing {path}: {message}")]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// The OS or encoder message.
+        message: String,
+    },
+    /// The packet encoder refused a scan.
+    #[error("encoding LiDAR packets: {0}")]
+    Encode(String),
+    /// The renderer refused a frame.
+    #[error("rendering frame at {t_ns} ns: {message}")]
+    Render {
+        /// Frame time.
+        t_ns: u64,
+        /// The renderer's message.
+        message: String,
+    },
+}
+
+/// The truth of one written LiDAR scan, staggered layout (pixel = row·W + measurement id), in the
+/// frame the decoder gives (sensor frame).
+#[derive(Debug, Clone)]
+pub struct ScanTruth {
+    /// Host time of column 0, ns.
+    pub host_ns: u64,
+    /// Frame id in the packets.
+    pub frame_id: u32,
+    /// Range written, mm (0 = no return).
+    pub range_mm: Vec<u32>,
+    /// The simulated point before range quantisation, m.
+    pub xyz_m: Vec<[f32; 3]>,
+    /// What each pixel hit.
+    pub surface: Vec<Surface>,
+    /// The hold this scan lies in, if any.
+    pub hold: Option<usize>,
+}
+
+/// What [`simulate`] returns: the truth (also written to the truth file) and, if asked, the
+/// per-scan truth.
+#[derive(Debug, Clone)]
+pub struct Simulated {
+    /// The truth document (see the module docs of `cli::simulate` for the layout).
+    pub truth: serde_json::Value,
+    /// Per written scan (empty unless [`Settings::keep_scan_truth`]).
+    pub scans: Vec<ScanTruth>,
+    /// `camera_from_lidar`.
+    pub camera_from_lidar: Isometry3<f64>,
+    /// Per hold: `lidar_from_board` (nominal, without tremor).
+    pub lidar_from_board: Vec<Isometry3<f64>>,
+    /// Camera frames written.
+    pub frames: usize,
+}
+
+/// One piece of the board's timeline.
+#[derive(Debug, Clone, Copy)]
+struct Segment {
+    start_ns: u64,
+    end_ns: u64,
+    /// Hold index (still), or the hold the move leaves.
+    hold: usize,
+    moving: bool,
+}
+
+/// Sets the profile in a real metadata file (both layouts) and returns the text to write.
+pub fn prepare_metadata(
+    text: &str,
+    origin: &str,
+    profile: Profile,
+) -> Result<String, RecordingError> {
+    let err = |message: String| RecordingError::Metadata {
+        origin: origin.to_string(),
+        message,
+    };
+    let mut v: serde_json::Value =
+        serde_json::from_str(text).map_err(|e| err(format!("not JSON: {e}")))?;
+    let obj = v
+        .as_object_mut()
+        .ok_or_else(|| err("the root is not an object".into()))?;
+    let format_key = if obj.contains_key("lidar_data_format") {
+        "lidar_data_format"
+    } else {
+        "data_format"
+    };
+    let fmt = obj
+        .get_mut(format_key)
+        .and_then(|f| f.as_object_mut())
+        .ok_or_else(|| err(format!("no `{format_key}` object")))?;
+    fmt.insert(
+        "udp_profile_lidar".into(),
+        serde_json::Value::String(profile.name().into()),
+    );
+    if let Some(cp) = obj.get_mut("config_params").and_then(|c| c.as_object_mut()) {
+        cp.insert(
+            "udp_profile_lidar".into(),
+            serde_json::Value::String(profile.name().into()),
+        );
+    }
+    serde_json::to_string_pretty(&v).map_err(|e| err(e.to_string()))
+}
+
+fn write_file(path: &Path, bytes: &[u8]) -> Result<(), RecordingError> {
+    std::fs::write(path, bytes).map_err(|e| RecordingError::Write {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })
+}
+
+/// The camera's lens for `settings`.
+pub fn camera_model(settings: &Settings) -> Result<CameraModel, RecordingError> {
+    let [w, h] = settings.size;
+    let (wf, hf) = (f64::from(w), f64::from(h));
+    let bad = |_| RecordingError::Setting {
+        field: "size",
+        expected: "a renderable image size",
+    };
+    match settings.lens {
+        // ~67° horizontal field of view, mild barrel distortion.
+        LensKind::Pinhole => CameraModel::plumb_bob(
+            w,
+            h,
+            0.75 * wf,
+            0.75 * wf,
+            0.5 * wf - 0.5 + 3.0,
+            0.5 * hf - 0.5 - 2.0,
+            [-0.12, 0.05, 0.0005, -0.0003, 0.0],
+        )
+        .map_err(bad),
+        // ~130° diagonal field of view.
+        LensKind::Fisheye => CameraModel::equidistant(
+            w,
+            h,
+            0.33 * wf,
+            0.33 * wf,
+            0.5 * wf - 0.5,
+            0.5 * hf - 0.5,
+            [0.02, -0.005, 0.001, -0.0002],
+        )
+        .map_err(bad),
+    }
+}
+
+/// ROS camera_info YAML of `m` (full precision: the reader gets back the same numbers).
+pub fn camera_info_yaml(m: &CameraModel, name: &str) -> String {
+    let k = m.camera_matrix();
+    let d = m.distortion().coefficients();
+    let list = |v: &[f64]| {
+        v.iter()
+            .map(|x| format!("{x:?}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let kk: Vec<f64> = k.iter().flatten().copied().collect();
+    let p = [
+        k[0][0], k[0][1], k[0][2], 0.0, k[1][0], k[1][1], k[1][2], 0.0, 0.0, 0.0, 1.0, 0.0,
+    ];
+    format!(
+        "image_width: {w}\nimage_height: {h}\ncamera_name: {name}\ncamera_matrix:\n  rows: 3\n  cols: 3\n  data: [{k}]\ndistortion_model: {model}\ndistortion_coefficients:\n  rows: 1\n  cols: {nd}\n  data: [{d}]\nrectification_matrix:\n  rows: 3\n  cols: 3\n  data: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]\nprojection_matrix:\n  rows: 3\n  cols: 4\n  data: [{p}]\n",
+        w = m.width,
+        h = m.height,
+        k = list(&kk),
+        model = m.distortion().ros_name(),
+        nd = d.len(),
+        d = list(&d),
+        p = list(&p),
+    )
+}
+
+/// board.toml of `b` (the layout of DESIGN.md).
+pub fn board_toml(b: &Board) -> String {
+    let o = b.outline();
+    format!(
+        "[board]\npattern = \"checkerboard\"\ninner_corners = [{}, {}]\nsquare_m = {:?}\noutline_m = [{:?}, {:?}, {:?}, {:?}]\n",
+        b.inner_corners[0], b.inner_corners[1], b.square_m, o[0], o[1], o[2], o[3]
+    )
+}
+
+fn rows4(t: &Isometry3<f64>) -> serde_json::Value {
+    let m = t.to_homogeneous();
+    serde_json::Value::Array(
+        (0..4)
+            .map(|r| serde_json::json!([m[(r, 0)], m[(r, 1)], m[(r, 2)], m[(r, 3)]]))
+            .collect(),
+    )
+}
+
+/// A realistic mounting: the camera 10–30 cm from the LiDAR, optical z along the LiDAR's +x, a few
+/// degrees of misalignment.
+fn draw_camera_from_lidar(rng: &mut SplitMix64) -> Isometry3<f64> {
+    // Optical frame (x right, y down, z forward) from LiDAR (x forward, y left, z up).
+    let nominal = Rotation3::from_matrix_unchecked(nalgebra::Matrix3::new(
+        0.0, -1.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0,
+    ));
+    let mis = Vector3::new(
+        rng.uniform() * 6.0 - 3.0,
+        rng.uniform() * 6.0 - 3.0,
+        rng.uniform() * 6.0 - 3.0,
+    ) * std::f64::consts::PI
+        / 180.0;
+    let rot =
+        UnitQuaternion::from_scaled_axis(mis) * UnitQuaternion::from_rotation_matrix(&nominal);
+    // Camera position in the LiDAR frame: a little ahead, to one side, below.
+    let dir = Vector3::new(
+        0.3 + 0.4 * rng.uniform(),
+        rng.uniform() * 2.0 - 1.0,
+        -0.3 - 0.7 * rng.uniform(),
+    )
+    .normalize();
+    let p = dir * (0.10 + 0.20 * rng.uniform());
+    let lidar_from_camera = Isometry3::from_parts(Translation3::from(p), rot.inverse());
+    lidar_from_camera.inverse()
+}
+
+/// The board pose at host time `t_ns` (with tremor in holds), LiDAR frame.
+fn board_at(
+    segments: &[Segment],
+    holds: &[Isometry3<f64>],
+    outline: [f64; 4],
+    tremor_phase: &[[f64; 3]],
+    t_ns: u64,
+) -> Isometry3<f64> {
+    let seg = segments
+        .iter()
+        .find(|s| t_ns >= s.start_ns && t_ns < s.end_ns)
+        .or(segments.last());
+    let Some(seg) = seg else {
+        return Isometry3::identity();
+    };
+    let a = holds
+        .get(seg.hold)
+        .copied()
+        .unwrap_or_else(Isometry3::identity);
+    let dt = (t_ns.saturating_sub(seg.start_ns)) as f64 * 1e-9;
+    if !seg.moving {
+        let w = std::f64::consts::TAU * TREMOR_HZ * dt;
+        let ph = tremor_phase.get(seg.hold).copied().unwrap_or([0.0; 3]);
+        let shift =
+            Vector3::new((w + ph[0]).sin(), (w + ph[1]).sin(), (w + ph[2]).sin()) * TREMOR_M;
+        return Isometry3::from_parts(Translation3::from(shift), UnitQuaternion::identity()) * a;
+    }
+    let b = holds.get(seg.hold + 1).copied().unwrap_or(a);
+    let (v, w) = move_velocity(&a, &b, outline, (seg.end_ns - seg.start_ns) as f64 * 1e-9);
+    moved(&a, outline, v, w, dt)
+}
+
+/// Constant linear (of the board centre) and angular velocity taking `a` to `b` in `dur_s`.
+fn move_velocity(
+    a: &Isometry3<f64>,
+    b: &Isometry3<f64>,
+    outline: [f64; 4],
+    dur_s: f64,
+) -> (Vector3<f64>, Vector3<f64>) {
+    let c = Point3::new(
+        0.5 * (outline[0] + outline[2]),
+        0.5 * (outline[1] + outline[3]),
+        0.0,
+    );
+    let v = ((b * c) - (a * c)) / dur_s;
+    let w = (b.rotation * a.rotation.inverse()).scaled_axis() / dur_s;
+    (v, w)
+}
+
+/// `a` moved for `dt` s at `v`, `w` about its centre (the LiDAR simulator's `Moving` model).
+fn moved(
+    a: &Isometry3<f64>,
+    outline: [f64; 4],
+    v: Vector3<f64>,
+    w: Vector3<f64>,
+    dt: f64,
+) -> Isometry3<f64> {
+    let c = a * Point3::new(
+        0.5 * (outline[0] + outline[2]),
+        0.5 * (outline[1] + outline[3]),
+        0.0,
+    );
+    let rot = UnitQuaternion::from_scaled_axis(w * dt);
+    Isometry3::from_parts(Translation3::from(c.coords - rot * c.coords + v * dt), rot) * a
+}
+
+/// How many outline corners of `lidar_from_board` project inside the image with the margin.
+fn corners_inside(
+    lens: &CameraModel,
+    camera_from_lidar: &Isometry3<f64>,
+    lidar_from_board: &Isometry3<f64>,
+    board: &Board,
+) -> usize {
+    let [w, h] = lens.image_size();
+    board
+        .outline_polygon()
+        .iter()
+        .filter(|p| {
+            let pc = camera_from_lidar * lidar_from_board * Point3::new(p.x, p.y, 0.0);
+            lens.project(&pc.coords).is_some_and(|px| {
+                px.x > VISIBLE_MARGIN_PX
+                    && px.y > VISIBLE_MARGIN_PX
+                    && px.x < f64::from(w) - VISIBLE_MARGIN_PX
+                    && px.y < f64::from(h) - VISIBLE_MARGIN_PX
+            })
+        })
+        .count()
+}
+
+/// Writes a recording of `settings` into `out` (created) from the real metadata `meta_text`, and
+/// returns its truth. The truth is not written here: the caller puts it outside the recording.
+pub fn simulate(
+    settings: &Settings,
+    meta_text: &str,
+    meta_origin: &str,
+    board: &Board,
+    out: &Path,
+) -> Result<Simulated, RecordingError> {
+    if settings.holds == 0 {
+        return Err(RecordingError::Setting {
+            field: "holds",
+            expected: "at least 1",
+        });
+    }
+    if !(settings.fps.is_finite() && settings.fps > 0.0 && settings.fps <= 120.0) {
+        return Err(RecordingError::Setting {
+            field: "fps",
+            expected: "a frame rate in (0, 120] Hz",
+        });
+    }
+    let meta_err = |message: String| RecordingError::Metadata {
+        origin: meta_origin.to_string(),
+        message,
+    };
+    let meta = prepare_metadata(meta_text, meta_origin, settings.profile)?;
+    let info =
+        ouster::meta::SensorInfo::from_json_str(&meta).map_err(|e| meta_err(e.to_string()))?;
+    let beams =
+        BeamModel::from_metadata_json(&meta, meta_origin).map_err(|e| meta_err(e.to_string()))?;
+    let fmt = ouster::packet::PacketFormat::new(&info).map_err(|e| meta_err(e.to_string()))?;
+    let lens = camera_model(settings)?;
+    let w = beams.width;
+    let h = beams.height();
+    if w != info.columns_per_frame as usize || h != info.pixels_per_column as usize {
+        return Err(meta_err(
+            "beam model and sensor info disagree on the scan size".into(),
+        ));
+    }
+
+    let mut rng = SplitMix64(settings.seed);
+    let camera_from_lidar = draw_camera_from_lidar(&mut rng);
+    let host_start_ns = HOST_EPOCH_NS + (rng.uniform() * 1e9) as u64;
+    let boot_ns = ((60.0 + 3000.0 * rng.uniform()) * 1e9) as u64;
+    let drift_ppm = rng.uniform() * 40.0 - 20.0;
+    let sensor_ns = |host: u64| -> u64 {
+        let dt = host.saturating_sub(host_start_ns) as f64;
+        boot_ns + (dt * (1.0 + drift_ppm * 1e-6)) as u64
+    };
+
+    // The room: one base scene gives the ground, walls and boxes; each hold's scene gives the
+    // board pose and the person holding it.
+    let sensor_height = 1.0 + 0.8 * rng.uniform();
+    let spec = SceneSpec {
+        board: true,
+        person: settings.person,
+        boxes: if settings.clutter { 5 } else { 0 },
+        board_range_m: (1.0, 4.0),
+        max_tilt_rad: if settings.degenerate {
+            1f64.to_radians()
+        } else {
+            40f64.to_radians()
+        },
+        board_azimuth_rad: if settings.degenerate {
+            (-0.01, 0.01)
+        } else {
+            (-0.45, 0.45)
+        },
+        sensor_height_m: (sensor_height, sensor_height),
+        motion: BoardMotion::Hold { tremor_m: TREMOR_M },
+    };
+    let base = Scene::random(&spec, board, &mut rng);
+    let mut planes = base.planes.clone();
+    if !settings.clutter {
+        planes.retain(|(_, s)| *s == Surface::Ground);
+    }
+    // Boxes stay out of the camera's view of the board: none in front within 5 m.
+    let boxes: Vec<_> = base
+        .boxes
+        .iter()
+        .filter(|b| {
+            let c = b.world_from_box.translation.vector;
+            !(c.x > 0.0 && c.y.atan2(c.x).abs() < 0.8 && c.norm() < 5.5)
+        })
+        .cloned()
+        .collect();
+
+    let mut scenes = Vec::with_capacity(settings.holds);
+    let mut hold_poses = Vec::with_capacity(settings.holds);
+    for k in 0..settings.holds {
+        // Every fourth hold has the board partly outside the image (1–3 outline corners out).
+        let partial = k % 4 == 3 && !settings.degenerate;
+        let mut found = None;
+        for _ in 0..MAX_POSE_TRIES {
+            let s = Scene::random(&spec, board, &mut rng);
+            let Some(pose) = s.board_in_sensor else {
+                continue;
+            };
+            let inside = corners_inside(&lens, &camera_from_lidar, &pose, board);
+            let ok = if partial {
+                (2..4).contains(&inside)
+            } else {
+                inside == 4
+            };
+            // In the camera's view, in front of it by at least 0.8 m.
+            let depth = (camera_from_lidar * pose * Point3::origin()).z;
+            if ok && depth > 0.8 {
+                found = Some((s, pose));
+                break;
+            }
+        }
+        let (mut s, pose) = found.ok_or(RecordingError::NoVisiblePose { hold: k })?;
+        s.planes = planes.clone();
+        s.boxes = boxes.clone();
+        scenes.push(s);
+        hold_poses.push(pose);
+    }
+    let tremor_phase: Vec<[f64; 3]> = (0..settings.holds)
+        .map(|_| {
+            [
+                rng.uniform() * 6.3,
+                rng.uniform() * 6.3,
+                rng.uniform() * 6.3,
+            ]
+        })
+        .collect();
+
+    // Timeline, in whole scans so that no scan straddles a hold and a move.
+    let mut segments = Vec::new();
+    let mut t = host_start_ns;
+    for k in 0..settings.holds {
+        let scans = ((HOLD_S.0 + (HOLD_S.1 - HOLD_S.0) * rng.uniform()) * 10.0).round() as u64;
+        segments.push(Segment {
+            start_ns: t,
+            end_ns: t + scans * SCAN_PERIOD_NS,
+            hold: k,
+            moving: false,
+        });
+        t += scans * SCAN_PERIOD_NS;
+        if k + 1 < settings.holds {
+            let scans = (MOVE_S * 10.0).round() as u64;
+            segments.push(Segment {
+                start_ns: t,
+                end_ns: t + scans * SCAN_PERIOD_NS,
+                hold: k,
+                moving: true,
+            });
+            t += scans * SCAN_PERIOD_NS;
+        }
+    }
+    let end_ns = t;
+
+    std::fs::create_dir_all(out.join("camera")).map_err(|e| RecordingError::Write {
+        path: out.join("camera"),
+        message: e.to_string(),
+    })?;
+    write_file(&out.join("lidar.json"), meta.as_bytes())?;
+    write_file(
+        &out.join("camera.yaml"),
+        camera_info_yaml(&lens, "planecal_sim").as_bytes(),
+    )?;
+    write_file(&out.join("board.toml"), board_toml(board).as_bytes())?;
+
+    // LiDAR.
+    let pcap_path = out.join("lidar.pcap");
+    let file = std::fs::File::create(&pcap_path).map_err(|e| RecordingError::Write {
+        path: pcap_path.clone(),
+        message: e.to_string(),
+    })?;
+    let write_err = |e: ouster::capture::writer::WriteError| RecordingError::Write {
+        path: pcap_path.clone(),
+        message: e.to_string(),
+    };
+    let mut writer = ouster::capture::writer::PcapWriter::new(
+        std::io::BufWriter::with_capacity(1 << 20, file),
+        ouster::capture::writer::WriterOptions::default(),
+    )
+    .map_err(write_err)?;
+    let src: std::net::SocketAddr = ([192, 168, 1, 50], 7502).into();
+    let dst: std::net::SocketAddr = ([192, 168, 1, 1], info.udp_port_lidar.unwrap_or(7502)).into();
+    let sensor = SensorSpec {
+        range_sigma_m: settings.range_sigma_m,
+        dropout: settings.dropout,
+        black_dropout: 0.02,
+        max_range_m: 100.0,
+        min_range_m: 0.3,
+        period_s: 0.1,
+        start_ns: 0,
+        columns: None,
+    };
+    let status_valid: u32 = if fmt.is_legacy() { 0xffff_ffff } else { 1 };
+    let mut lscan = ouster::scan::LidarScan::new(&fmt);
+    let mut packets: Vec<Vec<u8>> = Vec::new();
+    let mut scan_truths = Vec::new();
+    let mut scans_written = 0usize;
+    let mut scan_rng = SplitMix64(settings.seed ^ 0x5ca1_ab1e);
+    let cpp = fmt.columns_per_packet;
+    let col_ns = SCAN_PERIOD_NS as f64 / w as f64;
+    for (frame, seg_start) in (0..).zip((host_start_ns..end_ns).step_by(SCAN_PERIOD_NS as usize)) {
+        let Some(seg) = segments
+            .iter()
+            .find(|s| seg_start >= s.start_ns && seg_start < s.end_ns)
+        else {
+            continue;
+        };
+        let wanted = match settings.lidar_window_s {
+            None => true,
+            Some(win) => {
+                let mid = 0.5 * (seg.start_ns + seg.end_ns) as f64;
+                let scan_mid = seg_start as f64 + 0.5 * SCAN_PERIOD_NS as f64;
+                if seg.moving {
+                    (scan_mid - mid).abs() < 0.5 * SCAN_PERIOD_NS as f64
+                } else {
+                    (scan_mid - mid).abs() <= 0.5 * win * 1e9
+                }
+            }
+        };
+        if !wanted {
+            continue;
+        }
+        let Some(scene0) = scenes.get(seg.hold) else {
+            continue;
+        };
+        let mut scene = scene0.clone();
+        let pose0 = board_at(
+            &segments,
+            &hold_poses,
+            board.outline(),
+            &tremor_phase,
+            seg_start,
+        );
+        scene.board_in_sensor = Some(pose0);
+        scene.motion = if seg.moving {
+            let a = hold_poses.get(seg.hold).copied().unwrap_or(pose0);
+            let b = hold_poses.get(seg.hold + 1).copied().unwrap_or(a);
+            let (v, w) = move_velocity(
+                &a,
+                &b,
+                board.outline(),
+                (seg.end_ns - seg.start_ns) as f64 * 1e-9,
+            );
+            BoardMotion::Moving {
+                velocity_m_s: v,
+                omega_rad_s: w,
+            }
+        } else {
+            BoardMotion::Hold { tremor_m: TREMOR_M }
+        };
+        let sim = crate::lidar::sim::render(&scene, board, &beams, &sensor, &mut scan_rng);
+        let frame_id = (frame as u32) & 0xffff;
+        fill_lidar_scan(
+            &mut lscan,
+            &sim,
+            &beams,
+            frame_id,
+            |v| sensor_ns(seg_start + (v as f64 * col_ns) as u64),
+            status_valid,
+        );
+        let header = ouster::packet::PacketHeader {
+            frame_id,
+            alert_flags: 0,
+            thermal_shutdown: 0,
+            shot_limiting: 0,
+            countdown_thermal_shutdown: 0,
+            countdown_shot_limiting: 0,
+        };
+        ouster::scan::encode_scan(&fmt, &info, &lscan, &header, &mut packets)
+            .map_err(|e| RecordingError::Encode(e.to_string()))?;
+        for (slot, p) in packets.iter().enumerate() {
+            let last_col = (slot + 1) * cpp - 1;
+            let delay =
+                scan_rng.uniform() * (PACKET_DELAY_NS.1 - PACKET_DELAY_NS.0) + PACKET_DELAY_NS.0;
+            let host = seg_start + ((last_col as f64 + 1.0) * col_ns + delay) as u64;
+            writer
+                .write(&ouster::capture::Datagram {
+                    host_time_ns: host,
+                    src,
+                    dst,
+                    payload: p,
+                })
+                .map_err(write_err)?;
+        }
+        scans_written += 1;
+        if settings.keep_scan_truth {
+            let mut xyz = vec![[0f32; 3]; w * h];
+            let mut surf = vec![Surface::Nothing; w * h];
+            for r in 0..h {
+                for v in 0..w {
+                    let d = r * w + beams.destaggered_column(r, v);
+                    if let (Some(x), Some(s), Some(dx), Some(ds)) = (
+                        sim.scan.xyz_m.get(d),
+                        sim.surface.get(d),
+                        xyz.get_mut(r * w + v),
+                        surf.get_mut(r * w + v),
+                    ) {
+                        *dx = *x;
+                        *ds = *s;
+                    }
+                }
+            }
+            scan_truths.push(ScanTruth {
+                host_ns: seg_start,
+                frame_id,
+                range_mm: lscan.range.clone(),
+                xyz_m: xyz,
+                surface: surf,
+                hold: (!seg.moving).then_some(seg.hold),
+            });
+        }
+    }
+    writer
+        .into_inner()
+        .map_err(write_err)?
+        .flush()
+        .map_err(|e| RecordingError::Write {
+            path: pcap_path.clone(),
+            message: e.to_string(),
+        })?;
+
+    // Camera.
+    let frame_ns = (1e9 / settings.fps).round() as u64;
+    let mut frames = 0usize;
+    let mut cam_rng = SplitMix64(settings.seed ^ 0xca3e_7a00);
+    let mut t_frame = host_start_ns + (cam_rng.uniform() * frame_ns as f64) as u64;
+    let camera_from_board_at = |t: u64| {
+        camera_from_lidar * board_at(&segments, &hold_poses, board.outline(), &tremor_phase, t)
+    };
+    while t_frame < end_ns {
+        // Exposure-centre time; the frame is stamped at capture (a little jitter on the period).
+        let pose = camera_from_board_at(t_frame);
+        let seg = segments
+            .iter()
+            .find(|s| t_frame >= s.start_ns && t_frame < s.end_ns);
+        let moving = seg.is_some_and(|s| s.moving);
+        let mut look = render::Appearance {
+            black_level: 25.0 + 15.0 * cam_rng.uniform(),
+            white_level: 190.0 + 40.0 * cam_rng.uniform(),
+            background_level: 90.0 + 60.0 * cam_rng.uniform(),
+            light_gradient: [0.2 * cam_rng.uniform() - 0.1, 0.2 * cam_rng.uniform() - 0.1],
+            vignetting: 0.15,
+            defocus_sigma_px: settings.defocus_px,
+            noise_sigma: settings.image_noise,
+            supersampling: 8,
+            seed: cam_rng.next_u64(),
+            ..render::Appearance::default()
+        };
+        if settings.clutter {
+            look = look.with_random_clutter(settings.size, 12, 10.0, settings.seed ^ 0x00c1_u64);
+        }
+        if moving {
+            // Motion blur: the board's image displacement over a 10 ms exposure.
+            let c = Point3::new(
+                0.5 * (board.outline()[0] + board.outline()[2]),
+                0.5 * (board.outline()[1] + board.outline()[3]),
+                0.0,
+            );
+            let later = camera_from_board_at(t_frame + 10_000_000);
+            if let (Some(a), Some(b)) = (
+                lens.project(&(pose * c).coords),
+                lens.project(&(later * c).coords),
+            ) {
+                look.motion_blur_px = [b.x - a.x, b.y - a.y];
+            }
+        }
+        if settings.person {
+            // The hands grip the outline's left and right edges.
+            let o = board.outline();
+            let ymid = 0.5 * (o[1] + o[3]);
+            for (x, angle) in [(o[0], 0.0), (o[2], std::f64::consts::PI)] {
+                let grip = pose * Point3::new(x, ymid, 0.0);
+                let inward =
+                    pose * Point3::new(x + if angle == 0.0 { 0.05 } else { -0.05 }, ymid, 0.0);
+                if let (Some(g), Some(i)) =
+                    (lens.project(&grip.coords), lens.project(&inward.coords))
+                {
+                    let size = ((i - g).norm() * 1.6).max(4.0);
+                    let ang = (i.y - g.y).atan2(i.x - g.x);
+                    look.occluders.extend(render::hand(
+                        [g.x, g.y],
+                        size,
+                        ang,
+                        60.0 + 30.0 * cam_rng.uniform(),
+                    ));
+                }
+            }
+        }
+        let scene = render::Scene {
+            board,
+            camera_from_board: pose,
+            lens: &lens,
+        };
+        let img = render::render(&scene, &look).map_err(|e| RecordingError::Render {
+            t_ns: t_frame,
+            message: e.to_string(),
+        })?;
+        let path = out.join("camera").join(format!("{t_frame}.png"));
+        write_png(&path, &img.image)?;
+        frames += 1;
+        let jitter = (cam_rng.uniform() * 400_000.0) as u64;
+        t_frame += frame_ns - 200_000 + jitter;
+    }
+
+    let holds_json: Vec<serde_json::Value> = segments
+        .iter()
+        .filter(|s| !s.moving)
+        .map(|s| {
+            let pose = hold_poses
+                .get(s.hold)
+                .copied()
+                .unwrap_or_else(Isometry3::identity);
+            serde_json::json!({
+                "index": s.hold,
+                "start_ns": s.start_ns,
+                "end_ns": s.end_ns,
+                "camera_from_board": rows4(&(camera_from_lidar * pose)),
+                "lidar_from_board": rows4(&pose),
+                "tremor_m": TREMOR_M,
+                "tremor_hz": TREMOR_HZ,
+            })
+        })
+        .collect();
+    let moves_json: Vec<serde_json::Value> = segments
+        .iter()
+        .filter(|s| s.moving)
+        .map(|s| {
+            serde_json::json!({"from_hold": s.hold, "to_hold": s.hold + 1, "start_ns": s.start_ns, "end_ns": s.end_ns,
+                "model": "constant velocity of the board centre and constant angular velocity about it"})
+        })
+        .collect();
+    let k = lens.camera_matrix();
+    let truth = serde_json::json!({
+        "schema": "planecal.sim_truth/1",
+        "seed": settings.seed,
+        "T_camera_lidar": rows4(&camera_from_lidar),
+        "camera": {
+            "width": lens.width, "height": lens.height,
+            "camera_matrix": k,
+            "distortion_model": lens.distortion().ros_name(),
+            "distortion_coefficients": lens.distortion().coefficients(),
+        },
+        "board": {"inner_corners": board.inner_corners, "square_m": board.square_m, "outline_m": board.outline()},
+        "holds": holds_json,
+        "moves": moves_json,
+        "noise": {
+            "image_noise_sigma_grey": settings.image_noise,
+            "defocus_sigma_px": settings.defocus_px,
+            "range_sigma_m": settings.range_sigma_m,
+            "dropout": settings.dropout,
+            "black_square_extra_dropout": sensor.black_dropout,
+            "range_quantisation_m": 0.001,
+        },
+        "lidar": {
+            "metadata_source": meta_origin,
+            "profile": settings.profile.name(),
+            "beams": h, "columns": w,
+            "clock": {
+                "model": "sensor_ns = boot_ns + (host_ns - host_start_ns) * (1 + drift_ppm * 1e-6)",
+                "host_start_ns": host_start_ns, "boot_ns": boot_ns, "drift_ppm": drift_ppm,
+                "offset_at_start_ns": host_start_ns as i128 - boot_ns as i128,
+                "packet_delay_ns": [PACKET_DELAY_NS.0, PACKET_DELAY_NS.1],
+            },
+            "scans_written": scans_written,
+            "scan_selection": match settings.lidar_window_s {
+                None => "every scan".to_string(),
+                Some(win) => format!("scans within the central {win} s of each hold, and the one in the middle of each move"),
+            },
+        },
+        "camera_frames": {"written": frames, "fps": settings.fps, "format": "8-bit grey PNG, named by capture time (host clock, ns)"},
+        "scene": {"person": settings.person, "clutter": settings.clutter, "degenerate": settings.degenerate, "sensor_height_m": sensor_height},
+        "end_ns": end_ns,
+    });
+    Ok(Simulated {
+        truth,
+        scans: scan_truths,
+        camera_from_lidar,
+        lidar_from_board: hold_poses,
+        frames,
+    })
+}
+
+fn write_png(path: &Path, img: &crate::board::detect::GreyImage) -> Result<(), RecordingError> {
+    let err = |message: String| RecordingError::Write {
+        path: path.to_path_buf(),
+        message,
+    };
+    let (w, h) = (
+        u32::try_from(img.width).map_err(|e| err(e.to_string()))?,
+        u32::try_from(img.height).map_err(|e| err(e.to_string()))?,
+    );
+    let mut bytes = Vec::new();
+    image::ImageEncoder::write_image(
+        image::codecs::png::PngEncoder::new(&mut bytes),
+        &img.data,
+        w,
+        h,
+        image::ExtendedColorType::L8,
+    )
+    .map_err(|e| err(e.to_string()))?;
+    write_file(path, &bytes)
+}
+
+/// Fills the driver's staggered scan from a simulated (destaggered) one: ranges rounded to mm,
+/// reflectivity from the simulator, signal and near-IR made up from it.
+fn fill_lidar_scan(
+    out: &mut ouster::scan::LidarScan,
+    sim: &crate::lidar::sim::SimScan,
+    beams: &BeamModel,
+    frame_id: u32,
+    column_sensor_ns: impl Fn(usize) -> u64,
+    status_valid: u32,
+) {
+    let (w, h) = (beams.width, beams.height());
+    out.frame_id = frame_id;
+    for r in 0..h {
+        for v in 0..w {
+            let d = r * w + beams.destaggered_column(r, v);
+            let s = r * w + v;
+            let range_m = sim.scan.range_m.get(d).copied().unwrap_or(0.0);
+            let refl = sim
+                .scan
+                .reflectivity
+                .as_ref()
+                .and_then(|f| f.get(d))
+                .copied()
+                .unwrap_or(0);
+            let mm = if range_m > 0.0 {
+                (f64::from(range_m) * 1000.0).round() as u32
+            } else {
+                0
+            };
+            if let Some(x) = out.range.get_mut(s) {
+                *x = mm;
+            }
+            if let Some(x) = out.reflectivity.get_mut(s) {
+                *x = refl.min(255) as u8;
+            }
+            if let Some(x) = out.signal.get_mut(s) {
+                *x = if mm > 0 { refl.saturating_mul(3) } else { 0 };
+            }
+            if let Some(x) = out.near_ir.get_mut(s) {
+                *x = 300 + (refl / 4);
+            }
+        }
+    }
+    for v in 0..w {
+        if let Some(t) = out.timestamps_ns.get_mut(v) {
+            *t = column_sensor_ns(v);
+        }
+        if let Some(m) = out.measurement_ids.get_mut(v) {
+            *m = v as u16;
+        }
+        if let Some(st) = out.status.get_mut(v) {
+            *st = status_valid;
+        }
+    }
+}
