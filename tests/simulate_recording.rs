@@ -1,0 +1,301 @@
+//! `planecal simulate`: the recording decodes with the project's own readers and agrees with the
+//! truth it reports (LiDAR ranges and points exactly, board points on the true plane, corners where
+//! the truth puts them, intrinsics and board read back exactly), and is byte-identical per seed.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
+
+use nalgebra::{Isometry3, Matrix4, Point3, Vector3};
+use ouster::capture::CaptureReader;
+use ouster::meta::SensorInfo;
+use ouster::scan::{LidarScan, ScanBatcher};
+use ouster::xyz::XyzLut;
+use planecal::board::Board;
+use planecal::camera::Projection;
+use planecal::lidar::sim::Surface;
+use planecal::sim::recording::{LensKind, Profile, Settings, Simulated, simulate};
+use sha2::{Digest, Sha256};
+use std::path::Path;
+
+const META_32: &str = include_str!("../config/ouster/os1-32_v2.1.1_1024x10.json");
+const META_128: &str = include_str!("../config/ouster/os1-128_v2.4.0_1024x10.json");
+
+fn board() -> Board {
+    Board::from_toml_str(
+        include_str!("../config/boards/a3_9x6_40mm.toml"),
+        "a3_9x6_40mm.toml",
+    )
+    .unwrap()
+}
+
+fn small(seed: u64) -> Settings {
+    Settings {
+        seed,
+        holds: 2,
+        fps: 2.0,
+        size: [480, 300],
+        keep_scan_truth: true,
+        ..Settings::default()
+    }
+}
+
+fn run(s: &Settings, meta: &str, dir: &Path) -> Simulated {
+    simulate(s, meta, "test metadata", &board(), dir).unwrap()
+}
+
+fn decode(dir: &Path) -> (SensorInfo, Vec<(u64, LidarScan)>) {
+    let info = SensorInfo::from_path(&dir.join("lidar.json")).unwrap();
+    let mut batcher = ScanBatcher::new(&info).unwrap();
+    let mut scan = batcher.new_scan();
+    let mut reader = CaptureReader::open(dir.join("lidar.pcap")).unwrap();
+    let mut out = Vec::new();
+    let mut first_host = 0;
+    while let Some(d) = reader.next().unwrap() {
+        let (host, payload) = (d.host_time_ns, d.payload.to_vec());
+        if batcher.push(&payload, host, &mut scan).unwrap() {
+            out.push((first_host, scan.clone()));
+            first_host = host;
+        } else if scan.packets == 1 || out.is_empty() && first_host == 0 {
+            first_host = host;
+        }
+    }
+    if batcher.flush(&mut scan) {
+        out.push((first_host, scan.clone()));
+    }
+    assert_eq!(reader.counters().reassembly_dropped, 0);
+    (info, out)
+}
+
+fn iso(v: &serde_json::Value) -> Isometry3<f64> {
+    let mut m = Matrix4::zeros();
+    for r in 0..4 {
+        for c in 0..4 {
+            m[(r, c)] = v[r][c].as_f64().unwrap();
+        }
+    }
+    let rot = nalgebra::Rotation3::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned());
+    Isometry3::from_parts(
+        Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]).into(),
+        nalgebra::UnitQuaternion::from_rotation_matrix(&rot),
+    )
+}
+
+#[test]
+fn lidar_decodes_to_the_simulated_scans_for_both_profiles() {
+    for (profile, meta, seed) in [
+        (Profile::Rng19, META_32, 3u64),
+        (Profile::Legacy, META_32, 4),
+        (Profile::Rng19, META_128, 5),
+    ] {
+        let tmp = tempfile::tempdir().unwrap();
+        let s = Settings {
+            profile,
+            fps: 0.5,
+            size: [64, 48],
+            ..small(seed)
+        };
+        let sim = run(&s, meta, tmp.path());
+        let (info, scans) = decode(tmp.path());
+        assert_eq!(info.udp_profile.name(), profile.name());
+        assert_eq!(scans.len(), sim.scans.len(), "{profile:?}");
+        assert!(!scans.is_empty());
+        let lut = XyzLut::new(&info);
+        let clock = &sim.truth["lidar"]["clock"];
+        let (host0, boot, ppm) = (
+            clock["host_start_ns"].as_u64().unwrap(),
+            clock["boot_ns"].as_u64().unwrap(),
+            clock["drift_ppm"].as_f64().unwrap(),
+        );
+        for ((_, got), want) in scans.iter().zip(&sim.scans) {
+            assert!(got.complete);
+            assert_eq!(got.frame_id, want.frame_id);
+            assert_eq!(got.range, want.range_mm, "ranges are written exactly");
+            for (i, &r) in got.range.iter().enumerate() {
+                if r == 0 {
+                    continue;
+                }
+                // The decoded point is the simulated one up to the 1 mm range quantisation.
+                let p = lut.point_f64(i, r);
+                let q = want.xyz_m[i];
+                let d =
+                    (Vector3::from(p) - Vector3::new(q[0] as f64, q[1] as f64, q[2] as f64)).norm();
+                assert!(
+                    d < 0.0005 + 2e-5,
+                    "pixel {i}: decoded {p:?} simulated {q:?}"
+                );
+            }
+            // Column timestamps are the sensor clock at the column's host time.
+            let t0 = got.timestamps_ns[0];
+            let expect = boot as f64 + (want.host_ns - host0) as f64 * (1.0 + ppm * 1e-6);
+            assert!((t0 as f64 - expect).abs() < 2.0, "{t0} vs {expect}");
+        }
+    }
+}
+
+#[test]
+fn hold_board_points_lie_on_the_true_plane() {
+    for seed in 10..14u64 {
+        let tmp = tempfile::tempdir().unwrap();
+        let s = Settings {
+            fps: 0.5,
+            size: [64, 48],
+            ..small(seed)
+        };
+        let sim = run(&s, META_32, tmp.path());
+        let (info, scans) = decode(tmp.path());
+        let lut = XyzLut::new(&info);
+        let sigma = s.range_sigma_m;
+        let mut on_board = 0;
+        for ((_, got), want) in scans.iter().zip(&sim.scans) {
+            let Some(h) = want.hold else { continue };
+            let pose = iso(&sim.truth["holds"][h]["lidar_from_board"]);
+            let n = pose.rotation * Vector3::z();
+            let c = pose.translation.vector;
+            for (i, &r) in got.range.iter().enumerate() {
+                if r == 0 || want.surface[i] != Surface::Board {
+                    continue;
+                }
+                let p = Vector3::from(lut.point_f64(i, r));
+                // Range noise (5σ), tremor (1 mm), quantisation (0.5 mm).
+                let d = (p - c).dot(&n).abs();
+                assert!(
+                    d < 5.0 * sigma + 0.001 + 0.0005,
+                    "seed {seed}: {d} m off the plane"
+                );
+                let b = pose.inverse() * Point3::from(p);
+                let o = board().outline();
+                assert!(
+                    b.x > o[0] - 0.06
+                        && b.x < o[2] + 0.06
+                        && b.y > o[1] - 0.06
+                        && b.y < o[3] + 0.06
+                );
+                on_board += 1;
+            }
+        }
+        assert!(
+            on_board > 50,
+            "seed {seed}: only {on_board} board returns in the holds"
+        );
+    }
+}
+
+#[test]
+fn camera_files_read_back_and_corners_are_where_the_truth_says() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = Settings {
+        holds: 1,
+        fps: 1.0,
+        size: [640, 400],
+        person: false,
+        lens: LensKind::Pinhole,
+        keep_scan_truth: false,
+        ..small(21)
+    };
+    let sim = run(&s, META_32, tmp.path());
+    let model = planecal::sim::recording::camera_model(&s).unwrap();
+    let read =
+        planecal::camera::intrinsics::load_intrinsics(&tmp.path().join("camera.yaml")).unwrap();
+    assert_eq!(read.model, model, "camera.yaml reads back exactly");
+    assert_eq!(
+        Board::from_file(&tmp.path().join("board.toml")).unwrap(),
+        board()
+    );
+
+    let hold = &sim.truth["holds"][0];
+    let mid = (hold["start_ns"].as_u64().unwrap() + hold["end_ns"].as_u64().unwrap()) / 2;
+    let camera_from_board = iso(&hold["camera_from_board"]);
+    // The frame nearest the hold centre.
+    let mut frames: Vec<(u64, std::path::PathBuf)> = std::fs::read_dir(tmp.path().join("camera"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .map(|p| {
+            (
+                p.file_stem()
+                    .unwrap()
+                    .to_str()
+                    .unwrap()
+                    .parse::<u64>()
+                    .unwrap(),
+                p,
+            )
+        })
+        .collect();
+    assert_eq!(frames.len(), sim.frames);
+    frames.sort_by_key(|(t, _)| t.abs_diff(mid));
+    let bytes = std::fs::read(&frames[0].1).unwrap();
+    let img = image::load_from_memory(&bytes).unwrap().into_luma8();
+    assert_eq!([img.width(), img.height()], s.size);
+    let view = planecal::board::detect::GreyView::new(640, 400, 640, img.as_raw()).unwrap();
+    let det = planecal::board::detect::detect(&view, &board(), &Default::default())
+        .unwrap()
+        .expect("the detector finds the simulated board");
+    assert!(det.corners.len() >= 20);
+    let b = board();
+    for c in &det.corners {
+        let p = camera_from_board * b.corner(c.index[0], c.index[1]);
+        let px = model.project(&p.coords).unwrap();
+        // Tremor of 1 mm at ≥1 m is ≤ 0.4 px at this focal length, plus detector error.
+        assert!(
+            (px - c.pixel).norm() < 0.8,
+            "corner {:?}: {} vs {}",
+            c.index,
+            px,
+            c.pixel
+        );
+    }
+}
+
+fn digests(dir: &Path) -> Vec<(String, String)> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                let h = Sha256::digest(std::fs::read(&p).unwrap());
+                out.push((
+                    p.strip_prefix(dir).unwrap().display().to_string(),
+                    format!("{h:x}"),
+                ));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn same_seed_same_bytes_other_seed_other_bytes() {
+    let s = Settings {
+        fps: 1.0,
+        size: [96, 64],
+        keep_scan_truth: false,
+        ..small(7)
+    };
+    let (a, b, c) = (
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+    );
+    let ta = run(&s, META_32, a.path()).truth;
+    let tb = run(&s, META_32, b.path()).truth;
+    run(
+        &Settings {
+            seed: 8,
+            ..s.clone()
+        },
+        META_32,
+        c.path(),
+    );
+    assert_eq!(ta, tb);
+    let (da, db, dc) = (digests(a.path()), digests(b.path()), digests(c.path()));
+    assert!(da.len() >= 5);
+    assert_eq!(da, db);
+    assert_ne!(da, dc);
+}
