@@ -13,10 +13,10 @@ const META_128: &str = include_str!("../../config/ouster/os1-128_v2.4.0_1024x10.
 
 /// Arguments of `planecal simulate`.
 ///
-/// Size: a 64-beam RNG19 scan is ~0.8 MB of pcap, so by default only the scans in the central
-/// 0.5 s of each hold and the one in the middle of each move are written (`--every-scan` writes all
-/// 10 Hz scans); camera frames are written at `--fps` over the whole timeline. The default
-/// recording (10 holds, 64 beams, 1280x800 at 10 fps) stays under ~60 MB.
+/// Size: a 64-beam 1024-column RNG19 scan is ~0.8 MB of pcap and a noisy 1280x800 PNG ~0.5 MB, so
+/// by default only the scans in the central 0.3 s of each hold and the one in the middle of each
+/// move are written (`--every-scan` writes all 10 Hz scans), and camera frames at 2 fps over the
+/// whole timeline (`--fps 10` for a denser stream: ~5 MB/s). The truth file records the choice.
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// The recording directory to write (created; must not exist or be empty).
@@ -47,7 +47,7 @@ pub struct Args {
     #[arg(long, default_value = "pinhole", value_parser = ["pinhole", "fisheye"])]
     pub camera_model: String,
     /// Camera frame rate, Hz.
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = 2.0)]
     pub fps: f64,
     /// Image size, WxH.
     #[arg(long, default_value = "1280x800")]
@@ -141,7 +141,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         size: parse_size(&args.size)?,
         person: !args.no_person,
         clutter: !args.no_clutter,
-        lidar_window_s: if args.every_scan { None } else { Some(0.5) },
+        lidar_window_s: if args.every_scan { None } else { Some(0.3) },
         range_sigma_m: args.range_sigma_m,
         image_noise: args.image_noise,
         ..Settings::default()

@@ -335,6 +335,8 @@ pub fn board_toml(b: &Board) -> String {
     )
 }
 
+// A 4×4 matrix: (r, c) with r, c < 4 is in range.
+#[allow(clippy::indexing_slicing)]
 fn rows4(t: &Isometry3<f64>) -> serde_json::Value {
     let m = t.to_homogeneous();
     serde_json::Value::Array(
