@@ -10,3 +10,4 @@ pub mod export;
 pub mod inspect_board;
 pub mod inspect_lidar;
 pub mod inspect_scan;
+pub mod simulate;
