@@ -33,5 +33,6 @@ pub mod geometry;
 pub mod ipc;
 pub mod lidar;
 pub mod output;
+pub mod pipeline;
 pub mod sim;
 pub mod solve;

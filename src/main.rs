@@ -25,6 +25,8 @@ enum Command {
     Bench(Bench),
     /// Write extrinsic.json in another tool's format (ros, autoware, opencv, kalibr).
     Export(cli::export::Args),
+    /// Solve the extrinsic from a recording in one process; writes <out>/extrinsic.json.
+    Calibrate(cli::calibrate::Args),
 }
 
 #[derive(Debug, Subcommand)]
@@ -67,6 +69,8 @@ fn main() -> ExitCode {
         Command::Bench(Bench::Extract(a)) => cli::bench_extract::run(a),
         Command::Export(a) => cli::export::run(a),
         Command::Bench(Bench::Accuracy(a)) => cli::bench_accuracy::run(a),
+        // Its own exit codes: 2 for coverage not reached, 1 for input errors.
+        Command::Calibrate(a) => return cli::calibrate::main(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -6,6 +6,7 @@ pub mod bench_board;
 pub mod bench_camera;
 pub mod bench_extract;
 pub mod bench_lidar;
+pub mod calibrate;
 pub mod export;
 pub mod inspect_board;
 pub mod inspect_lidar;

@@ -1,0 +1,209 @@
+//! `planecal calibrate <recording> --out <dir> [--mode ml|plane]`: the whole pipeline in one
+//! process. Exit 0: a result was written to `<dir>/extrinsic.json`; 2: the recording was read but
+//! coverage (or the solution's uncertainty) did not reach the targets, the weak directions are
+//! named; 1: an input could not be read, the file is named. Nothing is written unless a result
+//! passes.
+
+use crate::output::extrinsic::{WriteOutcome, WritePolicy, write_extrinsic};
+use crate::pipeline::{CalibrateOptions, CalibrationReport, SolveMode, SolverOutcome, calibrate};
+use crate::solve::coverage::Decision;
+use anyhow::Context;
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::io::Write as _;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// Exit code when the inputs were read but no result passed.
+pub const EXIT_NOT_REACHED: u8 = 2;
+/// Exit code for input errors.
+pub const EXIT_INPUT_ERROR: u8 = 1;
+
+/// Arguments of `planecal calibrate`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// The recording directory (lidar.pcap, lidar.json, camera.yaml, camera/, optional board.toml).
+    pub recording: PathBuf,
+    /// Directory to write extrinsic.json into (created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Estimator: `ml` (joint maximum likelihood, default) or `plane` (the plane-to-plane baseline).
+    #[arg(long, default_value = "ml", value_parser = ["ml", "plane"])]
+    pub mode: String,
+    /// Board definition when the recording has no board.toml (default: the A3 board of the config).
+    #[arg(long)]
+    pub board: Option<PathBuf>,
+    /// Replace an existing result even if the new one has a larger uncertainty.
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// Runs the subcommand and maps the outcome to the exit code.
+pub fn main(args: &Args) -> ExitCode {
+    match run(args) {
+        Ok(true) => ExitCode::SUCCESS,
+        Ok(false) => ExitCode::from(EXIT_NOT_REACHED),
+        Err(e) => {
+            eprintln!("planecal: {e:#}");
+            ExitCode::from(EXIT_INPUT_ERROR)
+        }
+    }
+}
+
+/// Runs the pipeline; `Ok(true)` when a result was written.
+pub fn run(args: &Args) -> anyhow::Result<bool> {
+    let options = CalibrateOptions {
+        mode: if args.mode == "plane" {
+            SolveMode::Plane
+        } else {
+            SolveMode::Ml
+        },
+        board: args.board.clone(),
+        ..CalibrateOptions::default()
+    };
+    let report = calibrate(&args.recording, &options)
+        .with_context(|| format!("calibrating from {}", args.recording.display()))?;
+    let mut out = std::io::stdout().lock();
+    write!(out, "{}", summary(&report)).context("writing to stdout")?;
+    let Some(ex) = &report.extrinsic else {
+        return Ok(false);
+    };
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating output directory {}", args.out.display()))?;
+    let path = args.out.join("extrinsic.json");
+    match write_extrinsic(&path, ex, WritePolicy { force: args.force })
+        .with_context(|| format!("writing {}", path.display()))?
+    {
+        WriteOutcome::Written {
+            previous_in_history,
+        } => {
+            writeln!(out, "wrote {}", path.display())?;
+            if let Some(p) = previous_in_history {
+                writeln!(out, "previous result moved to {}", p.display())?;
+            }
+            Ok(true)
+        }
+        WriteOutcome::KeptExisting { reason } => {
+            writeln!(
+                out,
+                "kept the existing {}: {reason} (use --force to replace it)",
+                path.display()
+            )?;
+            Ok(false)
+        }
+    }
+}
+
+/// The human summary: inputs, observations accepted and quarantined (with reasons), σ per axis
+/// against the targets, the verdict and, when refused, the weak directions and the next pose.
+pub fn summary(r: &CalibrationReport) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "recording {}: {} frames ({} with the board, {} skipped), {} lidar scans ({} with the board)",
+        r.recording.display(),
+        r.frames,
+        r.frames_with_board,
+        r.frames_undecodable,
+        r.scans,
+        r.scans_with_board
+    );
+    for w in &r.warnings {
+        let _ = writeln!(s, "warning: {w}");
+    }
+    let h = &r.holds;
+    let _ = writeln!(
+        s,
+        "holds: {} ({} without lidar, {} with too few returns, {} scans straddling motion, {} ambiguous frames)",
+        h.holds,
+        h.holds_without_lidar,
+        h.holds_with_too_few_returns,
+        h.scans_straddling_motion,
+        h.ambiguous_frames
+    );
+    let _ = writeln!(
+        s,
+        "observations: {} accepted, {} quarantined",
+        r.accepted,
+        r.quarantined.len()
+    );
+    let mut reasons: BTreeMap<String, usize> = BTreeMap::new();
+    for (_, d) in &r.decisions {
+        if let Decision::Quarantined(q) = d {
+            *reasons.entry(q.to_string()).or_default() += 1;
+        }
+    }
+    for (reason, n) in reasons {
+        let _ = writeln!(s, "  quarantined ×{n}: {reason}");
+    }
+    let t = &r.targets;
+    match &r.outcome {
+        SolverOutcome::Solved(sol) => {
+            let c = &sol.covariance;
+            let sd = |i: usize| c[(i, i)].max(0.0).sqrt();
+            let tr = sol.camera_from_lidar.translation.vector;
+            let (roll, pitch, yaw) = sol.camera_from_lidar.rotation.euler_angles();
+            let _ = writeln!(
+                s,
+                "result: T_camera_lidar translation [{:.4}, {:.4}, {:.4}] m, rotation (roll, pitch, yaw) [{:.3}, {:.3}, {:.3}]°, {} observations",
+                tr.x,
+                tr.y,
+                tr.z,
+                roll.to_degrees(),
+                pitch.to_degrees(),
+                yaw.to_degrees(),
+                sol.observations
+            );
+            let _ = writeln!(
+                s,
+                "σ rotation about camera x, y, z: {:.3}, {:.3}, {:.3}° (target {:.3}°)",
+                sd(0).to_degrees(),
+                sd(1).to_degrees(),
+                sd(2).to_degrees(),
+                t.sigma_rotation_rad.to_degrees()
+            );
+            let _ = writeln!(
+                s,
+                "σ translation along camera x, y, z: {:.2}, {:.2}, {:.2} mm (target {:.2} mm)",
+                sd(3) * 1e3,
+                sd(4) * 1e3,
+                sd(5) * 1e3,
+                t.sigma_translation_m * 1e3
+            );
+            let _ = writeln!(
+                s,
+                "residuals: camera {:.3} px RMS, lidar {:.2} mm RMS{}",
+                sol.camera_rms_px,
+                sol.lidar_rms_m * 1e3,
+                if sol.noise_consistent {
+                    ""
+                } else {
+                    " (the residuals disagree with the detectors' noise by more than 2×: check the inputs)"
+                }
+            );
+            let _ = writeln!(s, "verdict: coverage reached, every axis within target");
+        }
+        SolverOutcome::Refused(refusal) => {
+            let _ = writeln!(s, "verdict: no result: {}", refusal.reason);
+            for w in &refusal.weak {
+                if w.sigma_over_target.is_finite() {
+                    let _ = writeln!(
+                        s,
+                        "  weak: {} (predicted σ {:.1}× target)",
+                        w.axis.name(),
+                        w.sigma_over_target
+                    );
+                } else {
+                    let _ = writeln!(s, "  weak: {} (not observed at all)", w.axis.name());
+                }
+            }
+            let _ = writeln!(
+                s,
+                "  well-separated board orientations: {}",
+                refusal.separated_normals
+            );
+            let _ = writeln!(s, "next pose: {}", refusal.guidance);
+        }
+    }
+    s
+}

@@ -1,0 +1,483 @@
+//! The offline calibration pipeline: a recording (DESIGN.md layout) in, an [`Extrinsic`] or the
+//! reason there is none out, in one process.
+//!
+//! Stages, each pure so the daemon's detector and solver processes can reuse them:
+//! [`camera::CameraStage`] (frame → corners and board pose), [`lidar::LidarStage`] (scan → board
+//! returns and plane, with the packets' clock pairs), the hold tracker
+//! ([`crate::solve::hold::HoldTracker`]: one observation per still hold) and
+//! [`solver::SolverStage`] (coverage, stop rule, solve). [`calibrate`] feeds camera frames and
+//! LiDAR scans to the tracker in host-time order (a scan at the host time its last packet
+//! arrived, a frame at its capture time) and never writes anything: the caller writes the result.
+
+pub mod camera;
+pub mod lidar;
+pub mod solver;
+
+use crate::board::detect::{DetectorConfig, GreyView};
+use crate::board::{Board, BoardError};
+use crate::camera::intrinsics::{IntrinsicsError, load_intrinsics};
+use crate::lidar::ExtractConfig;
+use crate::output::extrinsic::{
+    Extrinsic, ExtrinsicError, Mode, Provenance, Residuals, input_digest,
+};
+use crate::solve::Targets;
+use crate::solve::coverage::{CoverageConfig, Decision, QuarantineReason};
+use crate::solve::hold::{HoldConfig, HoldStats, HoldTracker};
+use crate::solve::pairing::{LidarBoardScan, PacketTime};
+use ::camera::replay::ReplaySource;
+use ::camera::source::{FrameOptions, FrameSource, NextFrame};
+use ouster::capture::{CaptureError, CaptureReader};
+use ouster::meta::MetaError;
+use ouster::scan::{DatagramKind, classify};
+use ouster::{ScanBatcher, SensorInfo};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, SystemTime};
+
+pub use solver::{Refusal, Solution, SolveMode, SolverOutcome};
+
+/// The LiDAR capture in a recording.
+pub const LIDAR_CAPTURE: &str = "lidar.pcap";
+/// The LiDAR metadata in a recording.
+pub const LIDAR_METADATA: &str = "lidar.json";
+/// The camera intrinsics in a recording.
+pub const CAMERA_INTRINSICS: &str = "camera.yaml";
+/// The optional board definition in a recording.
+pub const BOARD_FILE: &str = "board.toml";
+/// The frame directory in a recording.
+pub const CAMERA_DIR: &str = "camera";
+
+/// The board used when neither the recording nor the caller gives one: the config's default A3.
+const DEFAULT_BOARD_TOML: &str = include_str!("../../config/boards/a3_9x6_40mm.toml");
+
+/// Why the pipeline could not run on a recording. Every variant names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    /// A required input file or directory is missing.
+    #[error("{}: missing ({what})", path.display())]
+    Missing {
+        /// The path looked for.
+        path: PathBuf,
+        /// What it should hold.
+        what: &'static str,
+    },
+    /// The camera intrinsics could not be loaded.
+    #[error(transparent)]
+    Intrinsics(#[from] IntrinsicsError),
+    /// The board definition could not be loaded.
+    #[error(transparent)]
+    Board(#[from] BoardError),
+    /// The LiDAR metadata could not be loaded.
+    #[error("{}: {source}", path.display())]
+    Metadata {
+        /// The metadata file.
+        path: PathBuf,
+        /// What was wrong.
+        source: MetaError,
+    },
+    /// The metadata's packet profile cannot be decoded.
+    #[error("{}: lidar packets cannot be decoded: {message}", path.display())]
+    Profile {
+        /// The metadata file.
+        path: PathBuf,
+        /// The decoder's reason.
+        message: String,
+    },
+    /// The capture could not be opened or is not a capture.
+    #[error("{}: {source}", path.display())]
+    Capture {
+        /// The capture file.
+        path: PathBuf,
+        /// What was wrong.
+        source: CaptureError,
+    },
+    /// The capture holds no LiDAR scan for this metadata.
+    #[error("{}: no lidar scan matching the metadata {}", capture.display(), metadata.display())]
+    NoScans {
+        /// The capture.
+        capture: PathBuf,
+        /// The metadata.
+        metadata: PathBuf,
+    },
+    /// The frame directory could not be listed.
+    #[error("{}: {message}", path.display())]
+    Frames {
+        /// The frame directory.
+        path: PathBuf,
+        /// What was wrong.
+        message: String,
+    },
+    /// The frame directory holds no frame named `<t_ns>.png|.jpg|.pgm`.
+    #[error("{}: no camera frames (<t_ns>.png|.jpg|.pgm)", path.display())]
+    NoFrames {
+        /// The frame directory.
+        path: PathBuf,
+    },
+    /// No frame could be decoded.
+    #[error("{}: none of its {count} frames could be decoded (first: {first})", path.display())]
+    UndecodableFrames {
+        /// The frame directory.
+        path: PathBuf,
+        /// Frames tried.
+        count: usize,
+        /// The first error.
+        first: String,
+    },
+    /// The inputs could not be read for the provenance digest.
+    #[error(transparent)]
+    Digest(#[from] ExtrinsicError),
+}
+
+/// Settings of a calibration run.
+#[derive(Debug, Clone, Default)]
+pub struct CalibrateOptions {
+    /// Estimator.
+    pub mode: SolveMode,
+    /// Board file to use when the recording has no `board.toml` (else the default A3 board).
+    pub board: Option<PathBuf>,
+    /// Checkerboard detector.
+    pub detector: DetectorConfig,
+    /// LiDAR board extractor.
+    pub extract: ExtractConfig,
+    /// Hold segmentation.
+    pub hold: HoldConfig,
+    /// Acceptance and stop rule.
+    pub coverage: CoverageConfig,
+}
+
+/// What a run saw and concluded.
+#[derive(Debug, Clone)]
+pub struct CalibrationReport {
+    /// The recording.
+    pub recording: PathBuf,
+    /// Camera frames read.
+    pub frames: usize,
+    /// Frames in which the board was found with a pose.
+    pub frames_with_board: usize,
+    /// Frames that could not be decoded (skipped).
+    pub frames_undecodable: usize,
+    /// LiDAR scans assembled.
+    pub scans: usize,
+    /// Scans in which the extractor found the board.
+    pub scans_with_board: usize,
+    /// Problems that did not stop the run (a truncated capture, undecodable frames).
+    pub warnings: Vec<String>,
+    /// What the hold tracker did.
+    pub holds: HoldStats,
+    /// Each observation's host time and the coverage's decision, in order.
+    pub decisions: Vec<(u64, Decision)>,
+    /// Quarantined observations (host time, reason).
+    pub quarantined: Vec<(u64, QuarantineReason)>,
+    /// Observations accepted.
+    pub accepted: usize,
+    /// The 1σ targets of the stop rule.
+    pub targets: Targets,
+    /// Solved or refused.
+    pub outcome: SolverOutcome,
+    /// The record to write, when solved.
+    pub extrinsic: Option<Extrinsic>,
+}
+
+/// A LiDAR scan ready for the tracker, with its arrival time and packet clock pairs.
+struct TimedScan {
+    arrival_host_ns: u64,
+    scan: LidarBoardScan,
+    packets: Vec<PacketTime>,
+}
+
+/// Runs the whole pipeline on `recording`. Input errors are `Err` (naming the file); a run that
+/// read its inputs but could not produce a result is `Ok` with [`SolverOutcome::Refused`].
+pub fn calibrate(
+    recording: &Path,
+    options: &CalibrateOptions,
+) -> Result<CalibrationReport, PipelineError> {
+    let need = |name: &str, what: &'static str| {
+        let path = recording.join(name);
+        if path.exists() {
+            Ok(path)
+        } else {
+            Err(PipelineError::Missing { path, what })
+        }
+    };
+    if !recording.is_dir() {
+        return Err(PipelineError::Missing {
+            path: recording.to_path_buf(),
+            what: "the recording directory",
+        });
+    }
+    let capture_path = need(LIDAR_CAPTURE, "the Ouster capture")?;
+    let meta_path = need(LIDAR_METADATA, "the Ouster sensor metadata")?;
+    let intrinsics_path = need(CAMERA_INTRINSICS, "the camera intrinsics")?;
+    let frames_dir = need(CAMERA_DIR, "the camera frame directory")?;
+
+    let intrinsics = load_intrinsics(&intrinsics_path)?;
+    let board_path = recording.join(BOARD_FILE);
+    let (board, board_file) = if board_path.exists() {
+        (Board::from_file(&board_path)?, Some(board_path))
+    } else if let Some(p) = &options.board {
+        (Board::from_file(p)?, Some(p.clone()))
+    } else {
+        (
+            Board::from_toml_str(DEFAULT_BOARD_TOML, "config/boards/a3_9x6_40mm.toml")?,
+            None,
+        )
+    };
+    let info = SensorInfo::from_path(&meta_path).map_err(|source| PipelineError::Metadata {
+        path: meta_path.clone(),
+        source,
+    })?;
+
+    let mut warnings = Vec::new();
+    let (scans, scans_with_board) = read_scans(
+        &capture_path,
+        &meta_path,
+        &info,
+        &board,
+        options,
+        &mut warnings,
+    )?;
+
+    let mut source = ReplaySource::open(&frames_dir, FrameOptions::default()).map_err(|e| {
+        PipelineError::Frames {
+            path: frames_dir.clone(),
+            message: e.to_string(),
+        }
+    })?;
+    let frame_files: Vec<PathBuf> = source
+        .frame_files()
+        .iter()
+        .map(|f| f.path.clone())
+        .collect();
+    if frame_files.is_empty() {
+        return Err(PipelineError::NoFrames { path: frames_dir });
+    }
+
+    let camera_stage = camera::CameraStage::new(
+        Box::new(intrinsics.model.clone()),
+        board.clone(),
+        options.detector.clone(),
+    );
+    let mut solver = solver::SolverStage::new(
+        Box::new(intrinsics.model.clone()),
+        board.clone(),
+        options.mode,
+        options.coverage,
+    );
+    let mut tracker = HoldTracker::new(&board, options.hold);
+    let mut decisions = Vec::new();
+    let mut offer = |obs: Vec<crate::solve::Observation>, solver: &mut solver::SolverStage| {
+        for o in obs {
+            let t = o.host_time_ns;
+            let d = solver.push(o);
+            tracing::info!(host_time_ns = t, decision = ?d, "observation");
+            decisions.push((t, d));
+        }
+    };
+
+    let mut scans = scans.into_iter().peekable();
+    let mut frames = 0usize;
+    let mut frames_with_board = 0usize;
+    let mut undecodable = 0usize;
+    let mut first_frame_error: Option<String> = None;
+    loop {
+        let frame = match source.next_frame(Duration::ZERO) {
+            Ok(NextFrame::Frame(f)) => f,
+            Ok(_) => break,
+            Err(e) => {
+                undecodable += 1;
+                tracing::warn!(error = %e, "skipping camera frame");
+                first_frame_error.get_or_insert_with(|| e.to_string());
+                continue;
+            }
+        };
+        frames += 1;
+        // Every scan that had arrived by the frame's capture time goes first.
+        while let Some(s) = scans.next_if(|s| s.arrival_host_ns <= frame.t_ns) {
+            push_scan(&mut tracker, s, &mut solver, &mut offer);
+        }
+        let width = frame.width as usize;
+        let height = frame.height as usize;
+        let detection = match GreyView::new(width, height, width, &frame.grey)
+            .map_err(camera::CameraStageError::from)
+            .and_then(|view| camera_stage.process(frame.t_ns, &view))
+        {
+            Ok(d) => d,
+            Err(e) => {
+                undecodable += 1;
+                tracing::warn!(t_ns = frame.t_ns, error = %e, "skipping camera frame");
+                first_frame_error.get_or_insert_with(|| e.to_string());
+                continue;
+            }
+        };
+        if detection.board.is_some() {
+            frames_with_board += 1;
+        }
+        let obs = tracker.push_camera(detection);
+        offer(obs, &mut solver);
+    }
+    for s in scans {
+        push_scan(&mut tracker, s, &mut solver, &mut offer);
+    }
+    let obs = tracker.finish();
+    offer(obs, &mut solver);
+
+    if frames == 0 {
+        return Err(PipelineError::UndecodableFrames {
+            path: frames_dir,
+            count: frame_files.len(),
+            first: first_frame_error.unwrap_or_default(),
+        });
+    }
+    if undecodable > 0 {
+        warnings.push(format!(
+            "{}: {undecodable} frames skipped (first: {})",
+            frames_dir.display(),
+            first_frame_error.unwrap_or_default()
+        ));
+    }
+
+    let outcome = solver.finish();
+    let extrinsic = match &outcome {
+        SolverOutcome::Solved(s) => {
+            let mut inputs = vec![capture_path, meta_path, intrinsics_path];
+            inputs.extend(board_file);
+            inputs.extend(frame_files);
+            let provenance = Provenance {
+                lidar_serial: info.serial.to_string(),
+                lidar_firmware: info.firmware.clone(),
+                camera: intrinsics.camera_name.clone().unwrap_or_else(|| {
+                    recording
+                        .file_name()
+                        .map(|n| n.to_string_lossy().into_owned())
+                        .unwrap_or_default()
+                }),
+                software: Provenance::this_software(),
+                input: input_digest(&inputs)?,
+                mode: Mode::Replay,
+            };
+            Some(Extrinsic::new(
+                &s.camera_from_lidar,
+                &s.covariance,
+                u32::try_from(s.observations).unwrap_or(u32::MAX),
+                Residuals {
+                    camera_rms_px: s.camera_rms_px,
+                    lidar_rms_m: s.lidar_rms_m,
+                },
+                SystemTime::now(),
+                provenance,
+            ))
+        }
+        SolverOutcome::Refused(_) => None,
+    };
+    Ok(CalibrationReport {
+        recording: recording.to_path_buf(),
+        frames,
+        frames_with_board,
+        frames_undecodable: undecodable,
+        scans: scans_with_board.0,
+        scans_with_board: scans_with_board.1,
+        warnings,
+        holds: tracker.stats(),
+        decisions,
+        quarantined: solver.quarantined().to_vec(),
+        accepted: solver.accepted(),
+        targets: solver.targets(),
+        outcome,
+        extrinsic,
+    })
+}
+
+fn push_scan(
+    tracker: &mut HoldTracker,
+    s: TimedScan,
+    solver: &mut solver::SolverStage,
+    offer: &mut impl FnMut(Vec<crate::solve::Observation>, &mut solver::SolverStage),
+) {
+    for p in &s.packets {
+        tracker.observe_packet(*p);
+    }
+    let obs = tracker.push_scan(s.scan);
+    offer(obs, solver);
+}
+
+/// Decodes the capture into board scans, in arrival order. Returns the scans and (scans
+/// assembled, scans with the board). A capture that ends mid-record is a warning, not an error:
+/// everything before the damage is used.
+fn read_scans(
+    capture_path: &Path,
+    meta_path: &Path,
+    info: &SensorInfo,
+    board: &Board,
+    options: &CalibrateOptions,
+    warnings: &mut Vec<String>,
+) -> Result<(Vec<TimedScan>, (usize, usize)), PipelineError> {
+    let mut batcher = ScanBatcher::new(info).map_err(|e| PipelineError::Profile {
+        path: meta_path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    let mut stage = lidar::LidarStage::new(
+        info,
+        board,
+        options.extract.clone(),
+        batcher.format().columns_per_packet,
+    );
+    let mut reader =
+        CaptureReader::open(capture_path).map_err(|source| PipelineError::Capture {
+            path: capture_path.to_path_buf(),
+            source,
+        })?;
+    let mut scan = batcher.new_scan();
+    let mut out = Vec::new();
+    let mut assembled = 0usize;
+    let mut with_board = 0usize;
+    let mut handle = |scan: &ouster::LidarScan, out: &mut Vec<TimedScan>| {
+        assembled += 1;
+        match stage.process(scan) {
+            Ok(Some((s, packets))) => {
+                if s.board.is_some() {
+                    with_board += 1;
+                }
+                let arrival_host_ns = packets.iter().map(|p| p.host_ns).max().unwrap_or(0);
+                out.push(TimedScan {
+                    arrival_host_ns,
+                    scan: s,
+                    packets,
+                });
+            }
+            Ok(None) => {}
+            Err(e) => tracing::warn!(frame_id = scan.frame_id, error = %e, "skipping lidar scan"),
+        }
+    };
+    loop {
+        let d = match reader.next() {
+            Ok(Some(d)) => d,
+            Ok(None) => break,
+            Err(e) => {
+                let w = format!("{}: {e}; using the scans before it", capture_path.display());
+                tracing::warn!("{w}");
+                warnings.push(w);
+                break;
+            }
+        };
+        let kind = classify(info, Some(batcher.format()), d.dst.port(), d.payload.len());
+        if kind != DatagramKind::Lidar {
+            continue;
+        }
+        match batcher.push(d.payload, d.host_time_ns, &mut scan) {
+            Ok(true) => handle(&scan, &mut out),
+            Ok(false) => {}
+            Err(e) => tracing::debug!(error = %e, "lidar packet rejected"),
+        }
+    }
+    while batcher.flush(&mut scan) {
+        handle(&scan, &mut out);
+    }
+    if assembled == 0 {
+        return Err(PipelineError::NoScans {
+            capture: capture_path.to_path_buf(),
+            metadata: meta_path.to_path_buf(),
+        });
+    }
+    // Scans complete in arrival order already; a stable sort keeps it so under reordering.
+    out.sort_by_key(|s| s.arrival_host_ns);
+    Ok((out, (assembled, with_board)))
+}
