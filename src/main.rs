@@ -27,6 +27,8 @@ enum Command {
     Export(cli::export::Args),
     /// Solve the extrinsic from a recording in one process; writes <out>/extrinsic.json.
     Calibrate(cli::calibrate::Args),
+    /// Write a synthetic recording (and its truth, outside the recording).
+    Simulate(cli::simulate::Args),
 }
 
 #[derive(Debug, Subcommand)]
@@ -68,6 +70,7 @@ fn main() -> ExitCode {
         Command::Bench(Bench::Camera(a)) => cli::bench_camera::run(a),
         Command::Bench(Bench::Extract(a)) => cli::bench_extract::run(a),
         Command::Export(a) => cli::export::run(a),
+        Command::Simulate(a) => cli::simulate::run(a),
         Command::Bench(Bench::Accuracy(a)) => cli::bench_accuracy::run(a),
         // Its own exit codes: 2 for coverage not reached, 1 for input errors.
         Command::Calibrate(a) => return cli::calibrate::main(a),

@@ -10,3 +10,4 @@ pub mod calibrate;
 pub mod export;
 pub mod inspect_board;
 pub mod inspect_lidar;
+pub mod simulate;
