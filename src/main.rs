@@ -25,6 +25,8 @@ enum Command {
     Bench(Bench),
     /// Write extrinsic.json in another tool's format (ros, autoware, opencv, kalibr).
     Export(cli::export::Args),
+    /// Solve the extrinsic from a recording in one process; writes <out>/extrinsic.json.
+    Calibrate(cli::calibrate::Args),
     /// Write a synthetic recording (and its truth, outside the recording).
     Simulate(cli::simulate::Args),
 }
@@ -73,6 +75,8 @@ fn main() -> ExitCode {
         Command::Export(a) => cli::export::run(a),
         Command::Simulate(a) => cli::simulate::run(a),
         Command::Bench(Bench::Accuracy(a)) => cli::bench_accuracy::run(a),
+        // Its own exit codes: 2 for coverage not reached, 1 for input errors.
+        Command::Calibrate(a) => return cli::calibrate::main(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
