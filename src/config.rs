@@ -886,8 +886,12 @@ file = "b.toml"
             Some(Path::new("/abs/lidar.json"))
         );
         assert_eq!(c.board.file, Path::new("/srv/cfg/b.toml"));
-        // A relative config path is made absolute from the working directory first.
-        let c = Config::from_toml_str(text, Path::new("planecal.toml")).unwrap();
+        // A relative config path is made absolute from the working directory first. (Without the
+        // relative iceoryx2 root: resolved against a checkout under /tmp it would rightly be
+        // refused, and where the checkout lives is not this test's business.)
+        let text = text.replace("[ipc]\nroot_dir = \"run\"\n", "");
+        assert!(!text.contains("root_dir"));
+        let c = Config::from_toml_str(&text, Path::new("planecal.toml")).unwrap();
         let cwd = std::env::current_dir().unwrap();
         assert_eq!(c.board.file, cwd.join("b.toml"));
         // A device name is not a path.

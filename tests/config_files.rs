@@ -89,7 +89,7 @@ fn every_shipped_board_file_parses() {
         Board::from_file(&path).unwrap_or_else(|e| panic!("{e}"));
         n += 1;
     }
-    assert_eq!(n, 2);
+    assert_eq!(n, 3, "the A3, A4 and OpenCV-sample boards");
 }
 
 #[test]
