@@ -419,7 +419,11 @@ fn read_scans(
         board,
         options.extract.clone(),
         batcher.format().columns_per_packet,
-    );
+    )
+    .map_err(|e| PipelineError::Profile {
+        path: meta_path.to_path_buf(),
+        message: e.to_string(),
+    })?;
     let mut reader =
         CaptureReader::open(capture_path).map_err(|source| PipelineError::Capture {
             path: capture_path.to_path_buf(),
