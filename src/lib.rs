@@ -36,3 +36,4 @@ pub mod output;
 pub mod pipeline;
 pub mod sim;
 pub mod solve;
+pub mod status;

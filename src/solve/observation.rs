@@ -74,3 +74,8 @@ impl Observation {
         )
     }
 }
+
+impl crate::ipc::WireMessage for Observation {
+    // Bump when a field is added, removed or changes type: the solver refuses other versions.
+    const SCHEMA_VERSION: u32 = 1;
+}
