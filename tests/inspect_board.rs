@@ -11,13 +11,10 @@ use planecal::board::detect::{DetectedCorner, Detection};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+mod common;
+
 fn data() -> PathBuf {
-    let beside = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/checkerboards");
-    if beside.is_dir() {
-        beside
-    } else {
-        PathBuf::from("/work/shared/data/checkerboards")
-    }
+    common::shared_data().join("checkerboards")
 }
 
 fn write_board(dir: &Path, name: &str, text: &str) -> PathBuf {

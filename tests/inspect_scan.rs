@@ -24,14 +24,8 @@ use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-fn data_dir() -> PathBuf {
-    let local = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data"));
-    if local.is_dir() {
-        local
-    } else {
-        PathBuf::from("/work/shared/data")
-    }
-}
+mod common;
+use common::shared_data as data_dir;
 
 fn pcaps() -> PathBuf {
     data_dir().join("ouster/pcaps")

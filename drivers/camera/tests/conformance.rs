@@ -9,7 +9,7 @@
 // Test helpers outside #[test] functions are test code too; clippy.toml only relaxes #[test] fns.
 #![allow(clippy::unwrap_used, clippy::panic, clippy::indexing_slicing)]
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Duration;
 
 use camera::still::StillImage;
@@ -18,15 +18,8 @@ use camera::{
     SyntheticSource,
 };
 
-/// `/work/shared/data` from the main checkout, a worktree or CI's clone.
-fn shared_data() -> PathBuf {
-    let beside = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/data"));
-    if beside.is_dir() {
-        beside
-    } else {
-        PathBuf::from("/work/shared/data")
-    }
-}
+mod common;
+use common::shared_data;
 
 /// A pattern with a per-frame shift, so every frame differs and its content is predictable.
 fn pattern(index: u64, w: u32, grey: &mut [u8]) {

@@ -13,18 +13,10 @@ use std::path::PathBuf;
 
 use ouster::capture::{CaptureError, CaptureReader, ReaderOptions, Selection};
 
+mod common;
+
 fn pcaps_dir() -> PathBuf {
-    let manifest = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    // drivers/ouster -> workspace root -> ../shared
-    let candidates = [
-        manifest.join("../../../shared/data/ouster/pcaps"),
-        PathBuf::from("/work/shared/data/ouster/pcaps"),
-    ];
-    candidates
-        .iter()
-        .find(|p| p.is_dir())
-        .cloned()
-        .unwrap_or_else(|| panic!("shared test data not found; tried {candidates:?}"))
+    common::shared_data().join("ouster/pcaps")
 }
 
 /// (dst port, UDP payload length) of every complete UDP datagram, by an independent walk.

@@ -15,16 +15,9 @@ use ouster::scan::{Channels, DatagramKind, LidarScan, ScanBatcher, classify};
 use ouster::xyz::XyzLut;
 use serde_json::Value;
 use sha2::{Digest, Sha256};
-use std::path::PathBuf;
 
-fn data_dir() -> PathBuf {
-    let local = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/data"));
-    if local.is_dir() {
-        local
-    } else {
-        PathBuf::from("/work/shared/data")
-    }
-}
+mod common;
+use common::shared_data as data_dir;
 
 fn sha_u32(v: &[u32]) -> String {
     let mut h = Sha256::new();

@@ -12,16 +12,9 @@
 
 use ouster::meta::{HeaderType, MetaError, SensorInfo, UdpProfile};
 use ouster::packet::{CrcPolicy, PacketFormat};
-use std::path::PathBuf;
 
-fn data_dir() -> PathBuf {
-    let local = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/data"));
-    if local.is_dir() {
-        local
-    } else {
-        PathBuf::from("/work/shared/data")
-    }
-}
+mod common;
+use common::shared_data as data_dir;
 
 fn parse(rel: &str) -> Result<SensorInfo, MetaError> {
     SensorInfo::from_path(&data_dir().join("ouster").join(rel))

@@ -22,17 +22,10 @@ const LOCALHOST: IpAddr = IpAddr::V4(Ipv4Addr::LOCALHOST);
 const RECV_TIMEOUT: Duration = Duration::from_secs(5);
 const BURST: usize = 8;
 
+mod common;
+
 fn pcap(name: &str) -> PathBuf {
-    let manifest = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    [
-        manifest
-            .join("../../../shared/data/ouster/pcaps")
-            .join(name),
-        PathBuf::from("/work/shared/data/ouster/pcaps").join(name),
-    ]
-    .into_iter()
-    .find(|p| p.is_file())
-    .unwrap_or_else(|| panic!("shared test data {name} not found"))
+    common::shared_data().join("ouster/pcaps").join(name)
 }
 
 fn now_ns() -> u64 {
