@@ -34,6 +34,7 @@ pub mod ipc;
 pub mod lidar;
 pub mod output;
 pub mod pipeline;
+pub mod record;
 pub mod sim;
 pub mod solve;
 pub mod status;

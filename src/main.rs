@@ -29,6 +29,12 @@ enum Command {
     Calibrate(cli::calibrate::Args),
     /// Write a synthetic recording (and its truth, outside the recording).
     Simulate(cli::simulate::Args),
+    /// The daemon's progress for the technician: σ per axis, poses, the next pose to show.
+    Status(cli::status::Args),
+    /// LiDAR points drawn on a camera frame through a result, beside a coverage plot (PNG).
+    Overlay(cli::overlay::Args),
+    /// Capture a recording from the live sensors of the configuration.
+    Record(cli::record::Args),
 }
 
 #[derive(Debug, Subcommand)]
@@ -75,8 +81,12 @@ fn main() -> ExitCode {
         Command::Export(a) => cli::export::run(a),
         Command::Simulate(a) => cli::simulate::run(a),
         Command::Bench(Bench::Accuracy(a)) => cli::bench_accuracy::run(a),
+        Command::Overlay(a) => cli::overlay::run(a),
+        Command::Record(a) => cli::record::run(a),
         // Its own exit codes: 2 for coverage not reached, 1 for input errors.
         Command::Calibrate(a) => return cli::calibrate::main(a),
+        // Its own exit code for "no daemon running".
+        Command::Status(a) => return cli::status::main(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

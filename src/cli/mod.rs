@@ -11,4 +11,7 @@ pub mod export;
 pub mod inspect_board;
 pub mod inspect_lidar;
 pub mod inspect_scan;
+pub mod overlay;
+pub mod record;
 pub mod simulate;
+pub mod status;

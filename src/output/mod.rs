@@ -4,6 +4,7 @@
 pub mod export;
 pub mod extrinsic;
 pub mod obslog;
+pub mod overlay;
 
 pub use export::{ExportFormat, export};
 pub use extrinsic::{
