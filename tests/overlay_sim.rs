@@ -67,7 +67,7 @@ fn board_points_land_on_the_detected_board_only_with_the_true_extrinsic() {
         let s = Settings {
             seed,
             holds: 1,
-            fps: 2.0,
+            fps: 1.0,
             size: [640, 400],
             person: false,
             lens: LensKind::Pinhole,
