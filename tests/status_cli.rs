@@ -351,17 +351,33 @@ fn no_daemon_is_one_clear_line_and_a_nonzero_exit_within_a_bounded_wait() {
             format!("no planecal daemon (instance {}) is running", gone.instance),
         ),
     ] {
-        for args in [&[][..], &["--json"], &["--follow"]] {
-            let mut c = Command::new(env!("CARGO_BIN_EXE_planecal"));
-            c.arg("status").args(args).arg("--config").arg(&config);
-            let (out, took) = run(c);
+        // The three modes at once (each waits the full no-daemon time).
+        let start = Instant::now();
+        let runs: Vec<_> = [&[][..], &["--json"], &["--follow"]]
+            .into_iter()
+            .map(|args| {
+                let child = Command::new(env!("CARGO_BIN_EXE_planecal"))
+                    .arg("status")
+                    .args(args)
+                    .arg("--config")
+                    .arg(&config)
+                    .stdout(Stdio::piped())
+                    .stderr(Stdio::piped())
+                    .spawn()
+                    .unwrap();
+                (args, child)
+            })
+            .collect();
+        for (args, child) in runs {
+            let out = child.wait_with_output().unwrap();
             let stderr = String::from_utf8(out.stderr).unwrap();
             assert_eq!(out.status.code(), Some(3), "{args:?}: {stderr}");
             assert!(out.stdout.is_empty());
             assert_eq!(stderr.lines().count(), 1, "{stderr}");
             assert!(stderr.contains(&instance_line), "{stderr}");
-            assert!(took < Duration::from_secs(15), "{args:?} took {took:?}");
         }
+        let took = start.elapsed();
+        assert!(took < Duration::from_secs(15), "took {took:?}");
     }
     assert!(!Path::new(&gone_root).exists());
 }

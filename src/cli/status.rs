@@ -108,7 +108,13 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let ipc_config = IpcConfig::new(&section.instance)
         .with_root(&section.root_dir)
         .with_delivery(Delivery::Live);
-    let ipc = Ipc::open(&ipc_config, Role::Tool).context("connecting to the daemon's IPC")?;
+    let ipc = Ipc::open(&ipc_config, Role::Tool).with_context(|| {
+        format!(
+            "connecting to the daemon's IPC in {} (a subscriber needs write access there: run as \
+             the daemon's user or a member of its group)",
+            section.root_dir.display()
+        )
+    })?;
     let subscriber = ipc
         .status_subscriber::<Status>()
         .context("subscribing to the daemon's status")?;
@@ -174,6 +180,9 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     }
     if end == RunEnd::StopRequested {
         tracing::debug!(shown, "stopped by a signal");
+        if shown == 0 {
+            anyhow::bail!("interrupted before any status arrived");
+        }
     }
     Ok(())
 }
