@@ -16,8 +16,8 @@ use planecal::board::detect::{GreyView, detect};
 use planecal::camera::{PixelNoise, estimate_board_pose};
 use planecal::lidar::sim::Surface;
 use planecal::output::overlay::{
-    CoveragePlot, OverlayStyle, board_outline_px, render_coverage, render_overlay, side_by_side,
-    write_png,
+    CoveragePlot, OverlayStyle, board_outline_px, render_coverage, render_overlay,
+    render_overlay_with_coverage, side_by_side, write_png,
 };
 use planecal::sim::recording::{LensKind, Settings, simulate};
 
@@ -228,15 +228,24 @@ fn overlay_png_decodes_back_to_the_same_pixels() {
         &model,
         8,
     )];
-    let coverage = render_coverage(
-        overlay.size(),
-        &CoveragePlot {
-            board_outlines_px: &outline,
-            axes: &[],
-        },
+    let plot = CoveragePlot {
+        board_outlines_px: &outline,
+        axes: &[],
+    };
+    let coverage = render_coverage(overlay.size(), &plot).unwrap();
+    let both = side_by_side(&overlay, &coverage).unwrap();
+    // The one-call form gives the same picture.
+    let (one_call, stats_one) = render_overlay_with_coverage(
+        &view,
+        points,
+        &sim.camera_from_lidar,
+        &model,
+        &OverlayStyle::default(),
+        &plot,
     )
     .unwrap();
-    let both = side_by_side(&overlay, &coverage).unwrap();
+    assert_eq!(one_call, both);
+    assert_eq!(stats_one, stats);
     let path = tmp.path().join("overlay.png");
     write_png(&path, &both).unwrap();
     let back = camera::still::decode_still(

@@ -22,10 +22,12 @@
 //! # Library use
 //!
 //! ```ignore
-//! let (overlay, stats) = render_overlay(&grey_view, &points_in_lidar, &camera_from_lidar,
-//!                                       &camera_model, &OverlayStyle::default())?;
-//! let coverage = render_coverage(overlay.size(), &CoveragePlot { board_outlines_px, axes });
-//! write_png(&dir.join("overlay.png"), &side_by_side(&overlay, &coverage))?;
+//! // Per accepted observation: its board outline in the image (board_outline_px of the
+//! // observation's camera_from_board); the status's axes for the σ bars.
+//! let plot = CoveragePlot { board_outlines_px: &outlines, axes: &status.axes };
+//! let (image, stats) = render_overlay_with_coverage(&grey_view, &points_in_lidar,
+//!     &camera_from_lidar, &camera_model, &OverlayStyle::default(), &plot)?;
+//! write_png(&state_dir.join("overlay.png"), &image)?;
 //! ```
 
 use crate::board::detect::GreyView;
@@ -375,6 +377,23 @@ pub fn render_overlay(
         }
     }
     Ok((image, stats))
+}
+
+/// The whole picture in one call, for the solver after a result: [`render_overlay`] of the
+/// frame, [`render_coverage`] of `plot` at the frame's size, side by side. Write it with
+/// [`write_png`].
+pub fn render_overlay_with_coverage(
+    frame: &GreyView<'_>,
+    points_in_lidar: &[[f32; 3]],
+    camera_from_lidar: &Isometry3<f64>,
+    camera: &dyn Projection,
+    style: &OverlayStyle,
+    plot: &CoveragePlot<'_>,
+) -> Result<(RgbImage, OverlayStats), OverlayError> {
+    let (overlay, stats) =
+        render_overlay(frame, points_in_lidar, camera_from_lidar, camera, style)?;
+    let coverage = render_coverage(overlay.size(), plot)?;
+    Ok((side_by_side(&overlay, &coverage)?, stats))
 }
 
 /// What the coverage panel shows.
