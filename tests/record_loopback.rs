@@ -368,3 +368,37 @@ fn an_existing_non_empty_directory_is_refused_and_left_alone() {
     )
     .unwrap();
 }
+
+#[test]
+fn the_duration_stops_a_live_recording_and_leaves_valid_files() {
+    // A live receiver with no traffic never ends by itself: the duration must stop it, promptly,
+    // and the capture must still be a valid (empty) pcap.
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("rec");
+    let mut lidar = UdpReceiver::bind(UdpConfig::new(SocketAddr::new(LOCALHOST, 0))).unwrap();
+    let mut camera = synthetic_camera(vec![5, 6]);
+    let stop = StopRule {
+        duration: Some(Duration::from_millis(300)),
+        ..StopRule::default()
+    };
+    let start = Instant::now();
+    let report = record(
+        &out,
+        &inputs(tmp.path()),
+        &mut camera,
+        &mut lidar,
+        &stop,
+        &RecordProgress::default(),
+    )
+    .unwrap();
+    let took = start.elapsed();
+    assert!(report.stopped);
+    assert!(took >= Duration::from_millis(300), "{took:?}");
+    // One stop-check interval after the duration, plus scheduling on a loaded machine.
+    assert!(took < Duration::from_secs(5), "{took:?}");
+    assert_eq!(report.datagrams, 0);
+    assert_eq!(report.frames, 2);
+    let mut reader = CaptureReader::open(out.join("lidar.pcap")).unwrap();
+    assert!(reader.next().unwrap().is_none());
+    check_frames(&out, &[5, 6]);
+}
