@@ -141,8 +141,9 @@ pub struct RecordReport {
     pub stopped: bool,
 }
 
-/// Creates `out` for a new recording: it must not exist or be an empty directory.
-pub fn prepare_dir(out: &Path) -> Result<(), RecordError> {
+/// Checks that `out` can take a new recording: it does not exist, or is an empty directory.
+/// Touches nothing (a caller checks this before opening the sensors).
+pub fn check_out_dir(out: &Path) -> Result<(), RecordError> {
     match std::fs::read_dir(out) {
         Ok(mut entries) => {
             if entries.next().is_some() {
@@ -150,16 +151,20 @@ pub fn prepare_dir(out: &Path) -> Result<(), RecordError> {
                     path: out.to_path_buf(),
                 });
             }
+            Ok(())
         }
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-        Err(source) => {
-            return Err(RecordError::Io {
-                op: "reading",
-                path: out.to_path_buf(),
-                source,
-            });
-        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+        Err(source) => Err(RecordError::Io {
+            op: "reading",
+            path: out.to_path_buf(),
+            source,
+        }),
     }
+}
+
+/// Creates `out` for a new recording ([`check_out_dir`] first) with its frame directory.
+pub fn prepare_dir(out: &Path) -> Result<(), RecordError> {
+    check_out_dir(out)?;
     let camera = out.join(CAMERA_DIR);
     std::fs::create_dir_all(&camera).map_err(|source| RecordError::Io {
         op: "creating",

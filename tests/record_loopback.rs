@@ -352,6 +352,26 @@ fn an_existing_non_empty_directory_is_refused_and_left_alone() {
     assert!(!o.status.success());
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(stderr.contains("exists and is not empty"), "{stderr}");
+    assert_eq!(
+        std::fs::read_dir(&out).unwrap().count(),
+        1,
+        "the command created nothing"
+    );
+    // A new directory passes the command's check without being created by it (the check runs
+    // before anything is read or opened; here it then stops at the shipped config's lidar.json,
+    // which only an installed system has).
+    let fresh = tmp.path().join("fresh");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_planecal"))
+        .args(["record", "--duration", "1", "--out"])
+        .arg(&fresh)
+        .arg("--config")
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/planecal.toml"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!stderr.contains("not empty"), "{stderr}");
+    assert!(stderr.contains("lidar.json"), "{stderr}");
+    assert!(!fresh.exists());
 
     // An empty existing directory is fine.
     let empty = tmp.path().join("empty");

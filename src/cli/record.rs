@@ -5,7 +5,7 @@
 //! `planecal::record` for the files and guarantees.
 
 use crate::config::{Config, DEFAULT_CONFIG_PATH, MetadataSource};
-use crate::record::{RecordProgress, RecordingInputs, StopRule, prepare_dir, record};
+use crate::record::{RecordProgress, RecordingInputs, StopRule, check_out_dir, record};
 use ::camera::device::DeviceSelector;
 use ::camera::negotiate::ModeRequest;
 use ::camera::source::FrameOptions;
@@ -64,7 +64,7 @@ fn install_stop_handler(flag: &Arc<AtomicBool>) -> anyhow::Result<()> {
 pub fn run(args: &Args) -> anyhow::Result<()> {
     let config = Config::from_file(&args.config).context("reading the configuration")?;
     // Before any device is opened: the commonest mistake fails at once, touching nothing.
-    prepare_dir(&args.out).context("preparing the recording directory")?;
+    check_out_dir(&args.out).context("checking the recording directory")?;
     let duration = match args.duration {
         None => None,
         Some(s) if s.is_finite() && s > 0.0 => Some(Duration::from_secs_f64(s)),
