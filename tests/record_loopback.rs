@@ -422,3 +422,49 @@ fn the_duration_stops_a_live_recording_and_leaves_valid_files() {
     assert!(reader.next().unwrap().is_none());
     check_frames(&out, &[5, 6]);
 }
+
+#[test]
+fn a_missing_camera_is_one_clear_error_and_nothing_is_written() {
+    let tmp = tempfile::tempdir().unwrap();
+    let i = inputs(tmp.path());
+    let meta = tmp.path().join("lidar.json");
+    std::fs::write(&meta, &i.lidar_metadata_json).unwrap();
+    let config = tmp.path().join("planecal.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "[camera]\ndevice = \"/dev/planecal-no-such-camera\"\nintrinsics = \"{}\"\n\
+             [lidar]\nmetadata = \"{}\"\nbind_address = \"127.0.0.1\"\nudp_port = {}\n\
+             [board]\nfile = \"{}\"\n",
+            i.camera_intrinsics.display(),
+            meta.display(),
+            // The camera is opened first and fails, so the port is never bound; any valid one.
+            UdpSocket::bind((LOCALHOST, 0))
+                .unwrap()
+                .local_addr()
+                .unwrap()
+                .port(),
+            i.board.display()
+        ),
+    )
+    .unwrap();
+    let out = tmp.path().join("rec");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_planecal"))
+        .args(["record", "--duration", "1", "--out"])
+        .arg(&out)
+        .arg("--config")
+        .arg(&config)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert_eq!(stderr.lines().count(), 1, "{stderr}");
+    assert!(
+        stderr.contains("opening the camera") && stderr.contains("/dev/planecal-no-such-camera"),
+        "{stderr}"
+    );
+    assert!(
+        !out.exists(),
+        "nothing written when a sensor cannot be opened"
+    );
+}
