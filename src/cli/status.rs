@@ -110,8 +110,8 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         .with_delivery(Delivery::Live);
     let ipc = Ipc::open(&ipc_config, Role::Tool).with_context(|| {
         format!(
-            "connecting to the daemon's IPC in {} (a subscriber needs write access there: run as \
-             the daemon's user or a member of its group)",
+            "connecting to the daemon's IPC in {} (its shared memory is owner-only: run as the \
+             daemon's user, e.g. `sudo -u planecal planecal status`)",
             section.root_dir.display()
         )
     })?;
