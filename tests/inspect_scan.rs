@@ -436,3 +436,53 @@ fn simulated_board_survives_packets_and_the_adapter() {
     assert!(mean < 6.0, "mean χ² {mean}");
     assert!(chi2.iter().all(|&x| x < 16.3), "{chi2:?}");
 }
+
+/// Every candidate the extractor keeps on the shared captures, with its quality (tuning aid: run
+/// with `--ignored --nocapture`).
+#[test]
+#[ignore]
+fn dump_candidates_on_the_real_captures() {
+    use planecal::lidar::{ExtractConfig, Extractor, Tracker};
+    let board = planecal::board::Board::from_file(&a3_board()).unwrap();
+    for (pcap, meta, _) in captures() {
+        let info = SensorInfo::from_path(&pcaps().join(&meta)).unwrap();
+        let lut = XyzLut::new(&info);
+        let mut adapter = Adapter::new(&info, &lut).unwrap();
+        let mut ex = Extractor::new(&board, ExtractConfig::default());
+        let mut tracker = Tracker::new(Extractor::new(&board, ExtractConfig::default()));
+        for scan in decode(&pcaps().join(&pcap), &info) {
+            let view = adapter.adapt(&scan).unwrap();
+            let w = view.width;
+            for d in ex.candidates(&view, None).unwrap() {
+                if d.quality.confidence < 0.3 {
+                    continue;
+                }
+                let rows: std::collections::BTreeSet<u32> =
+                    d.inliers.iter().map(|&p| p / w as u32).collect();
+                let cols: std::collections::BTreeSet<u32> =
+                    d.inliers.iter().map(|&p| p % w as u32).collect();
+                eprintln!(
+                    "{pcap} frame {}: range {:.2} extent {:?} rows {:?}..{:?} cols {:?}..{:?} edges {} {:?}",
+                    scan.frame_id,
+                    d.centroid_m.norm(),
+                    d.extent_m,
+                    rows.first(),
+                    rows.last(),
+                    cols.first(),
+                    cols.last(),
+                    d.edge_pixels.len(),
+                    d.quality
+                );
+            }
+            if let Some(tb) = tracker.update(&view).unwrap() {
+                eprintln!(
+                    "{pcap} frame {}: TRACKER board conf {:.2} moved {:.2} prior {}",
+                    scan.frame_id,
+                    tb.detection.quality.confidence,
+                    tb.moved_fraction,
+                    tb.from_prior
+                );
+            }
+        }
+    }
+}

@@ -299,3 +299,179 @@ fn same_seed_same_bytes_other_seed_other_bytes() {
     assert_eq!(da, db);
     assert_ne!(da, dc);
 }
+
+fn frame_times(dir: &Path) -> Vec<u64> {
+    let mut t: Vec<u64> = std::fs::read_dir(dir.join("camera"))
+        .unwrap()
+        .map(|e| {
+            e.unwrap()
+                .path()
+                .file_stem()
+                .unwrap()
+                .to_str()
+                .unwrap()
+                .parse()
+                .unwrap()
+        })
+        .collect();
+    t.sort_unstable();
+    t
+}
+
+/// The default cadence (tiny images, the default everything else) gives the hold tracker what it
+/// needs in every hold: camera frames at ≥ 5 fps spanning more than its least hold (0.5 s) with no
+/// gap over 0.25 s, ≥ 0.5 s of LiDAR scans between the first and last of those frames, a few
+/// frames in every move, and the sensor's column window in the metadata the decoder reads.
+#[test]
+fn default_cadence_gives_every_hold_its_frames_and_scans() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = Settings {
+        size: [48, 32],
+        keep_scan_truth: true,
+        ..Settings::default()
+    };
+    let sim = run(&s, META_128, tmp.path());
+    let frames = frame_times(tmp.path());
+    let holds = sim.truth["holds"].as_array().unwrap();
+    assert_eq!(holds.len(), Settings::default().holds);
+    for (k, h) in holds.iter().enumerate() {
+        let (a, b) = (h["start_ns"].as_u64().unwrap(), h["end_ns"].as_u64().unwrap());
+        let inside: Vec<u64> = frames.iter().copied().filter(|&t| t >= a && t < b).collect();
+        let span = inside.last().unwrap() - inside.first().unwrap();
+        assert!(inside.len() >= 5, "hold {k}: {} frames", inside.len());
+        assert!(span >= 600_000_000, "hold {k}: frames span {span} ns");
+        // The frames of the window come at ≥ 5 fps.
+        let dense: Vec<u64> = inside.windows(2).map(|p| p[1] - p[0]).collect();
+        assert!(
+            dense.iter().filter(|&&g| g <= 200_200_000).count() >= 4,
+            "hold {k}: gaps {dense:?}"
+        );
+        let scans: Vec<u64> = sim
+            .scans
+            .iter()
+            .filter(|sc| sc.hold == Some(k))
+            .map(|sc| sc.host_ns)
+            .collect();
+        assert!(scans.len() >= 5, "hold {k}: {} scans", scans.len());
+        // Every scan lies between two frames of the hold's dense run.
+        let (f0, f1) = (inside[0], *inside.last().unwrap());
+        assert!(
+            scans.iter().all(|&t| t > f0 && t + 100_000_000 < f1),
+            "hold {k}: scans {scans:?} frames {f0}..{f1}"
+        );
+    }
+    for m in sim.truth["moves"].as_array().unwrap() {
+        let (a, b) = (m["start_ns"].as_u64().unwrap(), m["end_ns"].as_u64().unwrap());
+        assert!(frames.iter().any(|&t| t >= a && t < b), "no frame in move {m}");
+    }
+    // The column window: written in the metadata, honoured by the packets.
+    let (info, scans) = decode(tmp.path());
+    let (c0, c1) = info.column_window;
+    assert!(c1 > c0 && c1 - c0 + 1 < info.columns_per_frame);
+    assert_eq!(sim.truth["lidar"]["column_window"][0], c0);
+    assert_eq!(scans.len(), sim.scans.len());
+    let w = info.columns_per_frame as usize;
+    for (_, sc) in &scans {
+        for (i, &r) in sc.range.iter().enumerate() {
+            if r != 0 {
+                assert!(info.in_window((i % w) as u32), "return outside the window");
+            }
+        }
+    }
+    assert!(sim.frames == frames.len() && sim.frames < 100, "{}", sim.frames);
+}
+
+/// `--degenerate`, the fisheye lens and `--no-person`: each recording decodes, its board returns
+/// lie on the truth's planes, its camera.yaml reads back the lens of the settings, and the option
+/// shows in the truth (boards nearly parallel; no person in any return).
+#[test]
+fn degenerate_fisheye_and_no_person_recordings_decode_with_consistent_truth() {
+    for (name, settings) in [
+        (
+            "degenerate",
+            Settings {
+                degenerate: true,
+                ..small(31)
+            },
+        ),
+        (
+            "fisheye",
+            Settings {
+                lens: LensKind::Fisheye,
+                ..small(32)
+            },
+        ),
+        (
+            "no person",
+            Settings {
+                person: false,
+                ..small(33)
+            },
+        ),
+    ] {
+        let tmp = tempfile::tempdir().unwrap();
+        let s = Settings {
+            holds: 3,
+            fps: 1.0,
+            move_fps: 0.0,
+            size: [160, 100],
+            ..settings
+        };
+        let sim = run(&s, META_32, tmp.path());
+        let (info, scans) = decode(tmp.path());
+        assert_eq!(scans.len(), sim.scans.len(), "{name}");
+        let read =
+            planecal::camera::intrinsics::load_intrinsics(&tmp.path().join("camera.yaml")).unwrap();
+        assert_eq!(
+            read.model,
+            planecal::sim::recording::camera_model(&s).unwrap(),
+            "{name}"
+        );
+        assert_eq!(frame_times(tmp.path()).len(), sim.frames);
+        let lut = XyzLut::new(&info);
+        let mut on_board = 0;
+        let mut person = 0;
+        for ((_, got), want) in scans.iter().zip(&sim.scans) {
+            assert_eq!(got.range, want.range_mm, "{name}");
+            person += want
+                .surface
+                .iter()
+                .filter(|&&x| x == Surface::Person)
+                .count();
+            let Some(h) = want.hold else { continue };
+            let pose = iso(&sim.truth["holds"][h]["lidar_from_board"]);
+            let n = pose.rotation * Vector3::z();
+            for (i, &r) in got.range.iter().enumerate() {
+                if r != 0 && want.surface[i] == Surface::Board {
+                    let p = Vector3::from(lut.point_f64(i, r));
+                    let d = (p - pose.translation.vector).dot(&n).abs();
+                    assert!(d < 5.0 * s.range_sigma_m + 0.0015, "{name}: {d} m off");
+                    on_board += 1;
+                }
+            }
+        }
+        assert!(on_board > 50, "{name}: {on_board} board returns");
+        assert_eq!(sim.truth["scene"]["person"], s.person, "{name}");
+        assert_eq!(sim.truth["scene"]["degenerate"], s.degenerate, "{name}");
+        if s.person {
+            assert!(person > 0, "{name}: the person is in no return");
+        } else {
+            assert_eq!(person, 0, "{name}");
+        }
+        let normals: Vec<Vector3<f64>> = sim
+            .lidar_from_board
+            .iter()
+            .map(|p| p.rotation * Vector3::z())
+            .collect();
+        let widest = normals
+            .iter()
+            .flat_map(|a| normals.iter().map(move |b| a.angle(b)))
+            .fold(0.0f64, f64::max)
+            .to_degrees();
+        if s.degenerate {
+            assert!(widest < 5.0, "{name}: normals {widest}° apart");
+        } else {
+            assert!(widest > 5.0, "{name}: normals only {widest}° apart");
+        }
+    }
+}

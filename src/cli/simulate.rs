@@ -11,12 +11,13 @@ const META_32: &str = include_str!("../../config/ouster/os1-32_v2.1.1_1024x10.js
 const META_64: &str = include_str!("../../config/ouster/os1-64_v2.1.2_1024x10.json");
 const META_128: &str = include_str!("../../config/ouster/os1-128_v2.4.0_1024x10.json");
 
-/// Arguments of `planecal simulate`.
+/// Arguments of `planecal simulate`. Every default is [`Settings::default`]'s.
 ///
-/// Size: a 64-beam 1024-column RNG19 scan is ~0.8 MB of pcap and a noisy 1280x800 PNG ~0.5 MB, so
-/// by default only the scans in the central 0.3 s of each hold and the one in the middle of each
-/// move are written (`--every-scan` writes all 10 Hz scans), and camera frames at 2 fps over the
-/// whole timeline (`--fps 10` for a denser stream: ~5 MB/s). The truth file records the choice.
+/// Size: a 64-beam 1024-column RNG19 scan is ~0.8 MB of pcap (~0.27 MB in the default ±60°
+/// column window) and a noisy 1280x800 PNG ~0.4 MB, so by default only the scans in the central
+/// 0.6 s of each hold and the one in the middle of each move are written (`--every-scan` writes
+/// all 10 Hz scans), camera frames at 5 fps in the central 1 s of each hold and 1.5 fps elsewhere:
+/// ~45 MB at 64 beams. The truth file records the choice.
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// The recording directory to write (created; must not exist or be empty).
@@ -26,10 +27,10 @@ pub struct Args {
     #[arg(long)]
     pub truth: PathBuf,
     /// Seed of every random choice; the same seed gives byte-identical files.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = Settings::default().seed)]
     pub seed: u64,
     /// Number of still board poses.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = Settings::default().holds)]
     pub holds: usize,
     /// LiDAR beams: 32, 64 or 128 (the beam angles of a real sensor's metadata).
     #[arg(long, default_value_t = 64, value_parser = parse_beams)]
@@ -46,11 +47,17 @@ pub struct Args {
     /// Camera lens model.
     #[arg(long, default_value = "pinhole", value_parser = ["pinhole", "fisheye"])]
     pub camera_model: String,
-    /// Camera frame rate, Hz.
-    #[arg(long, default_value_t = 2.0)]
+    /// Camera frame rate within each hold's camera window, Hz.
+    #[arg(long, default_value_t = Settings::default().fps)]
     pub fps: f64,
+    /// Camera frame rate outside the hold windows (moves), Hz; 0 writes none there.
+    #[arg(long, default_value_t = Settings::default().move_fps)]
+    pub move_fps: f64,
+    /// Camera frames at `--fps` over every whole hold (not only its central window).
+    #[arg(long)]
+    pub every_hold_frame: bool,
     /// Image size, WxH.
-    #[arg(long, default_value = "1280x800")]
+    #[arg(long, default_value_t = default_size())]
     pub size: String,
     /// No person holding the board.
     #[arg(long)]
@@ -58,15 +65,23 @@ pub struct Args {
     /// No walls, boxes or image background clutter (the ground stays).
     #[arg(long)]
     pub no_clutter: bool,
-    /// Write every 10 Hz LiDAR scan (large: ~8 MB/s at 64 beams).
+    /// Write every 10 Hz LiDAR scan (large: ~8 MB/s at 64 beams over the whole rotation).
     #[arg(long)]
     pub every_scan: bool,
+    /// Send the whole rotation (no column window).
+    #[arg(long)]
+    pub full_rotation: bool,
     /// Range noise, 1σ, metres.
-    #[arg(long, default_value_t = 0.01)]
+    #[arg(long, default_value_t = Settings::default().range_sigma_m)]
     pub range_sigma_m: f64,
     /// Image noise, 1σ, grey levels.
-    #[arg(long, default_value_t = 2.0)]
+    #[arg(long, default_value_t = Settings::default().image_noise)]
     pub image_noise: f64,
+}
+
+fn default_size() -> String {
+    let [w, h] = Settings::default().size;
+    format!("{w}x{h}")
 }
 
 fn parse_beams(s: &str) -> Result<u32, String> {
@@ -138,13 +153,19 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             LensKind::Pinhole
         },
         fps: args.fps,
+        move_fps: args.move_fps,
         size: parse_size(&args.size)?,
         person: !args.no_person,
         clutter: !args.no_clutter,
-        lidar_window_s: if args.every_scan { None } else { Some(0.3) },
         range_sigma_m: args.range_sigma_m,
         image_noise: args.image_noise,
         ..Settings::default()
+    };
+    let settings = Settings {
+        lidar_window_s: settings.lidar_window_s.filter(|_| !args.every_scan),
+        camera_window_s: settings.camera_window_s.filter(|_| !args.every_hold_frame),
+        lidar_half_window_deg: settings.lidar_half_window_deg.filter(|_| !args.full_rotation),
+        ..settings
     };
     let board = Board::from_toml_str(
         include_str!("../../config/boards/a3_9x6_40mm.toml"),

@@ -16,7 +16,8 @@
 //! 3. **Robust fit** of each surviving candidate: RANSAC, then Gauss–Newton on the range residual
 //!    along each beam ([`crate::lidar::plane`]), with the plane covariance.
 //! 4. **Confidence** from size fit, front-edge fraction, fill, fit RMS against the noise and, where
-//!    the scan has reflectivity, the contrast of black and white squares.
+//!    the scan has reflectivity, the contrast of black and white squares (a term, never a gate: a
+//!    board printed with NIR-transparent ink has none).
 
 use super::LidarError;
 use super::plane::{
@@ -72,10 +73,32 @@ const REGROW_MAX_FACTOR: usize = 2;
 /// Regions with more than this multiple of the most returns a board can give are not fitted.
 const QUICK_REJECT_PIXELS: usize = 3;
 /// Where the scan has reflectivity, a checkerboard's returns split into a bright and a dark level
-/// at least this far apart (ratio of the means; printed black and white squares give ≫ 2, a
-/// painted box face or a wall ≈ 1.2 from the reflectivity noise alone). Below it the candidate is
-/// a uniform surface of the board's size, not the board.
-const MIN_CHECKER_CONTRAST: f64 = 1.5;
+/// (ratio of the means): printed black and white squares give ≫ 2, a painted box face or a wall
+/// ≈ 1.2 from the reflectivity noise alone. It is evidence, not a requirement: a board printed
+/// with dye ink (transparent in the near infrared) or a simulator with one reflectivity shows no
+/// pattern and is still a board. Contrasts up to `UNIFORM_CONTRAST` score
+/// `UNIFORM_REFLECTIVITY_SCORE`, from `CHECKER_CONTRAST` on 1, linearly between.
+const UNIFORM_CONTRAST: f64 = 1.3;
+const CHECKER_CONTRAST: f64 = 4.0;
+const UNIFORM_REFLECTIVITY_SCORE: f64 = 0.8;
+/// Identity from resolution: fewer than `MIN_SAMPLES_ACROSS` samples across a side cannot tell
+/// the board's rectangle from any plate of about its size; from `FULL_SAMPLES_ACROSS` on the
+/// outline is resolved.
+const MIN_SAMPLES_ACROSS: f64 = 4.0;
+const FULL_SAMPLES_ACROSS: f64 = 8.0;
+/// Fill (returns over the measured rectangle's area in footprints) scores 0 at `FILL_NONE` and 1
+/// from `FILL_FULL` (a board, with its holes where hands cover it and black squares drop out,
+/// fills ≥ 0.65 of its rectangle).
+const FILL_NONE: f64 = 0.4;
+const FILL_FULL: f64 = 0.7;
+/// Fit RMS over the range noise: 1 up to `RMS_RATIO_FULL`, 0 from `RMS_RATIO_FULL +
+/// RMS_RATIO_SPAN`.
+const RMS_RATIO_FULL: f64 = 1.25;
+const RMS_RATIO_SPAN: f64 = 1.0;
+/// A side longer than the board's by this fraction (beyond one sample spacing) scores 0.
+const OVERSIZE_TOLERANCE: f64 = 0.2;
+/// A side of the outline is judged from at least this many boundary neighbours.
+const MIN_SIDE_EVIDENCE: usize = 3;
 /// A board spans at least this many beams (three rows pin a plane's tilt).
 const MIN_BEAMS: usize = 3;
 
@@ -145,6 +168,12 @@ pub struct Quality {
     pub front_edge_fraction: f64,
     /// Returns over the area of the measured rectangle, in sample footprints (≈ 1 for a rectangle).
     pub fill: f64,
+    /// Of the outline's four sides, the least fraction of boundary neighbours that are a range
+    /// step (nearer or farther) rather than the surface going on: 1 for a board standing free.
+    pub free_side: f64,
+    /// Samples across the measured extent along each axis (long, short): how finely the outline
+    /// is resolved.
+    pub samples_across: [f64; 2],
     /// Ratio of the bright to the dark reflectivity cluster (black and white squares), if the scan
     /// has reflectivity.
     pub reflectivity_contrast: Option<f64>,
@@ -242,8 +271,6 @@ pub enum Reject {
     TooFewInliers,
     /// Seen too close to grazing for a board.
     Grazing,
-    /// Its reflectivity shows no black and white squares.
-    Uniform,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -880,9 +907,6 @@ impl Extractor {
         self.rows_seen = rows_seen;
         let contrast = reflectivity_contrast(&refl);
         self.refl = refl;
-        if contrast.is_some_and(|c| c < MIN_CHECKER_CONTRAST) {
-            return Err(Reject::Uniform);
-        }
         if ni < cfg.min_board_returns || beams_hit < MIN_BEAMS {
             return Err(Reject::TooFewInliers);
         }
@@ -986,13 +1010,25 @@ impl Extractor {
 
         // Boundary: classify each outside neighbour (stepping over a one-pixel hole).
         let (mut far, mut near, mut same) = (0usize, 0usize, 0usize);
+        // Per side of the outline (+long, −long, +short, −short): steps (far or near) and
+        // continuations (`same`). A held board stands free: every side it shows ends in a step.
+        let mut side_step = [0usize; 4];
+        let mut side_same = [0usize; 4];
         self.edges.clear();
         let edge_jump = 0.1f64.max(6.0 * cfg.range_sigma_m);
+        let half = [0.5 * extent[0].max(1e-6), 0.5 * extent[1].max(1e-6)];
         for &p in &self.first_px {
             let p = p as usize;
             let (row, col) = (p / w, p % w);
             let rp = scan.range_m[p] as f64;
             let mut is_edge = false;
+            let v = xyz(p as u32) - centroid;
+            let (u0, u1) = (v.dot(&axes[0]) / half[0], v.dot(&axes[1]) / half[1]);
+            let side = if u0.abs() >= u1.abs() {
+                usize::from(u0 < 0.0)
+            } else {
+                2 + usize::from(u1 < 0.0)
+            };
             let steps: [(isize, isize); 4] = [(0, -1), (0, 1), (-1, 0), (1, 0)];
             for (dr, dc) in steps {
                 let at = |k: isize| -> Option<usize> {
@@ -1014,6 +1050,7 @@ impl Extractor {
                     {
                         if !beyond_in_region {
                             same += 1;
+                            side_same[side] += 1;
                         }
                         continue;
                     }
@@ -1031,11 +1068,14 @@ impl Extractor {
                 };
                 if rq <= 0.0 || rq > rp + edge_jump {
                     far += 1;
+                    side_step[side] += 1;
                     is_edge = true;
                 } else if rq < rp - edge_jump {
                     near += 1;
+                    side_step[side] += 1;
                 } else {
                     same += 1;
+                    side_same[side] += 1;
                 }
             }
             if is_edge {
@@ -1043,36 +1083,73 @@ impl Extractor {
             }
         }
         let front = far as f64 / (far + near + same).max(1) as f64;
+        // The least stepped side among those with evidence (a side at the edge of the field of
+        // view or the azimuth window has none).
+        let free_side = side_step
+            .iter()
+            .zip(&side_same)
+            .filter(|(a, b)| **a + **b >= MIN_SIDE_EVIDENCE)
+            .map(|(a, b)| *a as f64 / (*a + *b) as f64)
+            .fold(1.0f64, f64::min);
         if front < cfg.min_front_edge_fraction {
             return Err(Reject::NotInFront);
         }
 
         // Confidence: each factor is 1 for a clear board and falls towards 0 as the evidence weakens.
-        // A board cut by the field of view is not penalised for the side it cannot show.
+        // A board cut by the field of view is not penalised for the side it cannot show. Both
+        // sides must match the board's (a product, not a mean: a plate of the board's length
+        // but half its width is not a partly seen board).
         let size_score = if at_fov_edge {
             let (hi, lo) = (size_fit[0].max(size_fit[1]), size_fit[0].min(size_fit[1]));
-            (hi * lo.max(FOV_EDGE_SIZE_CREDIT)).sqrt()
+            hi * lo.max(FOV_EDGE_SIZE_CREDIT)
         } else {
-            (size_fit[0] * size_fit[1]).sqrt()
+            size_fit[0] * size_fit[1]
         };
+        // Longer than the board by more than a sample spacing: the gate above allows for hands
+        // and mixed pixels, the score does not credit it.
+        let over = (0..2)
+            .map(|k| (extent[k] - sides[k] - spacing[k]).max(0.0) / sides[k])
+            .fold(0.0f64, f64::max);
+        let oversize_score = (1.0 - over / OVERSIZE_TOLERANCE).clamp(0.0, 1.0);
         let front_score = ((front - 0.2) / 0.3).clamp(0.0, 1.0);
-        let fill_score = if fill < 0.6 {
-            fill / 0.6
-        } else if fill > 1.6 {
+        let fill_score = if fill > 1.6 {
             1.6 / fill
         } else {
-            1.0
-        }
-        .clamp(0.0, 1.0);
+            ((fill - FILL_NONE) / (FILL_FULL - FILL_NONE)).clamp(0.0, 1.0)
+        };
+        // Planarity against the sensor's noise: a printed board on a backing is flat to well
+        // under the noise; foliage, bodies, curved panels and mixed scenes are not.
         let rms_ratio = fit.rms_range_m / cfg.range_sigma_m;
-        let fit_score = (1.5 / rms_ratio.max(1e-9)).min(1.0);
+        let fit_score = (1.0 - (rms_ratio - RMS_RATIO_FULL) / RMS_RATIO_SPAN).clamp(0.0, 1.0);
         let inlier_score = (first.inliers as f64 / count as f64 / 0.4).min(1.0);
+        // The black and white squares, where the scan has reflectivity: 0 for a uniform surface,
+        // 1 for a clear two-level pattern.
+        let pattern = contrast.map_or(0.0, |c| {
+            ((c - UNIFORM_CONTRAST) / (CHECKER_CONTRAST - UNIFORM_CONTRAST)).clamp(0.0, 1.0)
+        });
         let refl_score = match contrast {
-            Some(c) => 0.7 + 0.3 * ((c - MIN_CHECKER_CONTRAST) / 3.0).clamp(0.0, 1.0),
+            Some(_) => UNIFORM_REFLECTIVITY_SCORE + (1.0 - UNIFORM_REFLECTIVITY_SCORE) * pattern,
             None => 1.0,
         };
-        let confidence =
-            size_score * front_score * fill_score * fit_score * inlier_score * refl_score;
+        // Identity: a plate of about the board's size is only the board if its outline is
+        // resolved (enough samples across each side to see it is this rectangle) or its squares
+        // show. A far, coarsely sampled panel has neither.
+        let samples_across = [
+            (extent[0] + spacing[0]) / spacing[0].max(1e-6),
+            (extent[1] + spacing[1]) / spacing[1].max(1e-6),
+        ];
+        let across = samples_across[0].min(samples_across[1]);
+        let resolution = ((across - MIN_SAMPLES_ACROSS) / (FULL_SAMPLES_ACROSS - MIN_SAMPLES_ACROSS))
+            .clamp(0.0, 1.0);
+        let identity_score = resolution.max(pattern);
+        let confidence = size_score
+            * oversize_score
+            * front_score
+            * fill_score
+            * fit_score
+            * inlier_score
+            * refl_score
+            * identity_score;
         let quality = Quality {
             inliers: ni,
             beams_hit,
@@ -1080,6 +1157,8 @@ impl Extractor {
             size_fit,
             front_edge_fraction: front,
             fill,
+            free_side,
+            samples_across,
             reflectivity_contrast: contrast,
             confidence,
         };

@@ -15,7 +15,8 @@ const MOVED_IN_M: f64 = 0.1;
 /// Fraction of the gap by which the background approaches a nearer surface per scan (≈ 5 s at
 /// 10 Hz before a parked object becomes background).
 const BACKGROUND_ADAPT: f32 = 0.02;
-/// Most a candidate's confidence is raised for having moved in (factor `1 + MOVE_BONUS·moved`).
+/// Most a candidate's rank among confident candidates is raised for having moved in (factor
+/// `1 + MOVE_BONUS·moved`); its confidence is the extractor's.
 const MOVE_BONUS: f64 = 0.3;
 /// Search radius around the last board, metres.
 const PRIOR_RADIUS_M: f64 = 1.0;
@@ -25,7 +26,7 @@ const PRIOR_SCANS: usize = 5;
 /// A board found by the tracker.
 #[derive(Debug, Clone)]
 pub struct TrackedBoard {
-    /// The detection (its confidence includes the motion bonus).
+    /// The detection (its confidence is the extractor's; motion only ranked it).
     pub detection: BoardDetection,
     /// Fraction of its inliers nearer than the background (moved into view recently).
     pub moved_fraction: f64,
@@ -67,24 +68,28 @@ impl Tracker {
             })
         });
         let min_conf = self.extractor.config().min_confidence;
-        let mut best: Option<TrackedBoard> = None;
+        let mut best: Option<(f64, TrackedBoard)> = None;
         for (p, from_prior) in [(prior, true), (None, false)] {
             if from_prior && p.is_none() {
                 continue;
             }
-            for mut d in self.extractor.candidates(scan, p.as_ref())? {
+            for d in self.extractor.candidates(scan, p.as_ref())? {
+                // Motion ranks boards, it does not make one: a candidate is taken on the
+                // extractor's own confidence, and among those the one that moved in wins.
+                if d.quality.confidence < min_conf {
+                    continue;
+                }
                 let moved = moved_fraction(&d, scan.range_m, &self.background_m);
-                d.quality.confidence = (d.quality.confidence * (1.0 + MOVE_BONUS * moved)).min(1.0);
-                if d.quality.confidence >= min_conf
-                    && best
-                        .as_ref()
-                        .is_none_or(|b| d.quality.confidence > b.detection.quality.confidence)
-                {
-                    best = Some(TrackedBoard {
-                        detection: d,
-                        moved_fraction: moved,
-                        from_prior,
-                    });
+                let rank = d.quality.confidence * (1.0 + MOVE_BONUS * moved);
+                if best.as_ref().is_none_or(|(r, _)| rank > *r) {
+                    best = Some((
+                        rank,
+                        TrackedBoard {
+                            detection: d,
+                            moved_fraction: moved,
+                            from_prior,
+                        },
+                    ));
                 }
             }
             if best.is_some() {
@@ -98,6 +103,7 @@ impl Tracker {
                 *bg += (r - *bg) * BACKGROUND_ADAPT;
             }
         }
+        let best = best.map(|(_, b)| b);
         self.last = match (&best, self.last.take()) {
             (Some(b), _) => Some((b.detection.clone(), 0)),
             (None, Some((d, age))) => Some((d, age + 1)),

@@ -11,9 +11,12 @@
 //! `sensor = boot_ns + (host − host_start)·(1 + drift_ppm·1e-6)`, which the column timestamps carry;
 //! a packet's pcap time is the host time of its last column plus a small network delay.
 //!
-//! Size: a 64-beam 1024-column RNG19 scan is ~0.8 MB of pcap. By default LiDAR scans are written
-//! only inside the central [`Settings::lidar_window_s`] seconds of each hold plus one scan in the
-//! middle of each move, and camera frames at [`Settings::fps`]; the truth file records the choice.
+//! Size: a 64-beam 1024-column RNG19 scan is ~0.8 MB of pcap over the whole rotation, a noisy
+//! 1280 × 800 PNG ~0.4 MB. By default the sensor sends only a column window around the board's
+//! side ([`Settings::lidar_half_window_deg`]), LiDAR scans are written only inside the central
+//! [`Settings::lidar_window_s`] seconds of each hold plus one scan in the middle of each move, and
+//! camera frames at [`Settings::fps`] inside the central [`Settings::camera_window_s`] of each
+//! hold and at [`Settings::move_fps`] elsewhere; the truth file records the choices.
 //!
 //! Deterministic: every random choice comes from `seed` (byte-identical output per seed).
 
@@ -87,8 +90,13 @@ pub struct Settings {
     pub degenerate: bool,
     /// Camera lens.
     pub lens: LensKind,
-    /// Camera frame rate, Hz.
+    /// Camera frame rate inside each hold's camera window, Hz.
     pub fps: f64,
+    /// Camera frame rate elsewhere (moves and the rest of each hold), Hz.
+    pub move_fps: f64,
+    /// Camera frames are written at [`Settings::fps`] in this central window of each hold, s;
+    /// `None`: at `fps` over every whole hold.
+    pub camera_window_s: Option<f64>,
     /// Image size, pixels.
     pub size: [u32; 2],
     /// A person holds the board.
@@ -98,6 +106,10 @@ pub struct Settings {
     /// LiDAR scans are written in this central window of each hold, s (plus one per move); `None`
     /// writes every scan.
     pub lidar_window_s: Option<f64>,
+    /// The sensor's column window: only the measurement columns within this many degrees of
+    /// straight ahead (sensor +x) on either side are sent, as a sensor configured with an
+    /// `azimuth_window` does; `None` sends the whole rotation.
+    pub lidar_half_window_deg: Option<f64>,
     /// Range noise, 1σ, m.
     pub range_sigma_m: f64,
     /// Probability that a return is lost.
@@ -110,22 +122,51 @@ pub struct Settings {
     pub keep_scan_truth: bool,
 }
 
+/// Default number of holds: 10 A3 poses at 1–4 m reach the 0.1° / 3 mm coverage on a 128-beam
+/// sensor.
+pub const DEFAULT_HOLDS: usize = 10;
+/// Default camera rate inside a hold's window, Hz (the hold tracker needs several frames within
+/// its least hold duration of 0.5 s).
+pub const DEFAULT_FPS: f64 = 5.0;
+/// Default camera rate outside the hold windows, Hz (a few frames of each move).
+pub const DEFAULT_MOVE_FPS: f64 = 1.5;
+/// Default camera window per hold, s: at 5 fps five frames spanning ≈ 0.8 s, more than the hold
+/// tracker's least hold of 0.5 s whatever the frame phase.
+pub const DEFAULT_CAMERA_WINDOW_S: f64 = 1.0;
+/// Default LiDAR window per hold, s: six 10 Hz scans, inside the camera window so that every
+/// scan lies between two still frames.
+pub const DEFAULT_LIDAR_WINDOW_S: f64 = 0.6;
+/// Default half width of the LiDAR column window, degrees: the board is drawn within ±26° of
+/// straight ahead (±36° with its own extent at 1 m); the rest of the rotation only costs bytes.
+pub const DEFAULT_LIDAR_HALF_WINDOW_DEG: f64 = 60.0;
+/// Default image size, pixels.
+pub const DEFAULT_SIZE: [u32; 2] = [1280, 800];
+/// Default range noise, 1σ, m.
+pub const DEFAULT_RANGE_SIGMA_M: f64 = 0.01;
+/// Default image noise, 1σ, grey levels.
+pub const DEFAULT_IMAGE_NOISE: f64 = 2.0;
+
 impl Default for Settings {
+    /// The defaults of `planecal simulate` (the CLI takes its defaults from here): a recording of
+    /// about 45 MB at 64 beams.
     fn default() -> Self {
         Settings {
             seed: 1,
-            holds: 10,
+            holds: DEFAULT_HOLDS,
             profile: Profile::Rng19,
             degenerate: false,
             lens: LensKind::Pinhole,
-            fps: 10.0,
-            size: [1280, 800],
+            fps: DEFAULT_FPS,
+            move_fps: DEFAULT_MOVE_FPS,
+            camera_window_s: Some(DEFAULT_CAMERA_WINDOW_S),
+            size: DEFAULT_SIZE,
             person: true,
             clutter: true,
-            lidar_window_s: Some(0.5),
-            range_sigma_m: 0.01,
+            lidar_window_s: Some(DEFAULT_LIDAR_WINDOW_S),
+            lidar_half_window_deg: Some(DEFAULT_LIDAR_HALF_WINDOW_DEG),
+            range_sigma_m: DEFAULT_RANGE_SIGMA_M,
             dropout: 0.01,
-            image_noise: 2.0,
+            image_noise: DEFAULT_IMAGE_NOISE,
             defocus_px: 0.6,
             keep_scan_truth: false,
         }
@@ -222,11 +263,30 @@ struct Segment {
     moving: bool,
 }
 
-/// Sets the profile in a real metadata file (both layouts) and returns the text to write.
+/// The measurement columns `[first, last]` within `half_deg` degrees of sensor +x.
+///
+/// Measurement column `m` fires at encoder angle `θ_e = 360°·(1 − m/W)` in the LiDAR frame, and
+/// the LiDAR frame is the sensor frame turned by 180° about z, so sensor azimuth 0 is column
+/// W/2 and azimuth `a` (counter-clockwise) is column `W/2 − a·W/360°`.
+pub fn column_window(width: u32, half_deg: f64) -> (u32, u32) {
+    let w = f64::from(width);
+    let half_cols = (half_deg.clamp(0.0, 180.0) / 360.0 * w).round();
+    let first = (w / 2.0 - half_cols).max(0.0) as u32;
+    let last = ((w / 2.0 + half_cols) as u32).min(width.saturating_sub(1));
+    (first, last)
+}
+
+/// Sets the profile (and, if given, the column window) in a real metadata file (both layouts)
+/// and returns the text to write.
+///
+/// The window goes into the data format's `column_window` (what the decoder reads) and, where
+/// the file has one, `config_params.azimuth_window` in millidegrees of encoder angle (measurement
+/// column `m` at `m·360000/W`), as a sensor configured with that window reports both.
 pub fn prepare_metadata(
     text: &str,
     origin: &str,
     profile: Profile,
+    window: Option<(u32, u32)>,
 ) -> Result<String, RecordingError> {
     let err = |message: String| RecordingError::Metadata {
         origin: origin.to_string(),
@@ -250,11 +310,28 @@ pub fn prepare_metadata(
         "udp_profile_lidar".into(),
         serde_json::Value::String(profile.name().into()),
     );
+    let width = fmt
+        .get("columns_per_frame")
+        .and_then(serde_json::Value::as_u64)
+        .unwrap_or(1024)
+        .max(1);
+    if let Some((a, b)) = window {
+        fmt.insert("column_window".into(), serde_json::json!([a, b]));
+    }
     if let Some(cp) = obj.get_mut("config_params").and_then(|c| c.as_object_mut()) {
         cp.insert(
             "udp_profile_lidar".into(),
             serde_json::Value::String(profile.name().into()),
         );
+        if let Some((a, b)) = window
+            && cp.contains_key("azimuth_window")
+        {
+            let mdeg = |m: u32| u64::from(m) * 360_000 / width;
+            cp.insert(
+                "azimuth_window".into(),
+                serde_json::json!([mdeg(a), mdeg(b)]),
+            );
+        }
     }
     serde_json::to_string_pretty(&v).map_err(|e| err(e.to_string()))
 }
@@ -487,7 +564,20 @@ pub fn simulate(
         origin: meta_origin.to_string(),
         message,
     };
-    let meta = prepare_metadata(meta_text, meta_origin, settings.profile)?;
+    if settings.move_fps.is_nan() || settings.move_fps < 0.0 || settings.move_fps > 120.0 {
+        return Err(RecordingError::Setting {
+            field: "move_fps",
+            expected: "a frame rate in [0, 120] Hz",
+        });
+    }
+    // The window's columns from the metadata's own width (the beam model reads the same field).
+    let width0 = BeamModel::from_metadata_json(meta_text, meta_origin)
+        .map_err(|e| meta_err(e.to_string()))?
+        .width as u32;
+    let window = settings
+        .lidar_half_window_deg
+        .map(|half| column_window(width0, half));
+    let meta = prepare_metadata(meta_text, meta_origin, settings.profile, window)?;
     let info =
         ouster::meta::SensorInfo::from_json_str(&meta).map_err(|e| meta_err(e.to_string()))?;
     let beams =
@@ -650,7 +740,9 @@ pub fn simulate(
         min_range_m: 0.3,
         period_s: 0.1,
         start_ns: 0,
-        columns: None,
+        // Columns outside the window are not sent: not cast either.
+        columns: window.map(|(a, b)| (a as usize, b as usize + 1)),
+        uniform_board: false,
     };
     let status_valid: u32 = if fmt.is_legacy() { 0xffff_ffff } else { 1 };
     let mut lscan = ouster::scan::LidarScan::new(&fmt);
@@ -781,8 +873,39 @@ pub fn simulate(
             message: e.to_string(),
         })?;
 
-    // Camera.
+    // Camera: `fps` inside each hold's window, `move_fps` elsewhere (none if 0).
     let frame_ns = (1e9 / settings.fps).round() as u64;
+    let move_frame_ns = if settings.move_fps > 0.0 {
+        (1e9 / settings.move_fps).round() as u64
+    } else {
+        u64::MAX / 4
+    };
+    let in_camera_window = |t: u64| {
+        segments.iter().any(|s| {
+            !s.moving
+                && t >= s.start_ns
+                && t < s.end_ns
+                && settings.camera_window_s.is_none_or(|win| {
+                    let mid = 0.5 * (s.start_ns + s.end_ns) as f64;
+                    (t as f64 - mid).abs() <= 0.5 * win * 1e9
+                })
+        })
+    };
+    // The first frame time at or after `t` that lies in a hold's camera window.
+    let next_window_start = |t: u64| {
+        segments
+            .iter()
+            .filter(|s| !s.moving)
+            .map(|s| match settings.camera_window_s {
+                None => s.start_ns,
+                Some(win) => {
+                    let mid = (s.start_ns + s.end_ns) / 2;
+                    mid.saturating_sub((0.5 * win * 1e9) as u64).max(s.start_ns)
+                }
+            })
+            .filter(|&start| start >= t)
+            .min()
+    };
     let mut frames = 0usize;
     let mut cam_rng = SplitMix64(settings.seed ^ 0xca3e_7a00);
     let mut t_frame = host_start_ns + (cam_rng.uniform() * frame_ns as f64) as u64;
@@ -861,7 +984,20 @@ pub fn simulate(
         write_png(&path, &img.image)?;
         frames += 1;
         let jitter = (cam_rng.uniform() * 400_000.0) as u64;
-        t_frame += frame_ns - 200_000 + jitter;
+        let period = if in_camera_window(t_frame) {
+            frame_ns
+        } else {
+            move_frame_ns
+        };
+        let next = t_frame.saturating_add(period - 200_000 + jitter);
+        // Outside a window the slow rate must not step over the start of the next one: the
+        // window's frames start with it (at a random phase within one fast period).
+        t_frame = match next_window_start(t_frame + 1) {
+            Some(ws) if !in_camera_window(t_frame) && next > ws => {
+                ws + (cam_rng.uniform() * frame_ns as f64) as u64
+            }
+            _ => next,
+        };
     }
 
     let holds_json: Vec<serde_json::Value> = segments
@@ -924,12 +1060,20 @@ pub fn simulate(
                 "packet_delay_ns": [PACKET_DELAY_NS.0, PACKET_DELAY_NS.1],
             },
             "scans_written": scans_written,
+            "column_window": window.map(|(a, b)| [a, b]),
             "scan_selection": match settings.lidar_window_s {
                 None => "every scan".to_string(),
                 Some(win) => format!("scans within the central {win} s of each hold, and the one in the middle of each move"),
             },
         },
-        "camera_frames": {"written": frames, "fps": settings.fps, "format": "8-bit grey PNG, named by capture time (host clock, ns)"},
+        "camera_frames": {
+            "written": frames, "fps": settings.fps, "move_fps": settings.move_fps,
+            "selection": match settings.camera_window_s {
+                None => "at fps during every hold, at move_fps during moves".to_string(),
+                Some(win) => format!("at fps within the central {win} s of each hold, at move_fps elsewhere"),
+            },
+            "format": "8-bit grey PNG, named by capture time (host clock, ns)",
+        },
         "scene": {"person": settings.person, "clutter": settings.clutter, "degenerate": settings.degenerate, "sensor_height_m": sensor_height},
         "end_ns": end_ns,
     });
@@ -956,6 +1100,9 @@ fn write_png(path: &Path, img: &crate::board::detect::GreyImage) -> Result<(), R
         let mut encoder = png::Encoder::new(&mut bytes, w, h);
         encoder.set_color(png::ColorType::Grayscale);
         encoder.set_depth(png::BitDepth::Eight);
+        // The frames are most of a recording's bytes: the best DEFLATE effort and per-row
+        // filter choice (the image noise itself cannot be compressed away).
+        encoder.set_compression(png::Compression::High);
         let mut writer = encoder.write_header().map_err(|e| err(e.to_string()))?;
         writer
             .write_image_data(&img.data)

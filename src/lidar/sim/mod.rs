@@ -273,6 +273,9 @@ pub struct SensorSpec {
     /// Only columns in `[start, end)` are cast (an azimuth window; others have no return). `None`
     /// casts all.
     pub columns: Option<(usize, usize)>,
+    /// The board's squares look alike to the LiDAR (a print whose black ink is transparent in the
+    /// near infrared, as dye inks are): every square returns like a white one.
+    pub uniform_board: bool,
 }
 
 impl Default for SensorSpec {
@@ -286,6 +289,7 @@ impl Default for SensorSpec {
             period_s: 0.1,
             start_ns: 1_700_000_000_000_000_000,
             columns: None,
+            uniform_board: false,
         }
     }
 }
@@ -354,7 +358,7 @@ pub fn render(
                 (Surface::Board, Some((x, y))) => {
                     let i = ((x + s) / s).floor() as i64;
                     let j = ((y + s) / s).floor() as i64;
-                    if Board::square_is_black(i, j) {
+                    if Board::square_is_black(i, j) && !sensor.uniform_board {
                         (BLACK_REFLECTIVITY, sensor.black_dropout)
                     } else {
                         (WHITE_REFLECTIVITY, 0.0)
