@@ -287,9 +287,13 @@ fn every_frame_line_has_the_documented_keys() {
 /// A reported board is one at or above the extractor's confidence threshold, and the output has no
 /// confidence key, so "no board or a clearly low-confidence one" is the rule `board_found` false
 /// on every searched frame.
+///
+/// What the extractor used to report there (found with `dump_candidates_on_the_real_captures`):
+/// plates of about the board's size at 4.8–9.5 m sampled 6–14 times across (a sign, a panel), a
+/// patch 0.5 m long of a surface going on along one side, and close clutter at 0.4–0.5 m smaller
+/// than the board in both directions. They now score ≤ 0.45 on outline resolution, standing
+/// free, both sides matching, fill and planarity.
 #[test]
-#[ignore = "extractor not there yet: boards reported on OS-1-32-G frame 638 (65 points, d 4.18 m) \
-            and OS-1-128 lb frames 1796 (27 points, d 8.77 m) and 1797 (62 points, d 5.21 m)"]
 fn the_real_captures_show_no_board() {
     let boards = scan_all_captures();
     assert!(boards.is_empty(), "{boards:?}");

@@ -335,8 +335,15 @@ fn default_cadence_gives_every_hold_its_frames_and_scans() {
     let holds = sim.truth["holds"].as_array().unwrap();
     assert_eq!(holds.len(), Settings::default().holds);
     for (k, h) in holds.iter().enumerate() {
-        let (a, b) = (h["start_ns"].as_u64().unwrap(), h["end_ns"].as_u64().unwrap());
-        let inside: Vec<u64> = frames.iter().copied().filter(|&t| t >= a && t < b).collect();
+        let (a, b) = (
+            h["start_ns"].as_u64().unwrap(),
+            h["end_ns"].as_u64().unwrap(),
+        );
+        let inside: Vec<u64> = frames
+            .iter()
+            .copied()
+            .filter(|&t| t >= a && t < b)
+            .collect();
         let span = inside.last().unwrap() - inside.first().unwrap();
         assert!(inside.len() >= 5, "hold {k}: {} frames", inside.len());
         assert!(span >= 600_000_000, "hold {k}: frames span {span} ns");
@@ -361,8 +368,14 @@ fn default_cadence_gives_every_hold_its_frames_and_scans() {
         );
     }
     for m in sim.truth["moves"].as_array().unwrap() {
-        let (a, b) = (m["start_ns"].as_u64().unwrap(), m["end_ns"].as_u64().unwrap());
-        assert!(frames.iter().any(|&t| t >= a && t < b), "no frame in move {m}");
+        let (a, b) = (
+            m["start_ns"].as_u64().unwrap(),
+            m["end_ns"].as_u64().unwrap(),
+        );
+        assert!(
+            frames.iter().any(|&t| t >= a && t < b),
+            "no frame in move {m}"
+        );
     }
     // The column window: written in the metadata, honoured by the packets.
     let (info, scans) = decode(tmp.path());
@@ -378,7 +391,11 @@ fn default_cadence_gives_every_hold_its_frames_and_scans() {
             }
         }
     }
-    assert!(sim.frames == frames.len() && sim.frames < 100, "{}", sim.frames);
+    assert!(
+        sim.frames == frames.len() && sim.frames < 100,
+        "{}",
+        sim.frames
+    );
 }
 
 /// `--degenerate`, the fisheye lens and `--no-person`: each recording decodes, its board returns

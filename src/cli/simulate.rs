@@ -164,7 +164,9 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let settings = Settings {
         lidar_window_s: settings.lidar_window_s.filter(|_| !args.every_scan),
         camera_window_s: settings.camera_window_s.filter(|_| !args.every_hold_frame),
-        lidar_half_window_deg: settings.lidar_half_window_deg.filter(|_| !args.full_rotation),
+        lidar_half_window_deg: settings
+            .lidar_half_window_deg
+            .filter(|_| !args.full_rotation),
         ..settings
     };
     let board = Board::from_toml_str(

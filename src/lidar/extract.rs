@@ -59,6 +59,12 @@ const OUTLIER_SIGMAS: f64 = 3.5;
 /// many σ; board returns within `OCCLUDER_MARGIN_PX` pixels of it are left out of the fit.
 const OCCLUDER_SIGMAS: f64 = 4.0;
 const OCCLUDER_MARGIN_PX: usize = 2;
+/// Blob test on the first fit's residuals: the mean over the (2·LOCAL_HALF+1)² neighbourhood of
+/// a return (its members of the candidate, at least LOCAL_MIN_COUNT) may be off the plane by at
+/// most LOCAL_MEAN_SIGMAS standard errors (false exclusions of board returns: ~1e-4 each).
+const LOCAL_HALF: usize = 1;
+const LOCAL_MIN_COUNT: usize = 5;
+const LOCAL_MEAN_SIGMAS: f64 = 4.0;
 /// Least fraction of a side seen when the board reaches the edge of the vertical field of view.
 const FOV_EDGE_MIN_VISIBLE_FRACTION: f64 = 0.3;
 /// Size fit credited to the cut side of a board at the edge of the field of view.
@@ -80,7 +86,7 @@ const QUICK_REJECT_PIXELS: usize = 3;
 /// `UNIFORM_REFLECTIVITY_SCORE`, from `CHECKER_CONTRAST` on 1, linearly between.
 const UNIFORM_CONTRAST: f64 = 1.3;
 const CHECKER_CONTRAST: f64 = 4.0;
-const UNIFORM_REFLECTIVITY_SCORE: f64 = 0.8;
+const UNIFORM_REFLECTIVITY_SCORE: f64 = 0.85;
 /// Identity from resolution: fewer than `MIN_SAMPLES_ACROSS` samples across a side cannot tell
 /// the board's rectangle from any plate of about its size; from `FULL_SAMPLES_ACROSS` on the
 /// outline is resolved.
@@ -88,15 +94,20 @@ const MIN_SAMPLES_ACROSS: f64 = 4.0;
 const FULL_SAMPLES_ACROSS: f64 = 8.0;
 /// Fill (returns over the measured rectangle's area in footprints) scores 0 at `FILL_NONE` and 1
 /// from `FILL_FULL` (a board, with its holes where hands cover it and black squares drop out,
-/// fills ≥ 0.65 of its rectangle).
-const FILL_NONE: f64 = 0.4;
-const FILL_FULL: f64 = 0.7;
+/// fills ≥ 0.6 of its rectangle).
+const FILL_NONE: f64 = 0.35;
+const FILL_FULL: f64 = 0.65;
 /// Fit RMS over the range noise: 1 up to `RMS_RATIO_FULL`, 0 from `RMS_RATIO_FULL +
 /// RMS_RATIO_SPAN`.
 const RMS_RATIO_FULL: f64 = 1.25;
 const RMS_RATIO_SPAN: f64 = 1.0;
 /// A side longer than the board's by this fraction (beyond one sample spacing) scores 0.
 const OVERSIZE_TOLERANCE: f64 = 0.2;
+/// A range step at the boundary (the board's rim), in units of the range noise.
+const EDGE_STEP_SIGMAS: f64 = 6.0;
+/// Least stepped side: scores 0 at `FREE_SIDE_NONE`, 1 from `FREE_SIDE_FULL`.
+const FREE_SIDE_NONE: f64 = 0.05;
+const FREE_SIDE_FULL: f64 = 0.2;
 /// A side of the outline is judged from at least this many boundary neighbours.
 const MIN_SIDE_EVIDENCE: usize = 3;
 /// A board spans at least this many beams (three rows pin a plane's tilt).
@@ -310,6 +321,10 @@ pub struct Extractor {
     eff_range: Vec<f32>,
     rows_seen: Vec<bool>,
     refl: Vec<u16>,
+    /// Per pixel: its range residual against the candidate's first plane (valid for members).
+    resid: Vec<f32>,
+    /// Returns of the candidate whose neighbourhood lies off its plane (hands, forearms).
+    blob: Vec<u32>,
 }
 
 impl Extractor {
@@ -341,6 +356,8 @@ impl Extractor {
             eff_range: Vec::new(),
             rows_seen: Vec::new(),
             refl: Vec::new(),
+            resid: Vec::new(),
+            blob: Vec::new(),
         }
     }
 
@@ -854,6 +871,45 @@ impl Extractor {
                 }
             }
         }
+        // Hands and forearms lying within the residual gate of the plane (at a large range noise
+        // a hand 5 cm in front is within 3.5σ) are single points indistinguishable from noise but
+        // blobs whose mean residual is not: leave out every return whose neighbourhood's mean
+        // residual is off the plane by more than LOCAL_MEAN_SIGMAS standard errors.
+        if self.resid.len() != n_px {
+            self.resid.clear();
+            self.resid.resize(n_px, 0.0);
+        }
+        for &p in &self.first_px {
+            let p = p as usize;
+            self.resid[p] = beam_residual(scan, &first.plane, p).unwrap_or(0.0) as f32;
+        }
+        let local_gate2 = (LOCAL_MEAN_SIGMAS * cfg.range_sigma_m).powi(2);
+        self.blob.clear();
+        for &p in &self.first_px {
+            let p = p as usize;
+            let (row, col) = (p / w, p % w);
+            let (mut sum, mut n) = (0.0f64, 0usize);
+            for r in row.saturating_sub(LOCAL_HALF)..=(row + LOCAL_HALF).min(h - 1) {
+                for dc in -(LOCAL_HALF as isize)..=LOCAL_HALF as isize {
+                    let c = (col as isize + dc).rem_euclid(w as isize) as usize;
+                    let q = r * w + c;
+                    if self.visit[q] == member {
+                        sum += self.resid[q] as f64;
+                        n += 1;
+                    }
+                }
+            }
+            // Mean of n residuals: standard error σ/√n.
+            if n >= LOCAL_MIN_COUNT && sum * sum > local_gate2 * n as f64 {
+                self.blob.push(p as u32);
+            }
+        }
+        // Marked after the pass (the pass reads the neighbours' residuals): left out of the fit
+        // and, as not board, out of the measured extent (NaN residual).
+        for &p in &self.blob {
+            self.excl[p as usize] = member;
+            self.resid[p as usize] = f32::NAN;
+        }
         for &p in &self.first_px {
             let p = p as usize;
             if self.excl[p] != member {
@@ -925,7 +981,9 @@ impl Extractor {
         // surroundings, which the refit left out but which are board too).
         let mut fm = Moments::default();
         for &p in &self.first_px {
-            fm.add(&(xyz(p) - centroid));
+            if !self.resid[p as usize].is_nan() {
+                fm.add(&(xyz(p) - centroid));
+            }
         }
         let cov = fm.covariance();
         let c2 = nalgebra::Matrix2::new(
@@ -985,8 +1043,15 @@ impl Extractor {
         let smear = 3.0 * cfg.range_sigma_m * (1.0 - cos_inc * cos_inc).sqrt() / cos_inc;
         let sides = [long, short];
         let mut size_fit = [0.0; 2];
+        // The final inliers' extent: without the hands and forearms the fit left out (but also
+        // without the board returns around them, so only an upper bound's check uses it).
+        let ic = mom.covariance();
+        let inlier_extent = [
+            (12.0 * axes[0].dot(&(ic * axes[0])).max(0.0)).sqrt(),
+            (12.0 * axes[1].dot(&(ic * axes[1])).max(0.0)).sqrt(),
+        ];
         for k in 0..2 {
-            if extent[k] > sides[k] + cfg.size_margin_m + smear + spacing[k] {
+            if extent[k].min(inlier_extent[k]) > sides[k] + cfg.size_margin_m + smear + spacing[k] {
                 tracing::debug!(?extent, ?spacing, smear, cos_inc, ni, "too large");
                 return Err(Reject::TooLarge);
             }
@@ -1005,7 +1070,7 @@ impl Extractor {
         }
         let footprint = dh.cross(&dv).norm();
         // Returns before the hands' surroundings were left out: those are the board too.
-        let fill = self.first_px.len() as f64 * footprint
+        let fill = (self.first_px.len() - self.blob.len()) as f64 * footprint
             / ((extent[0] + spacing[0]) * (extent[1] + spacing[1]));
 
         // Boundary: classify each outside neighbour (stepping over a one-pixel hole).
@@ -1015,10 +1080,15 @@ impl Extractor {
         let mut side_step = [0usize; 4];
         let mut side_same = [0usize; 4];
         self.edges.clear();
-        let edge_jump = 0.1f64.max(6.0 * cfg.range_sigma_m);
+        // A step is what the noise cannot make between neighbours (6σ); an arm 5 cm behind the
+        // rim is a step, a crease or the same surface going on is not.
+        let edge_jump = EDGE_STEP_SIGMAS * cfg.range_sigma_m;
         let half = [0.5 * extent[0].max(1e-6), 0.5 * extent[1].max(1e-6)];
         for &p in &self.first_px {
             let p = p as usize;
+            if self.resid[p].is_nan() {
+                continue;
+            }
             let (row, col) = (p / w, p % w);
             let rp = scan.range_m[p] as f64;
             let mut is_edge = false;
@@ -1038,6 +1108,12 @@ impl Extractor {
                 };
                 let Some(q) = at(1) else { continue };
                 if self.visit[q] == member {
+                    // A forearm or hand the blob test took out: another surface, the board's
+                    // rim, however close in range.
+                    if self.resid[q].is_nan() {
+                        near += 1;
+                        side_step[side] += 1;
+                    }
                     continue;
                 }
                 let beyond_in_region = at(2).is_some_and(|q2| self.visit[q2] == member);
@@ -1092,6 +1168,7 @@ impl Extractor {
             .map(|(a, b)| *a as f64 / (*a + *b) as f64)
             .fold(1.0f64, f64::min);
         if front < cfg.min_front_edge_fraction {
+            tracing::debug!(far, near, same, ?side_step, ?side_same, "not in front");
             return Err(Reject::NotInFront);
         }
 
@@ -1105,10 +1182,16 @@ impl Extractor {
         } else {
             size_fit[0] * size_fit[1]
         };
-        // Longer than the board by more than a sample spacing: the gate above allows for hands
-        // and mixed pixels, the score does not credit it.
+        // Longer than the board by more than a sample spacing and the noise's smear: the gate
+        // above allows for hands and mixed pixels, the score does not credit them.
         let over = (0..2)
-            .map(|k| (extent[k] - sides[k] - spacing[k]).max(0.0) / sides[k])
+            .map(|k| {
+                // The final inliers lack the hands' forearms, but also a band of
+                // OCCLUDER_MARGIN_PX around anything in front (all round a box face at a crease).
+                let e =
+                    extent[k].min(inlier_extent[k] + 2.0 * OCCLUDER_MARGIN_PX as f64 * spacing[k]);
+                (e - sides[k] - spacing[k] - smear).max(0.0) / sides[k]
+            })
             .fold(0.0f64, f64::max);
         let oversize_score = (1.0 - over / OVERSIZE_TOLERANCE).clamp(0.0, 1.0);
         let front_score = ((front - 0.2) / 0.3).clamp(0.0, 1.0);
@@ -1139,9 +1222,14 @@ impl Extractor {
             (extent[1] + spacing[1]) / spacing[1].max(1e-6),
         ];
         let across = samples_across[0].min(samples_across[1]);
-        let resolution = ((across - MIN_SAMPLES_ACROSS) / (FULL_SAMPLES_ACROSS - MIN_SAMPLES_ACROSS))
+        let resolution = ((across - MIN_SAMPLES_ACROSS)
+            / (FULL_SAMPLES_ACROSS - MIN_SAMPLES_ACROSS))
             .clamp(0.0, 1.0);
         let identity_score = resolution.max(pattern);
+        // Standing free: a held board ends in a step on every side it shows (hands and forearms
+        // only on parts of two); a patch of a larger surface goes on along at least one side.
+        let free_score =
+            ((free_side - FREE_SIDE_NONE) / (FREE_SIDE_FULL - FREE_SIDE_NONE)).clamp(0.0, 1.0);
         let confidence = size_score
             * oversize_score
             * front_score
@@ -1149,7 +1237,8 @@ impl Extractor {
             * fit_score
             * inlier_score
             * refl_score
-            * identity_score;
+            * identity_score
+            * free_score;
         let quality = Quality {
             inliers: ni,
             beams_hit,
