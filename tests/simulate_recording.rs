@@ -127,9 +127,12 @@ fn lidar_decodes_to_the_simulated_scans_for_both_profiles() {
                     "pixel {i}: decoded {p:?} simulated {q:?}"
                 );
             }
-            // Column timestamps are the sensor clock at the column's host time.
-            let t0 = got.timestamps_ns[0];
-            let expect = boot as f64 + (want.host_ns - host0) as f64 * (1.0 + ppm * 1e-6);
+            // Column timestamps are the sensor clock at the column's host time (the first
+            // column of the window: the others are not sent).
+            let c0 = info.column_window.0 as usize;
+            let t0 = got.timestamps_ns[c0];
+            let col_host = want.host_ns + (c0 as f64 * 1e8 / info.columns_per_frame as f64) as u64;
+            let expect = boot as f64 + (col_host - host0) as f64 * (1.0 + ppm * 1e-6);
             assert!((t0 as f64 - expect).abs() < 2.0, "{t0} vs {expect}");
         }
     }
@@ -326,7 +329,7 @@ fn frame_times(dir: &Path) -> Vec<u64> {
 fn default_cadence_gives_every_hold_its_frames_and_scans() {
     let tmp = tempfile::tempdir().unwrap();
     let s = Settings {
-        size: [48, 32],
+        size: [160, 100],
         keep_scan_truth: true,
         ..Settings::default()
     };
@@ -462,7 +465,8 @@ fn degenerate_fisheye_and_no_person_recordings_decode_with_consistent_truth() {
                 if r != 0 && want.surface[i] == Surface::Board {
                     let p = Vector3::from(lut.point_f64(i, r));
                     let d = (p - pose.translation.vector).dot(&n).abs();
-                    assert!(d < 5.0 * s.range_sigma_m + 0.0015, "{name}: {d} m off");
+                    // 5.5σ over some 10⁴ returns, tremor and quantisation.
+                    assert!(d < 5.5 * s.range_sigma_m + 0.0015, "{name}: {d} m off");
                     on_board += 1;
                 }
             }
@@ -485,10 +489,13 @@ fn degenerate_fisheye_and_no_person_recordings_decode_with_consistent_truth() {
             .flat_map(|a| normals.iter().map(move |b| a.angle(b)))
             .fold(0.0f64, f64::max)
             .to_degrees();
+        eprintln!("{name}: board normals up to {widest:.1}° apart");
+        // Degenerate: tilt ≤ 1° from facing the sensor and azimuths within ±0.6°; the boards'
+        // heights still turn the line of sight by a few degrees.
         if s.degenerate {
-            assert!(widest < 5.0, "{name}: normals {widest}° apart");
+            assert!(widest < 8.0, "{name}: normals {widest}° apart");
         } else {
-            assert!(widest > 5.0, "{name}: normals only {widest}° apart");
+            assert!(widest > 10.0, "{name}: normals only {widest}° apart");
         }
     }
 }
