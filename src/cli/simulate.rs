@@ -138,6 +138,28 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             (text.to_string(), name.to_string())
         }
     };
+    let settings = settings(args)?;
+    let board = Board::from_toml_str(
+        include_str!("../../config/boards/a3_9x6_40mm.toml"),
+        "config/boards/a3_9x6_40mm.toml",
+    )
+    .context("reading the default board")?;
+    let sim = simulate(&settings, &meta, &origin, &board, &args.out)
+        .with_context(|| format!("simulating into {}", args.out.display()))?;
+    let text = serde_json::to_string_pretty(&sim.truth).context("serialising the truth")?;
+    std::fs::write(&args.truth, text)
+        .with_context(|| format!("writing the truth {}", args.truth.display()))?;
+    tracing::info!(
+        out = %args.out.display(),
+        frames = sim.frames,
+        holds = settings.holds,
+        "recording written"
+    );
+    Ok(())
+}
+
+/// The simulation settings of `args` (the defaults are [`Settings::default`]).
+fn settings(args: &Args) -> anyhow::Result<Settings> {
     let settings = Settings {
         seed: args.seed,
         holds: args.holds,
@@ -169,21 +191,44 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             .filter(|_| !args.full_rotation),
         ..settings
     };
-    let board = Board::from_toml_str(
-        include_str!("../../config/boards/a3_9x6_40mm.toml"),
-        "config/boards/a3_9x6_40mm.toml",
-    )
-    .context("reading the default board")?;
-    let sim = simulate(&settings, &meta, &origin, &board, &args.out)
-        .with_context(|| format!("simulating into {}", args.out.display()))?;
-    let text = serde_json::to_string_pretty(&sim.truth).context("serialising the truth")?;
-    std::fs::write(&args.truth, text)
-        .with_context(|| format!("writing the truth {}", args.truth.display()))?;
-    tracing::info!(
-        out = %args.out.display(),
-        frames = sim.frames,
-        holds = settings.holds,
-        "recording written"
-    );
-    Ok(())
+    Ok(settings)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Debug, clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: Args,
+    }
+
+    /// One source of truth: the command line without options is `Settings::default()`.
+    #[test]
+    fn cli_defaults_are_the_settings_defaults() {
+        let cli = Cli::try_parse_from(["simulate", "--out", "o", "--truth", "t"]).unwrap();
+        assert_eq!(
+            format!("{:?}", settings(&cli.args).unwrap()),
+            format!("{:?}", Settings::default())
+        );
+        let cli = Cli::try_parse_from([
+            "simulate",
+            "--out",
+            "o",
+            "--truth",
+            "t",
+            "--every-scan",
+            "--full-rotation",
+            "--every-hold-frame",
+        ])
+        .unwrap();
+        let s = settings(&cli.args).unwrap();
+        assert!(
+            s.lidar_window_s.is_none()
+                && s.lidar_half_window_deg.is_none()
+                && s.camera_window_s.is_none()
+        );
+    }
 }
