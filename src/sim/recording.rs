@@ -36,8 +36,9 @@ pub const HOST_EPOCH_NS: u64 = 1_767_225_600_000_000_000;
 const SCAN_PERIOD_NS: u64 = 100_000_000;
 /// Duration of a move between holds, s.
 const MOVE_S: f64 = 1.0;
-/// Hold durations are drawn in this interval, s (rounded to whole scans).
-const HOLD_S: (f64, f64) = (1.5, 3.0);
+/// Hold durations are drawn in this interval, s (rounded to whole scans): longer than the
+/// default camera window, short enough that the slow frames around it stay few.
+const HOLD_S: (f64, f64) = (1.2, 2.0);
 /// Network delay of a packet after its last column fired: drawn in this interval, ns.
 const PACKET_DELAY_NS: (f64, f64) = (150_000.0, 900_000.0);
 /// A board pose is accepted when every outline corner projects at least this far inside the image.
@@ -129,13 +130,13 @@ pub const DEFAULT_HOLDS: usize = 10;
 /// its least hold duration of 0.5 s).
 pub const DEFAULT_FPS: f64 = 5.0;
 /// Default camera rate outside the hold windows, Hz (a few frames of each move).
-pub const DEFAULT_MOVE_FPS: f64 = 1.5;
+pub const DEFAULT_MOVE_FPS: f64 = 1.0;
 /// Default camera window per hold, s: at 5 fps five frames spanning ≈ 0.8 s, more than the hold
 /// tracker's least hold of 0.5 s whatever the frame phase.
 pub const DEFAULT_CAMERA_WINDOW_S: f64 = 1.0;
-/// Default LiDAR window per hold, s: six 10 Hz scans, inside the camera window so that every
-/// scan lies between two still frames.
-pub const DEFAULT_LIDAR_WINDOW_S: f64 = 0.6;
+/// Default LiDAR window per hold, s: five or six 10 Hz scans (≥ 0.5 s of the board still), inside
+/// the camera window so that every scan lies between two still frames.
+pub const DEFAULT_LIDAR_WINDOW_S: f64 = 0.5;
 /// Default half width of the LiDAR column window, degrees: the board is drawn within ±26° of
 /// straight ahead (±36° with its own extent at 1 m); the rest of the rotation only costs bytes.
 pub const DEFAULT_LIDAR_HALF_WINDOW_DEG: f64 = 60.0;
@@ -148,7 +149,7 @@ pub const DEFAULT_IMAGE_NOISE: f64 = 2.0;
 
 impl Default for Settings {
     /// The defaults of `planecal simulate` (the CLI takes its defaults from here): a recording of
-    /// about 45 MB at 64 beams.
+    /// about 50 MB at 64 beams.
     fn default() -> Self {
         Settings {
             seed: 1,
@@ -762,12 +763,15 @@ pub fn simulate(
         let wanted = match settings.lidar_window_s {
             None => true,
             Some(win) => {
-                let mid = 0.5 * (seg.start_ns + seg.end_ns) as f64;
-                let scan_mid = seg_start as f64 + 0.5 * SCAN_PERIOD_NS as f64;
+                // Twice the scan's and the segment's middle, in integers: host times near 1.8e18
+                // ns are not exact in f64, and a scan ±win/2 from the middle must not drop out.
+                let mid2 = i128::from(seg.start_ns) + i128::from(seg.end_ns);
+                let scan_mid2 = 2 * i128::from(seg_start) + i128::from(SCAN_PERIOD_NS);
+                let off2 = (scan_mid2 - mid2).abs();
                 if seg.moving {
-                    (scan_mid - mid).abs() < 0.5 * SCAN_PERIOD_NS as f64
+                    off2 < i128::from(SCAN_PERIOD_NS)
                 } else {
-                    (scan_mid - mid).abs() <= 0.5 * win * 1e9
+                    off2 <= (win * 1e9).round() as i128
                 }
             }
         };
@@ -993,8 +997,12 @@ pub fn simulate(
         // Outside a window the slow rate must not step over the start of the next one: the
         // window's frames start with it (at a random phase within one fast period).
         t_frame = match next_window_start(t_frame + 1) {
+            // The first frame of a window comes in its first half period (5 ms at least), so
+            // that with the LiDAR window 0.5 s shorter than the camera's every scan has a frame
+            // before and after it.
             Some(ws) if !in_camera_window(t_frame) && next > ws => {
-                ws + (cam_rng.uniform() * frame_ns as f64) as u64
+                ws + 5_000_000
+                    + (cam_rng.uniform() * (frame_ns / 2).saturating_sub(5_000_000) as f64) as u64
             }
             _ => next,
         };
