@@ -302,7 +302,6 @@ fn finds_the_held_board_with_32_beams() {
 /// The normal's error over all found boards, against what the range noise allows (the Fisher
 /// bound of the beams that hit the board): RMS within 1.5× the bound, i.e. mean χ²(2) ≤ 2·1.5².
 #[test]
-#[ignore = "target not yet met: normal error RMS 1.72x the Fisher bound (1.2-1.3x at sigma 1 cm)"]
 fn normal_error_is_within_the_noise_bound() {
     let mut all = Vec::new();
     for (b, salt, sigma) in [(os1_128(), 11, 0.01), (os1_64(), 12, 0.02)] {
