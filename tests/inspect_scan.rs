@@ -281,9 +281,13 @@ fn every_frame_line_has_the_documented_keys() {
 /// A reported board is one at or above the extractor's confidence threshold, and the output has no
 /// confidence key, so "no board or a clearly low-confidence one" is the rule `board_found` false
 /// on every searched frame.
+///
+/// What the extractor used to report there (found with `dump_candidates_on_the_real_captures`):
+/// plates of about the board's size at 4.8–9.5 m sampled 6–14 times across (a sign, a panel), a
+/// patch 0.5 m long of a surface going on along one side, and close clutter at 0.4–0.5 m smaller
+/// than the board in both directions. They now score ≤ 0.45 on outline resolution, standing
+/// free, both sides matching, fill and planarity.
 #[test]
-#[ignore = "extractor not there yet: boards reported on OS-1-32-G frame 638 (65 points, d 4.18 m) \
-            and OS-1-128 lb frames 1796 (27 points, d 8.77 m) and 1797 (62 points, d 5.21 m)"]
 fn the_real_captures_show_no_board() {
     let boards = scan_all_captures();
     assert!(boards.is_empty(), "{boards:?}");
@@ -429,4 +433,54 @@ fn simulated_board_survives_packets_and_the_adapter() {
     let mean = chi2.iter().sum::<f64>() / chi2.len() as f64;
     assert!(mean < 6.0, "mean χ² {mean}");
     assert!(chi2.iter().all(|&x| x < 16.3), "{chi2:?}");
+}
+
+/// Every candidate the extractor keeps on the shared captures, with its quality (tuning aid: run
+/// with `--ignored --nocapture`).
+#[test]
+#[ignore]
+fn dump_candidates_on_the_real_captures() {
+    use planecal::lidar::{ExtractConfig, Extractor, Tracker};
+    let board = planecal::board::Board::from_file(&a3_board()).unwrap();
+    for (pcap, meta, _) in captures() {
+        let info = SensorInfo::from_path(&pcaps().join(&meta)).unwrap();
+        let lut = XyzLut::new(&info);
+        let mut adapter = Adapter::new(&info, &lut).unwrap();
+        let mut ex = Extractor::new(&board, ExtractConfig::default());
+        let mut tracker = Tracker::new(Extractor::new(&board, ExtractConfig::default()));
+        for scan in decode(&pcaps().join(&pcap), &info) {
+            let view = adapter.adapt(&scan).unwrap();
+            let w = view.width;
+            for d in ex.candidates(&view, None).unwrap() {
+                if d.quality.confidence < 0.3 {
+                    continue;
+                }
+                let rows: std::collections::BTreeSet<u32> =
+                    d.inliers.iter().map(|&p| p / w as u32).collect();
+                let cols: std::collections::BTreeSet<u32> =
+                    d.inliers.iter().map(|&p| p % w as u32).collect();
+                eprintln!(
+                    "{pcap} frame {}: range {:.2} extent {:?} rows {:?}..{:?} cols {:?}..{:?} edges {} {:?}",
+                    scan.frame_id,
+                    d.centroid_m.norm(),
+                    d.extent_m,
+                    rows.first(),
+                    rows.last(),
+                    cols.first(),
+                    cols.last(),
+                    d.edge_pixels.len(),
+                    d.quality
+                );
+            }
+            if let Some(tb) = tracker.update(&view).unwrap() {
+                eprintln!(
+                    "{pcap} frame {}: TRACKER board conf {:.2} moved {:.2} prior {}",
+                    scan.frame_id,
+                    tb.detection.quality.confidence,
+                    tb.moved_fraction,
+                    tb.from_prior
+                );
+            }
+        }
+    }
 }
