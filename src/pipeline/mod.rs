@@ -165,6 +165,9 @@ pub struct CalibrationReport {
     pub holds: HoldStats,
     /// Each observation's host time and the coverage's decision, in order.
     pub decisions: Vec<(u64, Decision)>,
+    /// Every observation the hold tracker made, in the order offered to the solver (accepted or
+    /// not): to re-solve the same data another way, or to log it.
+    pub observations: Vec<crate::solve::Observation>,
     /// Quarantined observations (host time, reason).
     pub quarantined: Vec<(u64, QuarantineReason)>,
     /// Observations accepted.
@@ -264,8 +267,10 @@ pub fn calibrate(
     );
     let mut tracker = HoldTracker::new(&board, options.hold);
     let mut decisions = Vec::new();
+    let mut offered = Vec::new();
     let mut offer = |obs: Vec<crate::solve::Observation>, solver: &mut solver::SolverStage| {
         for o in obs {
+            offered.push(o.clone());
             let t = o.host_time_ns;
             let d = solver.push(o);
             tracing::info!(host_time_ns = t, decision = ?d, "observation");
@@ -311,6 +316,12 @@ pub fn calibrate(
         if detection.board.is_some() {
             frames_with_board += 1;
         }
+        tracing::debug!(
+            t_ns = frame.t_ns,
+            corners = detection.board.as_ref().map_or(0, |b| b.corners.len()),
+            sigma_px = detection.board.as_ref().map(|b| b.pose.sigma_px),
+            "camera frame"
+        );
         let obs = tracker.push_camera(detection);
         offer(obs, &mut solver);
     }
@@ -378,6 +389,7 @@ pub fn calibrate(
         warnings,
         holds: tracker.stats(),
         decisions,
+        observations: offered,
         quarantined: solver.quarantined().to_vec(),
         accepted: solver.accepted(),
         targets: solver.targets(),

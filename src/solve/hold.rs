@@ -18,12 +18,23 @@
 //! Corners are averaged per index over the frames around the scans used, and the pose is the
 //! mean on SE(3) of the frames' poses. Averaging N frames shrinks only the part of the corner
 //! noise that changes from frame to frame: a still board gives nearly the same image every
-//! frame, so much of a detector's error (the pattern, the lighting, the lens model) repeats. The
-//! frame-to-frame part is measured from the corners' scatter across the hold, `s²`; whatever the
-//! detector's σ claims beyond it is taken as fixed and kept whole, never less than
-//! [`HoldConfig::systematic_variance_fraction`] of it:
-//! `σ_mean² = max(σ² − s², f·σ²) + s²/N`. The pose covariance is the frames' mean covariance
-//! scaled by `σ_mean²/σ²` (it is `σ²(JᵀJ)⁻¹` and `J` barely changes within a hold).
+//! frame, so much of a detector's error (the pattern, the lighting, the lens model) repeats. How
+//! much survives is measured, not assumed: the per-index mean of the frames' own PnP residuals is
+//! the residual of the averaged corners (each frame's pose follows the tremor, so the tremor does
+//! not enter), and its spread over the 2m − 6 degrees of freedom is the averaged corners' noise.
+//! The observation's σ_px is its robust (median-based) scale, what the ML adjustment's robust loss
+//! and its noise re-estimate work with; the pose covariance is the frames' mean covariance
+//! scaled by the sum-of-squares variance over the frames' σ² (it is `σ²(JᵀJ)⁻¹` and `J` barely
+//! changes within a hold), since the mean pose is a least-squares one and carries the tails, plus
+//! the frames' pose scatter over N (the tremor the mean keeps).
+//! Measured on renders through the real detector (`averaged_corner_sigma_is_honest_on_renders`):
+//! 3–6 frames at 640×400 keep 0.5–1.0 of a frame's σ (most of it repeats), and the σ reported
+//! matches the averaged corners' error against the renderer's exact corners.
+//!
+//! Without per-corner residuals (another producer of [`FrameBoard`]), the frame-to-frame part is
+//! taken from the corners' scatter across the hold, `s²`, and whatever the detector's σ claims
+//! beyond it is taken as fixed, never less than [`HoldConfig::systematic_variance_fraction`] of
+//! it: `σ_mean² = max(σ² − s², f·σ²) + s²/N`.
 //!
 //! # The LiDAR side
 //!
@@ -60,10 +71,27 @@ const MAX_BUFFERED_SCANS: usize = 100;
 /// Fewest corners kept after averaging (a homography's worth); fewer, and the best frame is used.
 const MIN_AVERAGED_CORNERS: usize = 4;
 
+/// The averaged corners' σ is never taken below this, pixels: the residual estimate of a hold
+/// with few corners can come out implausibly small by chance.
+const MIN_MEAN_CORNER_SIGMA_PX: f64 = 0.01;
+
+/// Median absolute value of a standard normal variable.
+const MAD_PER_SIGMA: f64 = 0.6745;
+
+/// A gap between detections longer than this many camera frame periods ends a hold: one dropped
+/// detection (two periods) plus the capture jitter. With [`HoldConfig::max_frame_gap_ns`] as the
+/// floor, the same rule works for a 2 fps recording (gap 1.25 s) and a 30 fps stream (250 ms).
+pub const MAX_GAP_FRAME_PERIODS: f64 = 2.5;
+
+/// Frame intervals the frame-period estimate is the median of.
+const FRAME_PERIOD_WINDOW: usize = 15;
+
 /// Thresholds of the hold tracker.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HoldConfig {
-    /// Tremor allowed in a still hold: displacement of the board's centre, metres.
+    /// Tremor allowed in a still hold: displacement of the board's centre from the hold's pose,
+    /// metres, at 99.9 % (3 dof). 3 mm ≈ 0.74 mm RMS per axis: a steady hand shakes a board by
+    /// about a millimetre in each direction, and two frames at opposite phases are twice that apart.
     pub tremor_translation_m: f64,
     /// Tremor allowed in a still hold: rotation, radians.
     pub tremor_rotation_rad: f64,
@@ -71,7 +99,11 @@ pub struct HoldConfig {
     pub min_hold_ns: u64,
     /// A hold that lasts this long gives its observation and the rest of it is ignored, ns.
     pub max_hold_ns: u64,
-    /// Longest gap between frames with the board inside one hold (dropped detections), ns.
+    /// Longest gap between frames with the board inside one hold (dropped detections), ns: the
+    /// floor of the gap rule; the tracker allows [`MAX_GAP_FRAME_PERIODS`] times the camera's
+    /// observed frame period when that is longer (a low frame rate). A gap is not evidence of
+    /// motion (the stillness test across it is): detectors drop a tilted or partly occluded
+    /// board in runs of a few frames, so the floor is 0.6 s rather than a few frame periods.
     pub max_frame_gap_ns: u64,
     /// Fewest LiDAR returns over the scans of a hold.
     pub min_lidar_points: usize,
@@ -92,11 +124,11 @@ pub struct HoldConfig {
 impl Default for HoldConfig {
     fn default() -> Self {
         HoldConfig {
-            tremor_translation_m: 0.002,
+            tremor_translation_m: 0.003,
             tremor_rotation_rad: 0.1_f64.to_radians(),
             min_hold_ns: 500_000_000,
             max_hold_ns: 4_000_000_000,
-            max_frame_gap_ns: 250_000_000,
+            max_frame_gap_ns: 600_000_000,
             min_lidar_points: 30,
             lidar_tremor_sigma_m: 0.0003,
             lidar_tremor_sigma_rad: 0.0003,
@@ -194,7 +226,36 @@ pub struct HoldTracker {
     /// Host time (mapped from the sensor clock) of the first column of the newest scan: the
     /// LiDAR stream has delivered everything before it.
     lidar_progress_host_ns: Option<u64>,
+    frame_period: FramePeriod,
     stats: HoldStats,
+}
+
+/// The camera's frame period, as the median of the latest intervals between frames (with or
+/// without the board): robust to a dropped frame or a stall, and it follows a rate change.
+#[derive(Debug, Clone, Default)]
+struct FramePeriod {
+    last_ns: Option<u64>,
+    intervals: VecDeque<u64>,
+}
+
+impl FramePeriod {
+    fn push(&mut self, t_ns: u64) {
+        if let Some(last) = self.last_ns
+            && t_ns > last
+        {
+            self.intervals.push_back(t_ns - last);
+            while self.intervals.len() > FRAME_PERIOD_WINDOW {
+                self.intervals.pop_front();
+            }
+        }
+        self.last_ns = Some(self.last_ns.map_or(t_ns, |l| l.max(t_ns)));
+    }
+
+    fn median_ns(&self) -> Option<u64> {
+        let mut v: Vec<u64> = self.intervals.iter().copied().collect();
+        v.sort_unstable();
+        v.get(v.len() / 2).copied()
+    }
 }
 
 impl HoldTracker {
@@ -209,6 +270,7 @@ impl HoldTracker {
             pending: Vec::new(),
             scans: VecDeque::new(),
             lidar_progress_host_ns: None,
+            frame_period: FramePeriod::default(),
             stats: HoldStats::default(),
         }
     }
@@ -229,9 +291,26 @@ impl HoldTracker {
         self.clock.push(packet.sensor_ns, packet.host_ns);
     }
 
+    /// The camera's frame period as observed so far (median of the latest intervals), ns.
+    pub fn frame_period_ns(&self) -> Option<u64> {
+        self.frame_period.median_ns()
+    }
+
+    /// The longest gap between detections inside one hold: the configured floor or
+    /// [`MAX_GAP_FRAME_PERIODS`] frame periods, whichever is longer.
+    pub fn max_frame_gap_ns(&self) -> u64 {
+        let from_rate = self
+            .frame_period
+            .median_ns()
+            .map_or(0, |p| (p as f64 * MAX_GAP_FRAME_PERIODS) as u64);
+        self.config.max_frame_gap_ns.max(from_rate)
+    }
+
     /// A camera frame, with or without the board. Returns the observations that became complete.
     pub fn push_camera(&mut self, detection: CameraDetection) -> Vec<Observation> {
         let t = detection.host_time_ns;
+        self.frame_period.push(t);
+        let max_gap = self.max_frame_gap_ns();
         let board = match detection.board {
             Some(b) if b.pose.is_ambiguous() => {
                 // The pose may be the mirror one: not a measurement, and not evidence of motion.
@@ -243,8 +322,13 @@ impl HoldTracker {
         let gap_exceeded = self
             .run
             .as_ref()
-            .is_some_and(|r| t.saturating_sub(r.last_ns) > self.config.max_frame_gap_ns);
+            .is_some_and(|r| t.saturating_sub(r.last_ns) > max_gap);
         if gap_exceeded {
+            tracing::debug!(
+                t_ns = t,
+                max_gap_ns = max_gap,
+                "hold ended by a gap in the detections"
+            );
             self.close_run();
         }
         if let Some(board) = board {
@@ -277,6 +361,7 @@ impl HoldTracker {
             return;
         }
         let suspect = self.run.as_mut().and_then(|r| r.suspect.take());
+        tracing::debug!(t_ns = frame.t_ns, "motion confirmed");
         self.close_run();
         match suspect {
             Some(first_moving) => {
@@ -323,15 +408,35 @@ impl HoldTracker {
 
     /// Whether a frame is within the noise and the tremor allowance of the run's mean pose.
     fn is_still(&self, run: &Run, frame: &TimedFrame) -> bool {
+        let (rot, centre) = self.stillness(run, frame);
+        let still = rot.is_some_and(|m| m <= STILL_CHI2_3DOF)
+            && centre.is_some_and(|m| m <= STILL_CHI2_3DOF);
+        if !still {
+            tracing::debug!(
+                t_ns = frame.t_ns,
+                rotation_chi2 = rot,
+                centre_chi2 = centre,
+                run_frames = run.count,
+                "frame off the run's pose"
+            );
+        }
+        still
+    }
+
+    /// Mahalanobis distances² (3 dof each) of a frame's rotation and board-centre displacement
+    /// from the run's mean pose.
+    fn stillness(&self, run: &Run, frame: &TimedFrame) -> (Option<f64>, Option<f64>) {
         let mean = run.mean();
         let pose = &frame.board.pose.camera_from_board;
-        // The mean of n frames has about 1/n of a frame's covariance.
-        let cov = frame.board.pose.covariance * (1.0 + 1.0 / run.count.max(1) as f64);
+        // The mean of n frames has about 1/n of a frame's covariance, and of its tremor: a frame
+        // is compared with the mean, so both spreads count (1 + 1/n) times.
+        let spread = 1.0 + 1.0 / run.count.max(1) as f64;
+        let cov = frame.board.pose.covariance * spread;
         let delta = left_delta(&mean, pose);
         let omega = delta.fixed_rows::<3>(0).into_owned();
         // Tremor as a covariance whose 99.9 % bound is the allowance.
-        let tremor_rot = self.config.tremor_rotation_rad.powi(2) / STILL_CHI2_3DOF;
-        let tremor_t = self.config.tremor_translation_m.powi(2) / STILL_CHI2_3DOF;
+        let tremor_rot = spread * self.config.tremor_rotation_rad.powi(2) / STILL_CHI2_3DOF;
+        let tremor_t = spread * self.config.tremor_translation_m.powi(2) / STILL_CHI2_3DOF;
         let rot_cov = cov.fixed_view::<3, 3>(0, 0).into_owned() + Matrix3::identity() * tremor_rot;
         // The board centre's displacement, δp = −[p]× ω + t to first order.
         let p = (pose * self.centre_in_board).coords;
@@ -341,8 +446,10 @@ impl HoldTracker {
         j.fixed_view_mut::<3, 3>(0, 3)
             .copy_from(&Matrix3::identity());
         let centre_cov = j * cov * j.transpose() + Matrix3::identity() * tremor_t;
-        mahalanobis2(&omega, &rot_cov).is_some_and(|m| m <= STILL_CHI2_3DOF)
-            && mahalanobis2(&displacement, &centre_cov).is_some_and(|m| m <= STILL_CHI2_3DOF)
+        (
+            mahalanobis2(&omega, &rot_cov),
+            mahalanobis2(&displacement, &centre_cov),
+        )
     }
 
     fn check_max_hold(&mut self) {
@@ -365,7 +472,16 @@ impl HoldTracker {
         let Some(run) = self.run.take() else {
             return;
         };
-        if !run.emitted && run.last_ns.saturating_sub(run.first_ns) >= self.config.min_hold_ns {
+        let long_enough = run.last_ns.saturating_sub(run.first_ns) >= self.config.min_hold_ns;
+        tracing::debug!(
+            start_ns = run.first_ns,
+            end_ns = run.last_ns,
+            frames = run.count,
+            long_enough,
+            already_emitted = run.emitted,
+            "still run closed"
+        );
+        if !run.emitted && long_enough {
             self.stats.holds += 1;
             self.pending.push(ClosedHold {
                 start_ns: run.first_ns,
@@ -484,6 +600,17 @@ impl HoldTracker {
             .collect();
         let camera = average_frames(&frames, self.config.systematic_variance_fraction)?;
         self.stats.observations += 1;
+        tracing::debug!(
+            start_ns = hold.start_ns,
+            end_ns = hold.end_ns,
+            scans = used,
+            lidar_points = points.len(),
+            frames = frames.len(),
+            corners = camera.corners.len(),
+            frame_sigma_px = frames.first().map(|f| f.board.pose.sigma_px),
+            mean_sigma_px = camera.sigma_px,
+            "hold observation"
+        );
         Some(Observation {
             host_time_ns: t_lo + (t_hi - t_lo) / 2,
             corners: camera.corners,
@@ -496,6 +623,61 @@ impl HoldTracker {
             sigma_range_m,
         })
     }
+}
+
+/// The corner noise of a hold's averaged corners, from the frames' own PnP residuals.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct MeanResidualNoise {
+    /// Variance per coordinate from the sum of squares, px²: what a least-squares pose of the
+    /// averaged corners is as uncertain as (tails included).
+    rms_variance: f64,
+    /// Variance per coordinate from the median absolute residual, px²: the scale of the bulk of
+    /// the corners, which is what the ML adjustment's robust loss weights by and what its noise
+    /// re-estimate (from the residuals within 3σ) measures. A corner next to a finger is off by
+    /// tenths of a pixel where the rest are off by hundredths; the sum of squares is dominated by
+    /// the few, the median is not.
+    robust_variance: f64,
+}
+
+/// Each frame's residual is its corner error minus the part its pose absorbed, so the per-index
+/// mean of the residuals over the frames is the residual of the averaged corners, carrying
+/// exactly the error that survives averaging (what repeats from frame to frame in full, what
+/// changes at 1/N) and none of the hand's tremor (each frame's own pose follows it). Over the
+/// 2m − 6 degrees of freedom of a pose fit to m corners it gives the variance. `None` when a
+/// frame's residuals do not line up with its corners or too few corners remain.
+fn mean_residual_noise(
+    frames: &[&TimedFrame],
+    means: &BTreeMap<[u32; 2], Vector2<f64>>,
+) -> Option<MeanResidualNoise> {
+    let mut sums: BTreeMap<[u32; 2], Vector2<f64>> = BTreeMap::new();
+    for f in frames {
+        let residuals = &f.board.pose.residuals_px;
+        if residuals.len() != f.board.corners.len() {
+            return None;
+        }
+        for (c, r) in f.board.corners.iter().zip(residuals) {
+            if means.contains_key(&c.index) {
+                *sums.entry(c.index).or_insert_with(Vector2::zeros) += r;
+            }
+        }
+    }
+    let m = sums.len();
+    if m < MIN_AVERAGED_CORNERS || m != means.len() {
+        return None;
+    }
+    let n = frames.len() as f64;
+    let components: Vec<f64> = sums.values().flat_map(|s| [s.x / n, s.y / n]).collect();
+    let dof = (2 * m - 6) as f64;
+    let rms_variance = components.iter().map(|c| c * c).sum::<f64>() / dof;
+    let mut abs: Vec<f64> = components.iter().map(|c| c.abs()).collect();
+    abs.sort_unstable_by(f64::total_cmp);
+    let median = abs.get(abs.len() / 2).copied()?;
+    // MAD of a normal sample is 0.6745 σ; the pose fit took 6 of the 2m dof.
+    let robust_variance = (median / MAD_PER_SIGMA).powi(2) * (2 * m) as f64 / dof;
+    (rms_variance.is_finite() && robust_variance.is_finite()).then_some(MeanResidualNoise {
+        rms_variance,
+        robust_variance,
+    })
 }
 
 /// `vᵀ Σ⁻¹ v`, `None` when Σ is not positive definite.
@@ -566,13 +748,34 @@ fn average_frames(frames: &[&TimedFrame], systematic_fraction: f64) -> Option<Av
     if sigma2 <= 0.0 || !sigma2.is_finite() {
         return Some(best_frame());
     }
-    let sigma_mean2 = (sigma2 - s2).max(systematic_fraction * sigma2) + s2 / n as f64;
+    let floor2 = MIN_MEAN_CORNER_SIGMA_PX * MIN_MEAN_CORNER_SIGMA_PX;
+    // (σ² of the corners for the robust adjustment, σ² the least-squares pose's covariance uses)
+    let (sigma_mean2, pose_sigma2) = match mean_residual_noise(frames, &means) {
+        Some(v) => (v.robust_variance.max(floor2), v.rms_variance.max(floor2)),
+        // No per-corner residuals: the scatter split (module docs).
+        None => {
+            let v = (sigma2 - s2).max(systematic_fraction * sigma2) + s2 / n as f64;
+            (v, v)
+        }
+    };
+    // The mean pose is as uncertain as its corners say, plus what the hand's tremor leaves in a
+    // mean of N frames: the frames' own pose scatter over N (it carries their noise too, which
+    // this counts twice; the sum stays an upper bound).
+    let scatter_cov = frames
+        .iter()
+        .map(|f| {
+            let d = left_delta(&mean, &f.board.pose.camera_from_board);
+            d * d.transpose()
+        })
+        .sum::<Matrix6<f64>>()
+        / ((n - 1) * n) as f64;
     let covariance = frames
         .iter()
         .map(|f| f.board.pose.covariance)
         .sum::<Matrix6<f64>>()
         / n as f64
-        * (sigma_mean2 / sigma2);
+        * (pose_sigma2 / sigma2)
+        + scatter_cov;
     Some(AveragedCamera {
         corners: means
             .into_iter()

@@ -429,7 +429,16 @@ fn one_observation_per_hold_matching_the_truth() {
         mean(&sigma_ratio)
     );
     // Scans during motion at the holds' ends were met and left out (the LiDAR NEES below
-    // shows they were not used).
+    // shows they were not used). The default tremor allowance (3 mm) takes the first ~0.1 s of
+    // these slow-starting moves as still, so the straddling scans show with a 1 mm allowance.
+    let tight = HoldConfig {
+        tremor_translation_m: 0.001,
+        ..HoldConfig::default()
+    };
+    for seed in 0..4u64 {
+        let (_, t) = run_tracker(&make_stream(seed, 4, [1.0, 3.0]), tight);
+        straddling += t.stats().scans_straddling_motion;
+    }
     assert!(straddling > 0);
     // 99.99 % points of χ²₆ and χ²₃ per observation, and the means not above 1 by more than the
     // tremor explains.
@@ -440,12 +449,13 @@ fn one_observation_per_hold_matching_the_truth() {
         "camera NEES {camera_nees:?}"
     );
     assert!(mean(&lidar_nees) / 3.0 < 1.5, "lidar NEES {lidar_nees:?}");
-    // Averaging did shrink the corner σ (30+ frames), but not below the systematic floor.
-    assert!(mean(&sigma_ratio) < 0.6);
+    // The corner noise here is independent per frame: averaging 30+ frames shrinks it by ≈ √N
+    // (the residual-based σ sees that), never below the floor.
+    assert!(mean(&sigma_ratio) < 0.4, "{sigma_ratio:?}");
     assert!(
         sigma_ratio
             .iter()
-            .all(|&r| r >= HoldConfig::default().systematic_variance_fraction.sqrt() - 1e-12)
+            .all(|&r| r >= MIN_MEAN_CORNER_SIGMA_PX / SIGMA_PX - 1e-12)
     );
 }
 
@@ -519,8 +529,14 @@ fn averaging_shrinks_only_the_noise_that_changes_between_frames() {
             .collect();
         let refs: Vec<&TimedFrame> = same.iter().collect();
         let avg = average_frames(&refs, floor).unwrap();
-        assert!((avg.sigma_px - SIGMA_PX).abs() < 1e-9, "{}", avg.sigma_px);
-        // Independent per frame: σ²/N plus the systematic floor.
+        // Not shrunk by averaging (√30 would be 0.18×); the median-based scale of 80 residual
+        // components is within ±40 % of the truth at 3σ.
+        assert!(
+            (avg.sigma_px / SIGMA_PX - 1.0).abs() < 0.4,
+            "seed {seed}: {}",
+            avg.sigma_px
+        );
+        // Independent per frame: σ²/N.
         let fresh: Vec<TimedFrame> = (0..30)
             .map(|k| {
                 let c = project_corners(&camera, &pose, &mut rng).unwrap();
@@ -529,9 +545,9 @@ fn averaging_shrinks_only_the_noise_that_changes_between_frames() {
             .collect();
         let refs: Vec<&TimedFrame> = fresh.iter().collect();
         let avg = average_frames(&refs, floor).unwrap();
-        let expected = SIGMA_PX * (floor + 1.0 / 30.0).sqrt();
+        let expected = SIGMA_PX * (1.0f64 / 30.0).sqrt();
         assert!(
-            (avg.sigma_px / expected - 1.0).abs() < 0.15,
+            (avg.sigma_px / expected - 1.0).abs() < 0.4,
             "seed {seed}: σ_mean {} expected ≈ {expected}",
             avg.sigma_px
         );
@@ -542,15 +558,15 @@ fn averaging_shrinks_only_the_noise_that_changes_between_frames() {
 }
 
 /// End to end: the tracker's observations through the closed form and the ML adjustment give
-/// the true extrinsic within the reported covariance. (The ML re-estimates the corner noise at
-/// ≈ 0.4× the observations' σ here: the simulated corner noise is independent per frame, so the
-/// systematic floor of `average_frames` is conservative for it.)
+/// the true extrinsic within the reported covariance, and the ML's re-estimated corner noise
+/// agrees with the observations' σ (the residual-based σ of the averaged corners).
 #[test]
 fn observations_from_streams_solve_to_the_true_extrinsic() {
     use crate::solve::closed_form::closed_form;
     use crate::solve::ml::{MlConfig, solve_ml};
     let camera = PinholeCamera::default_automotive();
     let mut nees = Vec::new();
+    let mut cam_factors = Vec::new();
     for seed in 60..64u64 {
         let stream = make_stream(seed, 8, [1.0, 2.0]);
         let (obs, tracker) = run_tracker(&stream, HoldConfig::default());
@@ -568,6 +584,145 @@ fn observations_from_streams_solve_to_the_true_extrinsic() {
             ml.lidar_noise_factor
         );
         nees.push(n);
+        cam_factors.push(ml.camera_noise_factor);
     }
     assert!(nees.iter().all(|&n| n < 27.9), "{nees:?}");
+    // Within 20 % of the σ the hold reported, on every seed.
+    assert!(
+        cam_factors.iter().all(|f| (0.8..1.25).contains(f)),
+        "{cam_factors:?}"
+    );
+}
+
+/// The averaged corners' σ on real renders (the simulator's lens, noise, blur and per-frame
+/// lighting changes) through the real detector and PnP, against the renderer's exact corners:
+/// the σ the hold reports matches the actual error of the averaged corners, and the hold's pose
+/// is within its covariance of the truth. (The ML adjustment re-estimates the corner noise from
+/// the same kind of residuals, so an honest σ here is what makes its noise factor ≈ 1.)
+#[test]
+fn averaged_corner_sigma_is_honest_on_renders() {
+    use crate::pipeline::camera::CameraStage;
+    use crate::sim::recording::{Settings, camera_model};
+    use crate::sim::render::{Appearance, Scene, render};
+    let board = a3_board();
+    let lens = camera_model(&Settings {
+        size: [640, 400],
+        ..Settings::default()
+    })
+    .unwrap();
+    let stage = CameraStage::new(Box::new(lens.clone()), board.clone(), Default::default());
+    let (mut err_sq, mut err_n, mut sigma_sq, mut holds) = (0.0, 0usize, 0.0, 0usize);
+    let mut abs_err: Vec<f64> = Vec::new();
+    let mut nees = Vec::new();
+    for seed in 0..6u64 {
+        let mut rng = SynthRng::new(900 + seed);
+        let depth = 1.3 + 1.0 * rng.uniform();
+        let tilt = Vector3::new(rng.normal() * 0.3, rng.normal() * 0.3, rng.normal() * 0.1);
+        let [x0, y0, x1, y1] = board.outline();
+        let centre = Vector3::new(0.5 * (x0 + x1), 0.5 * (y0 + y1), 0.0);
+        let rot = nalgebra::UnitQuaternion::from_scaled_axis(tilt);
+        let target = Vector3::new(0.3 * rng.normal(), 0.2 * rng.normal(), depth);
+        let pose = Isometry3::from_parts((target - rot * centre).into(), rot);
+        let mut frames = Vec::new();
+        let mut truth = BTreeMap::new();
+        for k in 0..6u64 {
+            let mut look = Appearance {
+                black_level: 25.0 + 15.0 * rng.uniform(),
+                white_level: 190.0 + 40.0 * rng.uniform(),
+                background_level: 90.0 + 60.0 * rng.uniform(),
+                light_gradient: [0.2 * rng.uniform() - 0.1, 0.2 * rng.uniform() - 0.1],
+                vignetting: 0.15,
+                defocus_sigma_px: 0.6,
+                noise_sigma: 2.0,
+                supersampling: 4,
+                seed: 77 * seed + k,
+                ..Appearance::default()
+            };
+            // The simulator's hands: gripping the outline's left and right edges.
+            let ymid = 0.5 * (y0 + y1);
+            for (x, inward) in [(x0, 0.05), (x1, -0.05)] {
+                let g = lens.project(&(pose * Point3::new(x, ymid, 0.0)).coords);
+                let i = lens.project(&(pose * Point3::new(x + inward, ymid, 0.0)).coords);
+                if let (Some(g), Some(i)) = (g, i) {
+                    let size = ((i - g).norm() * 1.6).max(4.0);
+                    let ang = (i.y - g.y).atan2(i.x - g.x);
+                    look.occluders
+                        .extend(crate::sim::render::hand([g.x, g.y], size, ang, 75.0));
+                }
+            }
+            let r = render(
+                &Scene {
+                    board: &board,
+                    camera_from_board: pose,
+                    lens: &lens,
+                },
+                &look,
+            )
+            .unwrap();
+            for c in &r.corners {
+                if let Some(p) = c.pixel {
+                    truth.insert([c.index[0] as u32, c.index[1] as u32], p);
+                }
+            }
+            let view = r.image.view().unwrap();
+            let d = stage.process(k * FRAME_PERIOD_NS, &view).unwrap();
+            if let Some(b) = d.board {
+                frames.push(TimedFrame {
+                    t_ns: d.host_time_ns,
+                    board: b,
+                });
+            }
+        }
+        if frames.len() < 4 {
+            continue;
+        }
+        let refs: Vec<&TimedFrame> = frames.iter().collect();
+        let avg =
+            average_frames(&refs, HoldConfig::default().systematic_variance_fraction).unwrap();
+        for c in &avg.corners {
+            let e = c.pixel - truth[&c.index];
+            err_sq += e.norm_squared();
+            err_n += 2;
+            abs_err.extend([e.x.abs(), e.y.abs()]);
+        }
+        sigma_sq += avg.sigma_px * avg.sigma_px;
+        holds += 1;
+        {
+            let pts: Vec<Point3<f64>> = avg
+                .corners
+                .iter()
+                .map(|c| board.corner(c.index[0] as usize, c.index[1] as usize))
+                .collect();
+            let px: Vec<Vector2<f64>> = avg.corners.iter().map(|c| c.pixel).collect();
+            let refit = estimate_board_pose(&lens, &pts, &px, PixelNoise::FromResiduals).unwrap();
+            eprintln!(
+                "seed {seed}: frames {} σ frame {:.4} σ mean {:.4} refit σ {:.4}",
+                frames.len(),
+                frames[0].board.pose.sigma_px,
+                avg.sigma_px,
+                refit.sigma_px_estimated
+            );
+        }
+        nees.push(nees6(
+            &left_delta(&pose, &avg.camera_from_board),
+            &avg.covariance,
+        ));
+    }
+    assert!(holds >= 5, "the board was found in only {holds} of 6 holds");
+    let actual_rms = (err_sq / err_n as f64).sqrt();
+    abs_err.sort_unstable_by(f64::total_cmp);
+    // The bulk's scale: median absolute error over the normal's 0.6745.
+    let actual = abs_err[abs_err.len() / 2] / 0.6745;
+    let reported = (sigma_sq / holds as f64).sqrt();
+    let mean_nees = nees.iter().sum::<f64>() / nees.len() as f64;
+    eprintln!(
+        "averaged corners: error vs truth {actual:.4} px (median-based), {actual_rms:.4} px RMS; reported σ {reported:.4} px, ratio {:.2}; pose NEES/6 mean {:.2} ({nees:?})",
+        actual / reported,
+        mean_nees / 6.0
+    );
+    assert!(
+        (0.75..1.33).contains(&(actual / reported)),
+        "actual {actual:.4} px vs reported {reported:.4} px"
+    );
+    assert!(mean_nees / 6.0 < 2.0, "{nees:?}");
 }
