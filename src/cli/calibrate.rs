@@ -139,8 +139,6 @@ pub fn summary(r: &CalibrationReport) -> String {
     let t = &r.targets;
     match &r.outcome {
         SolverOutcome::Solved(sol) => {
-            let c = &sol.covariance;
-            let sd = |i: usize| c[(i, i)].max(0.0).sqrt();
             let tr = sol.camera_from_lidar.translation.vector;
             let (roll, pitch, yaw) = sol.camera_from_lidar.rotation.euler_angles();
             let _ = writeln!(
@@ -154,22 +152,7 @@ pub fn summary(r: &CalibrationReport) -> String {
                 yaw.to_degrees(),
                 sol.observations
             );
-            let _ = writeln!(
-                s,
-                "σ rotation about camera x, y, z: {:.3}, {:.3}, {:.3}° (target {:.3}°)",
-                sd(0).to_degrees(),
-                sd(1).to_degrees(),
-                sd(2).to_degrees(),
-                t.sigma_rotation_rad.to_degrees()
-            );
-            let _ = writeln!(
-                s,
-                "σ translation along camera x, y, z: {:.2}, {:.2}, {:.2} mm (target {:.2} mm)",
-                sd(3) * 1e3,
-                sd(4) * 1e3,
-                sd(5) * 1e3,
-                t.sigma_translation_m * 1e3
-            );
+            sigma_lines(&mut s, &sol.covariance, t);
             let _ = writeln!(
                 s,
                 "residuals: camera {:.3} px RMS, lidar {:.2} mm RMS{}",
@@ -184,6 +167,14 @@ pub fn summary(r: &CalibrationReport) -> String {
             let _ = writeln!(s, "verdict: coverage reached, every axis within target");
         }
         SolverOutcome::Refused(refusal) => {
+            if let Some(sol) = &refusal.solution {
+                let _ = writeln!(
+                    s,
+                    "solved from {} observations (not written):",
+                    sol.observations
+                );
+                sigma_lines(&mut s, &sol.covariance, t);
+            }
             let _ = writeln!(s, "verdict: no result: {}", refusal.reason);
             for w in &refusal.weak {
                 if w.sigma_over_target.is_finite() {
@@ -206,4 +197,25 @@ pub fn summary(r: &CalibrationReport) -> String {
         }
     }
     s
+}
+
+/// The σ lines of a covariance against the targets, in degrees and millimetres.
+fn sigma_lines(s: &mut String, c: &nalgebra::Matrix6<f64>, t: &crate::solve::Targets) {
+    let sd = |i: usize| c[(i, i)].max(0.0).sqrt();
+    let _ = writeln!(
+        s,
+        "σ rotation about camera x, y, z: {:.3}, {:.3}, {:.3}° (target {:.3}°)",
+        sd(0).to_degrees(),
+        sd(1).to_degrees(),
+        sd(2).to_degrees(),
+        t.sigma_rotation_rad.to_degrees()
+    );
+    let _ = writeln!(
+        s,
+        "σ translation along camera x, y, z: {:.2}, {:.2}, {:.2} mm (target {:.2} mm)",
+        sd(3) * 1e3,
+        sd(4) * 1e3,
+        sd(5) * 1e3,
+        t.sigma_translation_m * 1e3
+    );
 }

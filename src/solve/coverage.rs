@@ -35,7 +35,8 @@ pub struct CoverageConfig {
     pub duplicate_distance_m: f64,
     /// Fewest LiDAR returns on the board.
     pub min_lidar_points: usize,
-    /// Largest RMS reprojection error of the PnP pose, in units of the corner σ.
+    /// Largest reprojection error of the PnP pose (robust σ per coordinate, from the median), in
+    /// units of the corner σ.
     pub max_reprojection_rms_sigmas: f64,
     /// Largest RMS of the LiDAR plane fit, in units of the range σ.
     pub max_plane_rms_sigmas: f64,
@@ -95,7 +96,7 @@ pub enum QuarantineReason {
         relative_gain: f64,
     },
     /// The corners do not fit the board pose within the pixel noise.
-    #[error("corner reprojection RMS is {rms_sigmas:.1} σ")]
+    #[error("corner reprojection error is {rms_sigmas:.1} σ (median-based)")]
     PixelsInconsistent {
         /// RMS reprojection error in units of the corner σ.
         rms_sigmas: f64,
@@ -545,17 +546,27 @@ pub fn validate(board: &Board, o: &Observation) -> Result<(), QuarantineReason> 
     Ok(())
 }
 
-/// RMS reprojection error of the corners under the observation's own board pose, pixels.
+/// Median of χ²₂: a corner's squared residual norm is σ²·χ²₂ for σ per coordinate.
+const MEDIAN_CHI2_2DOF: f64 = 1.386;
+
+/// Reprojection error of the corners under the observation's own board pose, as a robust σ per
+/// coordinate in pixels (from the median squared residual norm). The check it feeds is for an
+/// observation whose corners do not fit its pose or its σ at all (a mislabelled grid, a σ that
+/// is not the corners'); a few corners near a finger, tenths of a pixel off, are the robust
+/// adjustment's to down-weight and would otherwise dominate an RMS.
 fn reprojection_rms_px(camera: &dyn Projection, board: &Board, o: &Observation) -> f64 {
-    let (sum, n) = o.corners.iter().fold((0.0, 0usize), |(s, n), c| {
-        match corner_in_board(board, c.index)
-            .and_then(|x| corner_residual(camera, &o.camera_from_board, &x, &c.pixel))
-        {
-            Some((r, _)) => (s + r.norm_squared(), n + 2),
-            None => (s, n),
-        }
-    });
-    (sum / n.max(1) as f64).sqrt()
+    let mut sq: Vec<f64> = o
+        .corners
+        .iter()
+        .filter_map(|c| {
+            corner_in_board(board, c.index)
+                .and_then(|x| corner_residual(camera, &o.camera_from_board, &x, &c.pixel))
+                .map(|(r, _)| r.norm_squared())
+        })
+        .collect();
+    sq.sort_unstable_by(f64::total_cmp);
+    sq.get(sq.len() / 2)
+        .map_or(f64::INFINITY, |m| (m / MEDIAN_CHI2_2DOF).sqrt())
 }
 
 /// The Schur-complemented information of one observation about the extrinsic, at the
