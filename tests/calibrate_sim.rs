@@ -217,6 +217,7 @@ fn degenerate_recording_is_refused_naming_the_weak_axes() {
     };
     simulate_into(tmp.path(), &s, META_64);
     let (code, out, err) = calibrate_bin(tmp.path(), "ml");
+    eprintln!("{out}");
     assert_eq!(code, 2, "stdout:\n{out}\nstderr:\n{err}");
     assert!(!tmp.path().join("out/extrinsic.json").exists());
     assert!(out.contains("weak:"), "{out}");
@@ -243,6 +244,7 @@ fn board_at_the_wrong_scale_is_refused_with_the_scale_reason() {
     assert_ne!(text, wrong, "board.toml square_m not found:\n{text}");
     std::fs::write(&path, wrong).unwrap();
     let (code, out, err) = calibrate_bin(tmp.path(), "ml");
+    eprintln!("{out}");
     assert_eq!(code, 2, "stdout:\n{out}\nstderr:\n{err}");
     assert!(out.contains("scale"), "{out}");
     assert!(!tmp.path().join("out/extrinsic.json").exists());

@@ -23,6 +23,11 @@ pub struct Args {
     /// Board holds per recording; without it, tables for 10 and 30 holds.
     #[arg(long)]
     pub holds: Option<usize>,
+    /// Instead of synthetic observations: simulate this many whole recordings (640×400 pinhole
+    /// at 5 fps, 128 beams, 0.6 s of scans per hold, `--holds` holds, default 12) and run the
+    /// pipeline on each, ML and the plane baseline on the same observations.
+    #[arg(long)]
+    pub recordings: Option<u64>,
 }
 
 /// First seed of the trials (the library report uses the same, so the tables agree).
@@ -34,6 +39,9 @@ const MIN_HOLDS: usize = 3;
 /// Runs the benchmark.
 pub fn run(args: &Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.seeds > 0, "--seeds must be at least 1");
+    if let Some(n) = args.recordings {
+        return run_recordings(n, args.holds.unwrap_or(12));
+    }
     let camera = PinholeCamera::default_automotive();
     let started = Instant::now();
     match args.holds {
@@ -71,6 +79,125 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     println!(
         "total wall time {:.1} s (simulation, closed form, bound and both solves)",
         started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// χ²₆ at 99.9 %.
+const NEES_6DOF_999: f64 = 22.46;
+
+/// `--recordings`: whole simulated recordings through the pipeline, against their truth.
+fn run_recordings(count: u64, holds: usize) -> anyhow::Result<()> {
+    use crate::geometry::left_delta;
+    use crate::pipeline::solver::SolverStage;
+    use crate::pipeline::{CalibrateOptions, SolveMode, SolverOutcome, calibrate};
+    use crate::sim::recording::{Settings, simulate};
+    let board = crate::board::Board::from_toml_str(
+        include_str!("../../config/boards/a3_9x6_40mm.toml"),
+        "config/boards/a3_9x6_40mm.toml",
+    )
+    .context("reading the default board")?;
+    let meta = include_str!("../../config/ouster/os1-128_v2.4.0_1024x10.json");
+    let root = std::env::temp_dir().join(format!("planecal-bench-rec-{}", std::process::id()));
+    println!(
+        "{count} recordings, {holds} holds, 640x400 pinhole 5 fps, 128 beams, 0.6 s of scans per hold (in {})",
+        root.display()
+    );
+    println!(
+        "seed   holds obs acc  verdict    ML err/σ rot x,y,z tr x,y,z              NEES   ML/plane err (target units)"
+    );
+    let (mut solved, mut nees_sum, mut nees_over, mut ml_sq, mut plane_sq) = (0, 0.0, 0, 0.0, 0.0);
+    let mut calibrate_s = 0.0;
+    for k in 0..count {
+        let seed = FIRST_SEED + k;
+        let dir = root.join(format!("seed{seed}"));
+        let settings = Settings {
+            seed,
+            holds,
+            fps: 5.0,
+            size: [640, 400],
+            lidar_window_s: Some(0.6),
+            ..Settings::default()
+        };
+        let sim = simulate(&settings, meta, "os1-128", &board, &dir)
+            .with_context(|| format!("simulating seed {seed}"))?;
+        let started = Instant::now();
+        let report = calibrate(&dir, &CalibrateOptions::default())
+            .with_context(|| format!("calibrating {}", dir.display()))?;
+        calibrate_s += started.elapsed().as_secs_f64();
+        let camera = crate::camera::intrinsics::load_intrinsics(&dir.join("camera.yaml"))
+            .context("reading the simulated intrinsics")?
+            .model;
+        let scale = report.targets.scale();
+        let mut errs = [f64::NAN; 2];
+        for (slot, mode) in [SolveMode::Ml, SolveMode::Plane].into_iter().enumerate() {
+            let mut stage = SolverStage::new(
+                Box::new(camera.clone()),
+                board.clone(),
+                mode,
+                crate::solve::coverage::CoverageConfig::default(),
+            );
+            for o in report.observations.iter().cloned() {
+                stage.push(o);
+            }
+            let sol = match stage.finish() {
+                SolverOutcome::Solved(s) => Some(s),
+                SolverOutcome::Refused(r) => r.solution,
+            };
+            if let (Some(sol), Some(e)) = (sol, errs.get_mut(slot)) {
+                *e = left_delta(&sim.camera_from_lidar, &sol.camera_from_lidar)
+                    .component_mul(&scale)
+                    .norm();
+            }
+        }
+        let (verdict, detail, nees) = match &report.outcome {
+            SolverOutcome::Solved(sol) => {
+                let e = left_delta(&sim.camera_from_lidar, &sol.camera_from_lidar);
+                let nees = sol
+                    .covariance
+                    .try_inverse()
+                    .map_or(f64::NAN, |info| e.dot(&(info * e)));
+                let z: Vec<String> = (0..6)
+                    .map(|i| {
+                        let sd = sol
+                            .covariance
+                            .get((i, i))
+                            .copied()
+                            .unwrap_or(f64::NAN)
+                            .sqrt();
+                        format!("{:+.1}", e.get(i).copied().unwrap_or(f64::NAN) / sd)
+                    })
+                    .collect();
+                ("solved", z.join(" "), nees)
+            }
+            SolverOutcome::Refused(_) => ("refused", String::new(), f64::NAN),
+        };
+        if nees.is_finite() {
+            solved += 1;
+            nees_sum += nees;
+            nees_over += usize::from(nees > NEES_6DOF_999);
+            if errs.iter().all(|e| e.is_finite()) {
+                ml_sq += errs[0] * errs[0];
+                plane_sq += errs[1] * errs[1];
+            }
+        }
+        println!(
+            "{seed}  {:>5} {:>3} {:>3}  {verdict:<9}  {detail:<38} {nees:>6.2}  {:.2} / {:.2}",
+            report.holds.holds,
+            report.observations.len(),
+            report.accepted,
+            errs[0],
+            errs[1]
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    let _ = std::fs::remove_dir(&root);
+    println!(
+        "solved {solved}/{count}; mean NEES {:.2} (6 expected), {nees_over} above the 99.9 % point; RMS error ML {:.2} vs plane {:.2} target units (solved seeds); pipeline {:.2} s per recording",
+        nees_sum / f64::from(u32::try_from(solved.max(1)).unwrap_or(u32::MAX)),
+        (ml_sq / solved.max(1) as f64).sqrt(),
+        (plane_sq / solved.max(1) as f64).sqrt(),
+        calibrate_s / count.max(1) as f64
     );
     Ok(())
 }

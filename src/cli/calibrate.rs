@@ -6,7 +6,7 @@
 
 use crate::output::extrinsic::{WriteOutcome, WritePolicy, write_extrinsic};
 use crate::pipeline::{CalibrateOptions, CalibrationReport, SolveMode, SolverOutcome, calibrate};
-use crate::solve::coverage::Decision;
+use crate::solve::coverage::{Decision, QuarantineReason};
 use anyhow::Context;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -18,6 +18,9 @@ use std::process::ExitCode;
 pub const EXIT_NOT_REACHED: u8 = 2;
 /// Exit code for input errors.
 pub const EXIT_INPUT_ERROR: u8 = 1;
+
+/// Board-scale quarantines from which the summary names the print scale as the likely cause.
+const SCALE_QUARANTINES_FOR_VERDICT: usize = 3;
 
 /// Arguments of `planecal calibrate`.
 #[derive(Debug, clap::Args)]
@@ -127,14 +130,40 @@ pub fn summary(r: &CalibrationReport) -> String {
         r.accepted,
         r.quarantined.len()
     );
-    let mut reasons: BTreeMap<String, usize> = BTreeMap::new();
+    // Grouped by kind (the figures differ per observation): count, and the first as example.
+    let mut reasons: BTreeMap<&'static str, (usize, String)> = BTreeMap::new();
+    let mut scale_ratios: Vec<f64> = Vec::new();
     for (_, d) in &r.decisions {
         if let Decision::Quarantined(q) = d {
-            *reasons.entry(q.to_string()).or_default() += 1;
+            if let QuarantineReason::BoardScale { ratio } = q {
+                scale_ratios.push(*ratio);
+            }
+            let e = reasons
+                .entry(reason_kind(q))
+                .or_insert_with(|| (0, q.to_string()));
+            e.0 += 1;
         }
     }
-    for (reason, n) in reasons {
-        let _ = writeln!(s, "  quarantined ×{n}: {reason}");
+    for (kind, (n, example)) in &reasons {
+        if *n == 1 {
+            let _ = writeln!(s, "  quarantined 1 ({kind}): {example}");
+        } else {
+            let _ = writeln!(s, "  quarantined {n} ({kind}), e.g. {example}");
+        }
+    }
+    // A wrong print scale shows as many scale quarantines before the set check can run: say so
+    // first, since more poses will not help.
+    if scale_ratios.len() >= SCALE_QUARANTINES_FOR_VERDICT {
+        let lo = scale_ratios.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = scale_ratios
+            .iter()
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max);
+        let _ = writeln!(
+            s,
+            "likely cause: {} observations put the board at another distance than the LiDAR (camera/LiDAR {lo:.3}–{hi:.3}): check that board.toml's square_m is the printed square size",
+            scale_ratios.len()
+        );
     }
     let t = &r.targets;
     match &r.outcome {
@@ -176,7 +205,14 @@ pub fn summary(r: &CalibrationReport) -> String {
                 sigma_lines(&mut s, &sol.covariance, t);
             }
             let _ = writeln!(s, "verdict: no result: {}", refusal.reason);
+            // Several weak directions can be dominated by the same axis: name each axis once,
+            // with its weakest direction (the list is weakest first).
+            let mut named = Vec::new();
             for w in &refusal.weak {
+                if named.contains(&w.axis) {
+                    continue;
+                }
+                named.push(w.axis);
                 if w.sigma_over_target.is_finite() {
                     let _ = writeln!(
                         s,
@@ -218,4 +254,18 @@ fn sigma_lines(s: &mut String, c: &nalgebra::Matrix6<f64>, t: &crate::solve::Tar
         sd(5) * 1e3,
         t.sigma_translation_m * 1e3
     );
+}
+
+/// A short name for the kind of a quarantine reason.
+fn reason_kind(q: &QuarantineReason) -> &'static str {
+    match q {
+        QuarantineReason::InvalidData(_) => "invalid data",
+        QuarantineReason::TooFewPoints { .. } => "too few LiDAR points",
+        QuarantineReason::NearDuplicate { .. } => "near duplicate",
+        QuarantineReason::NoInformation { .. } => "adds too little",
+        QuarantineReason::PixelsInconsistent { .. } => "corners inconsistent",
+        QuarantineReason::RangesInconsistent { .. } => "LiDAR plane inconsistent",
+        QuarantineReason::PlaneMismatch { .. } => "camera/LiDAR mismatch",
+        QuarantineReason::BoardScale { .. } => "board scale",
+    }
 }

@@ -266,9 +266,16 @@ fn covariance_weak(covariance: &Matrix6<f64>, targets: &Targets) -> Vec<WeakDire
     }
 }
 
-/// "rotation about camera z (optical axis) (σ 3.2× target), …".
+/// "rotation about camera z (optical axis) (σ 3.2× target), …": each axis once, with its
+/// weakest direction (several weak directions can be dominated by the same axis).
 pub fn describe(weak: &[WeakDirection]) -> String {
+    let mut seen = Vec::new();
     weak.iter()
+        .filter(|w| {
+            let new = !seen.contains(&w.axis);
+            seen.push(w.axis);
+            new
+        })
         .map(|w| {
             if w.sigma_over_target.is_finite() {
                 format!("{} (σ {:.1}× target)", w.axis.name(), w.sigma_over_target)
