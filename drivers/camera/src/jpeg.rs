@@ -17,6 +17,13 @@ use zune_jpeg::zune_core::options::DecoderOptions;
 /// above any automotive camera; stops a corrupt header from asking for gigabytes.
 pub const MAX_JPEG_DIMENSION_PX: usize = 16_384;
 
+/// Most pixels one byte of a JPEG can decode to. Every 8×8 block of the full-resolution component
+/// costs at least one Huffman-coded bit (its DC category; Huffman codes are 1–16 bits, and
+/// zune-jpeg decodes no arithmetic-coded JPEG), so `n` bytes hold at most `8n` blocks = `512n`
+/// pixels. A header declaring more is corrupt: refusing it before decoding stops a 100-byte file
+/// from costing gigabytes and tens of seconds (a declared 16384×16384 grey took 27 s).
+pub const MAX_JPEG_PIXELS_PER_BYTE: usize = 8 * 64;
+
 /// Why a JPEG could not be decoded.
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
 pub enum JpegError {
@@ -41,6 +48,19 @@ pub enum JpegError {
     #[error("JPEG has no end-of-image marker: truncated ({len} bytes)")]
     Truncated {
         /// Bytes present.
+        len: usize,
+    },
+    /// The header declares more pixels than the file's bytes can encode (see
+    /// [`MAX_JPEG_PIXELS_PER_BYTE`]): a corrupt or hostile header.
+    #[error(
+        "JPEG header declares {width}x{height}, more than its {len} bytes can encode (at most {MAX_JPEG_PIXELS_PER_BYTE} pixels per byte)"
+    )]
+    SizeExceedsData {
+        /// Declared width.
+        width: usize,
+        /// Declared height.
+        height: usize,
+        /// Bytes of the file.
         len: usize,
     },
     /// The output buffer is not the size the decoded image needs.
@@ -158,13 +178,30 @@ pub fn ends_with_eoi(data: &[u8]) -> bool {
 }
 
 /// The decoded size of a JPEG (width, height) from its header.
+/// Also refuses a size the data cannot encode ([`JpegError::SizeExceedsData`]), so a caller may
+/// allocate for the size it returns.
 pub fn jpeg_dimensions(data: &[u8]) -> Result<(usize, usize), JpegError> {
+    let len = data.len();
     let data = with_default_huffman_tables(data);
     let mut dec = JpegDecoder::new_with_options(ZCursor::new(&*data), options(ColorSpace::Luma));
     dec.decode_headers()
         .map_err(|e| JpegError::Decode(format!("{e:?}")))?;
-    dec.dimensions()
-        .ok_or_else(|| JpegError::Decode("no frame header".into()))
+    checked_dimensions(&dec, len)
+}
+
+/// The decoder's (width, height) after its headers, refused when more than `len` bytes of JPEG
+/// can encode.
+fn checked_dimensions(
+    dec: &JpegDecoder<ZCursor<&[u8]>>,
+    len: usize,
+) -> Result<(usize, usize), JpegError> {
+    let (width, height) = dec
+        .dimensions()
+        .ok_or_else(|| JpegError::Decode("no frame header".into()))?;
+    if width.saturating_mul(height) > len.saturating_mul(MAX_JPEG_PIXELS_PER_BYTE) {
+        return Err(JpegError::SizeExceedsData { width, height, len });
+    }
+    Ok((width, height))
 }
 
 /// Strict mode: a truncated or corrupt entropy-coded segment is an error. By default zune-jpeg
@@ -189,13 +226,12 @@ fn decode_into(
     if !ends_with_eoi(data) {
         return Err(JpegError::Truncated { len: data.len() });
     }
+    let len = data.len();
     let data = with_default_huffman_tables(data);
     let mut dec = JpegDecoder::new_with_options(ZCursor::new(&*data), options(colorspace));
     dec.decode_headers()
         .map_err(|e| JpegError::Decode(format!("{e:?}")))?;
-    let (width, height) = dec
-        .dimensions()
-        .ok_or_else(|| JpegError::Decode("no frame header".into()))?;
+    let (width, height) = checked_dimensions(&dec, len)?;
     if let Some((expected_width, expected_height)) = expected
         && (width, height) != (expected_width, expected_height)
     {
@@ -376,6 +412,57 @@ mod tests {
     use super::*;
     use crate::test_support::{encode_test_jpeg, shared_data, strip_dht};
     use proptest::prelude::*;
+
+    /// The fuzzer's (`drivers/camera/fuzz`, target `still`) slow input, minimised: 100 bytes
+    /// declaring a 16384×16384 grey baseline JPEG with 4 bytes of scan data. It decoded for 27 s
+    /// (under ASan) into a 268 MB buffer, and 1 GB for the colour path, before failing.
+    fn huge_header_tiny_jpeg() -> Vec<u8> {
+        [
+            b"\xff\xd8\xff\xdb\x00\x43\x00".as_slice(),
+            &[1u8; 64],
+            b"\xff\xc0\x00\x0b\x08\x40\x00\x40\x00\x01\x01\x11\x00",
+            b"\xff\xda\x00\x08\x01\x01\x00\x00\x3f\x00\x00\x00\x00\x00\xff\xd9",
+        ]
+        .concat()
+    }
+
+    #[test]
+    fn a_header_declaring_more_pixels_than_the_data_can_encode_is_refused_before_decoding() {
+        let data = huge_header_tiny_jpeg();
+        let refused = || JpegError::SizeExceedsData {
+            width: 16_384,
+            height: 16_384,
+            len: data.len(),
+        };
+        assert_eq!(jpeg_dimensions(&data), Err(refused()));
+        assert_eq!(decode_grey(&data).map(|_| ()), Err(refused()));
+        assert_eq!(decode_rgb(&data).map(|_| ()), Err(refused()));
+        assert_eq!(decode_grey_rgb(&data).map(|_| ()), Err(refused()));
+        let mut grey = vec![0u8; 16_384 * 16_384];
+        assert_eq!(
+            decode_grey_into(&data, 16_384, 16_384, &mut grey),
+            Err(refused())
+        );
+    }
+
+    #[test]
+    fn the_data_bound_keeps_real_and_low_entropy_frames() {
+        // Real photographs are more than an order of magnitude inside the bound (left01: 11
+        // pixels per byte).
+        for name in ["left01.jpg", "board.jpg"] {
+            let path = shared_data().join("checkerboards/opencv").join(name);
+            let data = std::fs::read(&path).unwrap();
+            let (w, h, grey) = decode_grey(&data).unwrap();
+            assert_eq!(grey.len(), w * h);
+            assert!(w * h * 10 < data.len() * MAX_JPEG_PIXELS_PER_BYTE, "{name}");
+        }
+        // A two-level pattern of large squares (about the least data a camera JPEG has) at a
+        // full-HD size decodes.
+        let data = encode_test_jpeg(1920, 1080, false);
+        let (w, h, _) = decode_grey(&data).unwrap();
+        assert_eq!((w, h), (1920, 1080));
+        assert!(w * h <= data.len() * MAX_JPEG_PIXELS_PER_BYTE);
+    }
 
     /// The Huffman tables (class/id byte → bits + values) of every DHT segment in a JPEG header.
     fn dht_tables(data: &[u8]) -> Vec<(u8, Vec<u8>)> {
