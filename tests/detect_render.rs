@@ -98,6 +98,10 @@ fn check_labels(r: &Rendered, d: &Detection, tol_px: f64, seed: u64) -> Vec<f64>
         .collect()
 }
 
+/// Largest error of any returned corner near an occluder or the image border, pixels: twice the
+/// noisy-image RMS target, far below the bias (up to 4 px) of a window a finger reaches into.
+const OCCLUDED_CORNER_TOL_PX: f64 = 0.3;
+
 fn rms(e: &[f64]) -> f64 {
     (e.iter().map(|x| x * x).sum::<f64>() / e.len().max(1) as f64).sqrt()
 }
@@ -112,9 +116,11 @@ struct Case {
 
 /// Renders `n` random scenes; returns (found count, all corner errors of clean corners).
 fn sweep(case: &Case, seeds: std::ops::Range<u64>, hands: bool) -> (usize, usize, Vec<f64>) {
-    // A wrong label is at least one square (tens of pixels) off; a finger touching a corner's
-    // refinement window biases it by up to a pixel or two, which is not a labelling error.
-    let label_tol_px = if hands { 5.0 } else { 1.0 };
+    // A wrong label is at least one square (tens of pixels) off. A finger inside a corner's
+    // refinement window would bias it by up to a few pixels; the detector shrinks such a window or
+    // drops the corner, so every corner it returns, next to a hand or not, is held to
+    // OCCLUDED_CORNER_TOL_PX.
+    let label_tol_px = if hands { OCCLUDED_CORNER_TOL_PX } else { 1.0 };
     let board = a3();
     let mut found = 0;
     let mut total = 0;
@@ -272,9 +278,15 @@ fn occluded_corners_are_never_mislabelled() {
             motion: 0.0,
             clutter: 15,
         };
-        let (found, total, _) = sweep(&case, 400..430, true);
-        eprintln!("hands: found {found}/{total} (labels all checked)");
-        assert!(found > 0, "no occluded board found at all");
+        let (found, total, errors) = sweep(&case, 400..460, true);
+        let r = rms(&errors);
+        eprintln!(
+            "hands: found {found}/{total}, every corner within {OCCLUDED_CORNER_TOL_PX} px, \
+             RMS {r:.4} px over {} corners clear of the hand",
+            errors.len()
+        );
+        assert!(found * 2 >= total, "found {found}/{total} occluded boards");
+        assert!(r <= 0.15, "corner RMS {r:.4} px away from the hand");
     }
     // Boards pushed half out of the image.
     let board = a3();
@@ -302,7 +314,7 @@ fn occluded_corners_are_never_mislabelled() {
         if let Some(d) =
             detect(&r.image.view().unwrap(), &board, &DetectorConfig::default()).unwrap()
         {
-            check_labels(&r, &d, 5.0, seed);
+            check_labels(&r, &d, OCCLUDED_CORNER_TOL_PX, seed);
             found += 1;
         }
     }

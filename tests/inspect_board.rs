@@ -181,6 +181,51 @@ fn opencv_samples_found_and_fit_no_worse_than_opencv() {
     check_image("opencv/board.jpg", &camera, &board_path, &board);
 }
 
+/// left05 sees the board strongly foreshortened: at its far corner the ChESS peaks sit 1.5–2 px off
+/// the junctions. Every one of the 54 corners must be found, each at OpenCV's position for its
+/// index to the tolerance of the label check above.
+#[test]
+fn left05_foreshortened_corner_all_54_found() {
+    let dir = tempfile::tempdir().unwrap();
+    let board_path = write_board(
+        dir.path(),
+        "board.toml",
+        "[board]\npattern = \"checkerboard\"\ninner_corners = [9, 6]\nsquare_m = 0.025\n",
+    );
+    let board = Board::from_file(&board_path).unwrap();
+    let camera = data().join("opencv/left_intrinsics.yml");
+    let name = "opencv/left05.jpg";
+    let (ok, json, stderr) = inspect(&data().join(name), &camera, &board_path);
+    assert!(ok, "{name}: inspect failed: {stderr}");
+    let r = reference(name);
+    let corners = json["corners"].as_array().unwrap();
+    let indices = json["indices"].as_array().unwrap();
+    assert_eq!(corners.len(), 54, "{name}: {} corners", corners.len());
+    let [nc, nr] = board.inner_corners;
+    let worst = [false, true]
+        .iter()
+        .map(|&turned| {
+            corners
+                .iter()
+                .zip(indices)
+                .map(|(p, i)| {
+                    let (mut c, mut rr) = (
+                        i[0].as_u64().unwrap() as usize,
+                        i[1].as_u64().unwrap() as usize,
+                    );
+                    if turned {
+                        (c, rr) = (nc - 1 - c, nr - 1 - rr);
+                    }
+                    let o = r.corners[rr * nc + c];
+                    (p[0].as_f64().unwrap() - o[0]).hypot(p[1].as_f64().unwrap() - o[1])
+                })
+                .fold(0.0f64, f64::max)
+        })
+        .fold(f64::INFINITY, f64::min);
+    eprintln!("{name}: 54 corners, worst distance to OpenCV's {worst:.3} px");
+    assert!(worst < 0.5, "{name}: a corner {worst:.2} px from OpenCV's");
+}
+
 #[test]
 fn acfr_fisheye_found_and_fit_no_worse_than_opencv() {
     let dir = tempfile::tempdir().unwrap();

@@ -26,6 +26,12 @@ const MAX_SUPERSAMPLING: u32 = 64;
 /// A pixel whose centre lies within this distance of an image-space edge (clutter, occluder) is
 /// supersampled; half the pixel diagonal plus a little.
 const MIXED_PIXEL_DISTANCE_PX: f64 = 0.75;
+/// Side of the blocks on which the board-plane map is sampled first, pixels.
+const BLOCK_PX: usize = 8;
+/// A block counts as inside one board region when its corners are inside it by at least this
+/// fraction of the block's extent on the plane: the map is smooth, so over a block it departs from
+/// the bilinear interpolation of its corners by orders of magnitude less.
+const UNIFORM_MARGIN_FRAC: f64 = 0.1;
 
 /// Why an image could not be rendered.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -138,12 +144,37 @@ pub struct ClutterRect {
 }
 
 impl ClutterRect {
+    fn prepared(&self) -> PreparedRect {
+        let (s, c) = self.angle_rad.sin_cos();
+        let e = self.half_size[0].hypot(self.half_size[1]);
+        PreparedRect {
+            rect: *self,
+            cos: c,
+            sin: s,
+            lo: [self.centre[0] - e, self.centre[1] - e],
+            hi: [self.centre[0] + e, self.centre[1] + e],
+        }
+    }
+}
+
+/// A clutter rectangle with its rotation's sine and cosine and its bounding box, computed once.
+#[derive(Debug, Clone, Copy)]
+struct PreparedRect {
+    rect: ClutterRect,
+    cos: f64,
+    sin: f64,
+    lo: [f64; 2],
+    hi: [f64; 2],
+}
+
+impl PreparedRect {
     fn signed_distance(&self, u: f64, v: f64) -> f64 {
-        let (c, s) = (self.angle_rad.cos(), self.angle_rad.sin());
-        let (du, dv) = (u - self.centre[0], v - self.centre[1]);
+        let (c, s) = (self.cos, self.sin);
+        let r = &self.rect;
+        let (du, dv) = (u - r.centre[0], v - r.centre[1]);
         let (x, y) = (c * du + s * dv, -s * du + c * dv);
-        let qx = x.abs() - self.half_size[0];
-        let qy = y.abs() - self.half_size[1];
+        let qx = x.abs() - r.half_size[0];
+        let qy = y.abs() - r.half_size[1];
         let outside = (qx.max(0.0).powi(2) + qy.max(0.0).powi(2)).sqrt();
         outside + qx.max(qy).min(0.0)
     }
@@ -293,57 +324,113 @@ pub fn render(scene: &Scene<'_>, look: &Appearance) -> Result<Rendered, RenderEr
         return Err(RenderError::Parameter("motion_blur_px / light_gradient"));
     }
     let (w, h) = (w as usize, h as usize);
-    let lattice = plane_lattice(scene, w, h);
     let shader = Shader::new(scene.board, look, w, h);
     let mut img = vec![0.0f64; w * h];
-    let s = look.supersampling as usize;
-    let inv_s = 1.0 / s as f64;
-    for v in 0..h {
-        for u in 0..w {
-            let q = [
-                lattice_at(&lattice, w, u, v),
-                lattice_at(&lattice, w, u + 1, v),
-                lattice_at(&lattice, w, u, v + 1),
-                lattice_at(&lattice, w, u + 1, v + 1),
+    // The plane map is first evaluated at the corners of BLOCK_PX-pixel blocks; a block whose
+    // corners all fall well inside one convex board region (a square, a strip of the margin, one
+    // side outside the outline) or all miss the plane lies wholly in that region, and its pixels
+    // need no exact map. Only the other blocks — those an edge of the board crosses — get the exact
+    // map at every pixel corner. The result is the same image, with the map evaluated on a small
+    // fraction of the pixel corners.
+    let coarse_u: Vec<usize> = (0..w.div_ceil(BLOCK_PX))
+        .map(|k| k * BLOCK_PX)
+        .chain(std::iter::once(w))
+        .collect();
+    let coarse_v: Vec<usize> = (0..h.div_ceil(BLOCK_PX))
+        .map(|k| k * BLOCK_PX)
+        .chain(std::iter::once(h))
+        .collect();
+    let cw = coarse_u.len();
+    let coarse: Vec<PlaneSample> = coarse_v
+        .iter()
+        .flat_map(|&v| coarse_u.iter().map(move |&u| (u, v)))
+        .map(|(u, v)| plane_sample(scene, u as f64 - 0.5, v as f64 - 0.5))
+        .collect();
+    let mut lattice: Vec<PlaneSample> = Vec::with_capacity((BLOCK_PX + 1) * (BLOCK_PX + 1));
+    for (bj, vv) in coarse_v.windows(2).enumerate() {
+        let &[v0, v1] = vv else { continue };
+        for (bi, uu) in coarse_u.windows(2).enumerate() {
+            let &[u0, u1] = uu else { continue };
+            let at = |i: usize, j: usize| coarse.get(j * cw + i).copied().unwrap_or(NO_PLANE);
+            let block = [
+                at(bi, bj),
+                at(bi + 1, bj),
+                at(bi, bj + 1),
+                at(bi + 1, bj + 1),
             ];
-            let (uc, vc) = (u as f64, v as f64);
-            let pix = v * w + u;
-            let all_on = q.iter().all(|p| p.ok);
-            let none_on = q.iter().all(|p| !p.ok);
-            let near = shader.near.get(pix).copied().unwrap_or(true);
-            // A pixel whose four corners all miss the plane (board behind the camera, sky) is
-            // background; one with some on and some off straddles the horizon.
-            let mixed = (!all_on && !none_on) || (all_on && !same_region(&shader, &q)) || near;
-            let value = if !mixed && none_on {
-                shader.shade_centre(pix, None)
-            } else if !mixed {
-                // All four pixel corners in one region: the value at the centre is the pixel's.
-                let (x, y) = (
-                    0.25 * (q[0].x + q[1].x + q[2].x + q[3].x),
-                    0.25 * (q[0].y + q[1].y + q[2].y + q[3].y),
-                );
-                shader.shade_centre(pix, Some((x, y)))
-            } else {
-                let mut acc = 0.0;
-                for sj in 0..s {
-                    let fy = (sj as f64 + 0.5) * inv_s;
-                    for si in 0..s {
-                        let fx = (si as f64 + 0.5) * inv_s;
-                        let plane = if all_on {
-                            Some(bilinear(&q, fx, fy))
-                        } else if none_on {
-                            None
-                        } else {
-                            // Near the horizon or the lens's domain edge: the sample's own ray.
-                            sample_plane(scene, uc - 0.5 + fx, vc - 0.5 + fy)
-                        };
-                        acc += shader.shade(pix, uc - 0.5 + fx, vc - 0.5 + fy, plane);
+            let uniform = shader.uniform_block(&block);
+            let bw = u1 - u0;
+            if uniform.is_none() {
+                lattice.clear();
+                for v in v0..=v1 {
+                    for u in u0..=u1 {
+                        lattice.push(plane_sample(scene, u as f64 - 0.5, v as f64 - 0.5));
                     }
                 }
-                acc * inv_s * inv_s
-            };
-            if let Some(px) = img.get_mut(v * w + u) {
-                *px = value * shader.gain(uc, vc);
+            }
+            let (bwf, bhf) = ((u1 - u0) as f64, (v1 - v0) as f64);
+            // The value of a uniform block's pixels that nothing in image space touches.
+            let block_value = uniform.map(|r| match r {
+                Some(Region::Square(i, j)) => Some(if Board::square_is_black(i, j) {
+                    look.black_level
+                } else {
+                    look.white_level
+                }),
+                Some(Region::Margin) => Some(look.white_level),
+                Some(Region::Off) | None => None,
+            });
+            for v in v0..v1 {
+                for u in u0..u1 {
+                    let pix = v * w + u;
+                    let near = shader.near.get(pix).copied().unwrap_or(true);
+                    let value = match block_value {
+                        Some(board) if near => shade_uniform_mixed(&shader, look, pix, u, v, board),
+                        Some(board) => {
+                            let occ = shader.occluder.get(pix).copied().unwrap_or(f64::NAN);
+                            if !occ.is_nan() {
+                                occ
+                            } else {
+                                board.unwrap_or_else(|| {
+                                    shader.background.get(pix).copied().unwrap_or(0.0)
+                                })
+                            }
+                        }
+                        _ => {
+                            let q = match uniform {
+                                // Pixel corners by interpolation in the block: they stay in the
+                                // block's region, which is all that is read from them.
+                                Some(_) => {
+                                    let f = |du: usize, dv: usize| {
+                                        let (fx, fy) = (
+                                            (u + du - u0) as f64 / bwf,
+                                            (v + dv - v0) as f64 / bhf,
+                                        );
+                                        let (x, y) = bilinear(&block, fx, fy);
+                                        PlaneSample {
+                                            x,
+                                            y,
+                                            ok: block[0].ok,
+                                        }
+                                    };
+                                    [f(0, 0), f(1, 0), f(0, 1), f(1, 1)]
+                                }
+                                None => {
+                                    let l = |du: usize, dv: usize| {
+                                        lattice
+                                            .get((v + dv - v0) * (bw + 1) + (u + du - u0))
+                                            .copied()
+                                            .unwrap_or(NO_PLANE)
+                                    };
+                                    [l(0, 0), l(1, 0), l(0, 1), l(1, 1)]
+                                }
+                            };
+                            shade_pixel(&shader, scene, look, pix, u, v, &q, uniform.is_some())
+                        }
+                    };
+                    if let Some(px) = img.get_mut(pix) {
+                        *px = value * shader.gain(u as f64, v as f64);
+                    }
+                }
             }
         }
     }
@@ -358,16 +445,22 @@ pub fn render(scene: &Scene<'_>, look: &Appearance) -> Result<Rendered, RenderEr
             .wrapping_mul(0x2545_F491_4F6C_DD1D)
             .wrapping_add(1),
     );
+    if look.noise_sigma > 0.0 {
+        // Box–Muller, both normals of each pair used.
+        for pair in img.chunks_mut(2) {
+            let u1 = rng.uniform().max(1e-300);
+            let u2 = rng.uniform();
+            let r = look.noise_sigma * (-2.0 * u1.ln()).sqrt();
+            let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
+            for (x, n) in pair.iter_mut().zip([r * c, r * s]) {
+                *x += n;
+            }
+        }
+    }
+    // Round half away from zero, as `f64::round` (the values are clamped at 0 first).
     let data: Vec<u8> = img
         .iter()
-        .map(|&x| {
-            let n = if look.noise_sigma > 0.0 {
-                look.noise_sigma * rng.normal()
-            } else {
-                0.0
-            };
-            (x + n).round().clamp(0.0, 255.0) as u8
-        })
+        .map(|&x| (x.clamp(0.0, 255.0) + 0.5).floor().min(255.0) as u8)
         .collect();
     let image = GreyImage {
         width: w,
@@ -376,6 +469,91 @@ pub fn render(scene: &Scene<'_>, look: &Appearance) -> Result<Rendered, RenderEr
     };
     let corners = true_corners(scene, look, w, h);
     Ok(Rendered { image, corners })
+}
+
+/// The value of pixel (u, v) (before illumination) from the board-plane points at its four corners.
+/// `uniform`: the pixel lies in a block known to be inside one board region.
+#[allow(clippy::too_many_arguments)] // one pixel's whole context; a struct would only rename it
+fn shade_pixel(
+    shader: &Shader<'_>,
+    scene: &Scene<'_>,
+    look: &Appearance,
+    pix: usize,
+    u: usize,
+    v: usize,
+    q: &[PlaneSample; 4],
+    uniform: bool,
+) -> f64 {
+    let (uc, vc) = (u as f64, v as f64);
+    let all_on = q.iter().all(|p| p.ok);
+    let none_on = q.iter().all(|p| !p.ok);
+    let near = shader.near.get(pix).copied().unwrap_or(true);
+    // A pixel whose four corners all miss the plane (board behind the camera, sky) is
+    // background; one with some on and some off straddles the horizon.
+    let mixed = (!all_on && !none_on) || (all_on && !uniform && !same_region(shader, q)) || near;
+    if !mixed && none_on {
+        return shader.shade_centre(pix, None);
+    }
+    if !mixed {
+        // All four pixel corners in one region: the value at the centre is the pixel's.
+        let (x, y) = (
+            0.25 * (q[0].x + q[1].x + q[2].x + q[3].x),
+            0.25 * (q[0].y + q[1].y + q[2].y + q[3].y),
+        );
+        return shader.shade_centre(pix, Some((x, y)));
+    }
+    let s = look.supersampling as usize;
+    let inv_s = 1.0 / s as f64;
+    // Only the image-space shapes whose box reaches this pixel can cover one of its samples.
+    let (occ, clut) = shader.shapes_near(uc, vc);
+    let mut acc = 0.0;
+    for sj in 0..s {
+        let fy = (sj as f64 + 0.5) * inv_s;
+        for si in 0..s {
+            let fx = (si as f64 + 0.5) * inv_s;
+            let plane = if all_on {
+                Some(bilinear(q, fx, fy))
+            } else if none_on {
+                None
+            } else {
+                // Near the horizon or the lens's domain edge: the sample's own ray.
+                sample_plane(scene, uc - 0.5 + fx, vc - 0.5 + fy)
+            };
+            acc += shader.shade(pix, uc - 0.5 + fx, vc - 0.5 + fy, plane, &occ, &clut);
+        }
+    }
+    acc * inv_s * inv_s
+}
+
+/// The value of a pixel that an image-space edge (clutter, occluder) passes near, inside a block
+/// wholly in one board region of value `board` (`None`: off the board): only the image-space
+/// shapes vary over its samples. Clutter lies under the board, so on the board only occluders do.
+fn shade_uniform_mixed(
+    shader: &Shader<'_>,
+    look: &Appearance,
+    pix: usize,
+    u: usize,
+    v: usize,
+    board: Option<f64>,
+) -> f64 {
+    let (uc, vc) = (u as f64, v as f64);
+    let (occ, clut) = shader.shapes_near(uc, vc);
+    if let Some(b) = board
+        && occ.is_empty()
+    {
+        return b;
+    }
+    let s = look.supersampling as usize;
+    let inv_s = 1.0 / s as f64;
+    let mut acc = 0.0;
+    for sj in 0..s {
+        let y = vc - 0.5 + (sj as f64 + 0.5) * inv_s;
+        for si in 0..s {
+            let x = uc - 0.5 + (si as f64 + 0.5) * inv_s;
+            acc += shader.shade_image_space(pix, x, y, board, &occ, &clut);
+        }
+    }
+    acc * inv_s * inv_s
 }
 
 fn true_corners(scene: &Scene<'_>, look: &Appearance, w: usize, h: usize) -> Vec<TrueCorner> {
@@ -412,34 +590,17 @@ fn true_corners(scene: &Scene<'_>, look: &Appearance, w: usize, h: usize) -> Vec
     out
 }
 
-/// Board-plane coordinates at every pixel corner (u − ½, v − ½), (w + 1) × (h + 1), row-major.
-fn plane_lattice(scene: &Scene<'_>, w: usize, h: usize) -> Vec<PlaneSample> {
-    let mut out = Vec::with_capacity((w + 1) * (h + 1));
-    for v in 0..=h {
-        for u in 0..=w {
-            let s = sample_plane(scene, u as f64 - 0.5, v as f64 - 0.5);
-            out.push(match s {
-                Some((x, y)) => PlaneSample { x, y, ok: true },
-                None => PlaneSample {
-                    x: 0.0,
-                    y: 0.0,
-                    ok: false,
-                },
-            });
-        }
-    }
-    out
-}
+const NO_PLANE: PlaneSample = PlaneSample {
+    x: 0.0,
+    y: 0.0,
+    ok: false,
+};
 
-fn lattice_at(lattice: &[PlaneSample], w: usize, u: usize, v: usize) -> PlaneSample {
-    lattice
-        .get(v * (w + 1) + u)
-        .copied()
-        .unwrap_or(PlaneSample {
-            x: 0.0,
-            y: 0.0,
-            ok: false,
-        })
+fn plane_sample(scene: &Scene<'_>, u: f64, v: f64) -> PlaneSample {
+    match sample_plane(scene, u, v) {
+        Some((x, y)) => PlaneSample { x, y, ok: true },
+        None => NO_PLANE,
+    }
 }
 
 /// The board-plane point seen at pixel (u, v), if the ray meets the plane in front of the camera.
@@ -496,6 +657,10 @@ struct Shader<'a> {
     occluder: Vec<f64>,
     /// Per pixel: an image-space edge (clutter, occluder) passes within the pixel.
     near: Vec<bool>,
+    /// The clutter, prepared for many distance queries.
+    clutter: Vec<PreparedRect>,
+    /// Bounding boxes of the occluders, pixels.
+    occluder_boxes: Vec<([f64; 2], [f64; 2])>,
 }
 
 /// Pixels of the bounding box of a shape of centre-ish extent, clamped to the image.
@@ -538,14 +703,9 @@ impl<'a> Shader<'a> {
         let mut background: Vec<f64> = texture.iter().map(|t| look.background_level + t).collect();
         let mut occluder = vec![f64::NAN; w * h];
         let mut near = vec![false; w * h];
-        for c in &look.clutter {
-            let e = c.half_size[0].hypot(c.half_size[1]);
-            let (x0, y0, x1, y1) = bbox(
-                [c.centre[0] - e, c.centre[1] - e],
-                [c.centre[0] + e, c.centre[1] + e],
-                w,
-                h,
-            );
+        let clutter: Vec<PreparedRect> = look.clutter.iter().map(ClutterRect::prepared).collect();
+        for c in &clutter {
+            let (x0, y0, x1, y1) = bbox(c.lo, c.hi, w, h);
             for v in y0..y1 {
                 for u in x0..x1 {
                     let d = c.signed_distance(u as f64, v as f64);
@@ -553,7 +713,7 @@ impl<'a> Shader<'a> {
                     if d < 0.0
                         && let Some(b) = background.get_mut(i)
                     {
-                        *b = c.level;
+                        *b = c.rect.level;
                     }
                     if d.abs() < MIXED_PIXEL_DISTANCE_PX
                         && let Some(n) = near.get_mut(i)
@@ -594,6 +754,22 @@ impl<'a> Shader<'a> {
                 }
             }
         }
+        let occluder_boxes = look
+            .occluders
+            .iter()
+            .map(|o| {
+                (
+                    [
+                        o.a[0].min(o.b[0]) - o.radius_px,
+                        o.a[1].min(o.b[1]) - o.radius_px,
+                    ],
+                    [
+                        o.a[0].max(o.b[0]) + o.radius_px,
+                        o.a[1].max(o.b[1]) + o.radius_px,
+                    ],
+                )
+            })
+            .collect();
         Shader {
             board,
             look,
@@ -604,7 +780,92 @@ impl<'a> Shader<'a> {
             background,
             occluder,
             near,
+            clutter,
+            occluder_boxes,
         }
+    }
+
+    /// Indices of the occluders and the clutter whose bounding boxes reach pixel (u, v) (its samples
+    /// lie within half a pixel of it).
+    fn shapes_near(&self, u: f64, v: f64) -> (Vec<usize>, Vec<usize>) {
+        let reaches = |lo: [f64; 2], hi: [f64; 2]| {
+            u + 1.0 >= lo[0] && u - 1.0 <= hi[0] && v + 1.0 >= lo[1] && v - 1.0 <= hi[1]
+        };
+        let occ = self
+            .occluder_boxes
+            .iter()
+            .enumerate()
+            .filter(|(_, b)| reaches(b.0, b.1))
+            .map(|(k, _)| k)
+            .collect();
+        let clut = self
+            .clutter
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| reaches(c.lo, c.hi))
+            .map(|(k, _)| k)
+            .collect();
+        (occ, clut)
+    }
+
+    /// What a block whose corners map to the plane points `q` is wholly inside of: `Some(None)`
+    /// for no plane at all (every corner's ray misses it: the board is finite, so it cannot lie
+    /// between them), `Some(Some(region))` for one convex board region with margin, `None` when
+    /// the block may straddle an edge.
+    fn uniform_block(&self, q: &[PlaneSample; 4]) -> Option<Option<Region>> {
+        if q.iter().all(|p| !p.ok) {
+            return Some(None);
+        }
+        if !q.iter().all(|p| p.ok) {
+            return None;
+        }
+        let mut extent: f64 = 0.0;
+        for (k, a) in q.iter().enumerate() {
+            for b in q.iter().skip(k + 1) {
+                extent = extent.max((a.x - b.x).hypot(a.y - b.y));
+            }
+        }
+        let m = UNIFORM_MARGIN_FRAC * extent;
+        let inside = |x0: f64, y0: f64, x1: f64, y1: f64| {
+            q.iter()
+                .all(|p| p.x >= x0 + m && p.x < x1 - m && p.y >= y0 + m && p.y < y1 - m)
+        };
+        let inf = f64::INFINITY;
+        let [ox0, oy0, ox1, oy1] = self.outline;
+        // Off the board: all beyond one side of the outline.
+        if inside(-inf, -inf, ox0, inf)
+            || inside(ox1, -inf, inf, inf)
+            || inside(-inf, -inf, inf, oy0)
+            || inside(-inf, oy1, inf, inf)
+        {
+            return Some(Some(Region::Off));
+        }
+        let s = self.board.square_m;
+        let [nc, nr] = self.board.inner_corners;
+        let (sx1, sy1) = (nc as f64 * s, nr as f64 * s);
+        // One square (clipped to the outline, as `region` clips it).
+        let r0 = self.region(q[0].x, q[0].y);
+        if let Region::Square(i, j) = r0 {
+            let (x0, y0) = (-s + i as f64 * s, -s + j as f64 * s);
+            if inside(
+                x0.max(ox0),
+                y0.max(oy0),
+                (x0 + s).min(ox1),
+                (y0 + s).min(oy1),
+            ) {
+                return Some(Some(r0));
+            }
+            return None;
+        }
+        // One of the four strips of the margin.
+        if inside(ox0, oy0, -s, oy1)
+            || inside(sx1, oy0, ox1, oy1)
+            || inside(ox0, oy0, ox1, -s)
+            || inside(ox0, sy1, ox1, oy1)
+        {
+            return Some(Some(Region::Margin));
+        }
+        None
     }
 
     fn region(&self, x: f64, y: f64) -> Region {
@@ -648,26 +909,53 @@ impl<'a> Shader<'a> {
 
     /// The value at sample (u, v) of pixel `pix` (exact occluder and clutter edges; the smooth
     /// texture from the pixel centre).
-    fn shade(&self, pix: usize, u: f64, v: f64, plane: Option<(f64, f64)>) -> f64 {
-        if let Some(o) = self
-            .look
-            .occluders
+    /// `occ` and `clut`: the indices of the occluders and clutter that may cover the sample.
+    fn shade(
+        &self,
+        pix: usize,
+        u: f64,
+        v: f64,
+        plane: Option<(f64, f64)>,
+        occ: &[usize],
+        clut: &[usize],
+    ) -> f64 {
+        if let Some(o) = occ
             .iter()
+            .filter_map(|&k| self.look.occluders.get(k))
             .find(|o| o.signed_distance(u, v) < 0.0)
         {
             return o.level;
         }
-        if let Some(b) = self.board_value(plane) {
+        self.shade_image_space(pix, u, v, self.board_value(plane), occ, clut)
+    }
+
+    /// The value at sample (u, v) of pixel `pix` given the board's value there (`None`: no board).
+    fn shade_image_space(
+        &self,
+        pix: usize,
+        u: f64,
+        v: f64,
+        board: Option<f64>,
+        occ: &[usize],
+        clut: &[usize],
+    ) -> f64 {
+        if let Some(o) = occ
+            .iter()
+            .filter_map(|&k| self.look.occluders.get(k))
+            .find(|o| o.signed_distance(u, v) < 0.0)
+        {
+            return o.level;
+        }
+        if let Some(b) = board {
             return b;
         }
-        if let Some(c) = self
-            .look
-            .clutter
+        if let Some(c) = clut
             .iter()
             .rev()
+            .filter_map(|&k| self.clutter.get(k))
             .find(|c| c.signed_distance(u, v) < 0.0)
         {
-            return c.level;
+            return c.rect.level;
         }
         self.look.background_level + self.texture.get(pix).copied().unwrap_or(0.0)
     }
@@ -685,70 +973,91 @@ impl<'a> Shader<'a> {
 fn motion_blur(img: &[f64], w: usize, h: usize, d: [f64; 2]) -> Vec<f64> {
     let len = (d[0] * d[0] + d[1] * d[1]).sqrt();
     let n = (len * 2.0).ceil().max(1.0) as usize * 2 + 1;
-    let offsets: Vec<(f64, f64)> = (0..n)
-        .map(|k| {
-            let t = k as f64 / (n - 1) as f64 - 0.5;
-            (t * d[0], t * d[1])
-        })
-        .collect();
     let mut out = vec![0.0; w * h];
-    for v in 0..h {
-        for u in 0..w {
-            let mut acc = 0.0;
-            for &(ou, ov) in &offsets {
-                acc += sample_clamped(img, w, h, u as f64 + ou, v as f64 + ov);
-            }
-            if let Some(o) = out.get_mut(v * w + u) {
-                *o = acc / n as f64;
+    let clamp = |i: isize, n: usize| i.clamp(0, n as isize - 1) as usize;
+    let norm = 1.0 / n as f64;
+    for k in 0..n {
+        let t = k as f64 / (n - 1) as f64 - 0.5;
+        let (ou, ov) = (t * d[0], t * d[1]);
+        // One offset shifts the whole image by the same amount: the bilinear weights are shared,
+        // and clamping the sample indices is the same as clamping the sample position.
+        let (fu, fv) = (ou.floor(), ov.floor());
+        let (ax, ay) = (ou - fu, ov - fv);
+        let (iu, iv) = (fu as isize, fv as isize);
+        let cols: Vec<(usize, usize)> = (0..w as isize)
+            .map(|u| (clamp(u + iu, w), clamp(u + iu + 1, w)))
+            .collect();
+        let (w00, w10, w01, w11) = (
+            (1.0 - ax) * (1.0 - ay) * norm,
+            ax * (1.0 - ay) * norm,
+            (1.0 - ax) * ay * norm,
+            ax * ay * norm,
+        );
+        for (v, dst) in out.chunks_exact_mut(w).enumerate() {
+            let (y0, y1) = (clamp(v as isize + iv, h), clamp(v as isize + iv + 1, h));
+            let (Some(r0), Some(r1)) =
+                (img.get(y0 * w..(y0 + 1) * w), img.get(y1 * w..(y1 + 1) * w))
+            else {
+                continue;
+            };
+            for (o, &(x0, x1)) in dst.iter_mut().zip(&cols) {
+                let (a, b, c, e) = (
+                    r0.get(x0).copied().unwrap_or(0.0),
+                    r0.get(x1).copied().unwrap_or(0.0),
+                    r1.get(x0).copied().unwrap_or(0.0),
+                    r1.get(x1).copied().unwrap_or(0.0),
+                );
+                *o += w00 * a + w10 * b + w01 * c + w11 * e;
             }
         }
     }
     out
 }
 
-fn sample_clamped(img: &[f64], w: usize, h: usize, x: f64, y: f64) -> f64 {
-    let x = x.clamp(0.0, (w - 1) as f64);
-    let y = y.clamp(0.0, (h - 1) as f64);
-    let (x0, y0) = (x.floor() as usize, y.floor() as usize);
-    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
-    let (fx, fy) = (x - x0 as f64, y - y0 as f64);
-    let at = |xx: usize, yy: usize| img.get(yy * w + xx).copied().unwrap_or(0.0);
-    (at(x0, y0) * (1.0 - fx) + at(x1, y0) * fx) * (1.0 - fy)
-        + (at(x0, y1) * (1.0 - fx) + at(x1, y1) * fx) * fy
-}
-
 /// Separable Gaussian blur with clamped borders.
 pub(crate) fn gaussian_blur(img: &[f64], w: usize, h: usize, sigma: f64) -> Vec<f64> {
-    let radius = (3.0 * sigma).ceil() as isize;
-    let kernel: Vec<f64> = (-radius..=radius)
-        .map(|k| (-(k * k) as f64 / (2.0 * sigma * sigma)).exp())
+    let radius = (3.0 * sigma).ceil() as usize;
+    let kernel: Vec<f64> = (0..=2 * radius)
+        .map(|k| {
+            let d = k as f64 - radius as f64;
+            (-(d * d) / (2.0 * sigma * sigma)).exp()
+        })
         .collect();
     let norm: f64 = kernel.iter().sum();
     let kernel: Vec<f64> = kernel.iter().map(|k| k / norm).collect();
+    // Rows: each row padded by its edge values, then a plain convolution over slices.
     let mut tmp = vec![0.0; w * h];
-    let clampi = |i: isize, n: usize| i.clamp(0, n as isize - 1) as usize;
-    for v in 0..h {
-        for u in 0..w {
-            let mut acc = 0.0;
-            for (k, kv) in kernel.iter().enumerate() {
-                let uu = clampi(u as isize + k as isize - radius, w);
-                acc += kv * img.get(v * w + uu).copied().unwrap_or(0.0);
-            }
-            if let Some(t) = tmp.get_mut(v * w + u) {
-                *t = acc;
+    let mut padded = vec![0.0; w + 2 * radius];
+    for (src, dst) in img.chunks_exact(w).zip(tmp.chunks_exact_mut(w)) {
+        let (first, last) = (
+            src.first().copied().unwrap_or(0.0),
+            src.last().copied().unwrap_or(0.0),
+        );
+        for (k, p) in padded.iter_mut().enumerate() {
+            *p = if k < radius {
+                first
+            } else if k >= radius + w {
+                last
+            } else {
+                src.get(k - radius).copied().unwrap_or(0.0)
+            };
+        }
+        for (k, &kv) in kernel.iter().enumerate() {
+            for (d, &p) in dst.iter_mut().zip(padded.get(k..).unwrap_or(&[])) {
+                *d += kv * p;
             }
         }
     }
+    // Columns: each output row accumulates whole (clamped) source rows.
     let mut out = vec![0.0; w * h];
-    for v in 0..h {
-        for u in 0..w {
-            let mut acc = 0.0;
-            for (k, kv) in kernel.iter().enumerate() {
-                let vv = clampi(v as isize + k as isize - radius, h);
-                acc += kv * tmp.get(vv * w + u).copied().unwrap_or(0.0);
-            }
-            if let Some(o) = out.get_mut(v * w + u) {
-                *o = acc;
+    for (v, dst) in out.chunks_exact_mut(w).enumerate() {
+        for (k, &kv) in kernel.iter().enumerate() {
+            let vv = (v + k).saturating_sub(radius).min(h - 1);
+            let Some(src) = tmp.get(vv * w..(vv + 1) * w) else {
+                continue;
+            };
+            for (d, &t) in dst.iter_mut().zip(src) {
+                *d += kv * t;
             }
         }
     }

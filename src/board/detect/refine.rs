@@ -18,6 +18,13 @@ const CONVERGED_SHIFT_PX: f64 = 1e-3;
 /// A corner whose refinement moved it further than this fraction of the local step from the
 /// grid's estimate is dropped (it slid to another feature).
 const MAX_SHIFT_FRAC_OF_STEP: f64 = 0.25;
+/// Largest point-symmetry defect ([`asymmetry`]) of an accepted refinement window: this many
+/// times the grid's median, and at least `MIN_ASYMMETRY_LIMIT`. On renders with exact truth clean
+/// windows score 0.0007 (median) to 0.0033 (worst) at noise σ = 2, and every corner under 0.02
+/// is within 0.25 px of the truth while fingers reaching into a window score up to 1; on the shared
+/// photographs clean windows score 0.002–0.015 (median) and up to 3× their image's median.
+const ASYMMETRY_LIMIT_OVER_MEDIAN: f64 = 6.0;
+const MIN_ASYMMETRY_LIMIT: f64 = 0.02;
 
 /// The full-resolution image, sampled in place (no copy: only a few hundred windows are read).
 #[derive(Debug)]
@@ -88,15 +95,22 @@ pub(crate) struct RefinedCorner {
     pub step_px: f64,
 }
 
-/// Refines every corner of `grid` (full-resolution positions); drops corners that do not converge.
+/// Refines every corner of `grid` (full-resolution positions); drops corners that do not converge
+/// and corners whose refinement window holds more than the X-junction (see [`asymmetry`]).
 pub(crate) fn refine_grid(img: &FloatImage<'_>, grid: &Grid) -> Option<Vec<RefinedCorner>> {
     let at: HashMap<(i32, i32), (f64, f64)> = grid
         .corners
         .iter()
         .map(|c| ((c.i, c.j), (c.x, c.y)))
         .collect();
-    let mut out = Vec::with_capacity(grid.corners.len());
-    for c in &grid.corners {
+    // First pass: every corner with the window its squares allow.
+    struct First {
+        step: f64,
+        hw: isize,
+        fit: Option<(Vector2<f64>, f64, f64)>,
+    }
+    let mut first: Vec<(usize, First)> = Vec::with_capacity(grid.corners.len());
+    for (k, c) in grid.corners.iter().enumerate() {
         let nb = |di: i32, dj: i32| {
             at.get(&(c.i + di, c.j + dj))
                 .map(|&(x, y)| Vector2::new(x - c.x, y - c.y))
@@ -123,12 +137,51 @@ pub(crate) fn refine_grid(img: &FloatImage<'_>, grid: &Grid) -> Option<Vec<Refin
                 size = size.min(area / u.norm().max(v.norm()).max(1e-9));
             }
         }
-        let hw = (WINDOW_FRAC_OF_STEP * size).clamp(MIN_WINDOW_HALF_PX, MAX_WINDOW_HALF_PX);
-        let start = Vector2::new(c.x, c.y);
-        let Some((pixel, sigma_px)) = corner_subpix(img, start, hw.round() as isize) else {
+        let hw = (WINDOW_FRAC_OF_STEP * size)
+            .clamp(MIN_WINDOW_HALF_PX, MAX_WINDOW_HALF_PX)
+            .round() as isize;
+        let fit = corner_subpix(img, Vector2::new(c.x, c.y), hw)
+            .map(|(p, sigma)| (p, sigma, asymmetry(img, p, hw)));
+        first.push((k, First { step, hw, fit }));
+    }
+    // Blur, noise and lens curvature make every window of an image somewhat asymmetric; a window
+    // with something else in it stands out against the grid's typical value.
+    let mut typical: Vec<f64> = first
+        .iter()
+        .filter_map(|(_, f)| f.fit.map(|x| x.2))
+        .collect();
+    typical.sort_by(f64::total_cmp);
+    let median = typical.get(typical.len() / 2).copied().unwrap_or(0.0);
+    let max_asym = MIN_ASYMMETRY_LIMIT.max(ASYMMETRY_LIMIT_OVER_MEDIAN * median);
+    let mut out = Vec::with_capacity(first.len());
+    for (k, f) in first {
+        let Some(c) = grid.corners.get(k) else {
             continue;
         };
-        if (pixel - start).norm() > MAX_SHIFT_FRAC_OF_STEP * step
+        let start = Vector2::new(c.x, c.y);
+        // A window that is not point-symmetric about the refined corner holds something other
+        // than the X-junction (a finger, a shadow, the image border): shrink it until the
+        // junction alone fills it, or drop the corner (a biased corner is worse than a missing
+        // one).
+        let mut accepted = f.fit.filter(|x| x.2 <= max_asym).map(|x| (x.0, x.1));
+        let mut hw = f.hw;
+        while accepted.is_none() && f.fit.is_some() {
+            let smaller = (hw / 2).max(MIN_WINDOW_HALF_PX as isize);
+            if smaller == hw {
+                break;
+            }
+            hw = smaller;
+            let Some((p, sigma)) = corner_subpix(img, start, hw) else {
+                break;
+            };
+            if asymmetry(img, p, hw) <= max_asym {
+                accepted = Some((p, sigma));
+            }
+        }
+        let Some((pixel, sigma_px)) = accepted else {
+            continue;
+        };
+        if (pixel - start).norm() > MAX_SHIFT_FRAC_OF_STEP * f.step
             || !img.contains(pixel.x, pixel.y, 0.0)
         {
             continue;
@@ -139,10 +192,79 @@ pub(crate) fn refine_grid(img: &FloatImage<'_>, grid: &Grid) -> Option<Vec<Refin
             pixel,
             response: c.response,
             sigma_px,
-            step_px: step,
+            step_px: f.step,
         });
     }
     Some(out)
+}
+
+/// Resamples the (2·hw + 3)² patch centred on `q` into `patch`: patch pixel (a, b) is the image at
+/// q + (a − hw − 1, b − hw − 1), one bilinear interpolation with weights shared by the whole patch.
+#[allow(clippy::indexing_slicing)] // the fast path reads only inside the image (checked by `inside`); `patch` has side² entries
+fn sample_patch(img: &FloatImage<'_>, q: Vector2<f64>, hw: isize, patch: &mut [f32]) {
+    let side = (2 * hw + 3) as usize;
+    let (x0, y0) = ((q.x - (hw + 1) as f64), (q.y - (hw + 1) as f64));
+    let (fx0, fy0) = (x0.floor(), y0.floor());
+    let (fx, fy) = ((x0 - fx0) as f32, (y0 - fy0) as f32);
+    let (ix, iy) = (fx0 as isize, fy0 as isize);
+    let (w00, w10, w01, w11) = (
+        (1.0 - fx) * (1.0 - fy),
+        fx * (1.0 - fy),
+        (1.0 - fx) * fy,
+        fx * fy,
+    );
+    let inside = ix >= 0
+        && iy >= 0
+        && ix + side as isize + 1 < img.width as isize
+        && iy + side as isize + 1 < img.height as isize;
+    for b in 0..side {
+        for a in 0..side {
+            let (xx, yy) = (ix + a as isize, iy + b as isize);
+            patch[b * side + a] = if inside {
+                let (i, st, d) = (yy as usize * img.stride + xx as usize, img.stride, img.data);
+                w00 * f32::from(d[i])
+                    + w10 * f32::from(d[i + 1])
+                    + w01 * f32::from(d[i + st])
+                    + w11 * f32::from(d[i + st + 1])
+            } else {
+                w00 * img.at(xx, yy)
+                    + w10 * img.at(xx + 1, yy)
+                    + w01 * img.at(xx, yy + 1)
+                    + w11 * img.at(xx + 1, yy + 1)
+            };
+        }
+    }
+}
+
+/// Point-symmetry defect of the (2·hw + 1)² window centred on `q`, in [0, 1]: the Gaussian-weighted
+/// energy of I(q + d) − I(q − d) over twice the weighted variance of the window. An X-junction is
+/// point-symmetric about its saddle (lens distortion bends the edges only slightly over a window,
+/// and blur kernels are symmetric), so a clean corner scores near 0 (noise of σ grey levels on a
+/// contrast C adds about 4σ²/C²); a finger, a shadow edge or the image border inside the window
+/// breaks the symmetry and biases the gradient-orthogonality estimate.
+#[allow(clippy::indexing_slicing)] // window offsets stay within 1..side − 1 of the patch
+pub(crate) fn asymmetry(img: &FloatImage<'_>, q: Vector2<f64>, hw: isize) -> f64 {
+    let side = (2 * hw + 3) as usize;
+    let mut patch = vec![0.0f32; side * side];
+    sample_patch(img, q, hw, &mut patch);
+    let hw2 = (hw * hw) as f64;
+    let c = (hw + 1) as usize;
+    let (mut sw, mut s1, mut s2, mut sd) = (0.0, 0.0, 0.0, 0.0);
+    for dy in -hw..=hw {
+        for dx in -hw..=hw {
+            let w = (-((dx * dx + dy * dy) as f64) / hw2).exp();
+            let p =
+                f64::from(patch[(c as isize + dy) as usize * side + (c as isize + dx) as usize]);
+            let m =
+                f64::from(patch[(c as isize - dy) as usize * side + (c as isize - dx) as usize]);
+            sw += w;
+            s1 += w * p;
+            s2 += w * p * p;
+            sd += w * (p - m) * (p - m);
+        }
+    }
+    let var = (s2 / sw - (s1 / sw).powi(2)).max(1e-9);
+    (sd / sw / (2.0 * var)).min(1.0)
 }
 
 /// Iterated gradient-orthogonality refinement from `start` with a (2·hw + 1)² window, Gaussian
@@ -171,37 +293,7 @@ pub(crate) fn corner_subpix(
     let mut result = None;
     for _ in 0..MAX_ITERATIONS {
         // Patch pixel (a, b) samples the image at q + (a − hw − 1, b − hw − 1).
-        let (x0, y0) = ((q.x - (hw + 1) as f64), (q.y - (hw + 1) as f64));
-        let (fx0, fy0) = (x0.floor(), y0.floor());
-        let (fx, fy) = ((x0 - fx0) as f32, (y0 - fy0) as f32);
-        let (ix, iy) = (fx0 as isize, fy0 as isize);
-        let (w00, w10, w01, w11) = (
-            (1.0 - fx) * (1.0 - fy),
-            fx * (1.0 - fy),
-            (1.0 - fx) * fy,
-            fx * fy,
-        );
-        let inside = ix >= 0
-            && iy >= 0
-            && ix + side as isize + 1 < img.width as isize
-            && iy + side as isize + 1 < img.height as isize;
-        for b in 0..side {
-            for a in 0..side {
-                let (xx, yy) = (ix + a as isize, iy + b as isize);
-                patch[b * side + a] = if inside {
-                    let (i, st, d) = (yy as usize * img.stride + xx as usize, img.stride, img.data);
-                    w00 * f32::from(d[i])
-                        + w10 * f32::from(d[i + 1])
-                        + w01 * f32::from(d[i + st])
-                        + w11 * f32::from(d[i + st + 1])
-                } else {
-                    w00 * img.at(xx, yy)
-                        + w10 * img.at(xx + 1, yy)
-                        + w01 * img.at(xx, yy + 1)
-                        + w11 * img.at(xx + 1, yy + 1)
-                };
-            }
-        }
+        sample_patch(img, q, hw, &mut patch);
         let (mut a11, mut a12, mut a22, mut b1, mut b2) = (0.0, 0.0, 0.0, 0.0, 0.0);
         for wy in 0..win {
             for wx in 0..win {

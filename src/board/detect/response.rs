@@ -37,6 +37,15 @@ const ORIENTATION_RADIUS: f32 = 5.0;
 /// Largest deviation from straightness of the two halves of one edge line through a corner, radians:
 /// perspective keeps lines straight, distortion bends them only slightly over a few pixels.
 const MAX_EDGE_KINK_RAD: f32 = 0.45;
+/// Farthest a candidate is moved from its ChESS peak to the meeting point of its edge lines,
+/// working-level pixels (half the ring radius: the ring must still surround the junction).
+const MAX_RECENTRE_PX: f32 = 2.5;
+/// Straightness required of a recentred candidate's edge lines, radians: seen from the junction a
+/// straight line's two halves are opposite up to noise (a few hundredths of a radian).
+const MAX_RECENTRED_KINK_RAD: f32 = 0.1;
+/// Largest brightness difference of opposite sectors of a recentred candidate's ring, as a
+/// fraction of the contrast between the light and the dark pair.
+const MAX_SECTOR_ASYMMETRY: f32 = 0.25;
 
 /// The image the candidates are searched on: a smoothed, possibly downsampled float copy.
 #[derive(Debug)]
@@ -59,17 +68,18 @@ impl WorkingLevel {
         let (w, h) = (image.width() / scale, image.height() / scale);
         let mut data = vec![0.0f32; w * h];
         let norm = 1.0 / (scale * scale) as f32;
-        for y in 0..h {
-            let out = data.get_mut(y * w..(y + 1) * w).unwrap_or(&mut []);
+        // Row sums in integers (exact), one pass over the source rows.
+        let mut acc = vec![0u32; w];
+        for (y, out) in data.chunks_exact_mut(w).enumerate() {
+            acc.fill(0);
             for sy in 0..scale {
                 let row = image.row(y * scale + sy);
-                for (x, o) in out.iter_mut().enumerate() {
-                    let px = row.get(x * scale..(x + 1) * scale).unwrap_or(&[]);
-                    *o += px.iter().map(|&v| f32::from(v)).sum::<f32>();
+                for (a, px) in acc.iter_mut().zip(row.chunks_exact(scale)) {
+                    *a += px.iter().map(|&v| u32::from(v)).sum::<u32>();
                 }
             }
-            for o in out.iter_mut() {
-                *o *= norm;
+            for (o, &a) in out.iter_mut().zip(&acc) {
+                *o = a as f32 * norm;
             }
         }
         let data = smooth_121(&data, w, h);
@@ -100,33 +110,31 @@ impl WorkingLevel {
     }
 }
 
+/// [1 2 1]/4 smoothing along rows, then columns; the outermost row and column keep the value of
+/// the pass that cannot reach them.
 fn smooth_121(src: &[f32], w: usize, h: usize) -> Vec<f32> {
     let mut tmp = src.to_vec();
-    for y in 0..h {
-        for x in 1..w.saturating_sub(1) {
-            let i = y * w + x;
-            let (a, b, c) = (
-                src.get(i - 1).copied().unwrap_or(0.0),
-                src.get(i).copied().unwrap_or(0.0),
-                src.get(i + 1).copied().unwrap_or(0.0),
-            );
-            if let Some(t) = tmp.get_mut(i) {
-                *t = 0.25 * (a + 2.0 * b + c);
+    for (s, t) in src.chunks_exact(w).zip(tmp.chunks_exact_mut(w)) {
+        for (o, x) in t.iter_mut().skip(1).zip(s.windows(3)) {
+            if let &[a, b, c] = x {
+                *o = 0.25 * (a + 2.0 * b + c);
             }
         }
     }
     let mut out = tmp.clone();
     for y in 1..h.saturating_sub(1) {
-        for x in 0..w {
-            let i = y * w + x;
-            let (a, b, c) = (
-                tmp.get(i - w).copied().unwrap_or(0.0),
-                tmp.get(i).copied().unwrap_or(0.0),
-                tmp.get(i + w).copied().unwrap_or(0.0),
-            );
-            if let Some(o) = out.get_mut(i) {
-                *o = 0.25 * (a + 2.0 * b + c);
-            }
+        let (Some(a), Some(b), Some(c)) = (
+            tmp.get((y - 1) * w..y * w),
+            tmp.get(y * w..(y + 1) * w),
+            tmp.get((y + 1) * w..(y + 2) * w),
+        ) else {
+            continue;
+        };
+        let Some(o) = out.get_mut(y * w..(y + 1) * w) else {
+            continue;
+        };
+        for (((o, &a), &b), &c) in o.iter_mut().zip(a).zip(b).zip(c) {
+            *o = 0.25 * (a + 2.0 * b + c);
         }
     }
     out
@@ -146,7 +154,10 @@ pub(crate) struct Candidate {
 
 /// ChESS response at every pixel at least `RING_RADIUS + 1` from the border (0 elsewhere):
 /// R = Σₙ |(Iₙ + Iₙ₊₈) − (Iₙ₊₄ + Iₙ₊₁₂)| − Σₙ |Iₙ − Iₙ₊₈| − 16·|ring mean − local mean|.
-#[allow(clippy::indexing_slicing)] // ring offsets stay within RING_RADIUS of (x, y), which the loop bounds keep inside the image
+///
+/// Computed a row at a time on 16 shifted row slices of equal length, so that the inner loop has no
+/// bounds checks and vectorises.
+#[allow(clippy::indexing_slicing)] // every slice is cut to `n` and the loop runs over 0..n; the row offsets stay within RING_RADIUS + 1 of rows m..h − m
 fn chess_response(level: &WorkingLevel) -> Vec<f32> {
     let (w, h) = (level.width, level.height);
     let mut out = vec![0.0f32; w * h];
@@ -154,27 +165,54 @@ fn chess_response(level: &WorkingLevel) -> Vec<f32> {
     if w <= 2 * m || h <= 2 * m {
         return out;
     }
-    let offs: Vec<isize> = RING.iter().map(|&(dx, dy)| dy * w as isize + dx).collect();
+    let n = w - 2 * m;
     let d = &level.data;
     for y in m..h - m {
-        for x in m..w - m {
-            let c = (y * w + x) as isize;
-            let mut s = [0.0f32; 16];
-            for (k, o) in offs.iter().enumerate() {
-                s[k] = d[(c + o) as usize];
-            }
-            let mut sr = 0.0;
-            for n in 0..4 {
-                sr += ((s[n] + s[n + 8]) - (s[n + 4] + s[n + 12])).abs();
-            }
-            let mut dr = 0.0;
-            for n in 0..8 {
-                dr += (s[n] - s[n + 8]).abs();
-            }
-            let ring_mean = s.iter().sum::<f32>() / 16.0;
-            let cu = c as usize;
-            let local_mean = (d[cu] + d[cu - 1] + d[cu + 1] + d[cu - w] + d[cu + w]) / 5.0;
-            out[cu] = sr - dr - 16.0 * (ring_mean - local_mean).abs();
+        let row = |dx: isize, dy: isize| -> &[f32] {
+            let start = ((y as isize + dy) * w as isize + m as isize + dx) as usize;
+            &d[start..start + n]
+        };
+        let s: [&[f32]; 16] = RING.map(|(dx, dy)| row(dx, dy));
+        let [
+            s0,
+            s1,
+            s2,
+            s3,
+            s4,
+            s5,
+            s6,
+            s7,
+            s8,
+            s9,
+            s10,
+            s11,
+            s12,
+            s13,
+            s14,
+            s15,
+        ] = s;
+        let (c, l, r, u, dn) = (row(0, 0), row(-1, 0), row(1, 0), row(0, -1), row(0, 1));
+        let o = &mut out[y * w + m..y * w + m + n];
+        for x in 0..n {
+            let (a0, a1, a2, a3) = (s0[x], s1[x], s2[x], s3[x]);
+            let (a4, a5, a6, a7) = (s4[x], s5[x], s6[x], s7[x]);
+            let (a8, a9, a10, a11) = (s8[x], s9[x], s10[x], s11[x]);
+            let (a12, a13, a14, a15) = (s12[x], s13[x], s14[x], s15[x]);
+            let (p0, p1, p2, p3) = (a0 + a8, a1 + a9, a2 + a10, a3 + a11);
+            let (p4, p5, p6, p7) = (a4 + a12, a5 + a13, a6 + a14, a7 + a15);
+            let sr = (p0 - p4).abs() + (p1 - p5).abs() + (p2 - p6).abs() + (p3 - p7).abs();
+            let dr = (a0 - a8).abs()
+                + (a1 - a9).abs()
+                + (a2 - a10).abs()
+                + (a3 - a11).abs()
+                + (a4 - a12).abs()
+                + (a5 - a13).abs()
+                + (a6 - a14).abs()
+                + (a7 - a15).abs();
+            let ring_sum = p0 + p1 + p2 + p3 + p4 + p5 + p6 + p7;
+            let local = c[x] + l[x] + r[x] + u[x] + dn[x];
+            // 16·|ring mean − local mean| = |ring sum − 16·local sum / 5|.
+            o[x] = sr - dr - (ring_sum - 3.2 * local).abs();
         }
     }
     out
@@ -231,7 +269,7 @@ pub(crate) fn candidates(level: &WorkingLevel, min_contrast: f64) -> Vec<Candida
     peaks
         .into_iter()
         .filter_map(|(x, y, response)| {
-            edge_axes(level, x, y).map(|axes| Candidate {
+            edge_axes(level, x, y).map(|(axes, (x, y))| Candidate {
                 x,
                 y,
                 response,
@@ -250,9 +288,49 @@ fn parabola_offset(a: f32, b: f32, c: f32) -> f32 {
     }
 }
 
-/// The two edge-line directions through an X-junction at (x, y): the four crossings of the ring
-/// intensity through its mean, paired opposite to opposite. `None` if the ring is not X-like.
-fn edge_axes(level: &WorkingLevel, x: f32, y: f32) -> Option<[f32; 2]> {
+/// The two edge-line directions through an X-junction near (x, y), and the junction's position:
+/// the four crossings of the ring intensity through its mean, paired opposite to opposite. `None` if
+/// the ring is not X-like.
+///
+/// The ChESS peak can sit a pixel or two off the junction where the board is strongly foreshortened
+/// (thin squares, edges meeting at acute angles); seen from off-centre, each straight edge line
+/// crosses the ring at two points that are no longer opposite, and the line looks kinked. The two
+/// chords through the crossings still meet at the junction, so a ring that fails the straightness
+/// test is looked at once more from the chords' intersection.
+fn edge_axes(level: &WorkingLevel, x: f32, y: f32) -> Option<([f32; 2], (f32, f32))> {
+    let ring = ring_crossings(level, x, y)?;
+    if let Some(axes) = straight_axes(&ring.crossings) {
+        return Some((axes, (x, y)));
+    }
+    let (cx, cy) = chord_intersection(&ring.crossings, x, y)?;
+    if (cx - x).hypot(cy - y) > MAX_RECENTRE_PX {
+        return None;
+    }
+    let again = ring_crossings(level, cx, cy)?;
+    // Seen from the junction itself the ring must be a clean X: nearly opposite crossings and
+    // opposite sectors of equal brightness. Junctions of the board's edge with a cluttered
+    // background (a light margin between a dark square and a dark object) fail this.
+    let [c0, c1, c2, c3] = again.crossings;
+    let straight = angle_diff_mod_pi(c0, c2).max(angle_diff_mod_pi(c1, c3));
+    let [m0, m1, m2, m3] = again.sector_means;
+    let contrast = (0.5 * (m0 + m2) - 0.5 * (m1 + m3)).abs();
+    let symmetric = (m0 - m2).abs().max((m1 - m3).abs()) <= MAX_SECTOR_ASYMMETRY * contrast;
+    if straight > MAX_RECENTRED_KINK_RAD || !symmetric {
+        return None;
+    }
+    straight_axes(&again.crossings).map(|axes| (axes, (cx, cy)))
+}
+
+/// The ring around a point: its four mean crossings and the mean intensity of the four sectors
+/// between them (sector k runs from crossing k to crossing k + 1).
+struct RingCrossings {
+    crossings: [f32; 4],
+    sector_means: [f32; 4],
+}
+
+/// Angles of the four crossings of the smoothed ring around (x, y) through its mean, ascending in
+/// [0, 2π), and the sectors' mean intensities; `None` unless there are exactly four.
+fn ring_crossings(level: &WorkingLevel, x: f32, y: f32) -> Option<RingCrossings> {
     let n = ORIENTATION_SAMPLES;
     let step = std::f32::consts::TAU / n as f32;
     let raw: Vec<f32> = (0..n)
@@ -274,7 +352,8 @@ fn edge_axes(level: &WorkingLevel, x: f32, y: f32) -> Option<[f32; 2]> {
         })
         .collect();
     let mean = ring.iter().sum::<f32>() / n as f32;
-    let mut crossings = Vec::with_capacity(4);
+    let mut crossings = [0.0f32; 4];
+    let mut count = 0;
     for k in 0..n {
         let a = ring.get(k).copied().unwrap_or(0.0) - mean;
         let b = ring.get((k + 1) % n).copied().unwrap_or(0.0) - mean;
@@ -284,12 +363,38 @@ fn edge_axes(level: &WorkingLevel, x: f32, y: f32) -> Option<[f32; 2]> {
             } else {
                 0.5
             };
-            crossings.push((k as f32 + t) * step);
+            if let Some(c) = crossings.get_mut(count) {
+                *c = (k as f32 + t) * step;
+            }
+            count += 1;
         }
     }
-    if crossings.len() != 4 {
+    if count != 4 {
         return None;
     }
+    // Sample k (at angle k·step) lies in the sector after the last crossing below it; samples
+    // before the first crossing belong to the last sector.
+    let (mut sums, mut counts) = ([0.0f32; 4], [0usize; 4]);
+    for (k, v) in ring.iter().enumerate() {
+        let a = k as f32 * step;
+        let sector = (crossings.iter().filter(|&&c| c <= a).count() + 3) % 4;
+        if let (Some(s), Some(n)) = (sums.get_mut(sector), counts.get_mut(sector)) {
+            *s += v;
+            *n += 1;
+        }
+    }
+    let mut sector_means = [0.0f32; 4];
+    for ((m, s), n) in sector_means.iter_mut().zip(sums).zip(counts) {
+        *m = s / n.max(1) as f32;
+    }
+    Some(RingCrossings {
+        crossings,
+        sector_means,
+    })
+}
+
+/// The two line directions (mod π) if crossings k and k + 2 are nearly opposite for both lines.
+fn straight_axes(crossings: &[f32; 4]) -> Option<[f32; 2]> {
     let mut axes = [0.0f32; 2];
     for (line, axis) in axes.iter_mut().enumerate() {
         let a = crossings.get(line).copied().unwrap_or(0.0);
@@ -307,6 +412,26 @@ fn edge_axes(level: &WorkingLevel, x: f32, y: f32) -> Option<[f32; 2]> {
         *axis = (0.5 * s.atan2(c)).rem_euclid(std::f32::consts::PI);
     }
     Some(axes)
+}
+
+/// Where the chord through crossings 0 and 2 meets the chord through crossings 1 and 3 (points on
+/// the ring around (x, y)).
+fn chord_intersection(crossings: &[f32; 4], x: f32, y: f32) -> Option<(f32, f32)> {
+    let pt = |a: f32| {
+        (
+            x + ORIENTATION_RADIUS * a.cos(),
+            y + ORIENTATION_RADIUS * a.sin(),
+        )
+    };
+    let [c0, c1, c2, c3] = *crossings;
+    let (p0, p2, p1, p3) = (pt(c0), pt(c2), pt(c1), pt(c3));
+    let (d1, d2) = ((p2.0 - p0.0, p2.1 - p0.1), (p3.0 - p1.0, p3.1 - p1.1));
+    let den = d1.0 * d2.1 - d1.1 * d2.0;
+    if den.abs() < 1e-3 * ORIENTATION_RADIUS * ORIENTATION_RADIUS {
+        return None;
+    }
+    let t = ((p1.0 - p0.0) * d2.1 - (p1.1 - p0.1) * d2.0) / den;
+    Some((p0.0 + t * d1.0, p0.1 + t * d1.1))
 }
 
 /// Distance between two line directions, modulo π, in [0, π/2].
