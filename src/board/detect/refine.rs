@@ -198,6 +198,15 @@ pub(crate) fn refine_grid(img: &FloatImage<'_>, grid: &Grid) -> Option<Vec<Refin
     Some(out)
 }
 
+/// The window weights along one axis, exp(−d²/hw²) for d in −hw..=hw: the 2-D Gaussian of the
+/// window is their product.
+fn gaussian_1d(hw: isize) -> Vec<f64> {
+    let hw2 = (hw * hw).max(1) as f64;
+    (-hw..=hw)
+        .map(|d| (-((d * d) as f64) / hw2).exp())
+        .collect()
+}
+
 /// Resamples the (2·hw + 3)² patch centred on `q` into `patch`: patch pixel (a, b) is the image at
 /// q + (a − hw − 1, b − hw − 1), one bilinear interpolation with weights shared by the whole patch.
 #[allow(clippy::indexing_slicing)] // the fast path reads only inside the image (checked by `inside`); `patch` has side² entries
@@ -247,12 +256,12 @@ pub(crate) fn asymmetry(img: &FloatImage<'_>, q: Vector2<f64>, hw: isize) -> f64
     let side = (2 * hw + 3) as usize;
     let mut patch = vec![0.0f32; side * side];
     sample_patch(img, q, hw, &mut patch);
-    let hw2 = (hw * hw) as f64;
+    let g = gaussian_1d(hw);
     let c = (hw + 1) as usize;
     let (mut sw, mut s1, mut s2, mut sd) = (0.0, 0.0, 0.0, 0.0);
     for dy in -hw..=hw {
         for dx in -hw..=hw {
-            let w = (-((dx * dx + dy * dy) as f64) / hw2).exp();
+            let w = g[(dx + hw) as usize] * g[(dy + hw) as usize];
             let p =
                 f64::from(patch[(c as isize + dy) as usize * side + (c as isize + dx) as usize]);
             let m =
@@ -281,13 +290,8 @@ pub(crate) fn corner_subpix(
 ) -> Option<(Vector2<f64>, f64)> {
     let side = (2 * hw + 3) as usize;
     let win = (2 * hw + 1) as usize;
-    let hw2 = (hw * hw) as f64;
-    let weights: Vec<f64> = (0..win * win)
-        .map(|k| {
-            let (dx, dy) = ((k % win) as isize - hw, (k / win) as isize - hw);
-            (-((dx * dx + dy * dy) as f64) / hw2).exp()
-        })
-        .collect();
+    let g = gaussian_1d(hw);
+    let weights: Vec<f64> = (0..win * win).map(|k| g[k % win] * g[k / win]).collect();
     let mut patch = vec![0.0f32; side * side];
     let mut q = start;
     let mut result = None;

@@ -67,6 +67,20 @@ impl WorkingLevel {
         }
         let (w, h) = (image.width() / scale, image.height() / scale);
         let mut data = vec![0.0f32; w * h];
+        if scale == 1 {
+            for (y, out) in data.chunks_exact_mut(w).enumerate() {
+                for (o, &v) in out.iter_mut().zip(image.row(y)) {
+                    *o = f32::from(v);
+                }
+            }
+            let data = smooth_121(&data, w, h);
+            return WorkingLevel {
+                width: w,
+                height: h,
+                data,
+                scale,
+            };
+        }
         let norm = 1.0 / (scale * scale) as f32;
         // Row sums in integers (exact), one pass over the source rows.
         let mut acc = vec![0u32; w];
@@ -74,8 +88,16 @@ impl WorkingLevel {
             acc.fill(0);
             for sy in 0..scale {
                 let row = image.row(y * scale + sy);
-                for (a, px) in acc.iter_mut().zip(row.chunks_exact(scale)) {
-                    *a += px.iter().map(|&v| u32::from(v)).sum::<u32>();
+                if scale == 2 {
+                    for (a, px) in acc.iter_mut().zip(row.chunks_exact(2)) {
+                        if let &[p, q] = px {
+                            *a += u32::from(p) + u32::from(q);
+                        }
+                    }
+                } else {
+                    for (a, px) in acc.iter_mut().zip(row.chunks_exact(scale)) {
+                        *a += px.iter().map(|&v| u32::from(v)).sum::<u32>();
+                    }
                 }
             }
             for (o, &a) in out.iter_mut().zip(&acc) {
@@ -234,12 +256,20 @@ pub(crate) fn candidates(level: &WorkingLevel, min_contrast: f64) -> Vec<Candida
         resp.get((y * w + x) as usize).copied().unwrap_or(0.0)
     };
     let mut peaks = Vec::new();
+    let m = NMS_RADIUS as usize;
     for y in NMS_RADIUS..h - NMS_RADIUS {
-        for x in NMS_RADIUS..w - NMS_RADIUS {
-            let r = at(x, y);
-            if r <= threshold {
-                continue;
-            }
+        // Most pixels are below the threshold: scan the row slice for those above it.
+        let row = resp
+            .get(y as usize * w as usize..(y as usize + 1) * w as usize)
+            .unwrap_or(&[]);
+        let above = row
+            .iter()
+            .enumerate()
+            .take(row.len().saturating_sub(m))
+            .skip(m)
+            .filter(|&(_, &r)| r > threshold);
+        for (x, &r) in above {
+            let x = x as isize;
             let mut is_max = true;
             'nms: for dy in -NMS_RADIUS..=NMS_RADIUS {
                 for dx in -NMS_RADIUS..=NMS_RADIUS {
@@ -328,19 +358,29 @@ struct RingCrossings {
     sector_means: [f32; 4],
 }
 
+/// The orientation ring's sample offsets (radius `ORIENTATION_RADIUS`, `ORIENTATION_SAMPLES`
+/// angles from 0), computed once.
+fn ring_offsets() -> &'static [(f32, f32)] {
+    static OFFSETS: std::sync::OnceLock<Vec<(f32, f32)>> = std::sync::OnceLock::new();
+    OFFSETS.get_or_init(|| {
+        let step = std::f32::consts::TAU / ORIENTATION_SAMPLES as f32;
+        (0..ORIENTATION_SAMPLES)
+            .map(|k| {
+                let (s, c) = (k as f32 * step).sin_cos();
+                (ORIENTATION_RADIUS * c, ORIENTATION_RADIUS * s)
+            })
+            .collect()
+    })
+}
+
 /// Angles of the four crossings of the smoothed ring around (x, y) through its mean, ascending in
 /// [0, 2π), and the sectors' mean intensities; `None` unless there are exactly four.
 fn ring_crossings(level: &WorkingLevel, x: f32, y: f32) -> Option<RingCrossings> {
     let n = ORIENTATION_SAMPLES;
     let step = std::f32::consts::TAU / n as f32;
-    let raw: Vec<f32> = (0..n)
-        .map(|k| {
-            let a = k as f32 * step;
-            level.bilinear(
-                x + ORIENTATION_RADIUS * a.cos(),
-                y + ORIENTATION_RADIUS * a.sin(),
-            )
-        })
+    let raw: Vec<f32> = ring_offsets()
+        .iter()
+        .map(|&(dx, dy)| level.bilinear(x + dx, y + dy))
         .collect();
     // Circular [1 2 1] smoothing against noise.
     let ring: Vec<f32> = (0..n)
