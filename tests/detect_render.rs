@@ -266,29 +266,42 @@ fn fisheye_clean_and_noisy() {
     assert!(r <= 0.15, "corner RMS {r:.4} px");
 }
 
+/// Hands over the board: whatever is returned must carry the right index and be within
+/// OCCLUDED_CORNER_TOL_PX of its truth (check_labels asserts it for every corner of every
+/// detection); corners clear of the hand meet the noisy RMS target.
+fn hands_over_the_board(lens: CameraModel) {
+    let case = Case {
+        lens,
+        noise: 2.0,
+        blur: 0.7,
+        motion: 0.0,
+        clutter: 15,
+    };
+    let (found, total, errors) = sweep(&case, 400..460, true);
+    let r = rms(&errors);
+    eprintln!(
+        "hands: found {found}/{total}, every corner within {OCCLUDED_CORNER_TOL_PX} px, \
+         RMS {r:.4} px over {} corners clear of the hand",
+        errors.len()
+    );
+    assert!(found * 2 >= total, "found {found}/{total} occluded boards");
+    assert!(r <= 0.15, "corner RMS {r:.4} px away from the hand");
+}
+
 #[test]
-fn occluded_corners_are_never_mislabelled() {
-    // Hands over the board and boards cut by the image border: whatever is returned must carry
-    // the right indices (check_labels asserts it for every corner of every detection).
-    for lens in [pinhole(), fisheye()] {
-        let case = Case {
-            lens,
-            noise: 2.0,
-            blur: 0.7,
-            motion: 0.0,
-            clutter: 15,
-        };
-        let (found, total, errors) = sweep(&case, 400..460, true);
-        let r = rms(&errors);
-        eprintln!(
-            "hands: found {found}/{total}, every corner within {OCCLUDED_CORNER_TOL_PX} px, \
-             RMS {r:.4} px over {} corners clear of the hand",
-            errors.len()
-        );
-        assert!(found * 2 >= total, "found {found}/{total} occluded boards");
-        assert!(r <= 0.15, "corner RMS {r:.4} px away from the hand");
-    }
-    // Boards pushed half out of the image.
+fn hands_pinhole_corners_never_mislabelled_or_biased() {
+    hands_over_the_board(pinhole());
+}
+
+#[test]
+fn hands_fisheye_corners_never_mislabelled_or_biased() {
+    hands_over_the_board(fisheye());
+}
+
+/// Boards pushed half out of the image: every returned corner right and within
+/// OCCLUDED_CORNER_TOL_PX (the border, like a hand, cuts refinement windows).
+#[test]
+fn border_cut_corners_never_mislabelled_or_biased() {
     let board = a3();
     let lens = pinhole();
     let mut found = 0;
@@ -318,7 +331,8 @@ fn occluded_corners_are_never_mislabelled() {
             found += 1;
         }
     }
-    eprintln!("border-cut: found {found}/30 (labels all checked)");
+    eprintln!("border-cut: found {found}/30 (every corner within {OCCLUDED_CORNER_TOL_PX} px)");
+    assert!(found * 2 >= 30, "found {found}/30 boards cut by the border");
 }
 
 #[test]
