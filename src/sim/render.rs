@@ -4,7 +4,9 @@
 //! pose `camera_from_board` through any [`Projection`], antialiased by supersampling every pixel whose
 //! footprint crosses an edge (squares, outline, clutter, occluders); pixels wholly inside one region
 //! take that region's value. The pixel → board-plane map is evaluated exactly (lens unprojection and
-//! ray–plane intersection) at every pixel corner and interpolated bilinearly inside a pixel: the
+//! ray–plane intersection) at every pixel corner of the 8 × 8 blocks a board edge may cross (the
+//! other blocks lie wholly inside one region, which their corners establish) and interpolated
+//! bilinearly inside a pixel: the
 //! map is smooth at the pixel scale, so the interpolation error is far below 1e-3 px even under
 //! strong distortion (the supersampling-convergence test checks the effect on corner positions).
 //!

@@ -11,7 +11,9 @@
 //!    quadratic/linear extrapolation along rows and columns and by the parallelogram rule, so the
 //!    prediction follows strong barrel and fisheye distortion.
 //! 3. `refine`: subpixel refinement at full resolution by the gradient-orthogonality criterion
-//!    (as `cv::cornerSubPix`), with a window sized to the local square size.
+//!    (as `cv::cornerSubPix`), with a window sized to the local square size. A window that is not
+//!    point-symmetric about its corner (a finger, the board's edge or the image border reaches into
+//!    it) is shrunk, or the corner dropped: a biased corner is worse than a missing one.
 //! 4. `label`: validation (smoothness of rows and columns, alternating square colours) and labelling:
 //!    the rotation and offset of the detected grid on the board, from the colour of the squares
 //!    (which fixes the parity of c + r) and the board's outer edge (one more square, then the white
