@@ -98,6 +98,10 @@ fn check_labels(r: &Rendered, d: &Detection, tol_px: f64, seed: u64) -> Vec<f64>
         .collect()
 }
 
+/// Largest error of any returned corner near an occluder or the image border, pixels: twice the
+/// noisy-image RMS target, far below the bias (up to 4 px) of a window a finger reaches into.
+const OCCLUDED_CORNER_TOL_PX: f64 = 0.3;
+
 fn rms(e: &[f64]) -> f64 {
     (e.iter().map(|x| x * x).sum::<f64>() / e.len().max(1) as f64).sqrt()
 }
@@ -112,9 +116,11 @@ struct Case {
 
 /// Renders `n` random scenes; returns (found count, all corner errors of clean corners).
 fn sweep(case: &Case, seeds: std::ops::Range<u64>, hands: bool) -> (usize, usize, Vec<f64>) {
-    // A wrong label is at least one square (tens of pixels) off; a finger touching a corner's
-    // refinement window biases it by up to a pixel or two, which is not a labelling error.
-    let label_tol_px = if hands { 5.0 } else { 1.0 };
+    // A wrong label is at least one square (tens of pixels) off. A finger inside a corner's
+    // refinement window would bias it by up to a few pixels; the detector shrinks such a window or
+    // drops the corner, so every corner it returns, next to a hand or not, is held to
+    // OCCLUDED_CORNER_TOL_PX.
+    let label_tol_px = if hands { OCCLUDED_CORNER_TOL_PX } else { 1.0 };
     let board = a3();
     let mut found = 0;
     let mut total = 0;
@@ -260,23 +266,42 @@ fn fisheye_clean_and_noisy() {
     assert!(r <= 0.15, "corner RMS {r:.4} px");
 }
 
+/// Hands over the board: whatever is returned must carry the right index and be within
+/// OCCLUDED_CORNER_TOL_PX of its truth (check_labels asserts it for every corner of every
+/// detection); corners clear of the hand meet the noisy RMS target.
+fn hands_over_the_board(lens: CameraModel) {
+    let case = Case {
+        lens,
+        noise: 2.0,
+        blur: 0.7,
+        motion: 0.0,
+        clutter: 15,
+    };
+    let (found, total, errors) = sweep(&case, 400..460, true);
+    let r = rms(&errors);
+    eprintln!(
+        "hands: found {found}/{total}, every corner within {OCCLUDED_CORNER_TOL_PX} px, \
+         RMS {r:.4} px over {} corners clear of the hand",
+        errors.len()
+    );
+    assert!(found * 2 >= total, "found {found}/{total} occluded boards");
+    assert!(r <= 0.15, "corner RMS {r:.4} px away from the hand");
+}
+
 #[test]
-fn occluded_corners_are_never_mislabelled() {
-    // Hands over the board and boards cut by the image border: whatever is returned must carry
-    // the right indices (check_labels asserts it for every corner of every detection).
-    for lens in [pinhole(), fisheye()] {
-        let case = Case {
-            lens,
-            noise: 2.0,
-            blur: 0.7,
-            motion: 0.0,
-            clutter: 15,
-        };
-        let (found, total, _) = sweep(&case, 400..430, true);
-        eprintln!("hands: found {found}/{total} (labels all checked)");
-        assert!(found > 0, "no occluded board found at all");
-    }
-    // Boards pushed half out of the image.
+fn hands_pinhole_corners_never_mislabelled_or_biased() {
+    hands_over_the_board(pinhole());
+}
+
+#[test]
+fn hands_fisheye_corners_never_mislabelled_or_biased() {
+    hands_over_the_board(fisheye());
+}
+
+/// Boards pushed half out of the image: every returned corner right and within
+/// OCCLUDED_CORNER_TOL_PX (the border, like a hand, cuts refinement windows).
+#[test]
+fn border_cut_corners_never_mislabelled_or_biased() {
     let board = a3();
     let lens = pinhole();
     let mut found = 0;
@@ -302,11 +327,12 @@ fn occluded_corners_are_never_mislabelled() {
         if let Some(d) =
             detect(&r.image.view().unwrap(), &board, &DetectorConfig::default()).unwrap()
         {
-            check_labels(&r, &d, 5.0, seed);
+            check_labels(&r, &d, OCCLUDED_CORNER_TOL_PX, seed);
             found += 1;
         }
     }
-    eprintln!("border-cut: found {found}/30 (labels all checked)");
+    eprintln!("border-cut: found {found}/30 (every corner within {OCCLUDED_CORNER_TOL_PX} px)");
+    assert!(found * 2 >= 30, "found {found}/30 boards cut by the border");
 }
 
 #[test]
