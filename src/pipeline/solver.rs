@@ -119,6 +119,12 @@ impl SolverStage {
         self.coverage.quarantined()
     }
 
+    /// The coverage of the accepted set (for status displays: predicted covariance, weak
+    /// directions, the next pose to show).
+    pub fn coverage(&self) -> &Coverage {
+        &self.coverage
+    }
+
     /// The 1σ targets.
     pub fn targets(&self) -> Targets {
         self.targets
