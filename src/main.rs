@@ -29,6 +29,18 @@ enum Command {
     Calibrate(cli::calibrate::Args),
     /// Write a synthetic recording (and its truth, outside the recording).
     Simulate(cli::simulate::Args),
+    /// The four processes on a recording; writes <out>/extrinsic.json (exit status as calibrate).
+    Replay(cli::replay::Args),
+    /// Simulate a recording, replay it through the four processes, print the error against truth.
+    Demo(cli::demo::Args),
+    /// The camera driver process (started by replay).
+    Camera(cli::camera::Args),
+    /// The LiDAR driver process (started by replay).
+    Lidar(cli::lidar::Args),
+    /// The detector process (started by replay).
+    Detector(cli::detector::Args),
+    /// The solver process (started by replay).
+    Solver(cli::solver::Args),
 }
 
 #[derive(Debug, Subcommand)]
@@ -77,6 +89,12 @@ fn main() -> ExitCode {
         Command::Bench(Bench::Accuracy(a)) => cli::bench_accuracy::run(a),
         // Its own exit codes: 2 for coverage not reached, 1 for input errors.
         Command::Calibrate(a) => return cli::calibrate::main(a),
+        Command::Replay(a) => return cli::replay::main(a),
+        Command::Solver(a) => return cli::solver::main(a),
+        Command::Demo(a) => cli::demo::run(a),
+        Command::Camera(a) => cli::camera::run(a),
+        Command::Lidar(a) => cli::lidar::run(a),
+        Command::Detector(a) => cli::detector::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

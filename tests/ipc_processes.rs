@@ -180,7 +180,7 @@ fn frame_header(seq: u64) -> CameraFrameHeader {
         grey_stride: FRAME_W,
         native_format: u32::from_le_bytes(*b"YUYV"),
         native_stride: 0,
-        reserved: 0,
+        flags: 0,
     }
 }
 

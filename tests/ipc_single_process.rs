@@ -81,6 +81,8 @@ fn lidar_scan_round_trips_through_shared_memory_in_place() {
             height,
             width,
             valid_columns: width - 1,
+            packets: width / 16,
+            flags: 0,
             reserved: 0,
         };
         let len = header.payload_len().unwrap();
@@ -91,9 +93,17 @@ fn lidar_scan_round_trips_through_shared_memory_in_place() {
                 for (c, t) in v.column_timestamps_ns.iter_mut().enumerate() {
                     *t = 10_000_000 + c as u64 * 48_828;
                 }
-                for (i, (r, p)) in v.range_mm.iter_mut().zip(v.xyz_m.iter_mut()).enumerate() {
+                for (p, t) in v.packet_host_time_ns.iter_mut().enumerate() {
+                    *t = 1_700_000_000_000_000_000 + p as u64 * 781_250;
+                }
+                for (i, (r, f)) in v
+                    .range_mm
+                    .iter_mut()
+                    .zip(v.reflectivity.iter_mut())
+                    .enumerate()
+                {
                     *r = (i as u32 * 7) % 120_000;
-                    *p = [i as f32 * 1e-3, -(i as f32) * 2e-3, 0.25];
+                    *f = (i % 251) as u8;
                 }
                 for (c, s) in v.column_status.iter_mut().enumerate() {
                     *s = u32::from(c as u32 != width - 1);
@@ -106,14 +116,18 @@ fn lidar_scan_round_trips_through_shared_memory_in_place() {
         let v = sample.scan().unwrap();
         let pixels = (height * width) as usize;
         assert_eq!(v.range_mm.len(), pixels);
-        assert_eq!(v.xyz_m.len(), pixels);
+        assert_eq!(v.reflectivity.len(), pixels);
         assert_eq!(v.column_timestamps_ns.len(), width as usize);
+        assert_eq!(v.packet_host_time_ns.len(), (width / 16) as usize);
         for (c, t) in v.column_timestamps_ns.iter().enumerate() {
             assert_eq!(*t, 10_000_000 + c as u64 * 48_828);
         }
+        for (p, t) in v.packet_host_time_ns.iter().enumerate() {
+            assert_eq!(*t, 1_700_000_000_000_000_000 + p as u64 * 781_250);
+        }
         for i in [0, 1, pixels / 2, pixels - 1] {
             assert_eq!(v.range_mm[i], (i as u32 * 7) % 120_000);
-            assert_eq!(v.xyz_m[i], [i as f32 * 1e-3, -(i as f32) * 2e-3, 0.25]);
+            assert_eq!(v.reflectivity[i], (i % 251) as u8);
         }
         assert_eq!(
             v.column_status.iter().sum::<u32>(),

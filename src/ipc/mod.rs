@@ -48,9 +48,9 @@ pub use channel::{
     MessageSubscriber, ReceivedMessage, SlicePublisher, SliceSample, SliceSubscriber,
 };
 pub use payload::{
-    CODEC_POSTCARD, CameraFrameHeader, LidarScanHeader, LidarScanView, LidarScanViewMut,
-    MessageHeader, ObservationHeader, PAYLOAD_ALIGNMENT_BYTES, SliceHeader, StatusHeader,
-    WireMessage,
+    CODEC_POSTCARD, CameraFrameHeader, FLAG_END_OF_STREAM, LidarScanHeader, LidarScanView,
+    LidarScanViewMut, MessageHeader, ObservationHeader, PAYLOAD_ALIGNMENT_BYTES, SliceHeader,
+    StatusHeader, WireMessage,
 };
 pub use wait::{
     CONTROL_SERVICE, Flow, RunEnd, SIGNAL_CHECK_INTERVAL, StopSender, Waiter, WakeSource, Woken,

@@ -56,7 +56,7 @@ fn to_usize(v: impl TryInto<usize>) -> usize {
 /// overlays; `native_format` is its V4L2 FourCC.
 #[repr(C)]
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
-#[type_name("planecal.CameraFrame.v1")]
+#[type_name("planecal.CameraFrame.v2")]
 pub struct CameraFrameHeader {
     /// Capture time, ns since the unix epoch on the host clock.
     pub capture_time_ns: u64,
@@ -74,9 +74,13 @@ pub struct CameraFrameHeader {
     pub native_format: u32,
     /// Bytes per row of the native plane (0 when there is none or the format is compressed).
     pub native_stride: u32,
-    /// Keeps the struct free of implicit padding; always 0.
-    pub reserved: u32,
+    /// Stream flags ([`FLAG_END_OF_STREAM`]); 0 for an ordinary frame. (v1 had `reserved` here.)
+    pub flags: u32,
 }
+
+/// Header flag: the last message of a replayed stream. It carries no data (its slice is a
+/// placeholder of a few bytes, ignored); the receiver flushes what it holds and finishes.
+pub const FLAG_END_OF_STREAM: u32 = 1;
 
 impl CameraFrameHeader {
     /// Length of the grey plane in bytes.
@@ -141,18 +145,24 @@ impl SliceHeader for CameraFrameHeader {
 
 /// Header of one LiDAR scan (`LidarScan` service, lidar → detector).
 ///
-/// The slice holds, for a destaggered `height × width` scan (row-major, row = beam, column =
-/// azimuth), in this order so each array starts aligned for its element type:
+/// The slice holds the scan as the packets delivered it (staggered: row = beam, column =
+/// measurement id, row-major), so the detector runs exactly the computation `calibrate` runs on the
+/// decoded capture, and the packets' host arrival times for the LiDAR-to-host clock estimate. In
+/// this order, so each array starts aligned for its element type:
 ///
 /// | array | element | count |
 /// | --- | --- | --- |
-/// | column timestamps, sensor clock | `u64` ns | width |
-/// | range | `u32` mm (0 = no return) | height × width |
-/// | xyz in the sensor frame | `[f32; 3]` m | height × width |
+/// | column timestamps, sensor clock (0 = column missing) | `u64` ns | width |
+/// | packet host receive times (0 = packet missing) | `u64` ns since the unix epoch | packets |
+/// | range, first return | `u32` mm (0 = no return) | height × width |
 /// | column status | `u32` (Ouster status word; bit 0 = valid) | width |
+/// | reflectivity, first return | `u8` | height × width |
+///
+/// v1 carried a destaggered range image and xyz instead; the detector's extractor needs the
+/// staggered planes and the packet times, and computes xyz itself from its beam table.
 #[repr(C)]
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
-#[type_name("planecal.LidarScan.v1")]
+#[type_name("planecal.LidarScan.v2")]
 pub struct LidarScanHeader {
     /// Host time at which the scan's first packet was received, ns since the unix epoch (pcap record
     /// time in replay).
@@ -169,6 +179,10 @@ pub struct LidarScanHeader {
     pub width: u32,
     /// Number of columns that arrived (≤ width); the scan is complete when it equals width.
     pub valid_columns: u32,
+    /// Number of packet slots (width / columns per packet).
+    pub packets: u32,
+    /// Stream flags ([`FLAG_END_OF_STREAM`]); 0 for an ordinary scan.
+    pub flags: u32,
     /// Keeps the struct free of implicit padding; always 0.
     pub reserved: u32,
 }
@@ -178,12 +192,14 @@ pub struct LidarScanHeader {
 pub struct LidarScanView<'a> {
     /// Per-column timestamps, sensor clock, ns.
     pub column_timestamps_ns: &'a [u64],
-    /// Range per pixel, mm, row-major.
+    /// Per-packet-slot host receive time, ns since the unix epoch (0 = no packet).
+    pub packet_host_time_ns: &'a [u64],
+    /// Range per pixel, mm, staggered, row-major.
     pub range_mm: &'a [u32],
-    /// Point per pixel in the sensor frame, m, row-major.
-    pub xyz_m: &'a [[f32; 3]],
     /// Per-column status word.
     pub column_status: &'a [u32],
+    /// Reflectivity per pixel, staggered, row-major.
+    pub reflectivity: &'a [u8],
 }
 
 /// Mutable view of a LiDAR scan slice, for a driver writing into a loaned slice.
@@ -191,25 +207,28 @@ pub struct LidarScanView<'a> {
 pub struct LidarScanViewMut<'a> {
     /// Per-column timestamps, sensor clock, ns.
     pub column_timestamps_ns: &'a mut [u64],
-    /// Range per pixel, mm, row-major.
+    /// Per-packet-slot host receive time, ns since the unix epoch (0 = no packet).
+    pub packet_host_time_ns: &'a mut [u64],
+    /// Range per pixel, mm, staggered, row-major.
     pub range_mm: &'a mut [u32],
-    /// Point per pixel in the sensor frame, m, row-major.
-    pub xyz_m: &'a mut [[f32; 3]],
     /// Per-column status word.
     pub column_status: &'a mut [u32],
+    /// Reflectivity per pixel, staggered, row-major.
+    pub reflectivity: &'a mut [u8],
 }
 
 impl LidarScanHeader {
-    /// Byte lengths of the four arrays, in slice order.
-    fn section_lens(&self) -> Result<[usize; 4], IpcError> {
+    /// Byte lengths of the five arrays, in slice order.
+    fn section_lens(&self) -> Result<[usize; 5], IpcError> {
         let s = Self::SERVICE;
         let w = to_usize(self.width);
         let pixels = mul(s, "height × width", to_usize(self.height), w)?;
         Ok([
             mul(s, "column timestamps", w, 8)?,
+            mul(s, "packet times", to_usize(self.packets), 8)?,
             mul(s, "range image", pixels, 4)?,
-            mul(s, "xyz", pixels, 12)?,
             mul(s, "column status", w, 4)?,
+            pixels,
         ])
     }
 
@@ -222,50 +241,58 @@ impl LidarScanHeader {
 
     /// Views a scan slice as its typed arrays, checking its length and alignment.
     pub fn view<'a>(&self, bytes: &'a [u8]) -> Result<LidarScanView<'a>, IpcError> {
-        let [a, b, c, _] = self.section_lens()?;
+        let [a, b, c, d, _] = self.section_lens()?;
         check_len(Self::SERVICE, self.payload_len()?, bytes.len())?;
         let n = bytes.len();
-        let (ts, rest) = bytes
-            .split_at_checked(a)
-            .ok_or_else(|| short(Self::SERVICE, a, n))?;
+        let s = Self::SERVICE;
+        let (ts, rest) = bytes.split_at_checked(a).ok_or_else(|| short(s, a, n))?;
+        let (pk, rest) = rest.split_at_checked(b).ok_or_else(|| short(s, a + b, n))?;
         let (range, rest) = rest
-            .split_at_checked(b)
-            .ok_or_else(|| short(Self::SERVICE, a + b, n))?;
-        let (xyz, status) = rest
             .split_at_checked(c)
-            .ok_or_else(|| short(Self::SERVICE, a + b + c, n))?;
+            .ok_or_else(|| short(s, a + b + c, n))?;
+        let (status, refl) = rest
+            .split_at_checked(d)
+            .ok_or_else(|| short(s, a + b + c + d, n))?;
         Ok(LidarScanView {
             column_timestamps_ns: bytemuck::try_cast_slice(ts)
                 .map_err(|e| Self::cast_err("column timestamp", e))?,
+            packet_host_time_ns: bytemuck::try_cast_slice(pk)
+                .map_err(|e| Self::cast_err("packet time", e))?,
             range_mm: bytemuck::try_cast_slice(range).map_err(|e| Self::cast_err("range", e))?,
-            xyz_m: bytemuck::try_cast_slice(xyz).map_err(|e| Self::cast_err("xyz", e))?,
             column_status: bytemuck::try_cast_slice(status)
                 .map_err(|e| Self::cast_err("column status", e))?,
+            reflectivity: refl,
         })
     }
 
     /// Mutable form of [`LidarScanHeader::view`].
     pub fn view_mut<'a>(&self, bytes: &'a mut [u8]) -> Result<LidarScanViewMut<'a>, IpcError> {
-        let [a, b, c, _] = self.section_lens()?;
+        let [a, b, c, d, _] = self.section_lens()?;
         check_len(Self::SERVICE, self.payload_len()?, bytes.len())?;
         let n = bytes.len();
+        let s = Self::SERVICE;
         let (ts, rest) = bytes
             .split_at_mut_checked(a)
-            .ok_or_else(|| short(Self::SERVICE, a, n))?;
-        let (range, rest) = rest
+            .ok_or_else(|| short(s, a, n))?;
+        let (pk, rest) = rest
             .split_at_mut_checked(b)
-            .ok_or_else(|| short(Self::SERVICE, a + b, n))?;
-        let (xyz, status) = rest
+            .ok_or_else(|| short(s, a + b, n))?;
+        let (range, rest) = rest
             .split_at_mut_checked(c)
-            .ok_or_else(|| short(Self::SERVICE, a + b + c, n))?;
+            .ok_or_else(|| short(s, a + b + c, n))?;
+        let (status, refl) = rest
+            .split_at_mut_checked(d)
+            .ok_or_else(|| short(s, a + b + c + d, n))?;
         Ok(LidarScanViewMut {
             column_timestamps_ns: bytemuck::try_cast_slice_mut(ts)
                 .map_err(|e| Self::cast_err("column timestamp", e))?,
+            packet_host_time_ns: bytemuck::try_cast_slice_mut(pk)
+                .map_err(|e| Self::cast_err("packet time", e))?,
             range_mm: bytemuck::try_cast_slice_mut(range)
                 .map_err(|e| Self::cast_err("range", e))?,
-            xyz_m: bytemuck::try_cast_slice_mut(xyz).map_err(|e| Self::cast_err("xyz", e))?,
             column_status: bytemuck::try_cast_slice_mut(status)
                 .map_err(|e| Self::cast_err("column status", e))?,
+            reflectivity: refl,
         })
     }
 }
@@ -273,14 +300,10 @@ impl LidarScanHeader {
 impl SliceHeader for LidarScanHeader {
     const SERVICE: &'static str = "planecal/LidarScan";
     fn payload_len(&self) -> Result<usize, IpcError> {
-        let [a, b, c, d] = self.section_lens()?;
         let s = Self::SERVICE;
-        add(
-            s,
-            "scan slice",
-            add(s, "scan slice", a, b)?,
-            add(s, "scan slice", c, d)?,
-        )
+        self.section_lens()?
+            .into_iter()
+            .try_fold(0usize, |acc, l| add(s, "scan slice", acc, l))
     }
 }
 
@@ -389,7 +412,7 @@ mod tests {
         // repr(C) with the declared fields only: any padding would be uninitialised bytes in
         // shared memory and a layout that differs between compilers.
         assert_eq!(core::mem::size_of::<CameraFrameHeader>(), 3 * 8 + 6 * 4);
-        assert_eq!(core::mem::size_of::<LidarScanHeader>(), 2 * 8 + 6 * 4);
+        assert_eq!(core::mem::size_of::<LidarScanHeader>(), 2 * 8 + 8 * 4);
         assert_eq!(core::mem::size_of::<ObservationHeader>(), 2 * 4 + 2 * 8);
     }
 
@@ -399,11 +422,11 @@ mod tests {
         unsafe {
             assert_eq!(
                 <CameraFrameHeader as ZeroCopySend>::type_name(),
-                "planecal.CameraFrame.v1"
+                "planecal.CameraFrame.v2"
             );
             assert_eq!(
                 <LidarScanHeader as ZeroCopySend>::type_name(),
-                "planecal.LidarScan.v1"
+                "planecal.LidarScan.v2"
             );
             assert_eq!(
                 <ObservationHeader as ZeroCopySend>::type_name(),
@@ -454,10 +477,11 @@ mod tests {
         let h = LidarScanHeader {
             height: 3,
             width: 5,
+            packets: 2,
             ..Default::default()
         };
         let len = h.payload_len().unwrap();
-        assert_eq!(len, 5 * 8 + 15 * 4 + 15 * 12 + 5 * 4);
+        assert_eq!(len, 5 * 8 + 2 * 8 + 15 * 4 + 5 * 4 + 15);
         // u64-backed storage: aligned like the shared-memory payload.
         let mut store = vec![0u64; len.div_ceil(8)];
         let bytes = &mut bytemuck::cast_slice_mut::<u64, u8>(&mut store)[..len];
@@ -466,21 +490,25 @@ mod tests {
             for (i, t) in v.column_timestamps_ns.iter_mut().enumerate() {
                 *t = 1_000 + i as u64;
             }
+            for (i, t) in v.packet_host_time_ns.iter_mut().enumerate() {
+                *t = 9_000 + i as u64;
+            }
             for (i, r) in v.range_mm.iter_mut().enumerate() {
                 *r = 10 * i as u32;
-            }
-            for (i, p) in v.xyz_m.iter_mut().enumerate() {
-                *p = [i as f32, -(i as f32), 0.5];
             }
             for (i, s) in v.column_status.iter_mut().enumerate() {
                 *s = i as u32 % 2;
             }
+            for (i, f) in v.reflectivity.iter_mut().enumerate() {
+                *f = 100 + i as u8;
+            }
         }
         let v = h.view(bytes).unwrap();
         assert_eq!(v.column_timestamps_ns, &[1000, 1001, 1002, 1003, 1004]);
+        assert_eq!(v.packet_host_time_ns, &[9000, 9001]);
         assert_eq!(v.range_mm[14], 140);
-        assert_eq!(v.xyz_m[7], [7.0, -7.0, 0.5]);
         assert_eq!(v.column_status, &[0, 1, 0, 1, 0]);
+        assert_eq!(v.reflectivity[14], 114);
         assert!(h.view(&bytes[..len - 1]).is_err());
         // Misaligned start is reported, not read.
         let mut store2 = vec![0u64; len.div_ceil(8) + 1];

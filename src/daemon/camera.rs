@@ -1,0 +1,125 @@
+//! The camera driver process in replay: every frame of the recording's frame directory, in order,
+//! as 8-bit grey into a loaned shared-memory slice, then an end-of-stream message. Frames that do
+//! not decode are skipped with a warning, as `calibrate` skips them.
+
+use super::{DaemonError, PEER_WAIT_TIMEOUT, Pace, wait_for};
+use crate::ipc::{CameraFrameHeader, FLAG_END_OF_STREAM, Ipc, IpcConfig, IpcError, Role};
+use ::camera::source::{FrameSource, NextFrame};
+use std::path::Path;
+use std::time::Duration;
+
+/// Initial slice size of the frame publisher (a 1280×800 grey frame); larger frames grow it.
+const INITIAL_FRAME_BYTES: usize = 1280 * 800;
+
+/// What a replay driver sent.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct DriverSummary {
+    /// Samples published.
+    pub published: u64,
+    /// Inputs skipped (undecodable frames, rejected packets).
+    pub skipped: u64,
+}
+
+/// Replays the frames of `frames_dir` until the end, then waits until the detector has left (the
+/// samples live in this process's segment until they are read).
+pub fn run_replay(
+    config: &IpcConfig,
+    frames_dir: &Path,
+    pace: Pace,
+) -> Result<DriverSummary, DaemonError> {
+    let ipc = Ipc::open(config, Role::Camera)?;
+    let mut source =
+        ::camera::replay::ReplaySource::open(frames_dir, ::camera::source::FrameOptions::default())
+            .map_err(|e| {
+                DaemonError::Input(crate::pipeline::PipelineError::Frames {
+                    path: frames_dir.to_path_buf(),
+                    message: e.to_string(),
+                })
+            })?;
+    let mut publisher = ipc.camera_publisher(INITIAL_FRAME_BYTES)?;
+    if !wait_for(&ipc, PEER_WAIT_TIMEOUT, || publisher.subscriber_count() > 0)? {
+        return Err(stopped_or(&ipc, "camera"));
+    }
+    let mut summary = DriverSummary::default();
+    while ipc.keep_running() {
+        let frame = match source.next_frame(Duration::ZERO) {
+            Ok(NextFrame::Frame(f)) => f,
+            Ok(_) => break,
+            Err(e) => {
+                tracing::warn!(error = %e, "skipping camera frame");
+                summary.skipped += 1;
+                continue;
+            }
+        };
+        pace.wait_until_due(frame.t_ns, &ipc);
+        let header = CameraFrameHeader {
+            capture_time_ns: frame.t_ns,
+            sequence: frame.sequence,
+            width: frame.width,
+            height: frame.height,
+            grey_stride: frame.width,
+            ..CameraFrameHeader::default()
+        };
+        let len = frame.grey.len();
+        publisher.publish_with(len, |h, bytes| {
+            *h = header;
+            let (grey, _) = h.split_mut(bytes)?;
+            if grey.len() != frame.grey.len() {
+                return Err(IpcError::Malformed {
+                    service: "planecal/CameraFrame",
+                    detail: format!(
+                        "frame {} has {} grey bytes for {}×{}",
+                        frame.t_ns,
+                        frame.grey.len(),
+                        frame.width,
+                        frame.height
+                    ),
+                });
+            }
+            grey.copy_from_slice(&frame.grey);
+            Ok::<(), IpcError>(())
+        })?;
+        summary.published += 1;
+    }
+    if !ipc.keep_running() {
+        return Err(DaemonError::Stopped);
+    }
+    publish_end(&mut publisher)?;
+    // Keep the segment alive until the detector has read everything and left.
+    wait_for(&ipc, Duration::MAX, || publisher.subscriber_count() == 0)?;
+    tracing::info!(
+        published = summary.published,
+        skipped = summary.skipped,
+        "camera replay done"
+    );
+    Ok(summary)
+}
+
+/// Sends the end-of-stream message (a 1×1 placeholder frame flagged as the last).
+pub fn publish_end(publisher: &mut crate::ipc::CameraPublisher) -> Result<(), DaemonError> {
+    publisher.publish_with(1, |h, bytes| {
+        *h = CameraFrameHeader {
+            width: 1,
+            height: 1,
+            grey_stride: 1,
+            flags: FLAG_END_OF_STREAM,
+            ..CameraFrameHeader::default()
+        };
+        bytes.fill(0);
+        Ok::<(), IpcError>(())
+    })?;
+    Ok(())
+}
+
+/// The error for a peer wait that ended without the peer: a stop request or a timeout.
+pub(crate) fn stopped_or(ipc: &Ipc, what: &'static str) -> DaemonError {
+    if ipc.stop_flag().is_set() {
+        DaemonError::Stopped
+    } else {
+        DaemonError::NoPeer {
+            what,
+            peer: "subscriber",
+            timeout: PEER_WAIT_TIMEOUT,
+        }
+    }
+}

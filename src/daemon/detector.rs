@@ -1,0 +1,537 @@
+//! The detector process: camera frames and LiDAR scans in, observations out.
+//!
+//! Each frame goes through the camera stage and each scan through the LiDAR stage as it arrives;
+//! the results wait in a [`Merger`] that hands them to the hold tracker in the order
+//! [`crate::pipeline::calibrate`] uses, so both give the same observations.
+
+use super::camera::stopped_or;
+use super::recording::Recording;
+use super::{DaemonError, DetectorMessage, DetectorSummary, PEER_WAIT_TIMEOUT, wait_for};
+use crate::board::detect::{DetectorConfig, GreyView};
+use crate::ipc::{
+    CameraSubscriber, FLAG_END_OF_STREAM, Flow, Ipc, IpcConfig, LidarSubscriber, Role, RunEnd,
+    Woken,
+};
+use crate::lidar::ExtractConfig;
+use crate::pipeline::camera::{CameraStage, CameraStageError};
+use crate::pipeline::lidar::LidarStage;
+use crate::solve::Observation;
+use crate::solve::hold::{HoldConfig, HoldTracker};
+use crate::solve::pairing::{CameraDetection, LidarBoardScan, PacketTime};
+use ouster::LidarScan;
+use std::collections::VecDeque;
+use std::time::Duration;
+
+/// A scan's stage result with its arrival time (the host time of its last packet).
+#[derive(Debug, Clone)]
+pub struct TimedScan {
+    /// Host time its last packet arrived, ns.
+    pub arrival_host_ns: u64,
+    /// The board scan.
+    pub scan: LidarBoardScan,
+    /// Its packets' clock pairs.
+    pub packets: Vec<PacketTime>,
+}
+
+/// What the merger hands to the tracker next.
+#[derive(Debug)]
+pub enum Merged {
+    /// A camera detection.
+    Frame(CameraDetection),
+    /// A LiDAR scan.
+    Scan(TimedScan),
+}
+
+/// Orders two independently arriving streams as `calibrate` does: before each frame, every scan
+/// that had arrived by the frame's capture time; after the last frame, the remaining scans.
+///
+/// A frame is released once the LiDAR stream has passed its time (a later scan arrived after it)
+/// or ended; a scan once a frame at or after its arrival is known, or the camera stream ended.
+/// Each stream must arrive in its own time order (a driver publishes in order).
+#[derive(Debug, Default)]
+pub struct Merger {
+    frames: VecDeque<CameraDetection>,
+    scans: VecDeque<TimedScan>,
+    camera_ended: bool,
+    lidar_ended: bool,
+    last_scan_arrival_ns: Option<u64>,
+    /// Live mode: release an item anyway once the other stream lags by more than this.
+    max_wait_ns: Option<u64>,
+    newest_ns: u64,
+}
+
+impl Merger {
+    /// A merger for replay (waits for the other stream however long it takes).
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// A merger for live sensors: an item waits for the other stream at most `max_wait` (a dead
+    /// sensor must not stall the other).
+    pub fn live(max_wait: Duration) -> Self {
+        Self {
+            max_wait_ns: Some(u64::try_from(max_wait.as_nanos()).unwrap_or(u64::MAX)),
+            ..Self::default()
+        }
+    }
+
+    /// Adds a frame's detection.
+    pub fn push_frame(&mut self, d: CameraDetection) {
+        self.newest_ns = self.newest_ns.max(d.host_time_ns);
+        self.frames.push_back(d);
+    }
+
+    /// Adds a scan.
+    pub fn push_scan(&mut self, s: TimedScan) {
+        self.newest_ns = self.newest_ns.max(s.arrival_host_ns);
+        self.last_scan_arrival_ns = Some(
+            self.last_scan_arrival_ns
+                .map_or(s.arrival_host_ns, |t| t.max(s.arrival_host_ns)),
+        );
+        self.scans.push_back(s);
+    }
+
+    /// The camera stream ended.
+    pub fn end_camera(&mut self) {
+        self.camera_ended = true;
+    }
+
+    /// The LiDAR stream ended.
+    pub fn end_lidar(&mut self) {
+        self.lidar_ended = true;
+    }
+
+    /// Both streams ended and everything was released.
+    pub fn finished(&self) -> bool {
+        self.camera_ended && self.lidar_ended && self.frames.is_empty() && self.scans.is_empty()
+    }
+
+    fn overdue(&self, t_ns: u64) -> bool {
+        self.max_wait_ns
+            .is_some_and(|w| self.newest_ns.saturating_sub(t_ns) > w)
+    }
+
+    /// The next item whose place in the order is settled.
+    pub fn pop(&mut self) -> Option<Merged> {
+        match (self.scans.front(), self.frames.front()) {
+            (Some(s), Some(f)) => {
+                if s.arrival_host_ns <= f.host_time_ns {
+                    self.scans.pop_front().map(Merged::Scan)
+                } else {
+                    self.frames.pop_front().map(Merged::Frame)
+                }
+            }
+            (Some(s), None) => {
+                if self.camera_ended || self.overdue(s.arrival_host_ns) {
+                    self.scans.pop_front().map(Merged::Scan)
+                } else {
+                    None
+                }
+            }
+            (None, Some(f)) => {
+                let passed = self
+                    .last_scan_arrival_ns
+                    .is_some_and(|t| t > f.host_time_ns);
+                if self.lidar_ended || passed || self.overdue(f.host_time_ns) {
+                    self.frames.pop_front().map(Merged::Frame)
+                } else {
+                    None
+                }
+            }
+            (None, None) => None,
+        }
+    }
+}
+
+/// The detector's computation without IPC: stages, merger and tracker.
+#[derive(Debug)]
+pub struct DetectorCore {
+    camera: CameraStage,
+    lidar: LidarStage,
+    scan: LidarScan,
+    tracker: HoldTracker,
+    merger: Merger,
+    summary: DetectorSummary,
+}
+
+impl DetectorCore {
+    /// The stages for `rec`'s camera, board and LiDAR, with `calibrate`'s default settings.
+    pub fn new(rec: &Recording, merger: Merger) -> Result<Self, DaemonError> {
+        let batcher = rec.batcher()?;
+        let lidar = LidarStage::new(
+            &rec.info,
+            &rec.board,
+            ExtractConfig::default(),
+            batcher.format().columns_per_packet,
+        )
+        .map_err(|e| {
+            DaemonError::Input(crate::pipeline::PipelineError::Profile {
+                path: rec.metadata.clone(),
+                message: e.to_string(),
+            })
+        })?;
+        let camera = CameraStage::new(
+            Box::new(rec.intrinsics.model.clone()),
+            rec.board.clone(),
+            DetectorConfig::default(),
+        );
+        let scan = batcher.new_scan();
+        Ok(Self {
+            camera,
+            lidar,
+            scan,
+            tracker: HoldTracker::new(&rec.board, HoldConfig::default()),
+            merger,
+            summary: DetectorSummary::default(),
+        })
+    }
+
+    /// Runs the camera stage on one grey frame and queues the detection.
+    pub fn frame(&mut self, t_ns: u64, width: usize, height: usize, stride: usize, grey: &[u8]) {
+        self.summary.frames += 1;
+        let detection = GreyView::new(width, height, stride, grey)
+            .map_err(CameraStageError::from)
+            .and_then(|view| self.camera.process(t_ns, &view));
+        match detection {
+            Ok(d) => {
+                if d.board.is_some() {
+                    self.summary.frames_with_board += 1;
+                }
+                self.merger.push_frame(d);
+            }
+            Err(e) => {
+                self.summary.frames_skipped += 1;
+                tracing::warn!(t_ns, error = %e, "skipping camera frame");
+            }
+        }
+    }
+
+    /// Rebuilds the decoder's scan from a received one and runs the LiDAR stage on it.
+    pub fn scan(
+        &mut self,
+        header: &crate::ipc::LidarScanHeader,
+        view: &crate::ipc::LidarScanView<'_>,
+    ) -> Result<(), DaemonError> {
+        let s = &mut self.scan;
+        let (w, h) = (header.width as usize, header.height as usize);
+        if w != s.width
+            || h != s.height
+            || view.packet_host_time_ns.len() != s.packet_host_time_ns.len()
+        {
+            return Err(DaemonError::Protocol {
+                what: "lidar scan",
+                detail: format!(
+                    "{h}×{w} with {} packet slots, the metadata describes {}×{} with {}",
+                    view.packet_host_time_ns.len(),
+                    s.height,
+                    s.width,
+                    s.packet_host_time_ns.len()
+                ),
+            });
+        }
+        s.frame_id = header.frame_id;
+        s.complete = header.valid_columns == header.width;
+        fill(&mut s.timestamps_ns, view.column_timestamps_ns);
+        fill(&mut s.packet_host_time_ns, view.packet_host_time_ns);
+        fill(&mut s.range, view.range_mm);
+        fill(&mut s.status, view.column_status);
+        fill(&mut s.reflectivity, view.reflectivity);
+        self.summary.scans += 1;
+        match self.lidar.process(&self.scan) {
+            Ok(Some((scan, packets))) => {
+                if scan.board.is_some() {
+                    self.summary.scans_with_board += 1;
+                }
+                let arrival_host_ns = packets.iter().map(|p| p.host_ns).max().unwrap_or(0);
+                self.merger.push_scan(TimedScan {
+                    arrival_host_ns,
+                    scan,
+                    packets,
+                });
+            }
+            Ok(None) => {}
+            Err(e) => tracing::warn!(frame_id = header.frame_id, error = %e, "skipping lidar scan"),
+        }
+        Ok(())
+    }
+
+    /// The merger (to end streams).
+    pub fn merger_mut(&mut self) -> &mut Merger {
+        &mut self.merger
+    }
+
+    /// Hands every settled item to the tracker; the observations it completed.
+    pub fn drain(&mut self) -> Vec<Observation> {
+        let mut out = Vec::new();
+        while let Some(item) = self.merger.pop() {
+            match item {
+                Merged::Frame(d) => out.extend(self.tracker.push_camera(d)),
+                Merged::Scan(s) => {
+                    for p in &s.packets {
+                        self.tracker.observe_packet(*p);
+                    }
+                    out.extend(self.tracker.push_scan(s.scan));
+                }
+            }
+        }
+        out
+    }
+
+    /// After both streams ended: the tracker's last observations.
+    pub fn finish(&mut self) -> Vec<Observation> {
+        let mut out = self.drain();
+        out.extend(self.tracker.finish());
+        out
+    }
+
+    /// The counts so far.
+    pub fn summary(&self) -> DetectorSummary {
+        let mut s = self.summary.clone();
+        s.holds = self.tracker.stats().holds as u64;
+        s
+    }
+}
+
+fn fill<T: Copy>(dst: &mut Vec<T>, src: &[T]) {
+    dst.clear();
+    dst.extend_from_slice(src);
+}
+
+/// Runs the detector until both input streams ended (replay) or a stop: receives, processes,
+/// publishes observations, and at the end a [`DetectorMessage::EndOfStream`].
+pub fn run(config: &IpcConfig, rec: &Recording) -> Result<DetectorSummary, DaemonError> {
+    let ipc = Ipc::open(config, Role::Detector)?;
+    let mut core = DetectorCore::new(rec, Merger::new())?;
+    let camera: CameraSubscriber = ipc.camera_subscriber()?;
+    let lidar: LidarSubscriber = ipc.lidar_subscriber()?;
+    let mut publisher = ipc.observation_publisher::<DetectorMessage>()?;
+    // Observations sent before the solver subscribes would reach no one.
+    if !wait_for(&ipc, PEER_WAIT_TIMEOUT, || publisher.subscriber_count() > 0)? {
+        return Err(stopped_or(&ipc, "detector"));
+    }
+    let waiter = ipc.waiter()?;
+    let mut failure: Option<DaemonError> = None;
+    let mut published = 0u64;
+    let mut step = |woken: Woken,
+                    core: &mut DetectorCore,
+                    publisher: &mut crate::ipc::MessagePublisher<
+        DetectorMessage,
+        crate::ipc::ObservationHeader,
+    >|
+     -> Result<Flow, DaemonError> {
+        // Whichever source woke us, take from both in turn until both are empty: draining one
+        // queue completely first would starve the other while its publisher keeps refilling it
+        // (lossless replay), and the merger needs both streams to advance.
+        let _ = woken;
+        loop {
+            let mut progress = false;
+            if let Some(sample) = camera.receive()? {
+                progress = true;
+                let h = *sample.header();
+                if h.flags & FLAG_END_OF_STREAM != 0 {
+                    core.merger_mut().end_camera();
+                } else {
+                    let (grey, _) = sample.planes()?;
+                    core.frame(
+                        h.capture_time_ns,
+                        h.width as usize,
+                        h.height as usize,
+                        h.grey_stride as usize,
+                        grey,
+                    );
+                }
+            }
+            if let Some(sample) = lidar.receive()? {
+                progress = true;
+                let h = *sample.header();
+                if h.flags & FLAG_END_OF_STREAM != 0 {
+                    core.merger_mut().end_lidar();
+                } else {
+                    let view = sample.scan()?;
+                    core.scan(&h, &view)?;
+                }
+            }
+            if !progress {
+                break;
+            }
+            // Observations as soon as they are complete, not after the queues ran dry.
+            for o in core.drain() {
+                publisher.publish(&DetectorMessage::Observation(o))?;
+                published += 1;
+            }
+        }
+        let ended = {
+            let m = core.merger_mut();
+            m.camera_ended && m.lidar_ended
+        };
+        let observations = if ended { core.finish() } else { core.drain() };
+        for o in observations {
+            publisher.publish(&DetectorMessage::Observation(o))?;
+            published += 1;
+        }
+        if ended {
+            let mut summary = core.summary();
+            summary.observations = published;
+            publisher.publish(&DetectorMessage::EndOfStream(summary))?;
+            return Ok(Flow::Stop);
+        }
+        Ok(Flow::Continue)
+    };
+    let end = waiter.run(&[&camera, &lidar], None, |woken| {
+        match step(woken, &mut core, &mut publisher) {
+            Ok(flow) => flow,
+            Err(e) => {
+                failure = Some(e);
+                Flow::Stop
+            }
+        }
+    })?;
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    if end == RunEnd::StopRequested {
+        return Err(DaemonError::Stopped);
+    }
+    // Keep the observation segment alive until the solver has read it and left.
+    wait_for(&ipc, Duration::MAX, || publisher.subscriber_count() == 0)?;
+    let summary = core.summary();
+    tracing::info!(?summary, "detector done");
+    Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::solve::synth::SynthRng;
+
+    fn frame(t: u64) -> CameraDetection {
+        CameraDetection {
+            host_time_ns: t,
+            board: None,
+        }
+    }
+
+    fn scan(a: u64) -> TimedScan {
+        let p = PacketTime {
+            sensor_ns: a,
+            host_ns: a,
+        };
+        TimedScan {
+            arrival_host_ns: a,
+            scan: LidarBoardScan {
+                first_packet: p,
+                last_packet: p,
+                board: None,
+            },
+            packets: vec![p],
+        }
+    }
+
+    /// `calibrate`'s order: before each frame every scan arrived by its time, then the rest.
+    fn reference(frames: &[u64], scans: &[u64]) -> Vec<(bool, u64)> {
+        let mut out = Vec::new();
+        let mut s = scans.iter().peekable();
+        for &f in frames {
+            while let Some(&&a) = s.peek() {
+                if a > f {
+                    break;
+                }
+                out.push((false, a));
+                s.next();
+            }
+            out.push((true, f));
+        }
+        out.extend(s.map(|&a| (false, a)));
+        out
+    }
+
+    fn key(m: Merged) -> (bool, u64) {
+        match m {
+            Merged::Frame(f) => (true, f.host_time_ns),
+            Merged::Scan(s) => (false, s.arrival_host_ns),
+        }
+    }
+
+    /// Whatever the interleaving of the two streams' arrivals (each in its own order), the
+    /// merger releases items in `calibrate`'s order — over many random streams, including ties.
+    #[test]
+    fn merge_order_equals_calibrate_order_for_any_interleaving() {
+        for seed in 0..300u64 {
+            let mut rng = SynthRng::new(seed);
+            let mut times = |n: usize, step: f64| {
+                let mut t = 1_000u64;
+                (0..n)
+                    .map(|_| {
+                        // Coarse steps so that equal times occur.
+                        t += (rng.range(0.0, step) as u64) * 10;
+                        t
+                    })
+                    .collect::<Vec<u64>>()
+            };
+            let frames = times(1 + (seed % 17) as usize, 6.0);
+            let scans = times(1 + (seed % 11) as usize, 9.0);
+            let want = reference(&frames, &scans);
+            let mut rng = SynthRng::new(seed ^ 0xabcd);
+            let mut m = Merger::new();
+            let (mut fi, mut si) = (0, 0);
+            let mut got = Vec::new();
+            while fi < frames.len() || si < scans.len() || !m.finished() {
+                let pick_frame = if fi >= frames.len() {
+                    false
+                } else if si >= scans.len() {
+                    true
+                } else {
+                    rng.uniform() < 0.5
+                };
+                if fi < frames.len() && pick_frame {
+                    m.push_frame(frame(frames[fi]));
+                    fi += 1;
+                    if fi == frames.len() {
+                        m.end_camera();
+                    }
+                } else if si < scans.len() {
+                    m.push_scan(scan(scans[si]));
+                    si += 1;
+                    if si == scans.len() {
+                        m.end_lidar();
+                    }
+                }
+                while let Some(x) = m.pop() {
+                    got.push(key(x));
+                }
+                if fi == frames.len() && si == scans.len() {
+                    assert!(m.finished(), "seed {seed}: items left after both ends");
+                }
+            }
+            assert_eq!(got, want, "seed {seed}: frames {frames:?} scans {scans:?}");
+        }
+    }
+
+    /// A frame is not released while a scan arriving before it may still come.
+    #[test]
+    fn frame_waits_for_the_lidar_stream_to_pass_its_time() {
+        let mut m = Merger::new();
+        m.push_frame(frame(100));
+        assert!(m.pop().is_none());
+        m.push_scan(scan(90));
+        assert_eq!(m.pop().map(key), Some((false, 90)));
+        assert!(m.pop().is_none(), "a scan at ≤ 100 may still arrive");
+        m.push_scan(scan(130));
+        assert_eq!(m.pop().map(key), Some((true, 100)));
+        assert!(m.pop().is_none(), "a frame at ≤ 130 may still arrive");
+        m.end_camera();
+        assert_eq!(m.pop().map(key), Some((false, 130)));
+    }
+
+    /// Live: a stalled stream holds the other back at most the configured wait.
+    #[test]
+    fn live_merger_releases_after_the_wait() {
+        let mut m = Merger::live(Duration::from_nanos(50));
+        m.push_frame(frame(100));
+        m.push_frame(frame(140));
+        assert!(m.pop().is_none());
+        m.push_frame(frame(160));
+        assert_eq!(m.pop().map(key), Some((true, 100)));
+        assert!(m.pop().is_none());
+    }
+}

@@ -1,0 +1,392 @@
+//! `planecal replay`: the four processes on simulated recordings give what `calibrate` gives (the
+//! same decision for every observation in the same order, the same extrinsic and covariance), also
+//! after kill -9 of the detector or the solver mid-run; bad recordings are refused naming the file
+//! and write nothing; two instances side by side do not interfere.
+//!
+//! The recordings are small (640×400 frames, 32 beams, few holds) with every simulator option
+//! given explicitly, and the assertions compare with `calibrate` on the same recording rather than
+//! with a particular accuracy, so fixes elsewhere in the pipeline do not break them.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
+
+use planecal::board::Board;
+use planecal::output::extrinsic::read_extrinsic;
+use planecal::output::obslog::{ObsLog, Record};
+use planecal::pipeline::{CalibrateOptions, CalibrationReport, SolverOutcome, calibrate};
+use planecal::sim::recording::{Settings, simulate};
+use planecal::solve::coverage::Decision;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+const META_32: &str = include_str!("../config/ouster/os1-32_v2.1.1_1024x10.json");
+const EXE: &str = env!("CARGO_BIN_EXE_planecal");
+
+fn board() -> Board {
+    Board::from_toml_str(
+        include_str!("../config/boards/a3_9x6_40mm.toml"),
+        "a3_9x6_40mm.toml",
+    )
+    .unwrap()
+}
+
+fn settings(seed: u64, holds: usize) -> Settings {
+    Settings {
+        seed,
+        holds,
+        fps: 10.0,
+        size: [640, 400],
+        person: false,
+        clutter: false,
+        lidar_window_s: Some(0.3),
+        range_sigma_m: 0.01,
+        image_noise: 2.0,
+        ..Settings::default()
+    }
+}
+
+/// A simulated recording and what `calibrate` makes of it, shared by the tests of this binary.
+struct Case {
+    _dir: tempfile::TempDir,
+    rec: PathBuf,
+    report: CalibrationReport,
+}
+
+fn make_case(seed: u64, holds: usize) -> Case {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("rec");
+    simulate(&settings(seed, holds), META_32, "os1-32", &board(), &rec).unwrap();
+    let report = calibrate(&rec, &CalibrateOptions::default()).unwrap();
+    Case {
+        _dir: dir,
+        rec,
+        report,
+    }
+}
+
+fn case() -> &'static Case {
+    static CASE: OnceLock<Case> = OnceLock::new();
+    CASE.get_or_init(|| make_case(11, 7))
+}
+
+fn second_case() -> &'static Case {
+    static CASE: OnceLock<Case> = OnceLock::new();
+    CASE.get_or_init(|| make_case(23, 5))
+}
+
+fn exit_of(report: &CalibrationReport) -> i32 {
+    match report.outcome {
+        SolverOutcome::Solved(_) => 0,
+        SolverOutcome::Refused(_) => 2,
+    }
+}
+
+fn unique(tag: &str) -> String {
+    format!("t{}{tag}", std::process::id())
+}
+
+/// Removes what iceoryx2 leaves in /dev/shm for an instance.
+struct Shm(String);
+impl Drop for Shm {
+    fn drop(&mut self) {
+        let prefix = format!("planecal_{}_", self.0);
+        if let Ok(dir) = std::fs::read_dir("/dev/shm") {
+            for e in dir.flatten() {
+                if e.file_name().to_string_lossy().starts_with(&prefix) {
+                    let _ = std::fs::remove_file(e.path());
+                }
+            }
+        }
+    }
+}
+
+fn replay_cmd(rec: &Path, out: &Path, instance: &str, root: &Path) -> Command {
+    let mut c = Command::new(EXE);
+    c.arg("replay")
+        .arg(rec)
+        .arg("--out")
+        .arg(out)
+        .arg("--instance")
+        .arg(instance)
+        .arg("--ipc-root")
+        .arg(root);
+    c
+}
+
+fn run_replay(rec: &Path, out: &Path, tag: &str) -> Output {
+    let instance = unique(tag);
+    let _shm = Shm(instance.clone());
+    let root = tempfile::tempdir().unwrap();
+    replay_cmd(rec, out, &instance, root.path())
+        .output()
+        .unwrap()
+}
+
+fn log_records(out: &Path) -> Vec<Record> {
+    let path = out.join("observations.log");
+    let bytes = std::fs::read(&path).unwrap();
+    ObsLog::scan(&bytes, &path).unwrap().records
+}
+
+/// The replay's decisions and result are `calibrate`'s: the log holds one record per
+/// observation `calibrate` decided on, in the same order with the same verdict, and the written
+/// extrinsic is `calibrate`'s to round-off.
+fn assert_same_as_calibrate(report: &CalibrationReport, out: &Path, output: &Output) {
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert_eq!(
+        output.status.code(),
+        Some(exit_of(report)),
+        "stdout:\n{stdout}\nstderr:\n{stderr}"
+    );
+    let records = log_records(out);
+    assert_eq!(
+        records.len(),
+        report.decisions.len(),
+        "one log record per decision; stderr:\n{stderr}"
+    );
+    for (r, (t, d)) in records.iter().zip(&report.decisions) {
+        match (r, d) {
+            (Record::Accepted(o), Decision::Accepted { .. }) => assert_eq!(o.host_time_ns, *t),
+            (Record::Quarantined { observation, .. }, Decision::Quarantined(_)) => {
+                assert_eq!(observation.host_time_ns, *t)
+            }
+            other => panic!("decision differs at {t}: {other:?}"),
+        }
+    }
+    let path = out.join("extrinsic.json");
+    match &report.outcome {
+        SolverOutcome::Solved(s) => {
+            let ex = read_extrinsic(&path).unwrap();
+            let t = ex.camera_from_lidar().unwrap();
+            let d = planecal::geometry::left_delta(&s.camera_from_lidar, &t);
+            assert!(d.norm() < 1e-9, "replay differs from calibrate by {d:?}");
+            for i in 0..6 {
+                for j in 0..6 {
+                    let a = ex.covariance[i][j];
+                    let b = s.covariance[(i, j)];
+                    assert!(
+                        (a - b).abs() <= 1e-9 * b.abs().max(1e-12),
+                        "covariance ({i},{j}): {a} vs {b}"
+                    );
+                }
+            }
+            assert_eq!(ex.observations as usize, s.observations);
+        }
+        SolverOutcome::Refused(_) => {
+            assert!(!path.exists(), "a refused run wrote {}", path.display());
+            assert!(
+                stdout.contains("no result"),
+                "the refusal names the reason: {stdout}"
+            );
+        }
+    }
+}
+
+#[test]
+fn replay_gives_what_calibrate_gives() {
+    for (i, c) in [case(), second_case()].into_iter().enumerate() {
+        assert!(
+            !c.report.decisions.is_empty(),
+            "case {i}: the recording must give observations for the comparison to mean anything"
+        );
+        let out = tempfile::tempdir().unwrap();
+        let o = run_replay(&c.rec, out.path(), &format!("eq{i}"));
+        assert_same_as_calibrate(&c.report, out.path(), &o);
+    }
+}
+
+#[test]
+fn two_instances_side_by_side_do_not_interfere() {
+    let (a, b) = (case(), second_case());
+    let root = tempfile::tempdir().unwrap();
+    let (oa, ob) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let (ia, ib) = (unique("sa"), unique("sb"));
+    let (_sa, _sb) = (Shm(ia.clone()), Shm(ib.clone()));
+    // Same root directory, different instance names, running at the same time.
+    let pa = replay_cmd(&a.rec, oa.path(), &ia, root.path())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let pb = replay_cmd(&b.rec, ob.path(), &ib, root.path())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let (ra, rb) = (
+        pa.wait_with_output().unwrap(),
+        pb.wait_with_output().unwrap(),
+    );
+    assert_same_as_calibrate(&a.report, oa.path(), &ra);
+    assert_same_as_calibrate(&b.report, ob.path(), &rb);
+}
+
+fn corrupt_copy(src: &Path, dst: &Path, edit: impl FnOnce(&Path)) {
+    std::fs::create_dir_all(dst.join("camera")).unwrap();
+    for e in std::fs::read_dir(src).unwrap().flatten() {
+        let p = e.path();
+        if p.is_file() {
+            std::fs::copy(&p, dst.join(e.file_name())).unwrap();
+        }
+    }
+    for e in std::fs::read_dir(src.join("camera")).unwrap().flatten() {
+        std::fs::copy(e.path(), dst.join("camera").join(e.file_name())).unwrap();
+    }
+    edit(dst);
+}
+
+#[test]
+fn bad_recordings_are_refused_naming_the_file_and_nothing_is_written() {
+    let c = case();
+    let work = tempfile::tempdir().unwrap();
+    type Edit = Box<dyn FnOnce(&Path)>;
+    let cases: Vec<(&str, &str, Edit)> = vec![
+        (
+            "truncated capture",
+            "lidar.pcap",
+            Box::new(|d: &Path| {
+                let p = d.join("lidar.pcap");
+                let len = std::fs::metadata(&p).unwrap().len();
+                let f = std::fs::OpenOptions::new().write(true).open(&p).unwrap();
+                f.set_len(len / 2 + 3).unwrap();
+            }),
+        ),
+        (
+            "garbage capture",
+            "lidar.pcap",
+            Box::new(|d: &Path| {
+                let bytes: Vec<u8> = (0..50_000u32)
+                    .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
+                    .collect();
+                std::fs::write(d.join("lidar.pcap"), bytes).unwrap();
+            }),
+        ),
+        (
+            "garbage metadata",
+            "lidar.json",
+            Box::new(|d: &Path| std::fs::write(d.join("lidar.json"), "{ not json").unwrap()),
+        ),
+        (
+            "garbage intrinsics",
+            "camera.yaml",
+            Box::new(|d: &Path| std::fs::write(d.join("camera.yaml"), "image_width: [").unwrap()),
+        ),
+        (
+            "no frames",
+            "camera",
+            Box::new(|d: &Path| {
+                std::fs::remove_dir_all(d.join("camera")).unwrap();
+                std::fs::create_dir(d.join("camera")).unwrap();
+            }),
+        ),
+    ];
+    for (i, (what, file, edit)) in cases.into_iter().enumerate() {
+        let rec = work.path().join(format!("rec{i}"));
+        corrupt_copy(&c.rec, &rec, edit);
+        let out = work.path().join(format!("out{i}"));
+        let o = run_replay(&rec, &out, &format!("bad{i}"));
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{what}: {stderr}");
+        assert!(
+            stderr.contains(file),
+            "{what}: the message names {file}: {stderr}"
+        );
+        assert!(!out.exists(), "{what}: {} was created", out.display());
+    }
+}
+
+/// The pids of `parent`'s children whose first argument is `role`.
+fn child_pid(parent: u32, role: &str) -> Option<i32> {
+    for e in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+            continue;
+        };
+        // Fields after the parenthesised command: state, ppid, …
+        let Some(rest) = stat.rsplit_once(')').map(|(_, r)| r) else {
+            continue;
+        };
+        let ppid: u32 = rest
+            .split_whitespace()
+            .nth(1)
+            .and_then(|p| p.parse().ok())
+            .unwrap_or(0);
+        if ppid != parent {
+            continue;
+        }
+        let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+        if cmdline.split(|b| *b == 0).nth(1) == Some(role.as_bytes()) {
+            return Some(pid);
+        }
+    }
+    None
+}
+
+fn kill_mid_run(role: &str) {
+    let c = case();
+    let accepted_total = c
+        .report
+        .decisions
+        .iter()
+        .filter(|(_, d)| matches!(d, Decision::Accepted { .. }))
+        .count();
+    assert!(
+        accepted_total >= 2,
+        "the case needs several accepted observations"
+    );
+    let out = tempfile::tempdir().unwrap();
+    let root = tempfile::tempdir().unwrap();
+    let instance = unique(&format!("k{role}"));
+    let _shm = Shm(instance.clone());
+    let child: Child = replay_cmd(&c.rec, out.path(), &instance, root.path())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Mid-run: once the solver has logged its first observation (the log header is 16 bytes).
+    let log = out.path().join("observations.log");
+    let start = Instant::now();
+    loop {
+        let len = std::fs::metadata(&log).map(|m| m.len()).unwrap_or(0);
+        if len > 16 {
+            break;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(300),
+            "no observation logged"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let pid = child_pid(child.id(), role).expect("the child is running");
+    let killed = unsafe { libc::kill(pid, libc::SIGKILL) };
+    assert_eq!(killed, 0);
+    let before = log_records(out.path()).len();
+    assert!(
+        before < c.report.decisions.len(),
+        "killed after the last observation: not mid-run"
+    );
+    let o = child.wait_with_output().unwrap();
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("crashed"),
+        "the supervisor saw the crash"
+    );
+    assert_same_as_calibrate(&c.report, out.path(), &o);
+}
+
+#[test]
+fn detector_killed_mid_run_is_restarted_and_the_result_is_unchanged() {
+    kill_mid_run("detector");
+}
+
+#[test]
+fn solver_killed_mid_run_is_restarted_and_loses_no_observation() {
+    kill_mid_run("solver");
+}
