@@ -145,10 +145,17 @@ fn assert_same_as_calibrate(report: &CalibrationReport, out: &Path, output: &Out
         "stdout:\n{stdout}\nstderr:\n{stderr}"
     );
     let records = log_records(out);
+    let logged: Vec<u64> = records
+        .iter()
+        .map(|r| match r {
+            Record::Accepted(o) => o.host_time_ns,
+            Record::Quarantined { observation, .. } => observation.host_time_ns,
+        })
+        .collect();
+    let decided: Vec<u64> = report.decisions.iter().map(|(t, _)| *t).collect();
     assert_eq!(
-        records.len(),
-        report.decisions.len(),
-        "one log record per decision; stderr:\n{stderr}"
+        logged, decided,
+        "one log record per decision, in order; stdout:\n{stdout}\nstderr:\n{stderr}"
     );
     for (r, (t, d)) in records.iter().zip(&report.decisions) {
         match (r, d) {
@@ -346,7 +353,7 @@ fn kill_mid_run(role: &str) {
     let root = tempfile::tempdir().unwrap();
     let instance = unique(&format!("k{role}"));
     let _shm = Shm(instance.clone());
-    let child: Child = replay_cmd(&c.rec, out.path(), &instance, root.path())
+    let mut child: Child = replay_cmd(&c.rec, out.path(), &instance, root.path())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -358,6 +365,14 @@ fn kill_mid_run(role: &str) {
         let len = std::fs::metadata(&log).map(|m| m.len()).unwrap_or(0);
         if len > 16 {
             break;
+        }
+        if child.try_wait().unwrap().is_some() {
+            let o = child.wait_with_output().unwrap();
+            panic!(
+                "the replay ended before an observation was logged: {:?}\n{}",
+                o.status,
+                String::from_utf8_lossy(&o.stderr)
+            );
         }
         assert!(
             start.elapsed() < Duration::from_secs(300),

@@ -95,6 +95,12 @@ pub enum DaemonError {
         /// The OS error.
         error: std::io::Error,
     },
+    /// The capture ends inside a record (a copy cut short, a crash while recording).
+    #[error("{}: the capture ends inside a record (truncated); replay needs a complete recording", path.display())]
+    TruncatedCapture {
+        /// The capture.
+        path: PathBuf,
+    },
     /// A stop was requested (SIGTERM or the control event) before the work was done.
     #[error("stopped before the end of the stream")]
     Stopped,

@@ -150,7 +150,7 @@ pub struct Preflight {
 /// Reads the whole capture and the first decodable frame, so that every input error surfaces
 /// before a process starts. A capture that ends mid-record is refused (the daemon replays a
 /// recording to validate it; `calibrate` uses the prefix with a warning).
-pub fn preflight(rec: &Recording) -> Result<Preflight, PipelineError> {
+pub fn preflight(rec: &Recording) -> Result<Preflight, super::DaemonError> {
     let mut batcher = rec.batcher()?;
     let capture_err = |source| PipelineError::Capture {
         path: rec.capture.clone(),
@@ -178,18 +178,23 @@ pub fn preflight(rec: &Recording) -> Result<Preflight, PipelineError> {
     while batcher.flush(&mut scan) {
         scans += 1;
     }
+    if reader.counters().truncated {
+        return Err(super::DaemonError::TruncatedCapture {
+            path: rec.capture.clone(),
+        });
+    }
     if scans == 0 {
-        return Err(PipelineError::NoScans {
+        return Err(super::DaemonError::Input(PipelineError::NoScans {
             capture: rec.capture.clone(),
             metadata: rec.metadata.clone(),
-        });
+        }));
     }
     let mut source = rec.frames()?;
     let frames = source.frame_files().len();
     if frames == 0 {
-        return Err(PipelineError::NoFrames {
+        return Err(super::DaemonError::Input(PipelineError::NoFrames {
             path: rec.frames_dir.clone(),
-        });
+        }));
     }
     let mut first_error = None;
     let mut decoded = false;
@@ -207,11 +212,13 @@ pub fn preflight(rec: &Recording) -> Result<Preflight, PipelineError> {
         }
     }
     if !decoded {
-        return Err(PipelineError::UndecodableFrames {
-            path: rec.frames_dir.clone(),
-            count: frames,
-            first: first_error.unwrap_or_default(),
-        });
+        return Err(super::DaemonError::Input(
+            PipelineError::UndecodableFrames {
+                path: rec.frames_dir.clone(),
+                count: frames,
+                first: first_error.unwrap_or_default(),
+            },
+        ));
     }
     Ok(Preflight {
         frames,
