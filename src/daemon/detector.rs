@@ -34,6 +34,9 @@ pub struct TimedScan {
 }
 
 /// What the merger hands to the tracker next.
+// Short-lived (one per item, moved straight into the tracker): boxing would only add an
+// allocation per frame.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug)]
 pub enum Merged {
     /// A camera detection.
@@ -356,7 +359,7 @@ pub fn run(config: &IpcConfig, rec: &Recording) -> Result<DetectorSummary, Daemo
             }
             // Observations as soon as they are complete, not after the queues ran dry.
             for o in core.drain() {
-                publisher.publish(&DetectorMessage::Observation(o))?;
+                publisher.publish(&DetectorMessage::Observation(Box::new(o)))?;
                 published += 1;
             }
         }
@@ -366,7 +369,7 @@ pub fn run(config: &IpcConfig, rec: &Recording) -> Result<DetectorSummary, Daemo
         };
         let observations = if ended { core.finish() } else { core.drain() };
         for o in observations {
-            publisher.publish(&DetectorMessage::Observation(o))?;
+            publisher.publish(&DetectorMessage::Observation(Box::new(o)))?;
             published += 1;
         }
         if ended {

@@ -149,8 +149,9 @@ impl Pace {
 /// a replayed stream, a summary.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum DetectorMessage {
-    /// One board hold seen by both sensors.
-    Observation(Observation),
+    /// One board hold seen by both sensors (boxed: the summary variant is small; the wire form
+    /// is the same).
+    Observation(Box<Observation>),
     /// The input streams ended (replay): nothing follows.
     EndOfStream(DetectorSummary),
 }

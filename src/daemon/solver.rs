@@ -114,7 +114,7 @@ impl SolverCore {
         if self
             .known
             .get(&o.host_time_ns)
-            .is_some_and(|v| v.iter().any(|k| *k == o))
+            .is_some_and(|v| v.contains(&o))
         {
             self.duplicates += 1;
             return Ok(None);
@@ -278,7 +278,7 @@ pub fn run(
         while let Some(m) = subscriber.receive()? {
             match m.value {
                 DetectorMessage::Observation(o) => {
-                    if let Some(d) = core.offer(o)? {
+                    if let Some(d) = core.offer(*o)? {
                         let msg = match d {
                             Decision::Accepted { .. } => "observation accepted".to_owned(),
                             Decision::Quarantined(q) => format!("observation quarantined: {q}"),
