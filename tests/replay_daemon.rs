@@ -197,7 +197,7 @@ fn assert_same_as_calibrate(report: &CalibrationReport, out: &Path, output: &Out
 
 #[test]
 fn replay_gives_what_calibrate_gives() {
-    for (i, c) in [case(), second_case()].into_iter().enumerate() {
+    for (i, c) in [solved_case(), second_case()].into_iter().enumerate() {
         assert!(
             !c.report.decisions.is_empty(),
             "case {i}: the recording must give observations for the comparison to mean anything"
@@ -404,4 +404,77 @@ fn detector_killed_mid_run_is_restarted_and_the_result_is_unchanged() {
 #[test]
 fn solver_killed_mid_run_is_restarted_and_loses_no_observation() {
     kill_mid_run("solver");
+}
+
+fn solved_case() -> &'static Case {
+    static CASE: OnceLock<Case> = OnceLock::new();
+    CASE.get_or_init(|| make_case(11, 13))
+}
+
+/// kill -9 of the solver while it replaces `extrinsic.json` (its temp file exists, or at the
+/// latest once every decision is logged) never leaves a torn file: what is there validates and is
+/// the old result or the new one; after the restart the final file is `calibrate`'s.
+#[test]
+fn solver_killed_during_the_write_never_leaves_a_torn_extrinsic() {
+    let c = solved_case();
+    assert!(
+        matches!(c.report.outcome, SolverOutcome::Solved(_)),
+        "the case must solve: {:?}",
+        c.report.outcome
+    );
+    let out = tempfile::tempdir().unwrap();
+    // A first result to be replaced.
+    let first = run_replay(&c.rec, out.path(), "tw0");
+    assert_same_as_calibrate(&c.report, out.path(), &first);
+    let path = out.path().join("extrinsic.json");
+    let old = std::fs::read(&path).unwrap();
+
+    let root = tempfile::tempdir().unwrap();
+    let instance = unique("tw1");
+    let _shm = Shm(instance.clone());
+    // --force: the same result is rewritten (a new file, the old one to history).
+    let mut cmd = replay_cmd(&c.rec, out.path(), &instance, root.path());
+    cmd.arg("--force")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    let child = cmd.spawn().unwrap();
+    let log = out.path().join("observations.log");
+    let start = Instant::now();
+    let killed_during_write;
+    loop {
+        let temp_exists = std::fs::read_dir(out.path()).unwrap().flatten().any(|e| {
+            e.file_name()
+                .to_string_lossy()
+                .starts_with(".extrinsic.json.tmp")
+        });
+        let complete = std::fs::read(&log)
+            .ok()
+            .and_then(|b| ObsLog::scan(&b, &log).ok())
+            .is_some_and(|s| s.records.len() == c.report.decisions.len());
+        if temp_exists || complete {
+            if let Some(pid) = child_pid(child.id(), "solver") {
+                assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
+                killed_during_write = temp_exists;
+                break;
+            }
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(600),
+            "the solver never got to write"
+        );
+    }
+    // Whatever is there now is a whole result: the old one or the new one.
+    let now = std::fs::read(&path).unwrap();
+    let ex = read_extrinsic(&path).unwrap();
+    if now != old {
+        let SolverOutcome::Solved(s) = &c.report.outcome else {
+            unreachable!()
+        };
+        let d =
+            planecal::geometry::left_delta(&s.camera_from_lidar, &ex.camera_from_lidar().unwrap());
+        assert!(d.norm() < 1e-9);
+    }
+    let o = child.wait_with_output().unwrap();
+    assert_same_as_calibrate(&c.report, out.path(), &o);
+    eprintln!("killed while the temp file existed: {killed_during_write}");
 }
