@@ -417,6 +417,10 @@ fn supervise(children: &mut Children, set: &libc::sigset_t) -> Result<ReplayOutc
             }
             // The upstream side starts over from the beginning of the recording.
             children.stop(&["camera", "lidar", "detector"], libc::SIGKILL, STOP_GRACE);
+            // Remove the dead processes' ports before anyone starts again: a driver that saw a
+            // dead detector's subscriber still registered would publish its first samples into
+            // that subscriber's queue, and they would be lost.
+            clean_dead_nodes(&children.ipc);
             for role in ROLES {
                 if children.pid_of(role).is_none() {
                     children.spawn(role)?;
@@ -426,6 +430,27 @@ fn supervise(children: &mut Children, set: &libc::sigset_t) -> Result<ReplayOutc
         }
     };
     Ok(outcome)
+}
+
+/// Removes the iceoryx2 resources of the instance's dead processes, retrying briefly while a
+/// cleanup fails (a process that is still being torn down).
+fn clean_dead_nodes(ipc: &IpcArgs) {
+    const ATTEMPTS: u32 = 20;
+    for attempt in 0..ATTEMPTS {
+        match crate::ipc::Ipc::open(&ipc.config(), crate::ipc::Role::Supervisor) {
+            Ok(i) => {
+                let r = i.cleanup_report();
+                drop(i);
+                if r.failed == 0 {
+                    return;
+                }
+                tracing::info!(attempt, failed = r.failed, "stale resources left; retrying");
+            }
+            Err(e) => tracing::warn!(error = %e, "cleaning the resources of dead processes"),
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    tracing::warn!("resources of dead processes remain; a restarted driver may lose samples");
 }
 
 /// A replay starts a fresh observation log: an old one in the output directory (an earlier run,
