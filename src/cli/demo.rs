@@ -13,32 +13,34 @@ use std::io::Write as _;
 use std::path::PathBuf;
 use std::time::Instant;
 
-/// The shipped 64-beam metadata the demo's LiDAR uses.
-const META_64: &str = include_str!("../../config/ouster/os1-64_v2.1.2_1024x10.json");
+/// The shipped 32-beam metadata the demo's LiDAR uses.
+const META_32: &str = include_str!("../../config/ouster/os1-32_v2.1.1_1024x10.json");
 
 /// Arguments of `planecal demo`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// Seed of the simulated scene.
-    #[arg(long, default_value_t = 7)]
+    #[arg(long, default_value_t = 11)]
     pub seed: u64,
     /// Board holds to simulate.
-    #[arg(long, default_value_t = 14)]
+    #[arg(long, default_value_t = 13)]
     pub holds: usize,
     /// Keep the work directory (recording, truth, result) and print its path.
     #[arg(long)]
     pub keep: bool,
 }
 
-/// The demo's scene: explicit so that changes of the simulator's defaults do not change it.
+/// The demo's scene: explicit so that changes of the simulator's defaults do not change it. Small
+/// (640×400 frames, a 32-beam LiDAR, no person or clutter) so that simulating and replaying take
+/// about a minute; the same scene as the replay tests' solving case.
 pub fn demo_settings(seed: u64, holds: usize) -> Settings {
     Settings {
         seed,
         holds,
         fps: 10.0,
-        size: [1280, 800],
-        person: true,
-        clutter: true,
+        size: [640, 400],
+        person: false,
+        clutter: false,
         lidar_window_s: Some(0.3),
         range_sigma_m: 0.01,
         image_noise: 2.0,
@@ -60,8 +62,8 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let t0 = Instant::now();
     let sim = simulate(
         &demo_settings(args.seed, args.holds),
-        META_64,
-        "config/ouster/os1-64_v2.1.2_1024x10.json",
+        META_32,
+        "config/ouster/os1-32_v2.1.1_1024x10.json",
         &board,
         &rec,
     )
