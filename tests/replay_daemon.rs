@@ -451,12 +451,12 @@ fn solver_killed_during_the_write_never_leaves_a_torn_extrinsic() {
             .ok()
             .and_then(|b| ObsLog::scan(&b, &log).ok())
             .is_some_and(|s| s.records.len() == c.report.decisions.len());
-        if temp_exists || complete {
-            if let Some(pid) = child_pid(child.id(), "solver") {
-                assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
-                killed_during_write = temp_exists;
-                break;
-            }
+        if (temp_exists || complete)
+            && let Some(pid) = child_pid(child.id(), "solver")
+        {
+            assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
+            killed_during_write = temp_exists;
+            break;
         }
         assert!(
             start.elapsed() < Duration::from_secs(600),
