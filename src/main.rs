@@ -35,6 +35,18 @@ enum Command {
     Overlay(cli::overlay::Args),
     /// Capture a recording from the live sensors of the configuration.
     Record(cli::record::Args),
+    /// The four processes on a recording; writes <out>/extrinsic.json (exit status as calibrate).
+    Replay(cli::replay::Args),
+    /// Simulate a recording, replay it through the four processes, print the error against truth.
+    Demo(cli::demo::Args),
+    /// The camera driver process (started by replay).
+    Camera(cli::camera::Args),
+    /// The LiDAR driver process (started by replay).
+    Lidar(cli::lidar::Args),
+    /// The detector process (started by replay).
+    Detector(cli::detector::Args),
+    /// The solver process (started by replay).
+    Solver(cli::solver::Args),
 }
 
 #[derive(Debug, Subcommand)]
@@ -87,6 +99,12 @@ fn main() -> ExitCode {
         Command::Calibrate(a) => return cli::calibrate::main(a),
         // Its own exit code for "no daemon running".
         Command::Status(a) => return cli::status::main(a),
+        Command::Replay(a) => return cli::replay::main(a),
+        Command::Solver(a) => return cli::solver::main(a),
+        Command::Demo(a) => cli::demo::run(a),
+        Command::Camera(a) => cli::camera::run(a),
+        Command::Lidar(a) => cli::lidar::run(a),
+        Command::Detector(a) => cli::detector::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
