@@ -205,6 +205,8 @@ fn overlay_png_decodes_back_to_the_same_pixels() {
         fps: 1.0,
         size: [320, 200],
         keep_scan_truth: true,
+        // The whole rotation: the test is about points behind the camera.
+        lidar_half_window_deg: None,
         ..Settings::default()
     };
     let sim = simulate(&s, META_32, "os1-32 metadata", &b, tmp.path()).unwrap();
