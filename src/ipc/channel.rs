@@ -469,18 +469,23 @@ impl<T: WireMessage, H: MessageHeader> MessagePublisher<T, H> {
     /// last call, and wakes them. iceoryx2 delivers history only when the publisher updates its
     /// connections, which otherwise happens only on the next publish; call this on the
     /// publisher's housekeeping tick. Returns whether new subscribers were served.
+    ///
+    /// Connections are updated and subscribers woken on every call, not only when the subscriber
+    /// count grew: one subscriber leaving and another joining between two ticks leaves the count
+    /// unchanged, and the newcomer would never get the history (a second `planecal status` within
+    /// one tick reported "no daemon"). The return value is only the count heuristic.
     pub fn serve_late_joiners(&mut self) -> Result<bool, IpcError> {
         let now = self.sender.subscriber_count();
         let joined = now > self.served_subscribers;
         self.served_subscribers = now;
-        if joined {
-            self.sender
-                .publisher
-                .update_connections()
-                .map_err(|e| IpcError::Send {
-                    service: H::SERVICE,
-                    detail: format!("connecting new subscribers: {e}"),
-                })?;
+        self.sender
+            .publisher
+            .update_connections()
+            .map_err(|e| IpcError::Send {
+                service: H::SERVICE,
+                detail: format!("connecting new subscribers: {e}"),
+            })?;
+        if now > 0 {
             self.sender.notify()?;
         }
         Ok(joined)
