@@ -402,9 +402,6 @@ fn detector_killed_mid_run_is_restarted_and_the_result_is_unchanged() {
 }
 
 #[test]
-#[ignore = "known failure, intermittent under load: after the solver's restart the log once held \
-            calibrate's six observations with the first two swapped (left: [..4320, ..1626, ..], \
-            right: [..1626, ..4320, ..]); cause not found yet"]
 fn solver_killed_mid_run_is_restarted_and_loses_no_observation() {
     kill_mid_run("solver");
 }
@@ -418,9 +415,9 @@ fn solved_case() -> &'static Case {
 /// latest once every decision is logged) never leaves a torn file: what is there validates and is
 /// the old result or the new one; after the restart the final file is `calibrate`'s.
 #[test]
-#[ignore = "known failure, intermittent under load: after the kill and restart the replay exited 2 \
-            (coverage not reached) where calibrate solves, so the restart changed the decisions; \
-            cause not found yet (same as the mid-run solver kill)"]
+#[ignore = "known failure, intermittent under load (1 of 4 runs with 4 busy loops on 2 cores): \
+            after the kill and restart the replay exited 2 where calibrate solves, so the restart \
+            changed the decisions; cause not found yet"]
 fn solver_killed_during_the_write_never_leaves_a_torn_extrinsic() {
     let c = solved_case();
     assert!(

@@ -305,13 +305,19 @@ fn fill<T: Copy>(dst: &mut Vec<T>, src: &[T]) {
 pub fn run(config: &IpcConfig, rec: &Recording) -> Result<DetectorSummary, DaemonError> {
     let ipc = Ipc::open(config, Role::Detector)?;
     let mut core = DetectorCore::new(rec, Merger::new())?;
-    let camera: CameraSubscriber = ipc.camera_subscriber()?;
-    let lidar: LidarSubscriber = ipc.lidar_subscriber()?;
     let mut publisher = ipc.observation_publisher::<DetectorMessage>()?;
     // Observations sent before the solver subscribes would reach no one.
     if !wait_for(&ipc, PEER_WAIT_TIMEOUT, || publisher.subscriber_count() > 0)? {
         return Err(stopped_or(&ipc, "detector"));
     }
+    // Subscribe to the sensors only now, right before receiving: the replay drivers start
+    // publishing as soon as a subscriber is registered, and iceoryx2 silently drops samples for a
+    // registered subscriber that has not yet connected its side (it connects when it receives)
+    // once its queue is full. Subscribing before waiting for the solver lost frames and scans
+    // whenever the solver was slow to start (seen under load: 29 of 46 scans received). The
+    // lossless publishers also resend what reached no one (`SlicePublisher::publish_with`).
+    let camera: CameraSubscriber = ipc.camera_subscriber()?;
+    let lidar: LidarSubscriber = ipc.lidar_subscriber()?;
     let waiter = ipc.waiter()?;
     let mut failure: Option<DaemonError> = None;
     let mut published = 0u64;

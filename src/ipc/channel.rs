@@ -216,6 +216,9 @@ impl<H: ZeroCopySend + core::fmt::Debug + Default> Sender<H> {
     }
 }
 
+/// Pause before resending a sample that reached no connected subscriber (lossless delivery).
+const UNCONNECTED_RETRY: std::time::Duration = std::time::Duration::from_millis(1);
+
 /// Publisher of one slice service (camera frames, LiDAR scans).
 #[derive(Debug)]
 pub struct SlicePublisher<H: SliceHeader> {
@@ -244,11 +247,43 @@ impl<H: SliceHeader> SlicePublisher<H> {
     ///
     /// The slice holds whatever an earlier sample left there (it is not zeroed, which would cost
     /// as much as a copy): `write` must write every byte.
+    ///
+    /// Lossless delivery also covers a subscriber that is registered but has not connected its
+    /// side yet (it connects when it first receives): iceoryx2 drops a sample for such a
+    /// subscriber without an error once its queue is full, and reports it only as zero recipients.
+    /// Then the sample is written and sent again (so `write` may be called more than once), until
+    /// it reaches a subscriber, none is registered any more, or the lossless timeout passes.
     pub fn publish_with<E: From<IpcError>>(
         &mut self,
         len: usize,
-        write: impl FnOnce(&mut H, &mut [u8]) -> Result<(), E>,
+        mut write: impl FnMut(&mut H, &mut [u8]) -> Result<(), E>,
     ) -> Result<(), E> {
+        let started = std::time::Instant::now();
+        loop {
+            let recipients = self.send_once(len, &mut write)?;
+            let s = &self.sender;
+            if recipients > 0 || !s.lossless || s.subscriber_count() == 0 {
+                break;
+            }
+            if started.elapsed() > s.lossless_timeout {
+                return Err(IpcError::DeliveryTimeout {
+                    service: s.service,
+                    timeout: s.lossless_timeout,
+                }
+                .into());
+            }
+            std::thread::sleep(UNCONNECTED_RETRY);
+        }
+        self.sequence += 1;
+        Ok(())
+    }
+
+    /// One loan, write and send; the number of subscribers the sample reached.
+    fn send_once<E: From<IpcError>>(
+        &mut self,
+        len: usize,
+        write: &mut impl FnMut(&mut H, &mut [u8]) -> Result<(), E>,
+    ) -> Result<usize, E> {
         let s = &self.sender;
         let mut sample = s
             .publisher
@@ -282,10 +317,9 @@ impl<H: SliceHeader> SlicePublisher<H> {
         *sample.user_header_mut() = header;
         // SAFETY: every byte is initialised (see above).
         let sample = unsafe { sample.assume_init() };
-        sample.send().map_err(|e| s.send_err(e))?;
+        let recipients = sample.send().map_err(|e| s.send_err(e))?;
         s.notify()?;
-        self.sequence += 1;
-        Ok(())
+        Ok(recipients)
     }
 
     /// Number of samples sent.
