@@ -184,9 +184,18 @@ fn assert_same_as_calibrate(report: &CalibrationReport, out: &Path, output: &Out
                 }
             }
             assert_eq!(ex.observations as usize, s.observations);
+            // The overlay beside it: a PNG of the frame beside its coverage panel.
+            let png = std::fs::read(out.join("overlay.png")).unwrap();
+            let info = png::Decoder::new(std::io::Cursor::new(png))
+                .read_info()
+                .unwrap()
+                .info()
+                .clone();
+            assert!(info.width > 0 && info.height > 0);
         }
         SolverOutcome::Refused(_) => {
             assert!(!path.exists(), "a refused run wrote {}", path.display());
+            assert!(!out.join("overlay.png").exists());
             assert!(
                 stdout.contains("no result"),
                 "the refusal names the reason: {stdout}"

@@ -328,8 +328,6 @@ pub fn run(
                 rec.provenance()?,
             );
             let path = options.out.join(crate::output::extrinsic::FILE_NAME);
-            // The place for the overlay PNG (src/output/overlay.rs): drawn from the accepted
-            // observations and `ex` once that module lands, written beside extrinsic.json.
             match write_extrinsic(
                 &path,
                 &ex,
@@ -338,6 +336,7 @@ pub fn run(
                 },
             )? {
                 WriteOutcome::Written { .. } => {
+                    write_overlay(rec, &core, &path, &options.out);
                     let mut st = core.status(
                         &instance,
                         Phase::Solved,
@@ -384,4 +383,34 @@ pub fn run(
         detector,
         written,
     })
+}
+
+/// File name of the overlay written beside `extrinsic.json`.
+pub const OVERLAY_FILE: &str = "overlay.png";
+
+/// Draws the recording's LiDAR points through the new result on the frame of an accepted
+/// observation (the middle one), beside a coverage panel, as `<out>/overlay.png` — for checking
+/// the result by eye. Best effort: a failure is logged and never costs the result.
+fn write_overlay(rec: &Recording, core: &SolverCore, extrinsic: &Path, out: &Path) {
+    let accepted = core.stage().coverage().accepted();
+    let frame = accepted
+        .get(accepted.len() / 2)
+        .map(|o| o.host_time_ns)
+        // A hold's time is one of its frames' in practice; else the overlay takes the middle frame.
+        .filter(|t| {
+            ["png", "jpg", "pgm"]
+                .iter()
+                .any(|ext| rec.frames_dir.join(format!("{t}.{ext}")).exists())
+        });
+    let args = crate::cli::overlay::Args {
+        recording: rec.dir.clone(),
+        extrinsic: extrinsic.to_path_buf(),
+        frame,
+        index: None,
+        out: out.join(OVERLAY_FILE),
+    };
+    match crate::cli::overlay::run(&args) {
+        Ok(()) => tracing::info!(path = %args.out.display(), "overlay written"),
+        Err(e) => tracing::warn!(error = %format!("{e:#}"), "no overlay written"),
+    }
 }
