@@ -11,21 +11,19 @@
 
 pub mod camera;
 pub mod lidar;
+pub mod recording;
 pub mod solver;
 
 use crate::board::detect::{DetectorConfig, GreyView};
 use crate::board::{Board, BoardError};
-use crate::camera::intrinsics::{IntrinsicsError, load_intrinsics};
+use crate::camera::intrinsics::IntrinsicsError;
 use crate::lidar::ExtractConfig;
-use crate::output::extrinsic::{
-    Extrinsic, ExtrinsicError, Mode, Provenance, Residuals, input_digest,
-};
+use crate::output::extrinsic::{Extrinsic, ExtrinsicError, Residuals};
 use crate::solve::Targets;
 use crate::solve::coverage::{CoverageConfig, Decision, QuarantineReason};
 use crate::solve::hold::{HoldConfig, HoldStats, HoldTracker};
 use crate::solve::pairing::{LidarBoardScan, PacketTime};
-use ::camera::replay::ReplaySource;
-use ::camera::source::{FrameOptions, FrameSource, NextFrame};
+use ::camera::source::{FrameSource, NextFrame};
 use ouster::capture::{CaptureError, CaptureReader};
 use ouster::meta::MetaError;
 use ouster::scan::{DatagramKind, classify};
@@ -33,6 +31,7 @@ use ouster::{ScanBatcher, SensorInfo};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime};
 
+pub use recording::Recording;
 pub use solver::{Refusal, Solution, SolveMode, SolverOutcome};
 
 /// The LiDAR capture in a recording.
@@ -45,9 +44,6 @@ pub const CAMERA_INTRINSICS: &str = "camera.yaml";
 pub const BOARD_FILE: &str = "board.toml";
 /// The frame directory in a recording.
 pub const CAMERA_DIR: &str = "camera";
-
-/// The board used when neither the recording nor the caller gives one: the config's default A3.
-const DEFAULT_BOARD_TOML: &str = include_str!("../../config/boards/a3_9x6_40mm.toml");
 
 /// Why the pipeline could not run on a recording. Every variant names the file.
 #[derive(Debug, thiserror::Error)]
@@ -193,41 +189,16 @@ pub fn calibrate(
     recording: &Path,
     options: &CalibrateOptions,
 ) -> Result<CalibrationReport, PipelineError> {
-    let need = |name: &str, what: &'static str| {
-        let path = recording.join(name);
-        if path.exists() {
-            Ok(path)
-        } else {
-            Err(PipelineError::Missing { path, what })
-        }
-    };
-    if !recording.is_dir() {
-        return Err(PipelineError::Missing {
-            path: recording.to_path_buf(),
-            what: "the recording directory",
-        });
-    }
-    let capture_path = need(LIDAR_CAPTURE, "the Ouster capture")?;
-    let meta_path = need(LIDAR_METADATA, "the Ouster sensor metadata")?;
-    let intrinsics_path = need(CAMERA_INTRINSICS, "the camera intrinsics")?;
-    let frames_dir = need(CAMERA_DIR, "the camera frame directory")?;
-
-    let intrinsics = load_intrinsics(&intrinsics_path)?;
-    let board_path = recording.join(BOARD_FILE);
-    let (board, board_file) = if board_path.exists() {
-        (Board::from_file(&board_path)?, Some(board_path))
-    } else if let Some(p) = &options.board {
-        (Board::from_file(p)?, Some(p.clone()))
-    } else {
-        (
-            Board::from_toml_str(DEFAULT_BOARD_TOML, "config/boards/a3_9x6_40mm.toml")?,
-            None,
-        )
-    };
-    let info = SensorInfo::from_path(&meta_path).map_err(|source| PipelineError::Metadata {
-        path: meta_path.clone(),
-        source,
-    })?;
+    let rec = Recording::open(recording, options.board.as_deref())?;
+    let Recording {
+        capture: capture_path,
+        metadata: meta_path,
+        frames_dir,
+        intrinsics,
+        board,
+        info,
+        ..
+    } = rec.clone();
 
     let mut warnings = Vec::new();
     let (scans, scans_with_board) = read_scans(
@@ -239,12 +210,7 @@ pub fn calibrate(
         &mut warnings,
     )?;
 
-    let mut source = ReplaySource::open(&frames_dir, FrameOptions::default()).map_err(|e| {
-        PipelineError::Frames {
-            path: frames_dir.clone(),
-            message: e.to_string(),
-        }
-    })?;
+    let mut source = rec.frames()?;
     let frame_files: Vec<PathBuf> = source
         .frame_files()
         .iter()
@@ -349,22 +315,7 @@ pub fn calibrate(
     let outcome = solver.finish();
     let extrinsic = match &outcome {
         SolverOutcome::Solved(s) => {
-            let mut inputs = vec![capture_path, meta_path, intrinsics_path];
-            inputs.extend(board_file);
-            inputs.extend(frame_files);
-            let provenance = Provenance {
-                lidar_serial: info.serial.to_string(),
-                lidar_firmware: info.firmware.clone(),
-                camera: intrinsics.camera_name.clone().unwrap_or_else(|| {
-                    recording
-                        .file_name()
-                        .map(|n| n.to_string_lossy().into_owned())
-                        .unwrap_or_default()
-                }),
-                software: Provenance::this_software(),
-                input: input_digest(&inputs)?,
-                mode: Mode::Replay,
-            };
+            let provenance = rec.provenance()?;
             Some(Extrinsic::new(
                 &s.camera_from_lidar,
                 &s.covariance,
