@@ -71,6 +71,9 @@ enum Bench {
     Extract(cli::bench_extract::Args),
     /// Estimator accuracy on simulated scenes: error, bound, ratio, reported σ, solve time.
     Accuracy(cli::bench_accuracy::Args),
+    /// The four processes on a 1280×800 @ 30 fps + 128×1024 @ 10 Hz recording at the recorded
+    /// pace: CPU per process, end-to-end latency, the IPC hop of a 6 MB frame against a memcpy.
+    Pipeline(cli::bench_pipeline::Args),
 }
 
 fn main() -> ExitCode {
@@ -93,6 +96,7 @@ fn main() -> ExitCode {
         Command::Export(a) => cli::export::run(a),
         Command::Simulate(a) => cli::simulate::run(a),
         Command::Bench(Bench::Accuracy(a)) => cli::bench_accuracy::run(a),
+        Command::Bench(Bench::Pipeline(a)) => cli::bench_pipeline::run(a),
         Command::Overlay(a) => cli::overlay::run(a),
         Command::Record(a) => cli::record::run(a),
         // Its own exit codes: 2 for coverage not reached, 1 for input errors.

@@ -6,6 +6,7 @@ pub mod bench_board;
 pub mod bench_camera;
 pub mod bench_extract;
 pub mod bench_lidar;
+pub mod bench_pipeline;
 pub mod calibrate;
 pub mod camera;
 pub mod demo;

@@ -4,6 +4,7 @@
 //! the results wait in a [`Merger`] that hands them to the hold tracker in the order
 //! [`crate::pipeline::calibrate`] uses, so both give the same observations.
 
+use super::bench::StatKind;
 use super::camera::stopped_or;
 use super::recording::Recording;
 use super::{DaemonError, DetectorMessage, DetectorSummary, PEER_WAIT_TIMEOUT, wait_for};
@@ -321,6 +322,10 @@ pub fn run(config: &IpcConfig, rec: &Recording) -> Result<DetectorSummary, Daemo
     let waiter = ipc.waiter()?;
     let mut failure: Option<DaemonError> = None;
     let mut published = 0u64;
+    // Latency records for `planecal bench pipeline` (off unless its variable names a file).
+    let mut stats = super::bench::LatencyLog::from_env();
+    // The reference time of the last input handled: an observation is charged to it.
+    let mut last_reference_ns = 0u64;
     let mut step = |woken: Woken,
                     core: &mut DetectorCore,
                     publisher: &mut crate::ipc::MessagePublisher<
@@ -340,6 +345,7 @@ pub fn run(config: &IpcConfig, rec: &Recording) -> Result<DetectorSummary, Daemo
                 if h.flags & FLAG_END_OF_STREAM != 0 {
                     core.merger_mut().end_camera();
                 } else {
+                    let received_ns = super::now_ns();
                     let (grey, _) = sample.planes()?;
                     core.frame(
                         h.capture_time_ns,
@@ -348,6 +354,8 @@ pub fn run(config: &IpcConfig, rec: &Recording) -> Result<DetectorSummary, Daemo
                         h.grey_stride as usize,
                         grey,
                     );
+                    stats.record(StatKind::Frame, h.capture_time_ns, received_ns);
+                    last_reference_ns = h.capture_time_ns;
                 }
             }
             if let Some(sample) = lidar.receive()? {
@@ -356,8 +364,14 @@ pub fn run(config: &IpcConfig, rec: &Recording) -> Result<DetectorSummary, Daemo
                 if h.flags & FLAG_END_OF_STREAM != 0 {
                     core.merger_mut().end_lidar();
                 } else {
+                    let received_ns = super::now_ns();
                     let view = sample.scan()?;
                     core.scan(&h, &view)?;
+                    // A scan is complete with its last packet.
+                    let last_packet_ns = view.packet_host_time_ns.iter().copied().max();
+                    let reference_ns = last_packet_ns.unwrap_or(h.host_receive_time_ns);
+                    stats.record(StatKind::Scan, reference_ns, received_ns);
+                    last_reference_ns = reference_ns;
                 }
             }
             if !progress {
@@ -365,7 +379,9 @@ pub fn run(config: &IpcConfig, rec: &Recording) -> Result<DetectorSummary, Daemo
             }
             // Observations as soon as they are complete, not after the queues ran dry.
             for o in core.drain() {
+                let received_ns = super::now_ns();
                 publisher.publish(&DetectorMessage::Observation(Box::new(o)))?;
+                stats.record(StatKind::Observation, last_reference_ns, received_ns);
                 published += 1;
             }
         }
@@ -375,7 +391,9 @@ pub fn run(config: &IpcConfig, rec: &Recording) -> Result<DetectorSummary, Daemo
         };
         let observations = if ended { core.finish() } else { core.drain() };
         for o in observations {
+            let received_ns = super::now_ns();
             publisher.publish(&DetectorMessage::Observation(Box::new(o)))?;
+            stats.record(StatKind::Observation, last_reference_ns, received_ns);
             published += 1;
         }
         if ended {
@@ -400,6 +418,9 @@ pub fn run(config: &IpcConfig, rec: &Recording) -> Result<DetectorSummary, Daemo
     }
     if end == RunEnd::StopRequested {
         return Err(DaemonError::Stopped);
+    }
+    if let Err(e) = stats.write() {
+        tracing::warn!(error = %e, "latency records not written");
     }
     // Keep the observation segment alive until the solver has read it and left.
     wait_for(&ipc, Duration::MAX, || publisher.subscriber_count() == 0)?;

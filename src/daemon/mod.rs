@@ -20,6 +20,7 @@
 //! Replay uses lossless delivery: a driver waits for the detector to subscribe before its first
 //! sample and then for room in its queue, so nothing is dropped however slow the detector is.
 
+pub mod bench;
 pub mod camera;
 pub mod detector;
 pub mod lidar;
