@@ -424,9 +424,6 @@ fn solved_case() -> &'static Case {
 /// latest once every decision is logged) never leaves a torn file: what is there validates and is
 /// the old result or the new one; after the restart the final file is `calibrate`'s.
 #[test]
-#[ignore = "known failure, intermittent under load (1 of 4 runs with 4 busy loops on 2 cores): \
-            after the kill and restart the replay exited 2 where calibrate solves, so the restart \
-            changed the decisions; cause not found yet"]
 fn solver_killed_during_the_write_never_leaves_a_torn_extrinsic() {
     let c = solved_case();
     assert!(
@@ -454,6 +451,19 @@ fn solver_killed_during_the_write_never_leaves_a_torn_extrinsic() {
     let start = Instant::now();
     let killed_during_write;
     loop {
+        // The solver first, then the files: the supervisor sets the first run's (complete) log
+        // aside before it starts the solver, so only a log read after the solver exists is this
+        // run's. Reading the log first let a read of the old log just before it was moved, and a
+        // solver found just after it started, kill the new solver at its start (1 in 4 under
+        // load) — while it was creating the instance's services, which left one half-created
+        // and failed the restart (`HangsInCreation`), instead of testing a kill during the write.
+        let Some(pid) = child_pid(child.id(), "solver") else {
+            assert!(
+                start.elapsed() < Duration::from_secs(600),
+                "the solver never started"
+            );
+            continue;
+        };
         let temp_exists = std::fs::read_dir(out.path()).unwrap().flatten().any(|e| {
             e.file_name()
                 .to_string_lossy()
@@ -463,13 +473,12 @@ fn solver_killed_during_the_write_never_leaves_a_torn_extrinsic() {
             .ok()
             .and_then(|b| ObsLog::scan(&b, &log).ok())
             .is_some_and(|s| s.records.len() == c.report.decisions.len());
-        if (temp_exists || complete)
-            && let Some(pid) = child_pid(child.id(), "solver")
-        {
+        if temp_exists || complete {
             assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
             killed_during_write = temp_exists;
             break;
         }
+        std::thread::yield_now();
         assert!(
             start.elapsed() < Duration::from_secs(600),
             "the solver never got to write"
