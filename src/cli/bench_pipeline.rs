@@ -292,8 +292,8 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         "end-to-end latency, the sample due → the detector done with it, ms (frame period {frame_period_ms:.1} ms):"
     );
     println!(
-        "  {:<12} {:>6} {:>8} {:>8} {:>8} {:>14} {:>14}",
-        "", "count", "median", "p95", "max", "p95/period", "in detector p95"
+        "  {:<12} {:>6} {:>8} {:>8} {:>8} {:>11} {:>16} {:>10}",
+        "", "count", "median", "p95", "max", "p95/period", "in detector p95", "busy %"
     );
     for kind in StatKind::ALL {
         let of_kind: Vec<&LatencyRecord> = records.iter().filter(|r| r.kind == kind).collect();
@@ -304,22 +304,30 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
                 .iter()
                 .map(|r| (r.done_ns.saturating_sub(r.received_ns)) as f64 * 1e-6),
         );
+        // Wall time the detector spent on this kind over the window: where its CPU goes (it
+        // includes time the detector was preempted on a loaded machine).
+        let busy_ms: f64 = of_kind
+            .iter()
+            .map(|r| (r.done_ns.saturating_sub(r.received_ns)) as f64 * 1e-6)
+            .sum();
+        let busy = busy_ms / (window_s.max(1e-9) * 1e3) * 100.0;
         match (e2e, inside) {
             (Some(s), Some(i)) => println!(
-                "  {:<12} {:>6} {:>8.2} {:>8.2} {:>8.2} {:>14.2} {:>14.2}",
+                "  {:<12} {:>6} {:>8.2} {:>8.2} {:>8.2} {:>11.2} {:>16.2} {:>10.1}",
                 kind.name(),
                 s.count,
                 s.median,
                 s.p95,
                 s.max,
                 s.p95 / frame_period_ms,
-                i.p95
+                i.p95,
+                busy
             ),
             _ => println!("  {:<12} {:>6}", kind.name(), 0),
         }
     }
     println!(
-        "  (observation: the input that completed the hold due → published to the solver; 'in detector': taken from the queue → done)"
+        "  (observation: the input that completed the hold due → published to the solver; 'in detector': taken from the queue → done; busy: wall time in the detector / window)"
     );
     println!();
     let ms = |d: Duration| d.as_secs_f64() * 1e3;
