@@ -229,6 +229,24 @@ pub struct CameraSection {
     pub intrinsics: PathBuf,
     /// Keep an RGB copy of each frame.
     pub keep_colour: bool,
+    /// Where frames come from: the V4L2 device (`"v4l2"`) or a frame directory that another
+    /// program fills (`"frames"`).
+    pub source: CameraSourceKind,
+    /// With `source = "frames"`: the directory watched for new `<t_ns>.png|.jpg|.pgm` files (t_ns =
+    /// capture time on the host clock). Absolute after loading.
+    pub frames_dir: PathBuf,
+}
+
+/// Where the camera driver takes its frames from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CameraSourceKind {
+    /// The V4L2 device `camera.device`.
+    #[default]
+    V4l2,
+    /// New frame files appearing in `camera.frames_dir` (a camera without a V4L2 driver whose
+    /// vendor tool writes frames to a directory; a simulated camera in tests).
+    Frames,
 }
 
 impl Default for CameraSection {
@@ -243,6 +261,8 @@ impl Default for CameraSection {
             fps: None,
             intrinsics: PathBuf::from("camera.yaml"),
             keep_colour: false,
+            source: CameraSourceKind::V4l2,
+            frames_dir: PathBuf::new(),
         }
     }
 }
@@ -514,6 +534,7 @@ impl Config {
         resolve(&mut self.ipc.root_dir);
         resolve(&mut self.state.dir);
         resolve(&mut self.camera.intrinsics);
+        resolve(&mut self.camera.frames_dir);
         if let Some(m) = self.lidar.metadata.as_mut() {
             resolve(m);
         }
@@ -637,6 +658,12 @@ impl Config {
         }
         if c.intrinsics.as_os_str().is_empty() {
             return Err(invalid("camera.intrinsics", "the path of a camera.yaml"));
+        }
+        if c.source == CameraSourceKind::Frames && c.frames_dir.as_os_str().is_empty() {
+            return Err(invalid(
+                "camera.frames_dir",
+                "the directory to watch for frame files (with camera.source = \"frames\")",
+            ));
         }
 
         // [lidar]

@@ -39,13 +39,16 @@ enum Command {
     Replay(cli::replay::Args),
     /// Simulate a recording, replay it through the four processes, print the error against truth.
     Demo(cli::demo::Args),
-    /// The camera driver process (started by replay).
+    /// The daemon on live sensors: the four processes from the configuration, supervised;
+    /// `--boot-check` tests the stored calibration.
+    Run(cli::run::Args),
+    /// The camera driver process (started by run and replay).
     Camera(cli::camera::Args),
-    /// The LiDAR driver process (started by replay).
+    /// The LiDAR driver process (started by run and replay).
     Lidar(cli::lidar::Args),
-    /// The detector process (started by replay).
+    /// The detector process (started by run and replay).
     Detector(cli::detector::Args),
-    /// The solver process (started by replay).
+    /// The solver process (started by run and replay).
     Solver(cli::solver::Args),
 }
 
@@ -100,6 +103,7 @@ fn main() -> ExitCode {
         // Its own exit code for "no daemon running".
         Command::Status(a) => return cli::status::main(a),
         Command::Replay(a) => return cli::replay::main(a),
+        Command::Run(a) => return cli::run::main(a),
         Command::Solver(a) => return cli::solver::main(a),
         Command::Demo(a) => cli::demo::run(a),
         Command::Camera(a) => cli::camera::run(a),

@@ -1,27 +1,74 @@
+//! `planecal camera --config FILE`: the live camera driver (the V4L2 device or frame directory of
+//! `[camera]`), as the systemd unit and `planecal run` start it.
+//!
 //! `planecal camera --recording <dir> --instance <name> --ipc-root <dir> [--lossless]
-//! [--pace-origin <rec_ns>:<wall_ns>]`: the camera driver process (replay of the recording's
-//! frames). Started by `planecal replay`; runnable by hand for debugging.
+//! [--pace-origin <rec_ns>:<wall_ns>]`: the replay driver of a recording's frames, started by
+//! `planecal replay`; runnable by hand for debugging.
 
+use crate::config::Config;
 use crate::daemon::{IpcArgs, Pace};
 use anyhow::{Context, bail};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
-/// Arguments of a replay driver (`planecal camera`, `planecal lidar`).
+/// Arguments of a driver or the detector (`planecal camera|lidar|detector`).
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// IPC instance.
-    #[command(flatten)]
-    pub ipc: IpcArgs,
-    /// The recording to replay.
+    /// Live: the configuration naming the sensors, the IPC instance and the inputs. Without it
+    /// the process replays `--recording`.
+    #[arg(long, conflicts_with_all = ["instance", "ipc_root", "lossless", "recording", "board", "pace_origin"])]
+    pub config: Option<PathBuf>,
+    /// Replay: iceoryx2 instance name (resource prefix `planecal_<instance>_`).
+    #[arg(long, required_unless_present = "config")]
+    pub instance: Option<String>,
+    /// Replay: iceoryx2 root directory (absolute).
+    #[arg(long, required_unless_present = "config")]
+    pub ipc_root: Option<PathBuf>,
+    /// Replay: lossless delivery (publishers wait for room instead of dropping).
     #[arg(long)]
-    pub recording: PathBuf,
-    /// Board when the recording has none (unused by the drivers; accepted for a uniform command line).
+    pub lossless: bool,
+    /// Replay: the recording.
+    #[arg(long, required_unless_present = "config")]
+    pub recording: Option<PathBuf>,
+    /// Replay: board when the recording has none (unused by the drivers; accepted for a uniform
+    /// command line).
     #[arg(long)]
     pub board: Option<PathBuf>,
-    /// Publish at the recorded times: recording time REC_NS maps to host time WALL_NS (both ns
-    /// since the unix epoch). Without it, as fast as the detector takes the samples.
+    /// Replay: publish at the recorded times: recording time REC_NS maps to host time WALL_NS
+    /// (both ns since the unix epoch). Without it, as fast as the detector takes the samples.
     #[arg(long, value_name = "REC_NS:WALL_NS")]
     pub pace_origin: Option<String>,
+}
+
+/// What a process was asked to do.
+#[derive(Debug)]
+pub enum Work<'a> {
+    /// Live, from this configuration (loaded) and its path.
+    Live(Box<Config>, &'a Path),
+    /// Replay of this recording over these IPC settings.
+    Replay(IpcArgs, &'a Path),
+}
+
+impl Args {
+    /// Live or replay, with the inputs of either.
+    pub fn work(&self) -> anyhow::Result<Work<'_>> {
+        if let Some(path) = &self.config {
+            let config = Config::from_file(path).context("reading the configuration")?;
+            return Ok(Work::Live(Box::new(config), path));
+        }
+        match (&self.instance, &self.ipc_root, &self.recording) {
+            (Some(instance), Some(ipc_root), Some(recording)) => Ok(Work::Replay(
+                IpcArgs {
+                    instance: instance.clone(),
+                    ipc_root: ipc_root.clone(),
+                    lossless: self.lossless,
+                },
+                recording,
+            )),
+            _ => bail!(
+                "give --config FILE (live), or --recording, --instance and --ipc-root (replay)"
+            ),
+        }
+    }
 }
 
 /// Parses `--pace-origin`.
@@ -44,9 +91,16 @@ pub fn pace(origin: Option<&str>) -> anyhow::Result<Pace> {
 
 /// Runs the camera driver.
 pub fn run(args: &Args) -> anyhow::Result<()> {
-    let pace = pace(args.pace_origin.as_deref())?;
-    let frames = args.recording.join(crate::pipeline::CAMERA_DIR);
-    crate::daemon::camera::run_replay(&args.ipc.config(), &frames, pace)
-        .with_context(|| format!("camera replay of {}", frames.display()))?;
+    match args.work()? {
+        Work::Live(config, path) => {
+            crate::daemon::live::run_camera(&config, path).context("camera")?;
+        }
+        Work::Replay(ipc, recording) => {
+            let pace = pace(args.pace_origin.as_deref())?;
+            let frames = recording.join(crate::pipeline::CAMERA_DIR);
+            crate::daemon::camera::run_replay(&ipc.config(), &frames, pace)
+                .with_context(|| format!("camera replay of {}", frames.display()))?;
+        }
+    }
     Ok(())
 }

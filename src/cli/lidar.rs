@@ -1,6 +1,8 @@
-//! `planecal lidar --recording <dir> …`: the LiDAR driver process (replay of the recording's
-//! capture). Arguments as `planecal camera`.
+//! `planecal lidar --config FILE`: the live LiDAR driver (the Ouster UDP stream of `[lidar]`).
+//! `planecal lidar --recording <dir> …`: the replay of a recording's capture (arguments as
+//! `planecal camera`).
 
+use super::camera::Work;
 use crate::daemon::recording::Recording;
 use anyhow::Context;
 
@@ -8,10 +10,17 @@ pub use super::camera::Args;
 
 /// Runs the LiDAR driver.
 pub fn run(args: &Args) -> anyhow::Result<()> {
-    let pace = super::camera::pace(args.pace_origin.as_deref())?;
-    let rec = Recording::open(&args.recording, args.board.as_deref())
-        .with_context(|| format!("reading {}", args.recording.display()))?;
-    crate::daemon::lidar::run_replay(&args.ipc.config(), &rec, pace)
-        .with_context(|| format!("lidar replay of {}", rec.capture.display()))?;
+    match args.work()? {
+        Work::Live(config, path) => {
+            crate::daemon::live::run_lidar(&config, path).context("lidar")?;
+        }
+        Work::Replay(ipc, recording) => {
+            let pace = super::camera::pace(args.pace_origin.as_deref())?;
+            let rec = Recording::open(recording, args.board.as_deref())
+                .with_context(|| format!("reading {}", recording.display()))?;
+            crate::daemon::lidar::run_replay(&ipc.config(), &rec, pace)
+                .with_context(|| format!("lidar replay of {}", rec.capture.display()))?;
+        }
+    }
     Ok(())
 }

@@ -18,6 +18,7 @@ pub mod lidar;
 pub mod overlay;
 pub mod record;
 pub mod replay;
+pub mod run;
 pub mod simulate;
 pub mod solver;
 pub mod status;

@@ -114,6 +114,19 @@ impl Merger {
             .is_some_and(|w| self.newest_ns.saturating_sub(t_ns) > w)
     }
 
+    /// The next item in time order whatever the other stream may still bring (live, once both
+    /// sensors went quiet: nothing earlier is coming).
+    pub fn pop_any(&mut self) -> Option<Merged> {
+        match (self.scans.front(), self.frames.front()) {
+            (Some(s), Some(f)) if s.arrival_host_ns > f.host_time_ns => {
+                self.frames.pop_front().map(Merged::Frame)
+            }
+            (Some(_), _) => self.scans.pop_front().map(Merged::Scan),
+            (None, Some(_)) => self.frames.pop_front().map(Merged::Frame),
+            (None, None) => None,
+        }
+    }
+
     /// The next item whose place in the order is settled.
     pub fn pop(&mut self) -> Option<Merged> {
         match (self.scans.front(), self.frames.front()) {
@@ -277,6 +290,26 @@ impl DetectorCore {
                 }
             }
         }
+        out
+    }
+
+    /// Live, after both sensors were quiet for a while: hands every queued item to the tracker
+    /// and ends the hold in progress (its observation is published now rather than when the board
+    /// is next seen moving). The tracker carries on with later items.
+    pub fn flush_idle(&mut self) -> Vec<Observation> {
+        let mut out = Vec::new();
+        while let Some(item) = self.merger.pop_any() {
+            match item {
+                Merged::Frame(d) => out.extend(self.tracker.push_camera(d)),
+                Merged::Scan(s) => {
+                    for p in &s.packets {
+                        self.tracker.observe_packet(*p);
+                    }
+                    out.extend(self.tracker.push_scan(s.scan));
+                }
+            }
+        }
+        out.extend(self.tracker.finish());
         out
     }
 

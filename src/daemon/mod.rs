@@ -20,9 +20,11 @@
 //! Replay uses lossless delivery: a driver waits for the detector to subscribe before its first
 //! sample and then for room in its queue, so nothing is dropped however slow the detector is.
 
+pub mod boot;
 pub mod camera;
 pub mod detector;
 pub mod lidar;
+pub mod live;
 pub mod notify;
 pub mod recording;
 pub mod solver;
@@ -101,6 +103,25 @@ pub enum DaemonError {
         /// The capture.
         path: PathBuf,
     },
+    /// The configuration names something that cannot be used (names the file and the field).
+    #[error("config file {}: field `{field}`: {detail}", path.display())]
+    Config {
+        /// The config file.
+        path: PathBuf,
+        /// The field, dotted.
+        field: &'static str,
+        /// What is wrong and what to do.
+        detail: String,
+    },
+    /// The configuration could not be read.
+    #[error(transparent)]
+    ConfigFile(#[from] crate::config::ConfigError),
+    /// The live camera failed (and did not come back).
+    #[error(transparent)]
+    Camera(#[from] ::camera::source::SourceError),
+    /// The LiDAR's UDP socket failed.
+    #[error("lidar: {0}")]
+    Udp(#[from] ouster::udp::UdpError),
     /// A stop was requested (SIGTERM or the control event) before the work was done.
     #[error("stopped before the end of the stream")]
     Stopped,

@@ -49,7 +49,17 @@ impl std::fmt::Debug for SolverCore {
 impl SolverCore {
     /// Opens (or creates) the log at `log_path` and replays its records into a fresh stage.
     pub fn open(rec: &Recording, mode: SolveMode, log_path: &Path) -> Result<Self, DaemonError> {
-        let config = CoverageConfig::default();
+        Self::open_with(rec, mode, log_path, CoverageConfig::default())
+    }
+
+    /// [`SolverCore::open`] with the coverage thresholds and σ targets `config` (the live
+    /// processes take them from `[solver]`).
+    pub fn open_with(
+        rec: &Recording,
+        mode: SolveMode,
+        log_path: &Path,
+        config: CoverageConfig,
+    ) -> Result<Self, DaemonError> {
         let mut stage = SolverStage::new(
             Box::new(rec.intrinsics.model.clone()),
             rec.board.clone(),

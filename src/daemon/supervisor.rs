@@ -91,6 +91,9 @@ pub fn default_ipc_root() -> PathBuf {
 struct Children {
     exe: PathBuf,
     ipc: IpcArgs,
+    /// Replay: the IPC settings go on every child's command line (live children read them from
+    /// the configuration).
+    pass_ipc_args: bool,
     role_args: BTreeMap<&'static str, Vec<OsString>>,
     running: BTreeMap<i32, &'static str>,
 }
@@ -98,10 +101,18 @@ struct Children {
 impl Children {
     fn spawn(&mut self, role: &'static str) -> Result<(), DaemonError> {
         let mut cmd = Command::new(&self.exe);
-        cmd.arg(role).args(self.ipc.to_args());
+        cmd.arg(role);
+        if self.pass_ipc_args {
+            cmd.args(self.ipc.to_args());
+        }
         if let Some(a) = self.role_args.get(role) {
             cmd.args(a);
         }
+        // Only the supervisor speaks to systemd (NotifyAccess=main): a child that sent READY or
+        // WATCHDOG would be refused, and its liveness is the supervisor's to judge.
+        cmd.env_remove("NOTIFY_SOCKET")
+            .env_remove("WATCHDOG_USEC")
+            .env_remove("WATCHDOG_PID");
         // SAFETY: only async-signal-safe calls between fork and exec: prctl, sigprocmask.
         unsafe {
             cmd.pre_exec(|| {
@@ -272,6 +283,7 @@ pub fn replay(options: &ReplayOptions) -> Result<ReplayOutcome, DaemonError> {
             ipc_root,
             lossless: true,
         },
+        pass_ipc_args: true,
         role_args,
         running: BTreeMap::new(),
     };
@@ -469,6 +481,268 @@ fn set_aside_old_log(out: &Path) -> Result<(), DaemonError> {
             error,
         })?;
         tracing::info!(old = %aside.display(), "earlier observation log moved aside");
+    }
+    Ok(())
+}
+
+/// Settings of `planecal run`.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// The configuration file.
+    pub config: PathBuf,
+    /// Boot-time check instead of a calibration session.
+    pub boot_check: bool,
+    /// The binary to start the children from (default: this executable).
+    pub exe: Option<PathBuf>,
+}
+
+/// Crash restarts of one role allowed within [`RESTART_WINDOW`] before `planecal run` gives up (a
+/// role that fails at once on every start, e.g. a camera that is not plugged in).
+pub const MAX_RESTARTS_PER_WINDOW: u32 = 5;
+
+/// The window of [`MAX_RESTARTS_PER_WINDOW`].
+pub const RESTART_WINDOW: Duration = Duration::from_secs(60);
+
+/// Delay before a failed role is started again (a device re-enumerating, a port being freed).
+pub const RESTART_DELAY: Duration = Duration::from_millis(500);
+
+/// Checks a live configuration before any process starts: the camera device or frame directory
+/// is there, the intrinsics, board and LiDAR metadata read, the state directory is writable. Every
+/// error names the file and the field.
+pub fn preflight_live(config: &crate::config::Config, path: &Path) -> Result<(), DaemonError> {
+    use crate::config::CameraSourceKind;
+    let field_err = |field: &'static str, detail: String| DaemonError::Config {
+        path: path.to_path_buf(),
+        field,
+        detail,
+    };
+    let c = &config.camera;
+    match c.source {
+        CameraSourceKind::V4l2 => {
+            if c.device_is_path() && !Path::new(&c.device).exists() {
+                return Err(field_err(
+                    "camera.device",
+                    format!("{} does not exist (is the camera plugged in?)", c.device),
+                ));
+            }
+        }
+        CameraSourceKind::Frames => {
+            if !c.frames_dir.is_dir() {
+                return Err(field_err(
+                    "camera.frames_dir",
+                    format!("{} is not a directory", c.frames_dir.display()),
+                ));
+            }
+        }
+    }
+    // Intrinsics, board and metadata, each error naming its file.
+    super::live::inputs(config, path)?;
+    let state = &config.state.dir;
+    std::fs::create_dir_all(state).map_err(|e| {
+        field_err(
+            "state.dir",
+            format!("{}: cannot create: {e}", state.display()),
+        )
+    })?;
+    let probe = state.join(format!(".planecal-write-test-{}", std::process::id()));
+    std::fs::write(&probe, b"")
+        .and_then(|()| std::fs::remove_file(&probe))
+        .map_err(|e| {
+            field_err(
+                "state.dir",
+                format!("{}: not writable: {e}", state.display()),
+            )
+        })?;
+    Ok(())
+}
+
+/// `planecal run`: checks the configuration, starts the four live processes (this same binary,
+/// `--config FILE`), forwards SIGTERM/SIGINT, restarts a role that crashed or failed (at most
+/// [`MAX_RESTARTS_PER_WINDOW`] per role per [`RESTART_WINDOW`]). A session runs until SIGTERM
+/// (exit 0); a boot check ends with the solver's verdict (0 verified or recalibrated, 2 gave up).
+pub fn run_live(options: &RunOptions) -> Result<ReplayOutcome, DaemonError> {
+    let config = crate::config::Config::from_file(&options.config)?;
+    preflight_live(&config, &options.config)?;
+    let config_path = std::path::absolute(&options.config).map_err(|error| DaemonError::Io {
+        path: options.config.clone(),
+        op: "resolving the configuration path",
+        error,
+    })?;
+    let exe = match &options.exe {
+        Some(e) => e.clone(),
+        None => std::env::current_exe().map_err(|error| DaemonError::Io {
+            path: PathBuf::from("/proc/self/exe"),
+            op: "locating this executable",
+            error,
+        })?,
+    };
+    // A session starts from fresh observations: the previous session's log (another day, maybe
+    // another mounting) is moved aside, never deleted. A boot check has its own log; it also ends
+    // the previous session's, since the daemon's units start after it.
+    set_aside_old_log(&config.state.dir)?;
+    if options.boot_check {
+        set_aside(&config.state.dir, super::live::BOOT_CHECK_LOG_FILE_NAME)?;
+    }
+    let common: Vec<OsString> = vec!["--config".into(), config_path.into()];
+    let mut solver = common.clone();
+    if options.boot_check {
+        solver.push("--boot-check".into());
+    }
+    let mut role_args = BTreeMap::new();
+    role_args.insert("solver", solver);
+    role_args.insert("detector", common.clone());
+    role_args.insert("lidar", common.clone());
+    role_args.insert("camera", common);
+    let mut children = Children {
+        exe,
+        ipc: IpcArgs {
+            instance: config.ipc.instance.clone(),
+            ipc_root: config.ipc.root_dir.clone(),
+            lossless: false,
+        },
+        pass_ipc_args: false,
+        role_args,
+        running: BTreeMap::new(),
+    };
+    let set = signal_set();
+    // SAFETY: set is initialised; blocking signals of this thread only.
+    unsafe { libc::sigprocmask(libc::SIG_BLOCK, &set, std::ptr::null_mut()) };
+    let result = supervise_live(&mut children, &set, options.boot_check);
+    children.stop_all(libc::SIGTERM);
+    // SAFETY: as above.
+    unsafe { libc::sigprocmask(libc::SIG_UNBLOCK, &set, std::ptr::null_mut()) };
+    result
+}
+
+fn supervise_live(
+    children: &mut Children,
+    set: &libc::sigset_t,
+    boot_check: bool,
+) -> Result<ReplayOutcome, DaemonError> {
+    let notifier = Notifier::from_env().unwrap_or_else(|e| {
+        tracing::warn!(error = %e, "systemd notification disabled");
+        None
+    });
+    for role in ROLES {
+        children.spawn(role)?;
+    }
+    if let Some(n) = &notifier {
+        let _ = n.ready(if boot_check {
+            "boot check: collecting board poses"
+        } else {
+            "collecting board poses"
+        });
+    }
+    let tick = notifier
+        .as_ref()
+        .and_then(Notifier::watchdog_interval)
+        .unwrap_or(Duration::from_secs(1))
+        .min(Duration::from_secs(1));
+    let mut restarts = 0u32;
+    let mut recent: BTreeMap<&'static str, Vec<Instant>> = BTreeMap::new();
+    // Roles to start again, and when.
+    let mut due: Vec<(&'static str, Instant)> = Vec::new();
+    loop {
+        let sig = wait_signal(set, tick);
+        if let Some(n) = &notifier {
+            let _ = n.watchdog();
+        }
+        if matches!(sig, Some(s) if s == libc::SIGTERM || s == libc::SIGINT) {
+            if let Some(n) = &notifier {
+                let _ = n.stopping();
+            }
+            children.stop_all(libc::SIGTERM);
+            return Ok(ReplayOutcome {
+                exit: if boot_check {
+                    EXIT_INPUT_ERROR
+                } else {
+                    EXIT_OK
+                },
+                message: if boot_check {
+                    "boot check stopped by a signal before a verdict; the stored calibration is untouched".into()
+                } else {
+                    "stopped".into()
+                },
+                restarts,
+            });
+        }
+        loop {
+            let mut status = 0;
+            // SAFETY: status is a valid out pointer.
+            let pid = unsafe { libc::waitpid(-1, &mut status, libc::WNOHANG) };
+            if pid <= 0 {
+                break;
+            }
+            let Some(role) = children.running.remove(&pid) else {
+                continue;
+            };
+            let status = std::process::ExitStatus::from_raw(status);
+            if boot_check
+                && role == "solver"
+                && let Some(c) = status.code()
+                && (c == i32::from(EXIT_OK) || c == i32::from(EXIT_NOT_REACHED))
+            {
+                let exit = u8::try_from(c).unwrap_or(EXIT_INPUT_ERROR);
+                let message = if exit == EXIT_OK {
+                    "boot check done (see the solver's verdict above)"
+                } else {
+                    "boot check gave up; the stored calibration is untouched (see above)"
+                };
+                if let Some(n) = &notifier {
+                    let _ = n.status(message);
+                }
+                children.stop_all(libc::SIGTERM);
+                return Ok(ReplayOutcome {
+                    exit,
+                    message: message.into(),
+                    restarts,
+                });
+            }
+            tracing::warn!(role, ?status, "child exited; restarting it");
+            let times = recent.entry(role).or_default();
+            times.retain(|t| t.elapsed() < RESTART_WINDOW);
+            times.push(Instant::now());
+            if times.len() > MAX_RESTARTS_PER_WINDOW as usize {
+                children.stop_all(libc::SIGTERM);
+                return Ok(ReplayOutcome {
+                    exit: EXIT_INPUT_ERROR,
+                    message: format!(
+                        "the {role} process failed {} times within {RESTART_WINDOW:?} (last: {status}); see its messages above",
+                        times.len()
+                    ),
+                    restarts,
+                });
+            }
+            due.push((role, Instant::now() + RESTART_DELAY));
+        }
+        if !due.is_empty() {
+            let now = Instant::now();
+            let (start, wait): (Vec<_>, Vec<_>) = due.drain(..).partition(|(_, t)| *t <= now);
+            due = wait;
+            if !start.is_empty() {
+                // Remove the dead processes' ports before they start again.
+                clean_dead_nodes(&children.ipc);
+                for (role, _) in start {
+                    children.spawn(role)?;
+                    restarts += 1;
+                    tracing::warn!(role, restarts, "restarted");
+                }
+            }
+        }
+    }
+}
+
+/// Moves `<dir>/<name>` aside (renamed with a time suffix), if it exists.
+fn set_aside(dir: &Path, name: &str) -> Result<(), DaemonError> {
+    let log = dir.join(name);
+    if log.exists() {
+        let aside = dir.join(format!("{name}.{}.old", super::now_ns()));
+        std::fs::rename(&log, &aside).map_err(|error| DaemonError::Io {
+            path: log.clone(),
+            op: "moving an earlier log aside",
+            error,
+        })?;
+        tracing::info!(old = %aside.display(), "earlier log moved aside");
     }
     Ok(())
 }
