@@ -199,6 +199,11 @@ enum Event {
 /// `frames` is false), at the recorded pace, shifted so the first sample is due `LEAD_IN` from now.
 /// Returns the host-time offset added to the recording's times.
 pub fn play(rec: &Path, s: &Setup, frames: bool) -> u64 {
+    play_limited(rec, s, frames, None)
+}
+
+/// [`play`], stopping after `limit` of recording time when given.
+pub fn play_limited(rec: &Path, s: &Setup, frames: bool, limit: Option<Duration>) -> u64 {
     let mut events: Vec<(u64, Event)> = Vec::new();
     let mut reader = CaptureReader::open(rec.join("lidar.pcap")).unwrap();
     while let Some(d) = reader.next().unwrap() {
@@ -217,6 +222,9 @@ pub fn play(rec: &Path, s: &Setup, frames: bool) -> u64 {
     let socket = UdpSocket::bind((Ipv4Addr::LOCALHOST, 0)).unwrap();
     let to = SocketAddr::from((Ipv4Addr::LOCALHOST, s.port));
     for (t, e) in events {
+        if limit.is_some_and(|l| t - first > l.as_nanos() as u64) {
+            break;
+        }
         let due = t + offset;
         let now = now_ns();
         if due > now {
