@@ -805,7 +805,8 @@ impl LiveSolver<'_> {
         };
         let enough = accepted >= min_obs.max(1);
         let ready = matches!(core.stage().coverage().stop(), StopStatus::Ready);
-        if !at_timeout && !(enough && ready) {
+        let now = at_timeout || (enough && ready);
+        if !now {
             return Ok(None);
         }
         let gave_up = |message: String| -> Result<Option<Concluded>, DaemonError> {
