@@ -28,7 +28,7 @@ use planecal::output::extrinsic::{
 };
 use run_support::*;
 use std::path::Path;
-use std::sync::{Mutex, OnceLock};
+use std::sync::OnceLock;
 use std::time::{Duration, Instant, SystemTime};
 
 /// A recording whose poses reach the σ targets (`calibrate` solves it).
@@ -43,11 +43,6 @@ const NO_BOARD_TIMEOUT_S: f64 = 4.0;
 fn recording() -> &'static Sim {
     static SIM: OnceLock<Sim> = OnceLock::new();
     SIM.get_or_init(|| simulate_recording(SEED, HOLDS))
-}
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    static LOCK: Mutex<()> = Mutex::new(());
-    LOCK.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// Writes `camera_from_lidar` with a small covariance (0.02°, 0.5 mm per axis) as the stored

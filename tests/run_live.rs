@@ -27,6 +27,7 @@ const RESULT_DEADLINE: Duration = Duration::from_secs(30);
 #[test]
 fn live_run_solves_and_matches_the_truth() {
     let sim = simulate_recording(SEED, HOLDS);
+    let _one = serial();
     let s = setup(&sim.rec, "live", 60.0);
     let child = spawn_run(&s, false);
     play(&sim.rec, &s, true);
@@ -51,4 +52,142 @@ fn live_run_solves_and_matches_the_truth() {
     .unwrap_or_else(|e| panic!("{e}\nstdout:\n{stdout}\nstderr:\n{stderr}"));
     // Every accepted observation is in the session's log.
     assert!(s.state.join("observations.log").exists());
+}
+
+/// kill -9 of the detector and, later, of the solver during a live session: the supervisor
+/// restarts each (new pids), the solver restores its log, and the session still writes a result
+/// within 3σ of the truth. (A live detector that is down loses the frames of that moment: the
+/// recording has more holds than the targets need.)
+#[test]
+fn killed_roles_are_restarted_and_the_run_still_solves() {
+    let sim = simulate_recording(KILL_SEED, KILL_HOLDS);
+    let _one = serial();
+    let s = setup(&sim.rec, "kill", 60.0);
+    let child = spawn_run(&s, false);
+    let killer = {
+        let start = std::time::Instant::now();
+        let run_pid = child.id();
+        std::thread::spawn(move || {
+            let mut killed = Vec::new();
+            for (at, role) in [(4.0, "detector"), (12.0, "solver")] {
+                let due = LEAD_IN + Duration::from_secs_f64(at);
+                if let Some(left) = due.checked_sub(start.elapsed()) {
+                    std::thread::sleep(left);
+                }
+                let fake = FakeChild(run_pid);
+                killed.push((role, fake.kill(role)));
+            }
+            killed
+        })
+    };
+    play(&sim.rec, &s, true);
+    let killed = killer.join().unwrap();
+    let path = s.state.join("extrinsic.json");
+    let written = wait_for_file(&path, RESULT_DEADLINE);
+    let now = FakeChild(child.id()).roles();
+    terminate(&child);
+    let (code, stdout, stderr) = finish(child, Duration::from_secs(20));
+    assert!(written, "no result; stdout:\n{stdout}\nstderr:\n{stderr}");
+    assert_eq!(code, Some(0), "stdout:\n{stdout}\nstderr:\n{stderr}");
+    for (role, old) in killed {
+        let new = now.iter().find(|(r, _)| r == role).map(|(_, p)| *p);
+        assert!(
+            new.is_some_and(|p| p != old),
+            "{role} (pid {old}) not restarted: {now:?}\nstderr:\n{stderr}"
+        );
+    }
+    let ex = read_extrinsic(&path).unwrap();
+    within_sigmas(
+        &ex.camera_from_lidar().unwrap(),
+        &ex.covariance_matrix(),
+        &sim.truth,
+        3.0,
+    )
+    .unwrap_or_else(|e| panic!("{e}\nstdout:\n{stdout}\nstderr:\n{stderr}"));
+}
+
+/// A recording with more holds than the targets need (`calibrate` solves it), for the kill test.
+const KILL_SEED: u64 = 1;
+const KILL_HOLDS: usize = 10;
+
+/// The supervisor by pid (the killer thread cannot share the `Child`).
+struct FakeChild(u32);
+
+impl FakeChild {
+    fn roles(&self) -> Vec<(String, i32)> {
+        let pid = self.0;
+        let list =
+            std::fs::read_to_string(format!("/proc/{pid}/task/{pid}/children")).unwrap_or_default();
+        list.split_whitespace()
+            .filter_map(|p| {
+                let p: i32 = p.parse().ok()?;
+                let cmd = std::fs::read(format!("/proc/{p}/cmdline")).ok()?;
+                let role = cmd.split(|b| *b == 0).nth(1)?;
+                Some((String::from_utf8_lossy(role).into_owned(), p))
+            })
+            .collect()
+    }
+
+    fn kill(&self, role: &str) -> i32 {
+        let (_, pid) = self
+            .roles()
+            .into_iter()
+            .find(|(r, _)| r == role)
+            .unwrap_or_else(|| panic!("no {role} child"));
+        // SAFETY: kill has no memory preconditions; pid is a child of our child.
+        unsafe { libc::kill(pid, libc::SIGKILL) };
+        pid
+    }
+}
+
+/// A configuration that cannot run is refused before any process starts, in one line naming the
+/// file and the field (or the input file), exit 1, and nothing is written to the state directory.
+#[test]
+fn bad_configurations_are_refused_naming_the_file_and_field() {
+    let sim = simulate_recording(3, 1);
+    let s = setup(&sim.rec, "bad", 5.0);
+    let text = std::fs::read_to_string(&s.config).unwrap();
+    let frames = s.frames.display().to_string();
+    let cases = [
+        (
+            text.replace(&frames, "/nonexistent/frames"),
+            vec!["camera.frames_dir", "/nonexistent/frames"],
+        ),
+        (
+            text.replace(
+                "source = \"frames\"",
+                "source = \"v4l2\"\ndevice = \"/dev/video-absent\"",
+            ),
+            vec!["camera.device", "/dev/video-absent"],
+        ),
+        (
+            text.replace("/lidar.json", "/missing.json"),
+            vec!["missing.json"],
+        ),
+        (
+            text.replace("source = \"frames\"", "source = \"usb\""),
+            vec!["camera.source"],
+        ),
+    ];
+    for (i, (bad, want)) in cases.iter().enumerate() {
+        let path = s.dir.path().join(format!("bad{i}.toml"));
+        std::fs::write(&path, bad).unwrap();
+        let out = std::process::Command::new(EXE)
+            .arg("run")
+            .arg("--config")
+            .arg(&path)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "case {i}: {err}");
+        assert!(
+            err.contains(&path.display().to_string()) || want.iter().any(|w| w.ends_with(".json")),
+            "case {i}: {err}"
+        );
+        for w in want {
+            assert!(err.contains(w), "case {i}: {err} lacks {w}");
+        }
+        assert_eq!(err.trim().lines().count(), 1, "case {i}: one line: {err}");
+        assert!(!s.state.join("extrinsic.json").exists());
+    }
 }

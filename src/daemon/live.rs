@@ -58,6 +58,15 @@ pub const LIVE_MERGE_WAIT: Duration = Duration::from_secs(1);
 /// frame source that ran out, must not keep the last board pose back forever).
 pub const IDLE_FLUSH: Duration = Duration::from_millis(1500);
 
+/// Observations the live detector keeps and sends again every [`RESEND_INTERVAL`]: a solver that
+/// was down (killed, restarting) when one was published gets it on the next round, and a solver
+/// that has it recognises it (its log) and does not offer it twice. At-least-once delivery with
+/// deduplication, since a live publisher cannot know whether a subscriber that vanished had read.
+pub const RESEND_RECENT: usize = 8;
+
+/// How often the live detector sends its recent observations again.
+pub const RESEND_INTERVAL: Duration = Duration::from_secs(2);
+
 /// Longest a driver blocks in its sensor before it looks at the stop flag and the watchdog.
 pub const SENSOR_POLL: Duration = Duration::from_millis(100);
 
@@ -518,6 +527,8 @@ pub fn run_detector(config: &Config, config_path: &Path) -> Result<(), DaemonErr
     let mut last_input = Instant::now();
     let mut idle_flushed = true;
     let mut published = 0u64;
+    let mut recent: VecDeque<crate::solve::Observation> = VecDeque::new();
+    let mut last_resend = Instant::now();
     let tick = live.tick_period();
     let end = waiter.run(&[&camera, &lidar], Some(tick), |_| {
         live.tick();
@@ -552,17 +563,27 @@ pub fn run_detector(config: &Config, config_path: &Path) -> Result<(), DaemonErr
                 last_input = Instant::now();
                 idle_flushed = false;
                 for o in core.drain() {
-                    publisher.publish(&DetectorMessage::Observation(Box::new(o)))?;
+                    publisher.publish(&DetectorMessage::Observation(Box::new(o.clone())))?;
                     published += 1;
+                    remember(&mut recent, o);
                 }
             }
             if !idle_flushed && last_input.elapsed() >= IDLE_FLUSH {
                 for o in core.flush_idle() {
-                    publisher.publish(&DetectorMessage::Observation(Box::new(o)))?;
+                    publisher.publish(&DetectorMessage::Observation(Box::new(o.clone())))?;
                     published += 1;
+                    remember(&mut recent, o);
                 }
                 idle_flushed = true;
                 tracing::debug!("sensors idle: hold in progress flushed");
+            }
+            if last_resend.elapsed() >= RESEND_INTERVAL {
+                last_resend = Instant::now();
+                if publisher.subscriber_count() > 0 {
+                    for o in &recent {
+                        publisher.publish(&DetectorMessage::Observation(Box::new(o.clone())))?;
+                    }
+                }
             }
             Ok(())
         };
@@ -581,6 +602,13 @@ pub fn run_detector(config: &Config, config_path: &Path) -> Result<(), DaemonErr
     let _ = end == RunEnd::StopRequested;
     tracing::info!(summary = ?core.summary(), published, "detector stopped");
     Ok(())
+}
+
+fn remember(recent: &mut VecDeque<crate::solve::Observation>, o: crate::solve::Observation) {
+    if recent.len() == RESEND_RECENT {
+        recent.pop_front();
+    }
+    recent.push_back(o);
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -607,7 +607,7 @@ pub fn run_live(options: &RunOptions) -> Result<ReplayOutcome, DaemonError> {
     let set = signal_set();
     // SAFETY: set is initialised; blocking signals of this thread only.
     unsafe { libc::sigprocmask(libc::SIG_BLOCK, &set, std::ptr::null_mut()) };
-    let result = supervise_live(&mut children, &set, options.boot_check);
+    let result = supervise_live(&mut children, &set, options.boot_check, &config.state.dir);
     children.stop_all(libc::SIGTERM);
     // SAFETY: as above.
     unsafe { libc::sigprocmask(libc::SIG_UNBLOCK, &set, std::ptr::null_mut()) };
@@ -618,6 +618,7 @@ fn supervise_live(
     children: &mut Children,
     set: &libc::sigset_t,
     boot_check: bool,
+    state_dir: &Path,
 ) -> Result<ReplayOutcome, DaemonError> {
     let notifier = Notifier::from_env().unwrap_or_else(|e| {
         tracing::warn!(error = %e, "systemd notification disabled");
@@ -683,18 +684,26 @@ fn supervise_live(
                 && (c == i32::from(EXIT_OK) || c == i32::from(EXIT_NOT_REACHED))
             {
                 let exit = u8::try_from(c).unwrap_or(EXIT_INPUT_ERROR);
-                let message = if exit == EXIT_OK {
-                    "boot check done (see the solver's verdict above)"
-                } else {
-                    "boot check gave up; the stored calibration is untouched (see above)"
-                };
+                // The solver's verdict, for `systemctl status` and the exit message.
+                let message =
+                    std::fs::read_to_string(state_dir.join(super::live::BOOT_CHECK_FILE_NAME))
+                        .ok()
+                        .and_then(|t| serde_json::from_str::<super::live::BootCheckRecord>(&t).ok())
+                        .map(|r| r.message)
+                        .unwrap_or_else(|| {
+                            if exit == EXIT_OK {
+                                "boot check done".into()
+                            } else {
+                                "boot check gave up; the stored calibration is untouched".into()
+                            }
+                        });
                 if let Some(n) = &notifier {
-                    let _ = n.status(message);
+                    let _ = n.status(&message);
                 }
                 children.stop_all(libc::SIGTERM);
                 return Ok(ReplayOutcome {
                     exit,
-                    message: message.into(),
+                    message,
                     restarts,
                 });
             }

@@ -50,6 +50,14 @@ pub fn settings(seed: u64, holds: usize) -> Settings {
     }
 }
 
+/// One live-paced pipeline at a time per test binary: side by side on a shared 2-core machine they
+/// would compete for the CPU the detector needs in time, and a live detector drops what it cannot
+/// take.
+pub fn serial() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// A simulated recording and its true extrinsic.
 pub struct Sim {
     pub dir: tempfile::TempDir,
@@ -183,7 +191,8 @@ pub fn spawn_run(s: &Setup, boot_check: bool) -> Child {
     if boot_check {
         c.arg("--boot-check");
     }
-    c.env("PLANECAL_LOG", "warn")
+    let log = std::env::var("PLANECAL_TEST_LOG").unwrap_or_else(|_| "warn".into());
+    c.env("PLANECAL_LOG", log)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
