@@ -1226,3 +1226,82 @@ fn status_with(mut st: Status, c: &Concluded) -> Status {
     st.result = c.result.clone();
     st
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write_pgm(dir: &Path, t: u64, value: u8) {
+        let mut bytes = b"P5\n4 2\n255\n".to_vec();
+        bytes.extend_from_slice(&[value; 8]);
+        let tmp = dir.join(".incoming");
+        std::fs::write(&tmp, bytes).unwrap();
+        std::fs::rename(&tmp, dir.join(format!("{t}.pgm"))).unwrap();
+    }
+
+    fn next(src: &mut FrameDirSource) -> Option<(u64, u8)> {
+        match src.next_frame(Duration::from_millis(30)).unwrap() {
+            NextFrame::Frame(f) => Some((f.t_ns, f.grey[0])),
+            NextFrame::TimedOut => None,
+            NextFrame::EndOfStream => panic!("a live source does not end"),
+        }
+    }
+
+    /// Frames present at open are not live; new ones come in time order with the name as
+    /// capture time; a frame older than one already delivered is not delivered late.
+    #[test]
+    fn frame_directory_delivers_new_frames_in_order() {
+        let dir = tempfile::tempdir().unwrap();
+        write_pgm(dir.path(), 100, 1);
+        let mut src = FrameDirSource::open(dir.path()).unwrap();
+        assert_eq!(next(&mut src), None);
+        write_pgm(dir.path(), 300, 3);
+        write_pgm(dir.path(), 200, 2);
+        assert_eq!(next(&mut src), Some((200, 2)));
+        assert_eq!(next(&mut src), Some((300, 3)));
+        assert_eq!(next(&mut src), None);
+        write_pgm(dir.path(), 250, 9);
+        write_pgm(dir.path(), 400, 4);
+        assert_eq!(next(&mut src), Some((400, 4)));
+        assert_eq!(next(&mut src), None);
+        assert_eq!(src.counters().frames, 3);
+        // A file that does not decode is an error for that frame; the next one follows.
+        std::fs::write(dir.path().join("500.pgm"), b"not a pgm").unwrap();
+        assert!(src.next_frame(Duration::from_millis(30)).is_err());
+        write_pgm(dir.path(), 600, 6);
+        assert_eq!(next(&mut src), Some((600, 6)));
+    }
+
+    #[test]
+    fn pop_any_releases_everything_in_time_order() {
+        use crate::solve::pairing::{CameraDetection, LidarBoardScan, PacketTime};
+        let mut m = Merger::live(Duration::from_secs(10));
+        let p = |t| PacketTime {
+            sensor_ns: t,
+            host_ns: t,
+        };
+        for t in [100, 300] {
+            m.push_frame(CameraDetection {
+                host_time_ns: t,
+                board: None,
+            });
+        }
+        m.push_scan(super::super::detector::TimedScan {
+            arrival_host_ns: 200,
+            scan: LidarBoardScan {
+                first_packet: p(200),
+                last_packet: p(200),
+                board: None,
+            },
+            packets: vec![p(200)],
+        });
+        let mut order = Vec::new();
+        while let Some(x) = m.pop_any() {
+            order.push(match x {
+                super::super::detector::Merged::Frame(f) => f.host_time_ns,
+                super::super::detector::Merged::Scan(s) => s.arrival_host_ns,
+            });
+        }
+        assert_eq!(order, [100, 200, 300]);
+    }
+}
