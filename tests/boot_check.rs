@@ -181,8 +181,28 @@ fn no_camera_frames_gives_up_after_the_timeout_with_the_stored_untouched() {
     let s = setup(&sim.rec, "bn", NO_BOARD_TIMEOUT_S);
     let before = store(&s.state, &sim.truth);
     let start = Instant::now();
+    // Meanwhile the technician's view shows the boot check in progress.
+    let config = s.config.clone();
+    let status = std::thread::spawn(move || {
+        std::thread::sleep(LEAD_IN);
+        std::process::Command::new(EXE)
+            .args(["status", "--json", "--config"])
+            .arg(&config)
+            .output()
+            .unwrap()
+    });
     let (code, out, err) = boot_check(&s, false, Some(Duration::from_secs(6)));
     let took = start.elapsed();
+    let status = status.join().unwrap();
+    let status_out = String::from_utf8_lossy(&status.stdout);
+    let st: planecal::status::Status =
+        serde_json::from_str(status_out.lines().next().unwrap_or("")).unwrap_or_else(|e| {
+            panic!(
+                "{e}: {status_out} {}",
+                String::from_utf8_lossy(&status.stderr)
+            )
+        });
+    assert_eq!(st.phase, planecal::status::Phase::BootChecking, "{st:?}");
     assert_eq!(code, Some(2), "stdout:\n{out}\nstderr:\n{err}");
     assert!(
         out.contains("no board in view"),

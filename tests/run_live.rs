@@ -191,3 +191,66 @@ fn bad_configurations_are_refused_naming_the_file_and_field() {
         assert!(!s.state.join("extrinsic.json").exists());
     }
 }
+
+/// Each role started as its systemd unit starts it (`--config`, `$NOTIFY_SOCKET`,
+/// `$WATCHDOG_USEC`) sends `READY=1` once it serves, `WATCHDOG=1` from its main loop at half the
+/// watchdog period even with no data flowing, and `STOPPING=1` on SIGTERM, then exits 0.
+#[test]
+fn roles_notify_ready_watchdog_and_stopping() {
+    use std::os::unix::net::UnixDatagram;
+    let sim = simulate_recording(3, 1);
+    let s = setup(&sim.rec, "ntf", 5.0);
+    let mut procs = Vec::new();
+    for role in ["solver", "detector", "lidar", "camera"] {
+        let sock_path = s.dir.path().join(format!("{role}.notify"));
+        let sock = UnixDatagram::bind(&sock_path).unwrap();
+        sock.set_read_timeout(Some(Duration::from_millis(200)))
+            .unwrap();
+        let child = std::process::Command::new(EXE)
+            .arg(role)
+            .arg("--config")
+            .arg(&s.config)
+            .env("NOTIFY_SOCKET", &sock_path)
+            .env("WATCHDOG_USEC", "400000")
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        procs.push((role, child, sock));
+    }
+    let recv_until = |sock: &UnixDatagram, what: &str, deadline: Duration| -> Vec<String> {
+        let start = std::time::Instant::now();
+        let mut got = Vec::new();
+        let mut buf = [0u8; 512];
+        while start.elapsed() < deadline {
+            if let Ok(n) = sock.recv(&mut buf) {
+                let m = String::from_utf8_lossy(&buf[..n]).into_owned();
+                let done = m.contains(what);
+                got.push(m);
+                if done {
+                    break;
+                }
+            }
+        }
+        got
+    };
+    for (role, _, sock) in &procs {
+        let got = recv_until(sock, "READY=1", Duration::from_secs(20));
+        assert!(
+            got.iter().any(|m| m.starts_with("READY=1")),
+            "{role}: {got:?}"
+        );
+        // Two pings at 0.2 s within a second, without any sensor data.
+        let got = recv_until(sock, "\u{0}", Duration::from_secs(1));
+        let pings = got.iter().filter(|m| *m == "WATCHDOG=1").count();
+        assert!(pings >= 2, "{role}: {got:?}");
+    }
+    for (_, child, _) in &procs {
+        terminate(child);
+    }
+    for (role, child, sock) in procs {
+        let got = recv_until(&sock, "STOPPING=1", Duration::from_secs(10));
+        assert!(got.iter().any(|m| m == "STOPPING=1"), "{role}: {got:?}");
+        let (code, _, err) = finish(child, Duration::from_secs(10));
+        assert_eq!(code, Some(0), "{role}: {err}");
+    }
+}
