@@ -3,6 +3,9 @@
 //! roles restarted, SIGTERM forwarded). What systemd's `planecal.target` does on a vehicle, in one
 //! command.
 //!
+//! Each start is a new session: the previous session's observation log in the state directory is
+//! renamed aside (never deleted); a role restarted within the session restores it.
+//!
 //! Without `--boot-check`: a calibration session. The solver collects board poses until the σ
 //! targets are met, writes `[state] dir/extrinsic.json` (the previous one to `history/`), and the
 //! processes keep running (status served) until Ctrl-C / SIGTERM. Exit 0 on a stop; 1 when the
@@ -14,6 +17,9 @@
 //! extrinsic written, the old one in `history/`, the drift in mm and degrees printed); 2: gave up
 //! (no board in view within `[boot_check] timeout_s`, too few poses, or drift that the new estimate
 //! is not confident enough to correct) with the stored calibration untouched; 1: input error.
+//! The check tests once the poses meet the σ targets (and `[boot_check] min_observations`); at the
+//! timeout it tests what it has if that determines the pose (a verification then says from how
+//! many poses), else gives up.
 
 use crate::config::DEFAULT_CONFIG_PATH;
 use crate::daemon::EXIT_INPUT_ERROR;
