@@ -60,6 +60,14 @@ const KIND_QUARANTINED: u8 = 2;
 /// these lengths, and the checksum ext4/btrfs and most log formats use.
 const CRC32C: Crc<u32> = Crc::<u32>::new(&CRC_32_ISCSI);
 
+/// How long [`ObsLog::open`] waits for another holder's lock before reporting
+/// [`ObsLogError::Locked`]. A lock can outlive its holder's `close` for a moment: a thread of the
+/// same process forking a child (the supervisor, a test harness) hands the child a copy of every
+/// open descriptor, and the lock goes only when the child execs. A second solver holds it for good.
+const LOCK_WAIT_S: f64 = 1.0;
+/// Pause between two attempts to take the lock.
+const LOCK_RETRY_S: f64 = 0.02;
+
 /// One record of the log.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Record {
@@ -203,19 +211,28 @@ impl ObsLog {
         // One writer per log: a second solver appending to the same file would interleave
         // records. The advisory lock (flock) is released when the file is closed or the process
         // dies, so a SIGKILLed solver never leaves it held.
-        match file.try_lock() {
-            Ok(()) => {}
-            Err(std::fs::TryLockError::WouldBlock) => {
-                return Err(ObsLogError::Locked {
-                    path: path.to_path_buf(),
-                });
-            }
-            Err(std::fs::TryLockError::Error(error)) => {
-                return Err(ObsLogError::Io {
-                    path: path.to_path_buf(),
-                    op: "locking",
-                    error,
-                });
+        let lock_deadline =
+            std::time::Instant::now() + std::time::Duration::from_secs_f64(LOCK_WAIT_S);
+        loop {
+            match file.try_lock() {
+                Ok(()) => break,
+                Err(std::fs::TryLockError::WouldBlock)
+                    if std::time::Instant::now() < lock_deadline =>
+                {
+                    std::thread::sleep(std::time::Duration::from_secs_f64(LOCK_RETRY_S));
+                }
+                Err(std::fs::TryLockError::WouldBlock) => {
+                    return Err(ObsLogError::Locked {
+                        path: path.to_path_buf(),
+                    });
+                }
+                Err(std::fs::TryLockError::Error(error)) => {
+                    return Err(ObsLogError::Io {
+                        path: path.to_path_buf(),
+                        op: "locking",
+                        error,
+                    });
+                }
             }
         }
         let mut bytes = Vec::new();
