@@ -169,17 +169,12 @@ fn solves_within_the_reported_covariance(which: usize) {
 
 /// The 128-beam recording (seed 13).
 #[test]
-#[ignore = "known failure, not yet fixed: solves, but NEES 77.6 (rotation y 2.2σ, translation z 2.8σ): \
-            the reported covariance is overconfident on recordings because the ML does not model \
-            the hand tremor that camera frames and LiDAR scans sample at different instants"]
 fn the_128_beam_recording_solves_within_the_reported_covariance() {
     solves_within_the_reported_covariance(0);
 }
 
 /// The 64-beam recording (seed 11).
 #[test]
-#[ignore = "known failure, not yet fixed: solves, but NEES 80.1 (translation z 7.6σ, translation y \
-            5.2σ): the same overconfident covariance as the 128-beam case"]
 fn the_64_beam_recording_solves_within_the_reported_covariance() {
     solves_within_the_reported_covariance(1);
 }
@@ -275,7 +270,6 @@ fn board_at_the_wrong_scale_is_refused_with_the_scale_reason() {
 /// still solves within its covariance. (The simulator's fisheye cannot place the partly visible
 /// fourth hold: `NoVisiblePose { hold: 3 }`, so the lens stays pinhole here.)
 #[test]
-#[ignore = "known failure, not yet fixed: solves (exit 0, 9 of 12 holds) but translation y is 3.9σ off and NEES 25.4; the ML does not model the hand tremor the camera and LiDAR sample at different instants (see the calib2 report)"]
 fn an_independent_looking_recording_still_solves() {
     let tmp = tempfile::tempdir().unwrap();
     let s = Settings {

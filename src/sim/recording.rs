@@ -45,10 +45,10 @@ const PACKET_DELAY_NS: (f64, f64) = (150_000.0, 900_000.0);
 const VISIBLE_MARGIN_PX: f64 = 20.0;
 /// Tries at drawing a visible board pose before giving up.
 const MAX_POSE_TRIES: usize = 2000;
-/// Tremor amplitude of the hand-held board, m.
-const TREMOR_M: f64 = 0.001;
+/// Tremor amplitude of the hand-held board, m (the default of [`Settings::tremor_m`]).
+pub const TREMOR_M: f64 = 0.001;
 /// Tremor frequency, Hz.
-const TREMOR_HZ: f64 = 9.0;
+pub const TREMOR_HZ: f64 = 9.0;
 
 /// The LiDAR UDP profile to write.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -121,6 +121,9 @@ pub struct Settings {
     pub defocus_px: f64,
     /// Keep the decoded-equivalent LiDAR truth per written scan in memory (for tests).
     pub keep_scan_truth: bool,
+    /// Amplitude of the hand tremor during holds (a translation per axis at [`TREMOR_HZ`]
+    /// Hz), m; 0 holds the board perfectly still.
+    pub tremor_m: f64,
 }
 
 /// Default number of holds: 10 A3 poses at 1–4 m reach the 0.1° / 3 mm coverage on a 128-beam
@@ -170,6 +173,7 @@ impl Default for Settings {
             image_noise: DEFAULT_IMAGE_NOISE,
             defocus_px: 0.6,
             keep_scan_truth: false,
+            tremor_m: TREMOR_M,
         }
     }
 }
@@ -457,6 +461,7 @@ fn board_at(
     holds: &[Isometry3<f64>],
     outline: [f64; 4],
     tremor_phase: &[[f64; 3]],
+    tremor_m: f64,
     t_ns: u64,
 ) -> Isometry3<f64> {
     let seg = segments
@@ -475,7 +480,7 @@ fn board_at(
         let w = std::f64::consts::TAU * TREMOR_HZ * dt;
         let ph = tremor_phase.get(seg.hold).copied().unwrap_or([0.0; 3]);
         let shift =
-            Vector3::new((w + ph[0]).sin(), (w + ph[1]).sin(), (w + ph[2]).sin()) * TREMOR_M;
+            Vector3::new((w + ph[0]).sin(), (w + ph[1]).sin(), (w + ph[2]).sin()) * tremor_m;
         return Isometry3::from_parts(Translation3::from(shift), UnitQuaternion::identity()) * a;
     }
     let b = holds.get(seg.hold + 1).copied().unwrap_or(a);
@@ -622,7 +627,9 @@ pub fn simulate(
             (-0.45, 0.45)
         },
         sensor_height_m: (sensor_height, sensor_height),
-        motion: BoardMotion::Hold { tremor_m: TREMOR_M },
+        motion: BoardMotion::Hold {
+            tremor_m: settings.tremor_m,
+        },
     };
     let base = Scene::random(&spec, board, &mut rng);
     let mut planes = base.planes.clone();
@@ -787,6 +794,7 @@ pub fn simulate(
             &hold_poses,
             board.outline(),
             &tremor_phase,
+            settings.tremor_m,
             seg_start,
         );
         scene.board_in_sensor = Some(pose0);
@@ -804,7 +812,9 @@ pub fn simulate(
                 omega_rad_s: w,
             }
         } else {
-            BoardMotion::Hold { tremor_m: TREMOR_M }
+            BoardMotion::Hold {
+                tremor_m: settings.tremor_m,
+            }
         };
         let sim = crate::lidar::sim::render(&scene, board, &beams, &sensor, &mut scan_rng);
         let frame_id = (frame as u32) & 0xffff;
@@ -914,7 +924,15 @@ pub fn simulate(
     let mut cam_rng = SplitMix64(settings.seed ^ 0xca3e_7a00);
     let mut t_frame = host_start_ns + (cam_rng.uniform() * frame_ns as f64) as u64;
     let camera_from_board_at = |t: u64| {
-        camera_from_lidar * board_at(&segments, &hold_poses, board.outline(), &tremor_phase, t)
+        camera_from_lidar
+            * board_at(
+                &segments,
+                &hold_poses,
+                board.outline(),
+                &tremor_phase,
+                settings.tremor_m,
+                t,
+            )
     };
     while t_frame < end_ns {
         // Exposure-centre time; the frame is stamped at capture (a little jitter on the period).
@@ -1022,7 +1040,7 @@ pub fn simulate(
                 "end_ns": s.end_ns,
                 "camera_from_board": rows4(&(camera_from_lidar * pose)),
                 "lidar_from_board": rows4(&pose),
-                "tremor_m": TREMOR_M,
+                "tremor_m": settings.tremor_m,
                 "tremor_hz": TREMOR_HZ,
             })
         })

@@ -17,11 +17,32 @@
 //! Noise scales: each sensor's σ is the nominal one (from the observations) times a factor
 //! re-estimated from the inlier residuals with the degrees of freedom each sensor's residuals
 //! spend on the parameters (the trace of the hat matrix per sensor), iterated with the weights.
+//!
+//! # The hold disagreement (a per-board random effect)
+//!
+//! A hand-held board is not still: the camera's frames and the LiDAR's scans sample it at
+//! different instants, so within one hold the board pose the LiDAR's returns lie on differs from
+//! the one the corners give by a small rigid motion. Thousands of returns pin a plane far finer
+//! than that motion, so a model that shares one pose per hold between the sensors is
+//! overconfident. The LiDAR is therefore taken to see board `i` at `B_i · exp(η_i)`, η_i a motion
+//! in the board frame about the board's centre along the three directions a plane can show (tilt
+//! about the board's x and y, offset along its normal), `η_i ~ N(0, Q)` with
+//! `Q = diag(σ_tilt², σ_tilt², σ_offset²)` the same for every hold (a hand's tremor does not
+//! depend on where the board is held). η_i is integrated out in closed form: with `δ = A_i η_i`
+//! its left perturbation (camera frame, covariance `Q_i = A_i Q A_iᵀ`), each board's range block
+//! and gradient become `L̃ = L − L K L`, `g̃ = g − L K g` with `K = (I + Q_i L)⁻¹ Q_i` (Woodbury on
+//! the range residuals' covariance `I + J Q_i Jᵀ`), which adds `Q_i` to the LiDAR plane's
+//! covariance; the Schur complement is then taken as before. `Q` is estimated from the data, as
+//! the noise scales are: the per-hold disagreement of the two sensors' planes, with the board
+//! pose integrated out (information `M_i` and score `b_i` about η_i), is `N(0, M_i⁻¹ + Q)`, and
+//! `Q` is its maximum-likelihood value by EM (`Q ← mean_i(μ_i μ_iᵀ + Σ_i)` over the posterior
+//! `Σ_i = (M_i + Q⁻¹)⁻¹`, `μ_i = Σ_i b_i`). Nothing about the tremor's size, frequency or kind is
+//! assumed: with a still board `Q` goes to (nearly) zero and the model is the shared-pose one.
 
 use crate::board::Board;
 use crate::camera::Projection;
 use crate::geometry::perturb_left;
-use nalgebra::{Isometry3, Matrix6, Vector6};
+use nalgebra::{Isometry3, Matrix3, Matrix6, Matrix6x3, Point3, Vector3, Vector6};
 
 use super::model::{RangeModel, corner_in_board, corner_residual, inside_outline};
 use super::{
@@ -92,6 +113,9 @@ pub struct MlConfig {
     pub noise_rounds: usize,
     /// LiDAR returns whose hit point falls this far outside the board outline are outliers, metres.
     pub outline_margin_m: f64,
+    /// Model and estimate the per-hold disagreement between the sensors' board poses (see the
+    /// module docs); else one pose per hold is shared exactly.
+    pub model_hold_disagreement: bool,
 }
 
 impl Default for MlConfig {
@@ -103,6 +127,7 @@ impl Default for MlConfig {
             reestimate_noise: true,
             noise_rounds: 4,
             outline_margin_m: 0.015,
+            model_hold_disagreement: true,
         }
     }
 }
@@ -134,6 +159,30 @@ pub struct MlSolution {
     pub lidar_outliers: Vec<usize>,
     /// LM iterations run in total.
     pub iterations: usize,
+    /// The estimated per-hold disagreement between the board pose the camera sees and the one
+    /// the LiDAR sees (zero when not modelled).
+    pub hold_disagreement: HoldDisagreement,
+}
+
+/// The spread of the per-hold disagreement between the board pose the camera sees and the one
+/// the LiDAR sees (the random effect of the module docs), 1σ.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct HoldDisagreement {
+    /// Offset of the LiDAR's board plane along the board normal, metres.
+    pub offset_sigma_m: f64,
+    /// Tilt of the LiDAR's board plane about each in-plane axis of the board, radians.
+    pub tilt_sigma_rad: f64,
+}
+
+impl HoldDisagreement {
+    /// `Q = diag(σ_tilt², σ_tilt², σ_offset²)` in the board-frame coordinates [φ_x, φ_y, w_z].
+    fn variances(&self) -> Vector3<f64> {
+        Vector3::new(
+            self.tilt_sigma_rad.powi(2),
+            self.tilt_sigma_rad.powi(2),
+            self.offset_sigma_m.powi(2),
+        )
+    }
 }
 
 /// A re-estimated noise factor outside [1/this, this] means the nominal σ's the detector reported
@@ -161,6 +210,17 @@ struct Blocks {
     gc: Vec<Vector6<f64>>,
     /// Range gradient wrt the extrinsic.
     gl: Vec<Vector6<f64>>,
+    /// `c`, `gc`, `l` and `gl` with every inlier at weight one and without the hold
+    /// disagreement integrated out: the Gaussian model the disagreement is estimated in. (The
+    /// robust loss's weights depend on the residuals themselves, and its blocks' score and
+    /// information do not agree the way a variance estimate needs them to: measured on synthetic
+    /// scenes with a known disagreement, the EM on them found a fraction of it.)
+    c_gauss: Vec<Matrix6<f64>>,
+    gc_gauss: Vec<Vector6<f64>>,
+    l_gauss: Vec<Matrix6<f64>>,
+    gl_gauss: Vec<Vector6<f64>>,
+    /// Per board, the basis `A_i` of the disagreement's left perturbation (camera frame).
+    bases: Vec<Matrix6x3<f64>>,
     cost: f64,
     /// Residual statistics at these poses.
     stats: Stats,
@@ -182,6 +242,8 @@ struct Stats {
     cam3_n: usize,
     lid3_sq: f64,
     lid3_n: usize,
+    /// Degrees of freedom the range residuals spend on the integrated-out disagreement.
+    disagreement_dof: f64,
 }
 
 /// Residuals within this many σ (of the current scale) enter the noise re-estimation.
@@ -209,6 +271,7 @@ fn accumulate(
     camera_from_lidar: &Isometry3<f64>,
     boards: &[Isometry3<f64>],
     wt: &Weighting,
+    disagreement: &HoldDisagreement,
     stats: Option<&mut Stats>,
 ) -> Result<Blocks, SolveError> {
     let m = observations.len();
@@ -218,6 +281,11 @@ fn accumulate(
         l: vec![Matrix6::zeros(); m],
         gc: vec![Vector6::zeros(); m],
         gl: vec![Vector6::zeros(); m],
+        c_gauss: vec![Matrix6::zeros(); m],
+        gc_gauss: vec![Vector6::zeros(); m],
+        l_gauss: vec![Matrix6::zeros(); m],
+        gl_gauss: vec![Vector6::zeros(); m],
+        bases: Vec::new(),
         cost: 0.0,
         stats: Stats::default(),
     };
@@ -263,6 +331,13 @@ fn accumulate(
                 let jn = jk.transpose() / s_px;
                 *c += jn * jn.transpose() * w;
                 *gc += jn * (rn * w);
+                if w > 0.0
+                    && let (Some(cg), Some(gcg)) =
+                        (blocks.c_gauss.get_mut(i), blocks.gc_gauss.get_mut(i))
+                {
+                    *cg += jn * jn.transpose();
+                    *gcg += jn * rn;
+                }
                 blocks.cost += if w > 0.0 { wt.loss.rho(rn) } else { wt.penalty };
                 if rn.abs() <= NOISE_INLIER_SIGMAS {
                     st.cam3_sq += (rk / obs.sigma_px).powi(2);
@@ -299,6 +374,10 @@ fn accumulate(
             let jn = res.d_extrinsic.transpose() / s_r;
             *l += jn * jn.transpose() * w;
             *gl += jn * (rn * w);
+            if let (Some(lg), Some(glg)) = (blocks.l_gauss.get_mut(i), blocks.gl_gauss.get_mut(i)) {
+                *lg += jn * jn.transpose();
+                *glg += jn * rn;
+            }
             blocks.cost += wt.loss.rho(rn);
             if rn.abs() <= NOISE_INLIER_SIGMAS {
                 st.lid3_sq += (res.residual_m / obs.sigma_range_m).powi(2);
@@ -312,11 +391,186 @@ fn accumulate(
             *o = outliers;
         }
     }
-    if let Some(out) = stats {
-        *out = st.clone();
-    }
     blocks.stats = st;
+    let centre = outline_centre(board);
+    blocks.bases = boards
+        .iter()
+        .map(|b| disagreement_basis(b, &centre))
+        .collect();
+    if *disagreement != HoldDisagreement::default() {
+        marginalise_disagreement(&mut blocks, disagreement, wt.lid_factor);
+    }
+    if let Some(out) = stats {
+        *out = blocks.stats.clone();
+    }
     Ok(blocks)
+}
+
+/// The centre of the board's outline, board frame: the point the disagreement's tilts turn about
+/// (so that a tilt moves the plane's offset there by nothing).
+fn outline_centre(board: &Board) -> Point3<f64> {
+    let [x0, y0, x1, y1] = board.outline();
+    Point3::new(0.5 * (x0 + x1), 0.5 * (y0 + y1), 0.0)
+}
+
+/// The left perturbation (camera frame, [ω, t]) of a board-frame motion η = [φ_x, φ_y, w_z] of
+/// `camera_from_board` about `centre_in_board`: `B · exp(η) = exp(A η) · B` to first order, with
+/// `ω = R φ` and `t = R w + p_c × ω` (`p_c` the centre in the camera frame).
+fn disagreement_basis(
+    camera_from_board: &Isometry3<f64>,
+    centre_in_board: &Point3<f64>,
+) -> Matrix6x3<f64> {
+    let r = camera_from_board.rotation.to_rotation_matrix().into_inner();
+    let pc = (camera_from_board * centre_in_board).coords;
+    let mut a = Matrix6x3::zeros();
+    for (k, axis) in [Vector3::x(), Vector3::y()].iter().enumerate() {
+        let w = r * axis;
+        a.fixed_view_mut::<3, 1>(0, k).copy_from(&w);
+        a.fixed_view_mut::<3, 1>(3, k).copy_from(&pc.cross(&w));
+    }
+    a.fixed_view_mut::<3, 1>(3, 2)
+        .copy_from(&(r * Vector3::z()));
+    a
+}
+
+/// Integrates each board's disagreement out of its range block (module docs): `L̃ = L − L K L`,
+/// `g̃ = g − L K g`, `K = (I + Q_i L)⁻¹ Q_i`. The cost drops by `½ gᵀ K g` (the cost minimised
+/// over η); the range residuals' sum of squares by what the fitted η explains, and the
+/// residuals spend `tr(K L)` more degrees of freedom: both enter the noise re-estimation.
+fn marginalise_disagreement(blocks: &mut Blocks, q: &HoldDisagreement, lid_factor: f64) {
+    let q3 = Matrix3::from_diagonal(&q.variances());
+    let mut absorbed_sq = 0.0;
+    let mut dof = 0.0;
+    for ((l, g), a) in blocks
+        .l
+        .iter_mut()
+        .zip(blocks.gl.iter_mut())
+        .zip(&blocks.bases)
+    {
+        let qi = a * q3 * a.transpose();
+        let Some(inv) = (Matrix6::identity() + qi * *l).try_inverse() else {
+            continue;
+        };
+        let k = inv * qi;
+        let k = (k + k.transpose()) * 0.5;
+        let kg = k * *g;
+        // The fitted disagreement explains ‖J δ‖² − 2·(…) of the residuals: r − Jδ with δ = K g.
+        absorbed_sq += (2.0 * g.dot(&kg) - kg.dot(&(*l * kg))) * lid_factor * lid_factor;
+        dof += (k * *l).trace();
+        blocks.cost -= 0.5 * g.dot(&kg);
+        let lkl = *l * k * *l;
+        *g -= *l * kg;
+        *l -= (lkl + lkl.transpose()) * 0.5;
+    }
+    let st = &mut blocks.stats;
+    st.lid3_sq = (st.lid3_sq - absorbed_sq).max(0.0);
+    st.lid_sq = (st.lid_sq - absorbed_sq).max(0.0);
+    st.disagreement_dof = dof;
+}
+
+/// EM iterations of [`estimate_disagreement`] per noise round.
+const DISAGREEMENT_EM_ITERATIONS: usize = 300;
+/// EM stops when both σ's change by less than this fraction.
+const DISAGREEMENT_EM_TOLERANCE: f64 = 1e-5;
+/// A change of the disagreement's σ's smaller than the noise-round tolerance times these
+/// floors (or times the σ, when larger) has converged: a σ near zero need not settle to a
+/// fraction of itself.
+const DISAGREEMENT_OFFSET_FLOOR_M: f64 = 1e-4;
+const DISAGREEMENT_TILT_FLOOR_RAD: f64 = 1e-4;
+/// Where EM starts the first time: a still hand (a millimetre, a milliradian).
+const DISAGREEMENT_START: HoldDisagreement = HoldDisagreement {
+    offset_sigma_m: 0.001,
+    tilt_sigma_rad: 0.001,
+};
+
+/// The restricted maximum-likelihood `Q` of the per-hold disagreement, by EM on the model
+/// linearised at the current poses, from the unmarginalised blocks. Per board the pose is
+/// eliminated first: with `N = L − L(C+L)⁻¹L` (the board's information about the extrinsic) and
+/// `u = g_l + L(C+L)⁻¹(g_c − g_l)` (its reduced gradient), η_i has information `M = AᵀNA` and
+/// score `Aᵀu`, coupled to the extrinsic by `−NA`. The extrinsic is integrated out too (a flat
+/// prior: REML), so that the disagreement it absorbs is not lost: the extrinsic has six degrees
+/// of freedom against three per board, and a few precise boards would otherwise pull it until
+/// their disagreement vanishes, and `Q` with it. E-step: `Σ_i = (M_i + Q⁻¹)⁻¹`, the extrinsic's
+/// step `δT = −S⁻¹ Σ (u_i − N_i A Σ_i Aᵀ u_i)` with `S = Σ (N_i − N_i A Σ_i Aᵀ N_i)`, the means
+/// `μ_i = Σ_i Aᵀ(u_i + N_i δT)` and covariances `Σ_i + Σ_i AᵀN_i S⁻¹ N_i A Σ_i`; M-step:
+/// `Q ← mean_i(μ_i μ_iᵀ + cov_i)` (the two tilts pooled). In the current normalised units, which
+/// give `Q` in metres and radians.
+#[allow(clippy::type_complexity)]
+fn estimate_disagreement(blocks: &Blocks, start: &HoldDisagreement) -> HoldDisagreement {
+    let per_board: Vec<(Matrix6<f64>, Vector6<f64>, Matrix6x3<f64>)> = blocks
+        .c_gauss
+        .iter()
+        .zip(&blocks.l_gauss)
+        .zip(blocks.gc_gauss.iter().zip(&blocks.gl_gauss))
+        .zip(&blocks.bases)
+        .filter_map(|(((c, l), (gc, gl)), a)| {
+            let a_inv = spd_inverse6(&(c + l))?;
+            let n = l - l * a_inv * l;
+            let u = gl + l * a_inv * (gc - gl);
+            Some(((n + n.transpose()) * 0.5, u, *a))
+        })
+        .collect();
+    if per_board.is_empty() {
+        return *start;
+    }
+    let k = per_board.len() as f64;
+    let mut q = start.variances();
+    if !(q.iter().all(|v| v.is_finite() && *v > 0.0)) {
+        q = DISAGREEMENT_START.variances();
+    }
+    for _ in 0..DISAGREEMENT_EM_ITERATIONS {
+        let sq = Matrix3::from_diagonal(&q.map(f64::sqrt));
+        // Σ_i = (M + Q⁻¹)⁻¹ = Q^½ (Q^½ M Q^½ + I)⁻¹ Q^½: no inverse of a small Q.
+        let sigmas: Vec<Option<Matrix3<f64>>> = per_board
+            .iter()
+            .map(|(n, _, a)| {
+                let m = a.transpose() * n * a;
+                let inner = (sq * m * sq + Matrix3::identity()).cholesky()?;
+                Some(sq * inner.inverse() * sq)
+            })
+            .collect();
+        let mut s = Matrix6::zeros();
+        let mut g = Vector6::zeros();
+        for ((n, u, a), sigma) in per_board.iter().zip(&sigmas) {
+            s += n;
+            g += u;
+            if let Some(sigma) = sigma {
+                let na = n * a;
+                s -= na * sigma * na.transpose();
+                g -= na * sigma * (a.transpose() * u);
+            }
+        }
+        let Some(s_inv) = spd_inverse6(&s) else {
+            break;
+        };
+        let dt = -(s_inv * g);
+        let mut second = Vector3::zeros();
+        for ((n, u, a), sigma) in per_board.iter().zip(&sigmas) {
+            let Some(sigma) = sigma else {
+                continue;
+            };
+            let mu = sigma * (a.transpose() * (u + n * dt));
+            let coupling = sigma * (a.transpose() * n);
+            let cov = sigma + coupling * s_inv * coupling.transpose();
+            second += mu.component_mul(&mu) + cov.diagonal();
+        }
+        second /= k;
+        let tilt = 0.5 * (second.x + second.y);
+        let new = Vector3::new(tilt, tilt, second.z);
+        let change = new
+            .iter()
+            .zip(q.iter())
+            .map(|(n, o)| ((n / o).sqrt() - 1.0).abs())
+            .fold(0.0, f64::max);
+        q = new;
+        if change.is_nan() || change <= DISAGREEMENT_EM_TOLERANCE {
+            break;
+        }
+    }
+    HoldDisagreement {
+        offset_sigma_m: q.z.max(0.0).sqrt(),
+        tilt_sigma_rad: q.x.max(0.0).sqrt(),
+    }
 }
 
 /// The information about the extrinsic once the board poses are marginalised:
@@ -467,6 +721,9 @@ pub fn solve_ml(
         penalty: config.loss.rho(config.outlier_sigmas),
         outline_margin_m: config.outline_margin_m,
     };
+    // The disagreement starts at zero (one shared pose per hold, as the closed form assumes) and
+    // is estimated after the first round.
+    let mut disagreement = HoldDisagreement::default();
     // Refuse a set that cannot pin the extrinsic down before iterating in its null space.
     let mut first = Some(accumulate(
         camera,
@@ -475,13 +732,14 @@ pub fn solve_ml(
         &t,
         &boards,
         &wt,
+        &disagreement,
         None,
     )?);
     if let Some(f) = &first {
         refuse_if_degenerate(&schur_information(&f.c, &f.l), &Targets::default())?;
     }
     let mut iterations = 0;
-    let rounds = if config.reestimate_noise {
+    let rounds = if config.reestimate_noise || config.model_hold_disagreement {
         config.noise_rounds.max(1)
     } else {
         1
@@ -491,7 +749,16 @@ pub fn solve_ml(
         // The first round starts from the degeneracy check's pass (same poses, same weights).
         let mut current = match first.take() {
             Some(f) => f,
-            None => accumulate(camera, board, observations, &t, &boards, &wt, None)?,
+            None => accumulate(
+                camera,
+                board,
+                observations,
+                &t,
+                &boards,
+                &wt,
+                &disagreement,
+                None,
+            )?,
         };
         for _ in 0..config.max_iterations {
             iterations += 1;
@@ -508,7 +775,16 @@ pub fn solve_ml(
                 .zip(&dbs)
                 .map(|(b, d)| perturb_left(b, d))
                 .collect();
-            let trial = accumulate(camera, board, observations, &t_new, &boards_new, &wt, None)?;
+            let trial = accumulate(
+                camera,
+                board,
+                observations,
+                &t_new,
+                &boards_new,
+                &wt,
+                &disagreement,
+                None,
+            )?;
             if trial.cost <= current.cost {
                 let decrease = current.cost - trial.cost;
                 let rel = decrease / current.cost.max(f64::MIN_POSITIVE);
@@ -526,19 +802,43 @@ pub fn solve_ml(
                 }
             }
         }
-        if !config.reestimate_noise {
-            break;
-        }
         // Re-estimate the noise factors from the inliers (|r| ≤ 3σ of the current scale), with the
-        // dof each sensor spends on the parameters.
+        // dof each sensor spends on the parameters, and the disagreement, both from this round's
+        // solution.
         let (b, stats) = (&current, &current.stats);
+        let mut change = 0.0_f64;
+        if config.model_hold_disagreement {
+            let new = estimate_disagreement(b, &disagreement);
+            change = change
+                .max(
+                    (new.offset_sigma_m - disagreement.offset_sigma_m).abs()
+                        / new.offset_sigma_m.max(DISAGREEMENT_OFFSET_FLOOR_M),
+                )
+                .max(
+                    (new.tilt_sigma_rad - disagreement.tilt_sigma_rad).abs()
+                        / new.tilt_sigma_rad.max(DISAGREEMENT_TILT_FLOOR_RAD),
+                );
+            tracing::debug!(
+                round,
+                offset_sigma_m = new.offset_sigma_m,
+                tilt_sigma_rad = new.tilt_sigma_rad,
+                "ML hold disagreement"
+            );
+            disagreement = new;
+        }
+        if !config.reestimate_noise {
+            if change < NOISE_FACTOR_TOLERANCE && round > 0 {
+                break;
+            }
+            continue;
+        }
         let info = schur_information(&b.c, &b.l);
         let s_inv = spd_inverse6(&info).ok_or_else(|| SolveError::Degenerate {
             weak: weak_directions(&info, &Targets::default()),
         })?;
         let p_total = 6.0 * (observations.len() + 1) as f64;
         let p_cam = camera_parameter_share(b, &s_inv).clamp(0.0, p_total);
-        let p_lid = p_total - p_cam;
+        let p_lid = p_total - p_cam + stats.disagreement_dof;
         let cam = (stats.cam3_sq
             / (TRUNCATED_3SIGMA_VARIANCE * (stats.cam3_n as f64 - p_cam).max(1.0)))
         .sqrt();
@@ -547,7 +847,8 @@ pub fn solve_ml(
         .sqrt();
         let change = ((cam / wt.cam_factor) - 1.0)
             .abs()
-            .max(((lid / wt.lid_factor) - 1.0).abs());
+            .max(((lid / wt.lid_factor) - 1.0).abs())
+            .max(change);
         tracing::debug!(round, cam, lid, p_cam, p_lid, "ML noise factors");
         if cam.is_finite() && cam > 0.0 && lid.is_finite() && lid > 0.0 {
             wt.cam_factor = cam;
@@ -566,13 +867,14 @@ pub fn solve_ml(
         &t,
         &boards,
         &wt,
+        &disagreement,
         Some(&mut stats),
     )?;
     let information = schur_information(&b.c, &b.l);
     let covariance = spd_inverse6(&information).ok_or_else(|| SolveError::Degenerate {
         weak: weak_directions(&information, &Targets::default()),
     })?;
-    let p_total = 6.0 * (observations.len() + 1) as f64;
+    let p_total = 6.0 * (observations.len() + 1) as f64 + stats.disagreement_dof;
     let n = (stats.cam_n + stats.lid_n) as f64;
     if !(1.0 / MAX_NOISE_FACTOR..=MAX_NOISE_FACTOR).contains(&wt.cam_factor)
         || !(1.0 / MAX_NOISE_FACTOR..=MAX_NOISE_FACTOR).contains(&wt.lid_factor)
@@ -595,5 +897,6 @@ pub fn solve_ml(
         nominal_chi2_per_dof: (stats.cam_sq + stats.lid_sq) / (n - p_total).max(1.0),
         lidar_outliers: stats.outliers,
         iterations,
+        hold_disagreement: disagreement,
     })
 }

@@ -161,6 +161,11 @@ pub struct SceneConfig {
     pub beams: BeamModel,
     /// A hold is rejected (and redrawn) with fewer returns than this.
     pub min_points: usize,
+    /// Per-hold disagreement of the sensors: the LiDAR sees each board at its pose moved, in
+    /// the board frame about the outline's centre, by a tilt about the board's x and y axes
+    /// (1σ `[0]`, radians) and an offset along its normal (1σ `[1]`, metres), drawn per hold
+    /// (a hand-held board sampled at other instants by the two sensors). Zero: one pose.
+    pub lidar_pose_jitter: [f64; 2],
 }
 
 impl SceneConfig {
@@ -182,6 +187,7 @@ impl SceneConfig {
             outlier_fraction: 0.0,
             beams: BeamModel::ouster_like_128(),
             min_points: 30,
+            lidar_pose_jitter: [0.0, 0.0],
         }
     }
 }
@@ -365,6 +371,30 @@ fn cast_beams(
     out
 }
 
+/// The pose the LiDAR sees a board at (see [`SceneConfig::lidar_pose_jitter`]); draws nothing
+/// without jitter, so that scenes without it stay the same per seed.
+fn jittered(cfg: &SceneConfig, pose: &Isometry3<f64>, rng: &mut SynthRng) -> Isometry3<f64> {
+    let [tilt, offset] = cfg.lidar_pose_jitter;
+    if tilt == 0.0 && offset == 0.0 {
+        return *pose;
+    }
+    let [x0, y0, x1, y1] = cfg.board.outline();
+    let centre = Vector3::new(0.5 * (x0 + x1), 0.5 * (y0 + y1), 0.0);
+    let rotation = nalgebra::UnitQuaternion::from_scaled_axis(Vector3::new(
+        rng.normal() * tilt,
+        rng.normal() * tilt,
+        0.0,
+    ));
+    // About the centre, then along the board normal (board z).
+    let motion = Isometry3::from_parts(
+        nalgebra::Translation3::from(
+            centre - rotation * centre + Vector3::z() * (rng.normal() * offset),
+        ),
+        rotation,
+    );
+    pose * motion
+}
+
 /// Simulates one recording.
 pub fn simulate(
     cfg: &SceneConfig,
@@ -402,7 +432,8 @@ pub fn simulate(
             if !visible {
                 continue;
             }
-            let beams = cast_beams(cfg, camera_from_lidar, &pose);
+            let lidar_pose = jittered(cfg, &pose, rng);
+            let beams = cast_beams(cfg, camera_from_lidar, &lidar_pose);
             if beams.len() < cfg.min_points {
                 continue;
             }

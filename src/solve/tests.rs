@@ -683,3 +683,85 @@ fn lidar_plane_fit_covariance_matches_its_spread() {
         );
     }
 }
+
+/// Mean NEES / 6 of the ML over seeds of `cfg`, the mean estimated disagreement σ's (offset m,
+/// tilt rad) and the mean squared error in target units.
+fn ml_nees_and_disagreement(
+    cfg: &SceneConfig,
+    config: &MlConfig,
+    seeds: u64,
+) -> (f64, f64, f64, f64) {
+    let cam = PinholeCamera::default_automotive();
+    let scale = Targets::default().scale();
+    let (mut nees, mut off, mut tilt, mut err2) = (0.0, 0.0, 0.0, 0.0);
+    for seed in 0..seeds {
+        let s = scene(cfg, 3000 + seed);
+        let start = closed_form(&s.observations).unwrap();
+        let ml = solve_ml(&cam, &cfg.board, &s.observations, &start, config).unwrap();
+        let e = left_delta(&s.camera_from_lidar, &ml.camera_from_lidar);
+        nees += e.dot(&(ml.information * e)) / 6.0;
+        err2 += e.component_mul(&scale).norm_squared();
+        off += ml.hold_disagreement.offset_sigma_m;
+        tilt += ml.hold_disagreement.tilt_sigma_rad;
+    }
+    let k = seeds as f64;
+    (nees / k, off / k, tilt / k, err2 / k)
+}
+
+/// The LiDAR sees each board at a pose moved by a random offset along the normal and a tilt
+/// (a hand-held board sampled at other instants than the camera's): the shared-pose ML is
+/// overconfident, the disagreement model estimates the spread from the data and reports an
+/// honest covariance. Two spreads that are not the simulator's (2 mm and a rotation; 0.5 mm),
+/// and none at all, where the model must not cost the ML its efficiency.
+#[test]
+fn hold_disagreement_is_estimated_and_keeps_the_covariance_honest() {
+    const SEEDS_HERE: u64 = 12;
+    let base = SceneConfig {
+        poses: 15,
+        ..SceneConfig::a3_default()
+    };
+    for (tilt, offset) in [(0.002, 0.002), (0.0, 0.001)] {
+        let cfg = SceneConfig {
+            lidar_pose_jitter: [tilt, offset],
+            ..base.clone()
+        };
+        let shared = MlConfig {
+            model_hold_disagreement: false,
+            ..MlConfig::default()
+        };
+        let (nees_shared, _, _, _) = ml_nees_and_disagreement(&cfg, &shared, SEEDS_HERE);
+        let (nees, off, t, _) = ml_nees_and_disagreement(&cfg, &MlConfig::default(), SEEDS_HERE);
+        eprintln!(
+            "jitter tilt {tilt} rad, offset {offset} m: NEES/6 shared pose {nees_shared:.2}, modelled {nees:.2}; estimated offset σ {off:.5} m, tilt σ {t:.5} rad"
+        );
+        assert!(
+            nees_shared > 2.0,
+            "the shared-pose model should be overconfident here: {nees_shared}"
+        );
+        assert!((0.5..=2.0).contains(&nees), "NEES/6 {nees}");
+        assert!(
+            (0.7 * offset..=1.5 * offset).contains(&off),
+            "offset σ {off} vs {offset}"
+        );
+        if tilt > 0.0 {
+            assert!(
+                (0.5 * tilt..=1.5 * tilt).contains(&t),
+                "tilt σ {t} vs {tilt}"
+            );
+        }
+    }
+    // No disagreement: what the estimate finds is at the level of the per-board noise (it
+    // cannot tell less apart with 15 boards), the covariance stays honest and the error no
+    // larger than the shared-pose model's, which is at the bound here.
+    let shared = MlConfig {
+        model_hold_disagreement: false,
+        ..MlConfig::default()
+    };
+    let (_, _, _, err2_shared) = ml_nees_and_disagreement(&base, &shared, SEEDS_HERE);
+    let (nees, off, t, err2) = ml_nees_and_disagreement(&base, &MlConfig::default(), SEEDS_HERE);
+    eprintln!(
+        "no jitter: NEES/6 {nees:.2}; offset σ {off:.5} m, tilt σ {t:.5} rad; mean squared error / target² {err2:.3} vs shared pose {err2_shared:.3}"
+    );
+    assert!((0.5..=2.0).contains(&nees), "NEES/6 {nees}");
+    assert!(err2 <= 1.1 * err2_shared, "{err2} vs {err2_shared}");
+}
