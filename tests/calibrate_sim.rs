@@ -237,13 +237,26 @@ fn degenerate_recording_is_refused_naming_the_weak_axes() {
     assert!(!tmp.path().join("out/extrinsic.json").exists());
     assert!(out.contains("weak:"), "{out}");
     // The boards face the camera: their common normal is about the optical axis, so rotation
-    // about it and translation across it are what the set cannot pin down.
-    assert!(
-        out.contains("rotation about camera z")
-            || out.contains("translation along camera x")
-            || out.contains("translation along camera y"),
-        "{out}"
-    );
+    // about it and translation across it are what the set cannot pin down, and only those (the
+    // other three are what parallel planes do fix).
+    let weak: Vec<&str> = out.lines().filter(|l| l.contains("weak:")).collect();
+    for free in [
+        "rotation about camera z",
+        "translation along camera x",
+        "translation along camera y",
+    ] {
+        assert!(
+            weak.iter().any(|l| l.contains(free)),
+            "{free} not named:\n{out}"
+        );
+    }
+    for fixed in [
+        "rotation about camera x",
+        "rotation about camera y",
+        "translation along camera z",
+    ] {
+        assert!(!out.contains(fixed), "{fixed} named:\n{out}");
+    }
     assert!(out.contains("next pose:"), "{out}");
 }
 

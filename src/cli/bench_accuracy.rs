@@ -28,6 +28,13 @@ pub struct Args {
     /// pipeline on each, ML and the plane baseline on the same observations.
     #[arg(long)]
     pub recordings: Option<u64>,
+    /// With `--recordings`: the simulator's hand tremor amplitudes to sweep, mm, comma-separated
+    /// (one table each; the simulator's default is 1 mm).
+    #[arg(long, value_delimiter = ',', default_value = "1")]
+    pub tremor_mm: Vec<f64>,
+    /// With `--recordings`: LiDAR beams, 64 or 128.
+    #[arg(long, default_value_t = 128)]
+    pub beams: u32,
 }
 
 /// First seed of the trials (the library report uses the same, so the tables agree).
@@ -40,7 +47,15 @@ const MIN_HOLDS: usize = 3;
 pub fn run(args: &Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.seeds > 0, "--seeds must be at least 1");
     if let Some(n) = args.recordings {
-        return run_recordings(n, args.holds.unwrap_or(12));
+        anyhow::ensure!(
+            args.tremor_mm.iter().all(|t| t.is_finite() && *t >= 0.0),
+            "--tremor-mm: amplitudes must be finite and non-negative, got {:?}",
+            args.tremor_mm
+        );
+        for &tremor_mm in &args.tremor_mm {
+            run_recordings(n, args.holds.unwrap_or(12), tremor_mm, args.beams)?;
+        }
+        return Ok(());
     }
     let camera = PinholeCamera::default_automotive();
     let started = Instant::now();
@@ -87,7 +102,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
 const NEES_6DOF_999: f64 = 22.46;
 
 /// `--recordings`: whole simulated recordings through the pipeline, against their truth.
-fn run_recordings(count: u64, holds: usize) -> anyhow::Result<()> {
+fn run_recordings(count: u64, holds: usize, tremor_mm: f64, beams: u32) -> anyhow::Result<()> {
     use crate::geometry::left_delta;
     use crate::pipeline::solver::SolverStage;
     use crate::pipeline::{CalibrateOptions, SolveMode, SolverOutcome, calibrate};
@@ -97,14 +112,18 @@ fn run_recordings(count: u64, holds: usize) -> anyhow::Result<()> {
         "config/boards/a3_9x6_40mm.toml",
     )
     .context("reading the default board")?;
-    let meta = include_str!("../../config/ouster/os1-128_v2.4.0_1024x10.json");
+    let meta = match beams {
+        64 => include_str!("../../config/ouster/os1-64_v2.1.2_1024x10.json"),
+        128 => include_str!("../../config/ouster/os1-128_v2.4.0_1024x10.json"),
+        other => anyhow::bail!("--beams {other}: 64 or 128 expected"),
+    };
     let root = std::env::temp_dir().join(format!("planecal-bench-rec-{}", std::process::id()));
     println!(
-        "{count} recordings, {holds} holds, 640x400 pinhole 5 fps, 128 beams, 0.6 s of scans per hold (in {})",
+        "{count} recordings, {holds} holds, 640x400 pinhole 5 fps, {beams} beams, 0.6 s of scans per hold, tremor {tremor_mm} mm (in {})",
         root.display()
     );
     println!(
-        "seed   holds obs acc  verdict    ML err/σ rot x,y,z tr x,y,z              NEES   ML/plane err (target units)"
+        "seed   holds obs acc  verdict    ML err/σ rot x,y,z tr x,y,z              NEES   ML/plane err (target units)  disagreement offset mm, tilt mrad"
     );
     let (mut solved, mut nees_sum, mut nees_over, mut ml_sq, mut plane_sq) = (0, 0.0, 0, 0.0, 0.0);
     let mut calibrate_s = 0.0;
@@ -117,9 +136,10 @@ fn run_recordings(count: u64, holds: usize) -> anyhow::Result<()> {
             fps: 5.0,
             size: [640, 400],
             lidar_window_s: Some(0.6),
+            tremor_m: tremor_mm * 1e-3,
             ..Settings::default()
         };
-        let sim = simulate(&settings, meta, "os1-128", &board, &dir)
+        let sim = simulate(&settings, meta, "bench metadata", &board, &dir)
             .with_context(|| format!("simulating seed {seed}"))?;
         let started = Instant::now();
         let report = calibrate(&dir, &CalibrateOptions::default())
@@ -150,6 +170,17 @@ fn run_recordings(count: u64, holds: usize) -> anyhow::Result<()> {
                     .norm();
             }
         }
+        let disagreement = match &report.outcome {
+            SolverOutcome::Solved(sol) => sol.hold_disagreement,
+            SolverOutcome::Refused(r) => r.solution.as_ref().and_then(|s| s.hold_disagreement),
+        }
+        .map_or_else(String::new, |d| {
+            format!(
+                "{:.2}, {:.2}",
+                d.offset_sigma_m * 1e3,
+                d.tilt_sigma_rad * 1e3
+            )
+        });
         let (verdict, detail, nees) = match &report.outcome {
             SolverOutcome::Solved(sol) => {
                 let e = left_delta(&sim.camera_from_lidar, &sol.camera_from_lidar);
@@ -182,7 +213,7 @@ fn run_recordings(count: u64, holds: usize) -> anyhow::Result<()> {
             }
         }
         println!(
-            "{seed}  {:>5} {:>3} {:>3}  {verdict:<9}  {detail:<38} {nees:>6.2}  {:.2} / {:.2}",
+            "{seed}  {:>5} {:>3} {:>3}  {verdict:<9}  {detail:<38} {nees:>6.2}  {:.2} / {:.2}  {disagreement}",
             report.holds.holds,
             report.observations.len(),
             report.accepted,

@@ -193,6 +193,14 @@ pub fn summary(r: &CalibrationReport) -> String {
                     " (the residuals disagree with the detectors' noise by more than 2×: check the inputs)"
                 }
             );
+            if let Some(d) = &sol.hold_disagreement {
+                let _ = writeln!(
+                    s,
+                    "hold disagreement (camera vs LiDAR board pose, estimated, in the covariance): offset σ {:.2} mm, tilt σ {:.2} mrad",
+                    d.offset_sigma_m * 1e3,
+                    d.tilt_sigma_rad * 1e3
+                );
+            }
             let _ = writeln!(s, "verdict: coverage reached, every axis within target");
         }
         SolverOutcome::Refused(refusal) => {

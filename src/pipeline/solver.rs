@@ -39,6 +39,9 @@ pub struct Solution {
     pub observations: usize,
     /// Whether the re-estimated noise agrees with the detectors' σ (ML only; true for the plane).
     pub noise_consistent: bool,
+    /// The per-hold disagreement between the sensors' board poses the ML estimated and
+    /// included in the covariance (ML only).
+    pub hold_disagreement: Option<crate::solve::ml::HoldDisagreement>,
 }
 
 /// Why no result was produced although the inputs were readable.
@@ -245,6 +248,7 @@ impl SolverStage {
                     lidar_rms_m: ml.lidar_rms_m,
                     observations: observations.len(),
                     noise_consistent: ml.noise_consistent(),
+                    hold_disagreement: Some(ml.hold_disagreement),
                 })
             }
             SolveMode::Plane => {
@@ -256,6 +260,7 @@ impl SolverStage {
                     lidar_rms_m: b.rms_distance_m,
                     observations: observations.len(),
                     noise_consistent: true,
+                    hold_disagreement: None,
                 })
             }
         }
@@ -379,13 +384,15 @@ mod tests {
             };
             assert!(!r.weak.is_empty(), "seed {seed}: {r:?}");
             let named: Vec<Axis> = r.weak.iter().map(|w| w.axis).collect();
+            // Exactly the free directions, not every axis: the normals say which.
             assert!(
-                named.iter().any(|a| matches!(
+                named.iter().all(|a| matches!(
                     a,
                     Axis::RotationZ | Axis::TranslationX | Axis::TranslationY
                 )),
                 "seed {seed}: {named:?}"
             );
+            assert!(named.contains(&Axis::RotationZ), "seed {seed}: {named:?}");
             assert!(!r.guidance.is_empty());
         }
     }

@@ -16,7 +16,10 @@ use serde::{Deserialize, Serialize};
 use super::closed_form::closed_form;
 use super::ml::{MlConfig, observation_blocks, schur_information, solve_ml};
 use super::model::{corner_in_board, corner_residual};
-use super::{Axis, Observation, Targets, WeakDirection, spd_inverse6, weak_directions};
+use super::{
+    Axis, Observation, Targets, WeakDirection, spd_inverse6, weak_directions,
+    weak_directions_from_normals,
+};
 
 /// Thresholds of acceptance and of the stop rule.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -392,7 +395,19 @@ impl Coverage {
                 return StopStatus::Inconsistent(check);
             }
         }
-        let weak = weak_directions(&self.information(), &self.config.targets);
+        let weak = match self.estimate {
+            Some(_) => weak_directions(&self.information(), &self.config.targets),
+            // No estimate to linearise about (the closed form needs three non-parallel
+            // planes): the board normals alone say which directions are missing.
+            None => weak_directions_from_normals(
+                &self
+                    .kept
+                    .iter()
+                    .map(|k| k.observation.camera_plane().normal)
+                    .collect::<Vec<_>>(),
+                self.config.min_normal_separation_rad,
+            ),
+        };
         let separated = self.separated_normals();
         if weak.is_empty() && separated >= self.config.min_separated_normals {
             StopStatus::Ready

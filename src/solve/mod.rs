@@ -237,6 +237,50 @@ pub fn refuse_if_degenerate(
     }
 }
 
+/// The directions a set of board planes cannot pin down, from the board normals alone (camera
+/// frame), for when there is no estimate to linearise an information matrix about (the closed
+/// form needs three non-parallel planes). A plane fixes the rotation about the two axes across
+/// its normal and the translation along its normal; so the rotation about a direction `v` is
+/// observed by the spread `mean(1 − (n·v)²)` of the normals away from `v`, and the translation
+/// along `v` by `mean((n·v)²)`. Directions where that is below `sin²(min_separation_rad)`
+/// (normals within that angle of `v`, or of its perpendicular plane) are returned, weakest first,
+/// with an infinite σ: with parallel normals, rotation about the normal and translation along
+/// the board plane; with two normals, the translation along their planes' intersection.
+pub fn weak_directions_from_normals(
+    normals: &[nalgebra::Vector3<f64>],
+    min_separation_rad: f64,
+) -> Vec<WeakDirection> {
+    let unit: Vec<nalgebra::Vector3<f64>> = normals
+        .iter()
+        .filter_map(|n| n.try_normalize(f64::EPSILON))
+        .collect();
+    let threshold = min_separation_rad.sin().powi(2);
+    let mut translation = nalgebra::Matrix3::zeros();
+    for n in &unit {
+        translation += n * n.transpose();
+    }
+    translation /= unit.len().max(1) as f64;
+    // Σ(I − nnᵀ)/k = I − Σnnᵀ/k: the same eigenvectors, eigenvalues 1 − λ.
+    let mut weak: Vec<(f64, Vector6<f64>)> = Vec::new();
+    for (lambda, v) in sorted_eigen3(&translation) {
+        if lambda < threshold {
+            weak.push((lambda, Vector6::new(0.0, 0.0, 0.0, v.x, v.y, v.z)));
+        }
+        let rotation = 1.0 - lambda;
+        if rotation < threshold || unit.is_empty() {
+            weak.push((rotation, Vector6::new(v.x, v.y, v.z, 0.0, 0.0, 0.0)));
+        }
+    }
+    weak.sort_by(|a, b| a.0.total_cmp(&b.0));
+    weak.into_iter()
+        .map(|(_, direction)| WeakDirection {
+            axis: dominant_axis(&direction),
+            direction_scaled: direction,
+            sigma_over_target: f64::INFINITY,
+        })
+        .collect()
+}
+
 /// Eigen-decomposition of a symmetric 3×3 matrix, eigenpairs in ascending order of eigenvalue.
 pub(crate) fn sorted_eigen3(m: &nalgebra::Matrix3<f64>) -> [(f64, nalgebra::Vector3<f64>); 3] {
     let eig = SymmetricEigen::new(*m);

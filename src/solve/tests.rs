@@ -765,3 +765,52 @@ fn hold_disagreement_is_estimated_and_keeps_the_covariance_honest() {
     assert!((0.5..=2.0).contains(&nees), "NEES/6 {nees}");
     assert!(err2 <= 1.1 * err2_shared, "{err2} vs {err2_shared}");
 }
+
+/// Without an estimate the weak directions come from the board normals: parallel normals leave
+/// the rotation about them and the translation across them; two normals leave the translation
+/// along their planes' intersection; three spread ones leave nothing.
+#[test]
+fn weak_directions_from_normals_name_what_the_planes_leave_free() {
+    use super::weak_directions_from_normals;
+    use nalgebra::Vector3;
+    let sep = 15_f64.to_radians();
+    let named = |normals: &[Vector3<f64>]| -> HashSet<Axis> {
+        let weak = weak_directions_from_normals(normals, sep);
+        assert!(weak.iter().all(|w| w.sigma_over_target.is_infinite()));
+        axes(&weak)
+    };
+    // Boards facing the camera, tilted by about a degree: the degenerate recording's set.
+    let tilt = 1_f64.to_radians();
+    let facing: Vec<Vector3<f64>> = (0..6)
+        .map(|i| {
+            let a = f64::from(i) * 1.1;
+            Vector3::new(tilt * a.cos(), tilt * a.sin(), 1.0).normalize()
+        })
+        .collect();
+    assert_eq!(
+        named(&facing),
+        HashSet::from([Axis::RotationZ, Axis::TranslationX, Axis::TranslationY])
+    );
+    // Boards all facing along camera x (a wall to the side): rotation about x, translation in y, z.
+    let side: Vec<Vector3<f64>> = facing.iter().map(|n| Vector3::new(n.z, n.x, n.y)).collect();
+    assert_eq!(
+        named(&side),
+        HashSet::from([Axis::RotationX, Axis::TranslationY, Axis::TranslationZ])
+    );
+    // Two well-separated normals in the x–z plane: their intersection runs along camera y.
+    let two = [
+        Vector3::new(0.5, 0.0, 1.0).normalize(),
+        Vector3::new(-0.5, 0.0, 1.0).normalize(),
+    ];
+    let weak = weak_directions_from_normals(&two, sep);
+    assert_eq!(axes(&weak), HashSet::from([Axis::TranslationY]), "{weak:?}");
+    // Three normals spread by 30–40°: nothing is left free.
+    let three = [
+        Vector3::new(0.6, 0.0, 1.0).normalize(),
+        Vector3::new(-0.6, 0.0, 1.0).normalize(),
+        Vector3::new(0.0, 0.8, 1.0).normalize(),
+    ];
+    assert!(weak_directions_from_normals(&three, sep).is_empty());
+    // No boards at all: every direction.
+    assert_eq!(weak_directions_from_normals(&[], sep).len(), 6);
+}
