@@ -21,6 +21,7 @@ use sha2::{Digest, Sha256};
 use std::path::Path;
 
 const META_32: &str = include_str!("../config/ouster/os1-32_v2.1.1_1024x10.json");
+const META_64: &str = include_str!("../config/ouster/os1-64_v2.1.2_1024x10.json");
 const META_128: &str = include_str!("../config/ouster/os1-128_v2.4.0_1024x10.json");
 
 fn board() -> Board {
@@ -399,6 +400,48 @@ fn default_cadence_gives_every_hold_its_frames_and_scans() {
         "{}",
         sim.frames
     );
+    assert_window_holds_the_board(&sim, c0 as usize, c1 as usize, w, "OS1-128");
+}
+
+/// The window never cuts the board: in no written scan does a board return lie in a window's
+/// edge column (where a board reaching past the window would be cut off).
+fn assert_window_holds_the_board(sim: &Simulated, c0: usize, c1: usize, w: usize, name: &str) {
+    let mut board_returns = 0;
+    for sc in &sim.scans {
+        for (i, s) in sc.surface.iter().enumerate() {
+            if *s == Surface::Board && sc.range_mm[i] != 0 {
+                board_returns += 1;
+                let c = i % w;
+                assert!(
+                    c != c0 && c != c1,
+                    "{name}: board at the window's edge column {c} (window {c0}..={c1})"
+                );
+            }
+        }
+    }
+    assert!(board_returns > 1000, "{name}: {board_returns}");
+}
+
+/// The default column window holds the board for the 64- and 32-beam sensors too (their stagger
+/// is one-sided and larger than the 128's), over several seeds' holds.
+#[test]
+fn default_window_holds_the_board_on_every_sensor() {
+    for (meta, name, seed) in [(META_64, "OS1-64", 7u64), (META_32, "OS1-32", 8)] {
+        let tmp = tempfile::tempdir().unwrap();
+        let s = Settings {
+            seed,
+            size: [64, 48],
+            fps: 1.0,
+            move_fps: 0.0,
+            keep_scan_truth: true,
+            ..Settings::default()
+        };
+        let sim = run(&s, meta, tmp.path());
+        let (info, _) = decode(tmp.path());
+        let (c0, c1) = info.column_window;
+        let w = info.columns_per_frame as usize;
+        assert_window_holds_the_board(&sim, c0 as usize, c1 as usize, w, name);
+    }
 }
 
 /// `--degenerate`, the fisheye lens and `--no-person`: each recording decodes, its board returns

@@ -13,11 +13,12 @@ const META_128: &str = include_str!("../../config/ouster/os1-128_v2.4.0_1024x10.
 
 /// Arguments of `planecal simulate`. Every default is [`Settings::default`]'s.
 ///
-/// Size: a 64-beam 1024-column RNG19 scan is ~0.8 MB of pcap (~0.3 MB in the default ±60°
-/// column window) and a noisy 1280x800 PNG ~0.5 MB, so by default only the scans in the central
-/// 0.5 s of each hold and the one in the middle of each move are written (`--every-scan` writes
-/// all 10 Hz scans), camera frames at 5 fps in the central 1 s of each hold and 1 fps elsewhere:
-/// ~50 MB at 64 beams. The truth file records the choice.
+/// Size: a 128-beam 1024-column RNG19 scan is ~1.6 MB of pcap over the whole rotation (~0.4 MB
+/// in the default column window, ±41° of azimuth on every beam) and a noisy 1280x800 PNG
+/// ~0.5 MB, so by default only the scans in the central 0.5 s of each hold and the one in the
+/// middle of each move are written (`--every-scan` writes all 10 Hz scans), camera frames at
+/// 5 fps in the central 1 s of each hold and 1 fps elsewhere: ~61 MB at 128 beams (25 MB of it
+/// LiDAR), ~48 MB at 64, ~42 MB at 32. The truth file records the choice.
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// The recording directory to write (created; must not exist or be empty).

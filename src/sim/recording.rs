@@ -107,9 +107,11 @@ pub struct Settings {
     /// LiDAR scans are written in this central window of each hold, s (plus one per move); `None`
     /// writes every scan.
     pub lidar_window_s: Option<f64>,
-    /// The sensor's column window: only the measurement columns within this many degrees of
-    /// straight ahead (sensor +x) on either side are sent, as a sensor configured with an
-    /// `azimuth_window` does; `None` sends the whole rotation.
+    /// The sensor's column window: every beam covers the azimuths within this many degrees of
+    /// straight ahead (sensor +x) on either side. The measurement columns within it widened by
+    /// the sensor's largest stagger (`pixel_shift_by_row`, which a beam's azimuth offset moves
+    /// its returns by) are sent, as a sensor configured with an `azimuth_window` does; `None`
+    /// sends the whole rotation.
     pub lidar_half_window_deg: Option<f64>,
     /// Range noise, 1σ, m.
     pub range_sigma_m: f64,
@@ -137,9 +139,13 @@ pub const DEFAULT_CAMERA_WINDOW_S: f64 = 1.0;
 /// Default LiDAR window per hold, s: five or six 10 Hz scans (≥ 0.5 s of the board still), inside
 /// the camera window so that every scan lies between two still frames.
 pub const DEFAULT_LIDAR_WINDOW_S: f64 = 0.5;
-/// Default half width of the LiDAR column window, degrees: the board is drawn within ±26° of
-/// straight ahead (±36° with its own extent at 1 m); the rest of the rotation only costs bytes.
-pub const DEFAULT_LIDAR_HALF_WINDOW_DEG: f64 = 60.0;
+/// Default half width of the LiDAR column window, degrees: the board's centre is drawn within
+/// ±25.8° (0.45 rad) of straight ahead, and at the nearest range drawn (1 m) a corner of its A3
+/// outline (half-diagonal 0.257 m) is at most asin(0.257) = 14.9° further, 40.7° in all; the
+/// rest of the rotation only costs bytes. The stagger is added on top (see
+/// [`Settings::lidar_half_window_deg`]): ±45.2° of measurement columns at 128 beams, ±48.0° at
+/// 64, ±49.4° at 32.
+pub const DEFAULT_LIDAR_HALF_WINDOW_DEG: f64 = 41.0;
 /// Default image size, pixels.
 pub const DEFAULT_SIZE: [u32; 2] = [1280, 800];
 /// Default range noise, 1σ, m.
@@ -572,12 +578,22 @@ pub fn simulate(
         });
     }
     // The window's columns from the metadata's own width (the beam model reads the same field).
-    let width0 = BeamModel::from_metadata_json(meta_text, meta_origin)
-        .map_err(|e| meta_err(e.to_string()))?
-        .width as u32;
+    let model0 = BeamModel::from_metadata_json(meta_text, meta_origin)
+        .map_err(|e| meta_err(e.to_string()))?;
+    let width0 = model0.width as u32;
+    // A row's returns land `pixel_shift_by_row` columns from their measurement column: widen the
+    // window by the largest shift so that every row covers the asked azimuths.
+    let stagger_deg = model0
+        .pixel_shift_by_row
+        .iter()
+        .map(|s| s.unsigned_abs())
+        .max()
+        .unwrap_or(0) as f64
+        * 360.0
+        / f64::from(width0.max(1));
     let window = settings
         .lidar_half_window_deg
-        .map(|half| column_window(width0, half));
+        .map(|half| column_window(width0, half + stagger_deg));
     let meta = prepare_metadata(meta_text, meta_origin, settings.profile, window)?;
     let info =
         ouster::meta::SensorInfo::from_json_str(&meta).map_err(|e| meta_err(e.to_string()))?;
