@@ -609,3 +609,15 @@ fn candidate_quality_figures() {
         }
     }
 }
+
+/// The false-board sweep on board-free scenes, 64 and 32 beams (run with `--ignored`).
+#[test]
+#[ignore]
+fn sweep_no_board() {
+    for (name, b) in [("64", os1_64()), ("32", os1_32())] {
+        let t = run(&b, &spec(false, true, HOLD), 0.01, 0..200, 2000);
+        report(&format!("OS1-{name} person alone"), &t);
+        let t = run(&b, &spec(false, false, HOLD), 0.01, 0..200, 3000);
+        report(&format!("OS1-{name} scene alone"), &t);
+    }
+}
