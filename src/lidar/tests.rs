@@ -285,10 +285,11 @@ fn finds_the_held_board_with_64_beams() {
     assert_eq!(t.false_boards, 0);
 }
 
-/// 32 beams over 45° put ≥ 30 rows on an A3 board only within ~0.4 m, which no held pose gives:
-/// by the reading no scan is eligible. Kept (ignored) with the looser returns reading.
+/// Over the default scenes (board at 1–4 m) no scan puts ≥ 30 of the 32 beams on the board
+/// (`finds_the_held_board_with_32_beams_near` holds it where they can), so this is judged by the
+/// looser returns reading.
 #[test]
-#[ignore = "no eligible scans under the issue's >= 30 beams rule; >= 30 returns: 41 of 46 found (89 %)"]
+#[ignore = "no eligible scans under the issue's >= 30 beams rule at 1-4 m; >= 30 returns: 37 of 46 found (80 %)"]
 fn finds_the_held_board_with_32_beams() {
     let t = run(&os1_32(), &spec(true, true, HOLD), 0.01, 0..50, 3);
     report("OS1-32", &t);
@@ -620,4 +621,21 @@ fn sweep_no_board() {
         let t = run(&b, &spec(false, false, HOLD), 0.01, 0..200, 3000);
         report(&format!("OS1-{name} scene alone"), &t);
     }
+}
+
+/// The 32-beam sensor of the shared data spans 28° (0.905° between beams), not 45°: 30 rows fit
+/// on an A3 board's short side (0.297 m, vertical when it faces the sensor) within ~0.64 m face
+/// on, so a board held at 0.45–0.65 m at the sensor's height can be eligible under the issue's
+/// rule (18 of 100 scans are).
+#[test]
+#[ignore = "target not met: 3 of 18 eligible found at 0.45-0.65 m (1 false board in 100 scans)"]
+fn finds_the_held_board_with_32_beams_near() {
+    let scene = SceneSpec {
+        sensor_height_m: (1.2, 1.2),
+        ..near((0.45, 0.65), HOLD)
+    };
+    let t = run(&os1_32(), &scene, 0.01, 0..100, 4);
+    report("OS1-32 at 0.45-0.65 m", &t);
+    assert_found_rate(&t);
+    assert_eq!(t.false_boards, 0);
 }
