@@ -1031,6 +1031,7 @@ fn solve_accepted(core: &SolverCore, rec: &Recording) -> Option<Solution> {
         lidar_rms_m: ml.lidar_rms_m,
         observations: observations.len(),
         noise_consistent: ml.noise_consistent(),
+        hold_disagreement: Some(ml.hold_disagreement),
     })
 }
 
