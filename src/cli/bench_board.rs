@@ -3,7 +3,7 @@
 //! data and, with `--opencv-python`, OpenCV timed on this machine in the same run).
 
 use crate::board::Board;
-use crate::board::detect::{self, Detection, DetectorConfig, GreyImage};
+use crate::board::detect::{self, Detection, DetectorConfig, GreyImage, StageTimes};
 use crate::camera::CameraModel;
 use crate::sim::render::{self, Appearance, Scene};
 use anyhow::Context;
@@ -26,6 +26,9 @@ pub struct Args {
     /// same images (and renders) in this run, on this machine.
     #[arg(long)]
     pub opencv_python: Option<PathBuf>,
+    /// Only the images whose name contains this text.
+    #[arg(long)]
+    pub only: Option<String>,
 }
 
 /// The checkerboard folder of the shared data.
@@ -109,6 +112,9 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let data = args.data.clone().unwrap_or_else(shared_checkerboards);
     let mut cases = shared_cases(&data)?;
     cases.extend(render_cases()?);
+    if let Some(only) = &args.only {
+        cases.retain(|c| c.name.contains(only.as_str()));
+    }
     let cfg = DetectorConfig::default();
     let repeats = args.repeats.max(1);
     let tmp = tempfile_dir()?;
@@ -134,15 +140,20 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         "ocvSB_ms"
     )?;
     let (mut sum_ours, mut sum_cls, mut sum_sb) = (0.0, 0.0, 0.0);
+    let mut stages: Vec<(String, StageTimes)> = Vec::with_capacity(cases.len());
     for case in &cases {
         let view = case.image.view()?;
         let mut times = Vec::with_capacity(repeats);
         let mut last: Option<Detection> = None;
+        let mut runs: Vec<StageTimes> = Vec::with_capacity(repeats);
         for _ in 0..repeats {
             let t0 = Instant::now();
-            last = detect::detect(&view, &case.board, &cfg)?;
+            let (d, st) = detect::detect_timed(&view, &case.board, &cfg)?;
             times.push(t0.elapsed().as_secs_f64() * 1e3);
+            last = d;
+            runs.push(st);
         }
+        stages.push((case.name.clone(), median_stages(&runs)));
         times.sort_by(f64::total_cmp);
         let ms = times.get(times.len() / 2).copied().unwrap_or(0.0);
         let n = last.as_ref().map_or(0, |d| d.corners.len());
@@ -209,8 +220,53 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
          rms_px = our corners against the OpenCV classic+cornerSubPix corners (real images) or the \
          exact truth (renders); ocv_rms = OpenCV classic+cornerSubPix against the exact truth"
     )?;
+    writeln!(
+        stdout,
+        "\nper stage (median over the runs, ms): level = float copy, downsampling, smoothing; \
+         resp = ChESS response; cand = NMS and edge directions; grid = grid growing; refine = \
+         subpixel refinement; label = validation and labelling; grids = grids refined"
+    )?;
+    writeln!(
+        stdout,
+        "{:<28} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>6} {:>6}",
+        "image", "level", "resp", "cand", "grid", "refine", "label", "ncand", "grids"
+    )?;
+    for (name, st) in &stages {
+        writeln!(
+            stdout,
+            "{:<28} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>6} {:>6}",
+            name,
+            st.level_s * 1e3,
+            st.response_s * 1e3,
+            st.candidates_s * 1e3,
+            st.grid_s * 1e3,
+            st.refine_s * 1e3,
+            st.label_s * 1e3,
+            st.candidates,
+            st.grids_tried
+        )?;
+    }
     let _ = std::fs::remove_dir_all(&tmp);
     Ok(())
+}
+
+/// Stage by stage median of several runs (the counts are the same in every run).
+fn median_stages(runs: &[StageTimes]) -> StageTimes {
+    let med = |f: fn(&StageTimes) -> f64| {
+        let mut v: Vec<f64> = runs.iter().map(f).collect();
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(0.0)
+    };
+    StageTimes {
+        level_s: med(|s| s.level_s),
+        response_s: med(|s| s.response_s),
+        candidates_s: med(|s| s.candidates_s),
+        grid_s: med(|s| s.grid_s),
+        refine_s: med(|s| s.refine_s),
+        label_s: med(|s| s.label_s),
+        candidates: runs.first().map_or(0, |s| s.candidates),
+        grids_tried: runs.first().map_or(0, |s| s.grids_tried),
+    }
 }
 
 fn tempfile_dir() -> anyhow::Result<PathBuf> {

@@ -210,21 +210,63 @@ pub struct Detection {
     pub contrast: f64,
 }
 
+/// Time spent in each stage of one [`detect`] call, for `planecal bench board`.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StageTimes {
+    /// Working level: conversion to float, downsampling, smoothing, seconds.
+    pub level_s: f64,
+    /// ChESS response over the working level, seconds.
+    pub response_s: f64,
+    /// Non-maximum suppression and edge directions of the candidates, seconds.
+    pub candidates_s: f64,
+    /// Grid growing, seconds.
+    pub grid_s: f64,
+    /// Subpixel refinement (with the symmetry check), seconds.
+    pub refine_s: f64,
+    /// Validation and labelling, seconds.
+    pub label_s: f64,
+    /// Candidates found.
+    pub candidates: usize,
+    /// Grids refined and labelled (the first accepted one ends the search).
+    pub grids_tried: usize,
+}
+
 /// Finds `board` in `image`. `Ok(None)`: no board, or no board whose labelling could be made sure of.
 pub fn detect(
     image: &GreyView<'_>,
     board: &Board,
     config: &DetectorConfig,
 ) -> Result<Option<Detection>, DetectError> {
+    detect_timed(image, board, config).map(|(d, _)| d)
+}
+
+/// [`detect`], with the time spent in each stage.
+pub fn detect_timed(
+    image: &GreyView<'_>,
+    board: &Board,
+    config: &DetectorConfig,
+) -> Result<(Option<Detection>, StageTimes), DetectError> {
+    let mut times = StageTimes::default();
+    let mut clock = std::time::Instant::now();
+    let mut lap = |slot: &mut f64| {
+        let now = std::time::Instant::now();
+        *slot += (now - clock).as_secs_f64();
+        clock = now;
+    };
     let level = response::WorkingLevel::new(image, config.max_working_side_px);
-    let candidates = response::candidates(&level, config.min_contrast);
+    lap(&mut times.level_s);
+    let resp = response::chess_response(&level);
+    lap(&mut times.response_s);
+    let candidates = response::candidates(&level, &resp, config.min_contrast);
+    lap(&mut times.candidates_s);
+    times.candidates = candidates.len();
     tracing::debug!(
         candidates = candidates.len(),
         scale = level.scale,
         "checkerboard candidates"
     );
     if candidates.len() < config.min_corners {
-        return Ok(None);
+        return Ok((None, times));
     }
     let full = refine::FloatImage::from_view(image);
     let grids = grid::grow_grids(
@@ -233,17 +275,23 @@ pub fn detect(
         config.min_corners,
         board.corner_count(),
     );
+    lap(&mut times.grid_s);
     for g in grids {
+        times.grids_tried += 1;
         let scaled = g.scaled(level.scale);
-        let Some(refined) = refine::refine_grid(&full, &scaled) else {
+        let refined = refine::refine_grid(&full, &scaled);
+        lap(&mut times.refine_s);
+        let Some(refined) = refined else {
             continue;
         };
-        match label::validate_and_label(&full, &refined, board, config) {
-            Ok(det) => return Ok(Some(det)),
+        let labelled = label::validate_and_label(&full, &refined, board, config);
+        lap(&mut times.label_s);
+        match labelled {
+            Ok(det) => return Ok((Some(det), times)),
             Err(reason) => {
                 tracing::debug!(%reason, corners = refined.len(), "grid refused");
             }
         }
     }
-    Ok(None)
+    Ok((None, times))
 }

@@ -281,8 +281,9 @@ pub(crate) fn asymmetry(img: &FloatImage<'_>, q: Vector2<f64>, hw: isize) -> f64
 ///
 /// Each iteration resamples a (2·hw + 3)² patch centred on the current estimate (one bilinear
 /// interpolation with constant weights, since the whole patch shares the subpixel offset) and takes
-/// central-difference gradients on it, as `cv::cornerSubPix` does.
-#[allow(clippy::indexing_slicing)] // patch indices are within 0..side by construction of the loops
+/// central-difference gradients on it, as `cv::cornerSubPix` does. The residual of the criterion
+/// (for the standard deviation) is evaluated once, on the last iteration's patch.
+#[allow(clippy::indexing_slicing)] // patch rows are cut at b·side for b in 0..side; gradient arrays have win² entries
 pub(crate) fn corner_subpix(
     img: &FloatImage<'_>,
     start: Vector2<f64>,
@@ -290,30 +291,45 @@ pub(crate) fn corner_subpix(
 ) -> Option<(Vector2<f64>, f64)> {
     let side = (2 * hw + 3) as usize;
     let win = (2 * hw + 1) as usize;
-    let g = gaussian_1d(hw);
-    let weights: Vec<f64> = (0..win * win).map(|k| g[k % win] * g[k / win]).collect();
+    let g: Vec<f32> = gaussian_1d(hw).iter().map(|&v| v as f32).collect();
+    let offsets: Vec<f32> = (0..win).map(|k| k as f32 - hw as f32).collect();
     let mut patch = vec![0.0f32; side * side];
+    let (mut gx, mut gy) = (vec![0.0f32; win * win], vec![0.0f32; win * win]);
     let mut q = start;
-    let mut result = None;
-    for _ in 0..MAX_ITERATIONS {
+    for iteration in 0..MAX_ITERATIONS {
         // Patch pixel (a, b) samples the image at q + (a − hw − 1, b − hw − 1).
         sample_patch(img, q, hw, &mut patch);
-        let (mut a11, mut a12, mut a22, mut b1, mut b2) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        let (mut a11, mut a12, mut a22, mut b1, mut b2) = (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64);
         for wy in 0..win {
-            for wx in 0..win {
-                let (a, b) = (wx + 1, wy + 1);
-                let gx = 0.5 * f64::from(patch[b * side + a + 1] - patch[b * side + a - 1]);
-                let gy = 0.5 * f64::from(patch[(b + 1) * side + a] - patch[(b - 1) * side + a]);
-                let w = weights[wy * win + wx];
-                let (dx, dy) = (wx as f64 - hw as f64, wy as f64 - hw as f64);
-                let (gxx, gxy, gyy) = (w * gx * gx, w * gx * gy, w * gy * gy);
-                a11 += gxx;
-                a12 += gxy;
-                a22 += gyy;
-                // Relative to q: solving for the shift keeps the sums well conditioned.
-                b1 += gxx * dx + gxy * dy;
-                b2 += gxy * dx + gyy * dy;
+            let b = wy + 1;
+            let (up, row, down) = (
+                &patch[(b - 1) * side..b * side],
+                &patch[b * side..(b + 1) * side],
+                &patch[(b + 1) * side..(b + 2) * side],
+            );
+            let (rx, ry) = (
+                &mut gx[wy * win..(wy + 1) * win],
+                &mut gy[wy * win..(wy + 1) * win],
+            );
+            for (((o, &l), &r), (p, (&u, &d))) in
+                rx.iter_mut().zip(&row[..win]).zip(&row[2..win + 2]).zip(
+                    ry.iter_mut()
+                        .zip(up[1..win + 1].iter().zip(&down[1..win + 1])),
+                )
+            {
+                *o = 0.5 * (r - l);
+                *p = 0.5 * (d - u);
             }
+            // Row sums in f32 (at most 31 terms), the row's Gaussian factor and dy applied in f64.
+            let m = row_moments(rx, ry, &g, &offsets);
+            let (wrow, dy) = (f64::from(g[wy]), f64::from(offsets[wy]));
+            let [sxx, sxy, syy, sxx_dx, sxy_dx] = m.map(f64::from);
+            a11 += wrow * sxx;
+            a12 += wrow * sxy;
+            a22 += wrow * syy;
+            // Relative to q: solving for the shift keeps the sums well conditioned.
+            b1 += wrow * (sxx_dx + sxy * dy);
+            b2 += wrow * (sxy_dx + syy * dy);
         }
         let a = Matrix2::new(a11, a12, a12, a22);
         let inv = a.try_inverse()?;
@@ -322,31 +338,90 @@ pub(crate) fn corner_subpix(
             return None;
         }
         let next = q + shift;
-        // Residual of the criterion at the new estimate, for the uncertainty.
-        let mut ss = 0.0;
-        for wy in 0..win {
-            for wx in 0..win {
-                let (a, b) = (wx + 1, wy + 1);
-                let gx = 0.5 * f64::from(patch[b * side + a + 1] - patch[b * side + a - 1]);
-                let gy = 0.5 * f64::from(patch[(b + 1) * side + a] - patch[(b - 1) * side + a]);
-                let (dx, dy) = (
-                    wx as f64 - hw as f64 - shift.x,
-                    wy as f64 - hw as f64 - shift.y,
-                );
-                let r = gx * dx + gy * dy;
-                ss += weights[wy * win + wx] * r * r;
+        let converged = shift.norm() < CONVERGED_SHIFT_PX;
+        if converged || iteration + 1 == MAX_ITERATIONS {
+            // Residual of the criterion at the new estimate, for the uncertainty.
+            let mut ss = 0.0f64;
+            for wy in 0..win {
+                let dy = f64::from(offsets[wy]) - shift.y;
+                let mut acc = 0.0f64;
+                for wx in 0..win {
+                    let dx = f64::from(offsets[wx]) - shift.x;
+                    let r = f64::from(gx[wy * win + wx]) * dx + f64::from(gy[wy * win + wx]) * dy;
+                    acc += f64::from(g[wx]) * r * r;
+                }
+                ss += f64::from(g[wy]) * acc;
             }
+            let n = (win * win) as f64;
+            let s2 = ss / (n - 2.0).max(1.0);
+            let result = (next, (s2 * 0.5 * inv.trace()).max(0.0).sqrt());
+            if !converged && (next - start).norm() > 2.0 * hw as f64 {
+                return None;
+            }
+            return Some(result);
         }
-        let n = (win * win) as f64;
-        let s2 = ss / (n - 2.0).max(1.0);
-        result = Some((next, (s2 * 0.5 * inv.trace()).max(0.0).sqrt()));
         q = next;
-        if shift.norm() < CONVERGED_SHIFT_PX {
-            break;
-        }
         if (q - start).norm() > 2.0 * hw as f64 {
             return None;
         }
     }
-    result
+    None
+}
+
+/// Lanes of the row sums in [`row_moments`]: two SSE registers of f32.
+const MOMENT_LANES: usize = 8;
+
+/// Σ g·gx², Σ g·gx·gy, Σ g·gy², Σ g·gx²·dx, Σ g·gx·gy·dx along one window row (g the Gaussian
+/// weight, dx the column offset), in `MOMENT_LANES` partial sums so that the loop vectorises.
+fn row_moments(gx: &[f32], gy: &[f32], g: &[f32], dx: &[f32]) -> [f32; 5] {
+    let mut acc = [[0.0f32; MOMENT_LANES]; 5];
+    let (cx, cy, cg, cd) = (
+        gx.chunks_exact(MOMENT_LANES),
+        gy.chunks_exact(MOMENT_LANES),
+        g.chunks_exact(MOMENT_LANES),
+        dx.chunks_exact(MOMENT_LANES),
+    );
+    let tail = (
+        cx.remainder(),
+        cy.remainder(),
+        cg.remainder(),
+        cd.remainder(),
+    );
+    let [sxx, sxy, syy, sxxd, sxyd] = &mut acc;
+    for (((x, y), w), d) in cx.zip(cy).zip(cg).zip(cd) {
+        for k in 0..MOMENT_LANES {
+            if let (Some(&x), Some(&y), Some(&w), Some(&d)) =
+                (x.get(k), y.get(k), w.get(k), d.get(k))
+            {
+                let wx = w * x;
+                let (xx, xy) = (wx * x, wx * y);
+                if let (Some(a), Some(b), Some(c), Some(e), Some(f)) = (
+                    sxx.get_mut(k),
+                    sxy.get_mut(k),
+                    syy.get_mut(k),
+                    sxxd.get_mut(k),
+                    sxyd.get_mut(k),
+                ) {
+                    *a += xx;
+                    *b += xy;
+                    *c += w * y * y;
+                    *e += xx * d;
+                    *f += xy * d;
+                }
+            }
+        }
+    }
+    let mut out = acc.map(|lanes| lanes.iter().sum::<f32>());
+    let (tx, ty, tg, td) = tail;
+    for (((&x, &y), &w), &d) in tx.iter().zip(ty).zip(tg).zip(td) {
+        let wx = w * x;
+        let (xx, xy) = (wx * x, wx * y);
+        let [a, b, c, e, f] = &mut out;
+        *a += xx;
+        *b += xy;
+        *c += w * y * y;
+        *e += xx * d;
+        *f += xy * d;
+    }
+    out
 }

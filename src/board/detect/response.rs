@@ -47,33 +47,29 @@ const MAX_RECENTRED_KINK_RAD: f32 = 0.1;
 /// fraction of the contrast between the light and the dark pair.
 const MAX_SECTOR_ASYMMETRY: f32 = 0.25;
 
-/// The image the candidates are searched on: a smoothed, possibly downsampled float copy.
+/// The image the candidates are searched on: a smoothed, possibly downsampled copy, in grey levels
+/// rounded to integers (the candidates are only starting points for the full-resolution
+/// refinement; a quarter grey level is far below the noise of any camera).
 #[derive(Debug)]
 pub(crate) struct WorkingLevel {
     pub width: usize,
     pub height: usize,
-    pub data: Vec<f32>,
+    pub data: Vec<u8>,
     /// Full-resolution pixels per working-level pixel (1, 2 or 4).
     pub scale: usize,
 }
 
 impl WorkingLevel {
     /// Downsamples by box averaging until the larger side is at most `max_side`, then smooths with
-    /// a [1 2 1]/4 kernel (noise before the ring comparisons).
+    /// a [1 2 1]/4 kernel along rows and columns (noise before the ring comparisons).
     pub fn new(image: &GreyView<'_>, max_side: usize) -> Self {
         let mut scale = 1;
         while image.width().max(image.height()) / scale > max_side && scale < 4 {
             scale *= 2;
         }
         let (w, h) = (image.width() / scale, image.height() / scale);
-        let mut data = vec![0.0f32; w * h];
         if scale == 1 {
-            for (y, out) in data.chunks_exact_mut(w).enumerate() {
-                for (o, &v) in out.iter_mut().zip(image.row(y)) {
-                    *o = f32::from(v);
-                }
-            }
-            let data = smooth_121(&data, w, h);
+            let data = smooth_121(w, h, |y| image.row(y));
             return WorkingLevel {
                 width: w,
                 height: h,
@@ -81,8 +77,9 @@ impl WorkingLevel {
                 scale,
             };
         }
-        let norm = 1.0 / (scale * scale) as f32;
-        // Row sums in integers (exact), one pass over the source rows.
+        let mut data = vec![0u8; w * h];
+        let area = (scale * scale) as u32;
+        // Row sums in integers (exact), one pass over the source rows; rounded mean.
         let mut acc = vec![0u32; w];
         for (y, out) in data.chunks_exact_mut(w).enumerate() {
             acc.fill(0);
@@ -101,10 +98,11 @@ impl WorkingLevel {
                 }
             }
             for (o, &a) in out.iter_mut().zip(&acc) {
-                *o = a as f32 * norm;
+                // At most 255: the mean of `area` values of at most 255, rounded.
+                *o = ((a + area / 2) / area) as u8;
             }
         }
-        let data = smooth_121(&data, w, h);
+        let data = smooth_121(w, h, |y| data.get(y * w..(y + 1) * w).unwrap_or(&[]));
         WorkingLevel {
             width: w,
             height: h,
@@ -119,8 +117,7 @@ impl WorkingLevel {
         }
         self.data
             .get(y as usize * self.width + x as usize)
-            .copied()
-            .unwrap_or(0.0)
+            .map_or(0.0, |&v| f32::from(v))
     }
 
     fn bilinear(&self, x: f32, y: f32) -> f32 {
@@ -132,31 +129,40 @@ impl WorkingLevel {
     }
 }
 
-/// [1 2 1]/4 smoothing along rows, then columns; the outermost row and column keep the value of
-/// the pass that cannot reach them.
-fn smooth_121(src: &[f32], w: usize, h: usize) -> Vec<f32> {
-    let mut tmp = src.to_vec();
-    for (s, t) in src.chunks_exact(w).zip(tmp.chunks_exact_mut(w)) {
-        for (o, x) in t.iter_mut().skip(1).zip(s.windows(3)) {
-            if let &[a, b, c] = x {
-                *o = 0.25 * (a + 2.0 * b + c);
+/// [1 2 1]/4 smoothing along columns, then rows, rounded; the image is extended by repeating its
+/// outermost rows and columns. `row(y)` gives source row y (`w` bytes).
+///
+/// In 16-bit integers (a column sum is at most 4·255, a full sum at most 16·255), so that the
+/// loops vectorise eight pixels wide.
+fn smooth_121<'a>(w: usize, h: usize, row: impl Fn(usize) -> &'a [u8]) -> Vec<u8> {
+    let mut out = vec![0u8; w * h];
+    let mut col = vec![0u16; w];
+    for (y, o) in out.chunks_exact_mut(w).enumerate() {
+        let (a, b, c) = (row(y.saturating_sub(1)), row(y), row((y + 1).min(h - 1)));
+        for (((s, &a), &b), &c) in col.iter_mut().zip(a).zip(b).zip(c) {
+            *s = u16::from(a) + 2 * u16::from(b) + u16::from(c);
+        }
+        let (Some(&first), Some(&second)) = (col.first(), col.get(1)) else {
+            continue;
+        };
+        let (Some(&last), Some(&before)) = (col.last(), col.get(w.saturating_sub(2))) else {
+            continue;
+        };
+        // (l + 2c + r + 8) / 16 ≤ 255.
+        let mix = |l: u16, c: u16, r: u16| ((l + 2 * c + r + 8) >> 4) as u8;
+        let left = col.get(..w - 2).unwrap_or(&[]);
+        let mid = col.get(1..w - 1).unwrap_or(&[]);
+        let right = col.get(2..).unwrap_or(&[]);
+        if let Some(inner) = o.get_mut(1..w - 1) {
+            for (((o, &l), &c), &r) in inner.iter_mut().zip(left).zip(mid).zip(right) {
+                *o = mix(l, c, r);
             }
         }
-    }
-    let mut out = tmp.clone();
-    for y in 1..h.saturating_sub(1) {
-        let (Some(a), Some(b), Some(c)) = (
-            tmp.get((y - 1) * w..y * w),
-            tmp.get(y * w..(y + 1) * w),
-            tmp.get((y + 1) * w..(y + 2) * w),
-        ) else {
-            continue;
-        };
-        let Some(o) = out.get_mut(y * w..(y + 1) * w) else {
-            continue;
-        };
-        for (((o, &a), &b), &c) in o.iter_mut().zip(a).zip(b).zip(c) {
-            *o = 0.25 * (a + 2.0 * b + c);
+        if let Some(o0) = o.first_mut() {
+            *o0 = mix(first, first, second);
+        }
+        if let Some(on) = o.last_mut() {
+            *on = mix(before, last, last);
         }
     }
     out
@@ -174,86 +180,117 @@ pub(crate) struct Candidate {
     pub axes: [f32; 2],
 }
 
-/// ChESS response at every pixel at least `RING_RADIUS + 1` from the border (0 elsewhere):
-/// R = Σₙ |(Iₙ + Iₙ₊₈) − (Iₙ₊₄ + Iₙ₊₁₂)| − Σₙ |Iₙ − Iₙ₊₈| − 16·|ring mean − local mean|.
+/// Five times the ChESS response at every pixel at least `RING_RADIUS + 1` from the border (0
+/// elsewhere): 5·R with R = Σₙ |(Iₙ + Iₙ₊₈) − (Iₙ₊₄ + Iₙ₊₁₂)| − Σₙ |Iₙ − Iₙ₊₈| − 16·|ring mean − local
+/// mean|, exact in 16-bit integers (see [`response_block`]).
 ///
-/// Computed a row at a time on 16 shifted row slices of equal length, so that the inner loop has no
-/// bounds checks and vectorises.
-#[allow(clippy::indexing_slicing)] // every slice is cut to `n` and the loop runs over 0..n; the row offsets stay within RING_RADIUS + 1 of rows m..h − m
-fn chess_response(level: &WorkingLevel) -> Vec<f32> {
+/// Computed a row at a time on 21 shifted row slices (the ring and the 5-pixel centre), in blocks
+/// of `LANES` pixels that vectorise; the last block of a row overlaps the one before it.
+pub(crate) fn chess_response(level: &WorkingLevel) -> Vec<i16> {
     let (w, h) = (level.width, level.height);
-    let mut out = vec![0.0f32; w * h];
+    let mut out = vec![0i16; w * h];
     let m = (RING_RADIUS + 1) as usize;
     if w <= 2 * m || h <= 2 * m {
         return out;
     }
     let n = w - 2 * m;
     let d = &level.data;
-    for y in m..h - m {
-        let row = |dx: isize, dy: isize| -> &[f32] {
+    const CENTRE: [(isize, isize); 5] = [(0, 0), (-1, 0), (1, 0), (0, -1), (0, 1)];
+    for (y, out_row) in out.chunks_exact_mut(w).enumerate().take(h - m).skip(m) {
+        // Row slices starting at column m + dx of row y + dy, each `n` long: inside the image
+        // because |dx|, |dy| ≤ RING_RADIUS < m.
+        let slice = |(dx, dy): (isize, isize)| -> &[u8] {
             let start = ((y as isize + dy) * w as isize + m as isize + dx) as usize;
-            &d[start..start + n]
+            d.get(start..start + n).unwrap_or(&[])
         };
-        let s: [&[f32]; 16] = RING.map(|(dx, dy)| row(dx, dy));
-        let [
-            s0,
-            s1,
-            s2,
-            s3,
-            s4,
-            s5,
-            s6,
-            s7,
-            s8,
-            s9,
-            s10,
-            s11,
-            s12,
-            s13,
-            s14,
-            s15,
-        ] = s;
-        let (c, l, r, u, dn) = (row(0, 0), row(-1, 0), row(1, 0), row(0, -1), row(0, 1));
-        let o = &mut out[y * w + m..y * w + m + n];
-        for x in 0..n {
-            let (a0, a1, a2, a3) = (s0[x], s1[x], s2[x], s3[x]);
-            let (a4, a5, a6, a7) = (s4[x], s5[x], s6[x], s7[x]);
-            let (a8, a9, a10, a11) = (s8[x], s9[x], s10[x], s11[x]);
-            let (a12, a13, a14, a15) = (s12[x], s13[x], s14[x], s15[x]);
-            let (p0, p1, p2, p3) = (a0 + a8, a1 + a9, a2 + a10, a3 + a11);
-            let (p4, p5, p6, p7) = (a4 + a12, a5 + a13, a6 + a14, a7 + a15);
-            let sr = (p0 - p4).abs() + (p1 - p5).abs() + (p2 - p6).abs() + (p3 - p7).abs();
-            let dr = (a0 - a8).abs()
-                + (a1 - a9).abs()
-                + (a2 - a10).abs()
-                + (a3 - a11).abs()
-                + (a4 - a12).abs()
-                + (a5 - a13).abs()
-                + (a6 - a14).abs()
-                + (a7 - a15).abs();
-            let ring_sum = p0 + p1 + p2 + p3 + p4 + p5 + p6 + p7;
-            let local = c[x] + l[x] + r[x] + u[x] + dn[x];
-            // 16·|ring mean − local mean| = |ring sum − 16·local sum / 5|.
-            o[x] = sr - dr - (ring_sum - 3.2 * local).abs();
+        let mut rows: [&[u8]; 21] = [&[]; 21];
+        for (r, &off) in rows.iter_mut().zip(RING.iter().chain(&CENTRE)) {
+            *r = slice(off);
+        }
+        let Some(o) = out_row.get_mut(m..m + n) else {
+            continue;
+        };
+        if n >= LANES {
+            let mut x = 0;
+            while x < n {
+                let at = x.min(n - LANES);
+                if let (Some(block), Some(dst)) = (
+                    response_block::<LANES>(&rows, at),
+                    o.get_mut(at..at + LANES),
+                ) {
+                    dst.copy_from_slice(&block);
+                }
+                x += LANES;
+            }
+        } else {
+            for (x, v) in o.iter_mut().enumerate() {
+                if let Some([r]) = response_block::<1>(&rows, x) {
+                    *v = r;
+                }
+            }
         }
     }
     out
 }
 
+/// Pixels per block of [`response_block`]: sixteen 16-bit lanes, two SSE2 registers.
+const LANES: usize = 16;
+
+/// 5·R for the `L` pixels from column `x` of the row slices `s` (16 ring samples in order, then the
+/// centre, left, right, up and down neighbours), `None` if a slice is too short.
+///
+/// Exact in 16-bit integers: 5·R = 5·SR − 5·DR − |5·ring sum − 16·local sum| with SR and DR at most
+/// 2040, the ring sum at most 4080 and the local sum at most 1275, so every intermediate lies
+/// within ±30600. Wrapping operations say so and keep the loop vectorised in builds with overflow
+/// checks (the tests).
+#[inline(always)]
+#[allow(clippy::indexing_slicing)] // fixed-size arrays indexed by constants and by j < L
+fn response_block<const L: usize>(s: &[&[u8]; 21], x: usize) -> Option<[i16; L]> {
+    let mut a = [[0i16; L]; 21];
+    for (ak, sk) in a.iter_mut().zip(s) {
+        let chunk: &[u8; L] = sk.get(x..x + L)?.try_into().ok()?;
+        for (o, &v) in ak.iter_mut().zip(chunk) {
+            *o = i16::from(v);
+        }
+    }
+    let ad = |p: i16, q: i16| p.wrapping_sub(q).wrapping_abs();
+    let mut out = [0i16; L];
+    for j in 0..L {
+        let p: [i16; 8] = std::array::from_fn(|k| a[k][j].wrapping_add(a[k + 8][j]));
+        let mut sr = 0i16;
+        let mut dr = 0i16;
+        let mut ring_sum = 0i16;
+        for k in 0..4 {
+            sr = sr.wrapping_add(ad(p[k], p[k + 4]));
+        }
+        for k in 0..8 {
+            dr = dr.wrapping_add(ad(a[k][j], a[k + 8][j]));
+            ring_sum = ring_sum.wrapping_add(p[k]);
+        }
+        let local = a[16][j]
+            .wrapping_add(a[17][j])
+            .wrapping_add(a[18][j])
+            .wrapping_add(a[19][j])
+            .wrapping_add(a[20][j]);
+        let mr = ad(ring_sum.wrapping_mul(5), local.wrapping_mul(16));
+        out[j] = sr.wrapping_sub(dr).wrapping_mul(5).wrapping_sub(mr);
+    }
+    Some(out)
+}
+
 /// Candidates: local maxima of the ChESS response above the threshold implied by `min_contrast`,
 /// strongest first, with their edge directions. A candidate whose ring does not cross its mean
 /// exactly four times, in two nearly straight lines, is not an X-junction and is dropped.
-pub(crate) fn candidates(level: &WorkingLevel, min_contrast: f64) -> Vec<Candidate> {
-    let resp = chess_response(level);
+pub(crate) fn candidates(level: &WorkingLevel, resp: &[i16], min_contrast: f64) -> Vec<Candidate> {
     let (w, h) = (level.width as isize, level.height as isize);
     // An ideal X-junction of contrast C gives R = 8C; blur and the ring's discretisation take up
-    // to half of that.
-    let threshold = (4.0 * min_contrast) as f32;
-    let at = |x: isize, y: isize| -> f32 {
+    // to half of that. `resp` holds 5·R.
+    let threshold = (5.0 * 4.0 * min_contrast).min(f64::from(i16::MAX)) as i16;
+    let at = |x: isize, y: isize| -> i16 {
         if x < 0 || y < 0 || x >= w || y >= h {
-            return 0.0;
+            return 0;
         }
-        resp.get((y * w + x) as usize).copied().unwrap_or(0.0)
+        resp.get((y * w + x) as usize).copied().unwrap_or(0)
     };
     let mut peaks = Vec::new();
     let m = NMS_RADIUS as usize;
@@ -288,9 +325,10 @@ pub(crate) fn candidates(level: &WorkingLevel, min_contrast: f64) -> Vec<Candida
                 // Parabolic subpixel peak per axis.
                 let (l, rr) = (at(x - 1, y), at(x + 1, y));
                 let (u, d) = (at(x, y - 1), at(x, y + 1));
-                let ox = parabola_offset(l, r, rr);
-                let oy = parabola_offset(u, r, d);
-                peaks.push((x as f32 + ox, y as f32 + oy, r));
+                let f = |v: i16| f32::from(v) / 5.0;
+                let ox = parabola_offset(f(l), f(r), f(rr));
+                let oy = parabola_offset(f(u), f(r), f(d));
+                peaks.push((x as f32 + ox, y as f32 + oy, f(r)));
             }
         }
     }
