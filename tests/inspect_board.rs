@@ -114,7 +114,8 @@ fn median_label_distance(json: &serde_json::Value, r: &Reference, board: &Board)
     best
 }
 
-fn check_image(name: &str, camera: &Path, board_path: &Path, board: &Board) {
+/// Checks one image; returns the number of corners found (0 where OpenCV found no board).
+fn check_image(name: &str, camera: &Path, board_path: &Path, board: &Board) -> usize {
     let image = data().join(name);
     let (ok, json, stderr) = inspect(&image, camera, board_path);
     assert!(ok, "{name}: inspect failed: {stderr}");
@@ -124,7 +125,7 @@ fn check_image(name: &str, camera: &Path, board_path: &Path, board: &Board) {
             !json["found"].as_bool().unwrap(),
             "{name}: found a board where there is none"
         );
-        return;
+        return 0;
     }
     assert!(
         json["found"].as_bool().unwrap(),
@@ -155,6 +156,7 @@ fn check_image(name: &str, camera: &Path, board_path: &Path, board: &Board) {
     );
     let pose = json["camera_from_board"].as_array().unwrap();
     assert_eq!(pose.len(), 4);
+    n
 }
 
 #[test]
@@ -168,12 +170,11 @@ fn opencv_samples_found_and_fit_no_worse_than_opencv() {
     let board = Board::from_file(&board_path).unwrap();
     let camera = data().join("opencv/left_intrinsics.yml");
     for k in [1, 2, 3, 4, 5, 6, 7, 8, 9, 11, 12, 13, 14] {
-        check_image(
-            &format!("opencv/left{k:02}.jpg"),
-            &camera,
-            &board_path,
-            &board,
-        );
+        let name = format!("opencv/left{k:02}.jpg");
+        let n = check_image(&name, &camera, &board_path, &board);
+        // OpenCV finds all 54 on every one of these; so must we (left06/08/11/12 lost the corner
+        // whose window holds the unequally lit outer square, before the refinement's second look).
+        assert_eq!(n, board.corner_count(), "{name}: {n} of 54 corners");
     }
     check_image("opencv/board.jpg", &camera, &board_path, &board);
 }

@@ -25,6 +25,22 @@ const MAX_SHIFT_FRAC_OF_STEP: f64 = 0.25;
 /// photographs clean windows score 0.002–0.015 (median) and up to 3× their image's median.
 const ASYMMETRY_LIMIT_OVER_MEDIAN: f64 = 6.0;
 const MIN_ASYMMETRY_LIMIT: f64 = 0.02;
+/// Second look at a window over the asymmetry limit (see `refine_grid`): only a window at most
+/// this many times over it (unequal lighting of opposite squares; fingers and the image border
+/// score 3-30 times the limit on the renders), only windows of at least this half-size (smaller
+/// ones are mostly the edge bands that [`sector_compensated_asymmetry`] leaves out), and the
+/// compensated defect must be under this fraction of the limit and this many times the grid's
+/// median (plain) defect: the four corners it recovers on the OpenCV samples score 0.12-0.37 of
+/// the limit and 0.8-2.2 times their image's median, a biased corner under a rendered hand 0.31
+/// of the limit but 6.2 times the median, one cut by the image border 0.54 and 6.8 times.
+const SECOND_LOOK_MAX_OVER_LIMIT: f64 = 2.0;
+const SECOND_LOOK_MIN_HALF_PX: isize = 4;
+const COMPENSATED_LIMIT_FRAC: f64 = 0.5;
+const COMPENSATED_LIMIT_OVER_MEDIAN: f64 = 3.0;
+/// Farthest the half-size window's corner may lie from the full window's on a second look,
+/// pixels: 0.04-0.15 px on the four recovered OpenCV corners, 0.22-0.41 px on rendered corners
+/// under a hand that pass the compensated test and lie 0.3-0.4 px from their truth.
+const SECOND_LOOK_MAX_MOVE_PX: f64 = 0.18;
 
 /// The full-resolution image, sampled in place (no copy: only a few hundred windows are read).
 #[derive(Debug)]
@@ -108,6 +124,8 @@ pub(crate) fn refine_grid(img: &FloatImage<'_>, grid: &Grid) -> Option<Vec<Refin
         step: f64,
         hw: isize,
         fit: Option<(Vector2<f64>, f64, f64)>,
+        /// Directions of the corner's two edge lines (towards its grid neighbours).
+        axes: Option<(Vector2<f64>, Vector2<f64>)>,
     }
     let mut first: Vec<(usize, First)> = Vec::with_capacity(grid.corners.len());
     for (k, c) in grid.corners.iter().enumerate() {
@@ -137,12 +155,24 @@ pub(crate) fn refine_grid(img: &FloatImage<'_>, grid: &Grid) -> Option<Vec<Refin
                 size = size.min(area / u.norm().max(v.norm()).max(1e-9));
             }
         }
+        // The edge lines through the corner run to its neighbours along i and along j (straight
+        // under perspective; lens curvature bends them by a fraction of a pixel over a window).
+        let line = |a: (i32, i32), b: (i32, i32)| nb(a.0, a.1).or_else(|| nb(b.0, b.1));
+        let axes = line((1, 0), (-1, 0)).zip(line((0, 1), (0, -1)));
         let hw = (WINDOW_FRAC_OF_STEP * size)
             .clamp(MIN_WINDOW_HALF_PX, MAX_WINDOW_HALF_PX)
             .round() as isize;
         let fit = corner_subpix(img, Vector2::new(c.x, c.y), hw)
             .map(|(p, sigma)| (p, sigma, asymmetry(img, p, hw)));
-        first.push((k, First { step, hw, fit }));
+        first.push((
+            k,
+            First {
+                step,
+                hw,
+                fit,
+                axes,
+            },
+        ));
     }
     // Blur, noise and lens curvature make every window of an image somewhat asymmetric; a window
     // with something else in it stands out against the grid's typical value.
@@ -163,7 +193,34 @@ pub(crate) fn refine_grid(img: &FloatImage<'_>, grid: &Grid) -> Option<Vec<Refin
         // than the X-junction (a finger, a shadow, the image border): shrink it until the
         // junction alone fills it, or drop the corner (a biased corner is worse than a missing
         // one).
-        let mut accepted = f.fit.filter(|x| x.2 <= max_asym).map(|x| (x.0, x.1));
+        //
+        // Light falling off across the board makes opposite squares unequally bright, which
+        // breaks point symmetry without biasing the corner (every edge still runs through it);
+        // at the board's border, where an outer square meets a margin lit differently, this
+        // alone can exceed the limit (left06/08/11/12 of the OpenCV samples: 1.1-1.4 times
+        // it). A full window that is only mildly over the limit and lies inside the image gets
+        // a second look with the sector brightness taken out ([`sector_compensated_asymmetry`]),
+        // which must then be well under the limit and near the grid's typical window (an edge
+        // that does not run through the corner, a finger or the board's edge, stays in that
+        // measure), and the half-size window must find the same corner.
+        let second_look = |p: Vector2<f64>, plain: f64| {
+            plain <= SECOND_LOOK_MAX_OVER_LIMIT * max_asym
+                && f.hw >= SECOND_LOOK_MIN_HALF_PX
+                && img.contains(p.x, p.y, (f.hw + 2) as f64)
+                && f.axes.is_some_and(|(u, v)| {
+                    sector_compensated_asymmetry(img, p, f.hw, u, v)
+                        <= (COMPENSATED_LIMIT_FRAC * max_asym)
+                            .min(COMPENSATED_LIMIT_OVER_MEDIAN * median)
+                })
+                // Structure at the window's rim pulls the full window's corner; the half window
+                // sees less of it. Unequal lighting moves neither.
+                && corner_subpix(img, start, f.hw / 2)
+                    .is_some_and(|(q, _)| (q - p).norm() <= SECOND_LOOK_MAX_MOVE_PX)
+        };
+        let mut accepted = f
+            .fit
+            .filter(|x| x.2 <= max_asym || second_look(x.0, x.2))
+            .map(|x| (x.0, x.1));
         let mut hw = f.hw;
         while accepted.is_none() && f.fit.is_some() {
             let smaller = (hw / 2).max(MIN_WINDOW_HALF_PX as isize);
@@ -274,6 +331,81 @@ pub(crate) fn asymmetry(img: &FloatImage<'_>, q: Vector2<f64>, hw: isize) -> f64
     }
     let var = (s2 / sw - (s1 / sw).powi(2)).max(1e-9);
     (sd / sw / (2.0 * var)).min(1.0)
+}
+
+/// Half-width of the band along each edge line left out of [`sector_compensated_asymmetry`],
+/// pixels: blur mixes the two sectors there, so that their brightness model does not hold.
+const EDGE_BAND_HALF_PX: f64 = 1.5;
+
+/// [`asymmetry`] after taking out what unequal brightness of opposite squares explains: with edge
+/// lines along `u` and `v` through `q`, the point-reflection difference I(q + d) − I(q − d) of an
+/// X-junction is a constant ±δ per pair of opposite sectors (+ in one sector, − in the other);
+/// the two δ are fitted by weighted least squares and only the residual counts, over twice the
+/// window's weighted variance as in [`asymmetry`]. Pixels within `EDGE_BAND_HALF_PX` of either
+/// line are left out of the fit and the residual.
+///
+/// A finger, a shadow edge, the board's outer edge or the image border adds an edge that does not
+/// run through `q`: the difference then changes within a sector and stays in the residual.
+#[allow(clippy::indexing_slicing)] // window offsets stay within 1..side − 1 of the patch
+fn sector_compensated_asymmetry(
+    img: &FloatImage<'_>,
+    q: Vector2<f64>,
+    hw: isize,
+    u: Vector2<f64>,
+    v: Vector2<f64>,
+) -> f64 {
+    let (nu, nv) = (u.norm(), v.norm());
+    if nu < 1e-9 || nv < 1e-9 {
+        return 1.0;
+    }
+    let (u, v) = (u / nu, v / nv);
+    let side = (2 * hw + 3) as usize;
+    let mut patch = vec![0.0f32; side * side];
+    sample_patch(img, q, hw, &mut patch);
+    let g = gaussian_1d(hw);
+    let c = hw + 1;
+    let (mut sw, mut s1, mut s2) = (0.0, 0.0, 0.0);
+    // Per sector pair: Σw, Σw·σ·D, Σw·D² (σ = ±1 by sector within the pair).
+    let mut pair = [[0.0f64; 3]; 2];
+    for dy in -hw..=hw {
+        for dx in -hw..=hw {
+            let w = g[(dx + hw) as usize] * g[(dy + hw) as usize];
+            let p = f64::from(patch[(c + dy) as usize * side + (c + dx) as usize]);
+            sw += w;
+            s1 += w * p;
+            s2 += w * p * p;
+            let (fx, fy) = (dx as f64, dy as f64);
+            // Signed distances to the two lines.
+            let (du, dv) = (u.x * fy - u.y * fx, v.x * fy - v.y * fx);
+            if du.abs() < EDGE_BAND_HALF_PX || dv.abs() < EDGE_BAND_HALF_PX {
+                continue;
+            }
+            let m = f64::from(patch[(c - dy) as usize * side + (c - dx) as usize]);
+            let d = p - m;
+            let (k, sign) = if (du > 0.0) == (dv > 0.0) {
+                (0, du.signum())
+            } else {
+                (1, du.signum())
+            };
+            let acc = &mut pair[k];
+            acc[0] += w;
+            acc[1] += w * sign * d;
+            acc[2] += w * d * d;
+        }
+    }
+    let var = (s2 / sw - (s1 / sw).powi(2)).max(1e-9);
+    // Residual of the fit σ·δ per pair: Σw·D² − (Σw·σ·D)² / Σw.
+    let (mut resid, mut used) = (0.0, 0.0);
+    for [w, sd, dd] in pair {
+        if w > 0.0 {
+            resid += (dd - sd * sd / w).max(0.0);
+            used += w;
+        }
+    }
+    if used <= 0.0 {
+        return 1.0;
+    }
+    (resid / used / (2.0 * var)).min(1.0)
 }
 
 /// Iterated gradient-orthogonality refinement from `start` with a (2·hw + 1)² window, Gaussian
