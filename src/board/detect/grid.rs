@@ -2,7 +2,7 @@
 //! from its assigned neighbours.
 
 use super::response::{Candidate, angle_diff_mod_pi};
-use std::collections::{HashMap, VecDeque};
+use std::collections::{BTreeMap, VecDeque};
 
 /// Shortest and longest distance between neighbouring corners, working-level pixels.
 const MIN_STEP_PX: f32 = 5.0;
@@ -57,12 +57,12 @@ impl Grid {
 }
 
 struct Index {
-    buckets: HashMap<(i32, i32), Vec<usize>>,
+    buckets: BTreeMap<(i32, i32), Vec<usize>>,
 }
 
 impl Index {
     fn new(c: &[Candidate]) -> Self {
-        let mut buckets: HashMap<(i32, i32), Vec<usize>> = HashMap::new();
+        let mut buckets: BTreeMap<(i32, i32), Vec<usize>> = BTreeMap::new();
         for (k, p) in c.iter().enumerate() {
             buckets.entry(bucket(p.x, p.y)).or_default().push(k);
         }
@@ -219,13 +219,13 @@ fn seed_quad(c: &[Candidate], index: &Index, seed: usize) -> Option<[usize; 4]> 
 
 /// Grows one grid from a seed quad; returns (cell, candidate) pairs.
 fn grow(c: &[Candidate], index: &Index, quad: [usize; 4]) -> Vec<((i32, i32), usize)> {
-    let mut cell_of: HashMap<(i32, i32), usize> = HashMap::new();
-    let mut used: HashMap<usize, (i32, i32)> = HashMap::new();
+    let mut cell_of: BTreeMap<(i32, i32), usize> = BTreeMap::new();
+    let mut used: BTreeMap<usize, (i32, i32)> = BTreeMap::new();
     for (k, cell) in quad.iter().zip([(0, 0), (1, 0), (0, 1), (1, 1)]) {
         cell_of.insert(cell, *k);
         used.insert(*k, cell);
     }
-    let pos = |cell_of: &HashMap<(i32, i32), usize>, i: i32, j: i32| -> Option<(f32, f32)> {
+    let pos = |cell_of: &BTreeMap<(i32, i32), usize>, i: i32, j: i32| -> Option<(f32, f32)> {
         cell_of
             .get(&(i, j))
             .and_then(|&k| c.get(k))

@@ -4,7 +4,7 @@ use super::refine::{FloatImage, RefinedCorner};
 use super::{DetectedCorner, Detection, DetectorConfig};
 use crate::board::Board;
 use nalgebra::Vector2;
-use std::collections::HashMap;
+use std::collections::BTreeMap;
 
 /// Largest second difference along a row or column, as a fraction of the step: distortion bends
 /// rows smoothly (well under 0.1 even for fisheye lenses at the working scale); a misassigned
@@ -46,7 +46,7 @@ pub(crate) fn validate_and_label(
     config: &DetectorConfig,
 ) -> Result<Detection, String> {
     let total = corners.len();
-    let mut at: HashMap<Cell, RefinedCorner> = corners.iter().map(|c| ((c.i, c.j), *c)).collect();
+    let mut at: BTreeMap<Cell, RefinedCorner> = corners.iter().map(|c| ((c.i, c.j), *c)).collect();
     drop_outliers(&mut at);
     if (at.len() as f64) < (1.0 - MAX_DROPPED_FRAC) * total as f64 || at.len() < config.min_corners
     {
@@ -166,7 +166,7 @@ fn place(p: Placement, i: i32, j: i32, w: i32, h: i32) -> (i32, i32) {
 
 /// Removes, one at a time, the corner with the worst second difference along its row or column
 /// until every one is within `MAX_SECOND_DIFFERENCE_FRAC`.
-fn drop_outliers(at: &mut HashMap<Cell, RefinedCorner>) {
+fn drop_outliers(at: &mut BTreeMap<Cell, RefinedCorner>) {
     loop {
         let mut worst: Option<(Cell, f64)> = None;
         for (&(i, j), c) in at.iter() {
@@ -192,7 +192,7 @@ fn drop_outliers(at: &mut HashMap<Cell, RefinedCorner>) {
     }
 }
 
-fn check_separation(at: &HashMap<Cell, RefinedCorner>) -> Result<(), String> {
+fn check_separation(at: &BTreeMap<Cell, RefinedCorner>) -> Result<(), String> {
     let v: Vec<&RefinedCorner> = at.values().collect();
     for (k, a) in v.iter().enumerate() {
         for b in v.iter().skip(k + 1) {
@@ -210,8 +210,8 @@ fn check_separation(at: &HashMap<Cell, RefinedCorner>) -> Result<(), String> {
 
 /// Mean intensity at the centre of every square whose four corners were found, keyed by its
 /// minimum corner.
-fn square_colours(img: &FloatImage<'_>, at: &HashMap<Cell, RefinedCorner>) -> HashMap<Cell, f64> {
-    let mut out = HashMap::new();
+fn square_colours(img: &FloatImage<'_>, at: &BTreeMap<Cell, RefinedCorner>) -> BTreeMap<Cell, f64> {
+    let mut out = BTreeMap::new();
     for (&(i, j), c) in at {
         let (Some(a), Some(b), Some(d)) = (
             at.get(&(i + 1, j)),
@@ -229,7 +229,7 @@ fn square_colours(img: &FloatImage<'_>, at: &HashMap<Cell, RefinedCorner>) -> Ha
 
 /// Whether the squares with i + j even are the dark ones, and the median contrast; refuses when
 /// adjacent squares do not alternate clearly.
-fn colour_parity(colours: &HashMap<Cell, f64>, min_contrast: f64) -> Result<(bool, f64), String> {
+fn colour_parity(colours: &BTreeMap<Cell, f64>, min_contrast: f64) -> Result<(bool, f64), String> {
     let mut even_darker = 0usize;
     let mut diffs = Vec::new();
     for (&(i, j), &v) in colours {
@@ -275,8 +275,8 @@ struct Evidence {
 
 fn edge_evidence(
     img: &FloatImage<'_>,
-    at: &HashMap<Cell, RefinedCorner>,
-    colours: &HashMap<Cell, f64>,
+    at: &BTreeMap<Cell, RefinedCorner>,
+    colours: &BTreeMap<Cell, f64>,
     dark_even: bool,
     board: &Board,
     w: i32,
@@ -415,7 +415,7 @@ fn placement_consistent(
 /// the board's 180° symmetry count as one; the convention of the module docs picks between them.
 fn choose(
     consistent: &[Placement],
-    at: &HashMap<Cell, RefinedCorner>,
+    at: &BTreeMap<Cell, RefinedCorner>,
     w: i32,
     h: i32,
     nc: i32,

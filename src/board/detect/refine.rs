@@ -5,7 +5,7 @@
 use super::GreyView;
 use super::grid::Grid;
 use nalgebra::{Matrix2, Vector2};
-use std::collections::HashMap;
+use std::collections::BTreeMap;
 
 /// Refinement window half-size as a fraction of the local square size (stays inside the four squares
 /// around the corner), and its bounds in pixels.
@@ -114,7 +114,7 @@ pub(crate) struct RefinedCorner {
 /// Refines every corner of `grid` (full-resolution positions); drops corners that do not converge
 /// and corners whose refinement window holds more than the X-junction (see [`asymmetry`]).
 pub(crate) fn refine_grid(img: &FloatImage<'_>, grid: &Grid) -> Option<Vec<RefinedCorner>> {
-    let at: HashMap<(i32, i32), (f64, f64)> = grid
+    let at: BTreeMap<(i32, i32), (f64, f64)> = grid
         .corners
         .iter()
         .map(|c| ((c.i, c.j), (c.x, c.y)))
