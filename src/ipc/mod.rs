@@ -33,13 +33,15 @@
 //! # Lifecycle
 //!
 //! [`Ipc::open`] removes the stale resources of dead processes of the same instance (a process
-//! killed with SIGKILL leaves its shared memory behind), installs the SIGTERM/SIGINT handling, and
+//! killed with SIGKILL leaves its shared memory behind; one killed while it created a service leaves
+//! that service "being created", which is removed once older than [`STALE_CREATION_AGE`]), installs the SIGTERM/SIGINT handling, and
 //! creates the node. A termination request ends [`Waiter::run`] and sets the [`StopFlag`] that the
 //! process main loop checks.
 
 mod bench;
 mod channel;
 mod payload;
+mod stale;
 mod wait;
 
 pub use bench::{HopBenchmark, HopStats, bench_hop};
@@ -328,12 +330,21 @@ impl IpcConfig {
         // Dead-node cleanup is done explicitly in `Ipc::open` (and reported). iceoryx2's automatic
         // variants fall back to the global config — found by a working-directory lookup — for a
         // dead node whose details are unreadable, which this module never allows.
+        config.global.creation_timeout = CREATION_TIMEOUT;
         config.global.node.cleanup_dead_nodes_on_creation = false;
         config.global.node.cleanup_dead_nodes_on_destruction = false;
         config.global.service.cleanup_dead_nodes_on_open = false;
         Ok(config)
     }
 }
+
+/// How long an open waits for another process to finish creating a service (iceoryx2's
+/// `creation_timeout`, set explicitly so the stale-creation threshold below follows it).
+pub const CREATION_TIMEOUT: Duration = Duration::from_secs(1);
+
+/// Age after which [`Ipc::open`] removes a service still "being created" as abandoned by a killed
+/// process: several [`CREATION_TIMEOUT`]s, so a live creator is never disturbed.
+pub const STALE_CREATION_AGE: Duration = stale::STALE_CREATION_AGE;
 
 /// Stop request shared between the signal handling, the control event and the process main loop.
 /// Sticky: once set it stays set (iceoryx2 reports a signal only once).
@@ -359,6 +370,12 @@ pub struct CleanupReport {
     pub removed: u64,
     /// Dead nodes that could not be removed (permissions, unreadable details); their resources stay.
     pub failed: u64,
+    /// Services a killed process left half-created (static config still "being created" for longer
+    /// than [`STALE_CREATION_AGE`]) that were removed.
+    pub half_created_removed: u64,
+    /// Services still being created but not yet old enough to count as abandoned: left alone, since
+    /// a live process may be creating them. A caller that needs them gone retries later.
+    pub half_created_pending: u64,
 }
 
 /// One process's connection to an IPC instance. Not `Send`: iceoryx2's single-threaded port
@@ -384,7 +401,17 @@ impl Ipc {
             path: config.root_dir.clone(),
             detail: e.to_string(),
         })?;
-        let cleanup = remove_dead_nodes(&ice);
+        let mut cleanup = remove_dead_nodes(&ice);
+        // After the dead-node cleanup (which drops the dead creator's service tag): what iceoryx2
+        // cannot remove itself, a static config left "being created" by a killed process.
+        let half = stale::remove_half_created_services(
+            &config.root_dir,
+            &ice,
+            std::time::SystemTime::now(),
+        );
+        cleanup.half_created_removed = half.removed;
+        cleanup.half_created_pending = half.pending;
+        cleanup.failed += half.failed;
         let name = NodeName::new(role.as_str()).map_err(|e| IpcError::Node {
             role: role.as_str(),
             detail: format!("{e:?}"),
@@ -415,6 +442,7 @@ impl Ipc {
             instance = %config.instance,
             role = role.as_str(),
             removed_dead_nodes = cleanup.removed,
+            removed_half_created = cleanup.half_created_removed,
             "ipc open"
         );
         Ok(ipc)

@@ -1,0 +1,169 @@
+//! Removal of services a killed process left half-created.
+//!
+//! iceoryx2 0.10 creates a service's static config `<root>/services/<prefix><hash>.service` with
+//! mode 0600 ("being created"), writes and fsyncs it, and only then sets it to 0400. A process
+//! SIGKILLed in that window leaves a 0600 file behind: every later open or create of that service
+//! then waits `creation_timeout` and fails with `HangsInCreation`, and iceoryx2's dead-node cleanup
+//! does not remove it (it reads the file as "service does not exist", drops the dead node's service
+//! tag and leaves the file; the removal function is `pub(crate)`, eclipse-iceoryx/iceoryx2#1584).
+//! The dynamic config and the data segments are created only after the file is set to 0400, so a
+//! 0600 static config is the whole of what such a kill leaves for that service (a kill after the
+//! mode change leaves a complete service whose dead-node cleanup iceoryx2 does itself).
+
+use iceoryx2::config::Config;
+use std::os::unix::fs::PermissionsExt;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, SystemTime};
+
+/// How many times iceoryx2's `creation_timeout` a static config must have been "being created"
+/// before it counts as abandoned. A live creator needs one write and one fsync; five timeouts is
+/// far beyond what any open waits for it, so a live creation is never disturbed.
+const STALE_CREATION_TIMEOUTS: u32 = 5;
+
+/// Age after which a static config still "being created" counts as abandoned by a killed process.
+pub(crate) const STALE_CREATION_AGE: Duration =
+    Duration::from_secs(super::CREATION_TIMEOUT.as_secs() * STALE_CREATION_TIMEOUTS as u64);
+
+/// Mode iceoryx2 gives a static storage file while it is being created (owner read-write).
+const IN_CREATION_MODE: u32 = 0o600;
+
+/// Length of a service hash in a file name (iceoryx2 0.10: SHA-1, 40 hex digits).
+const SERVICE_HASH_LEN: usize = 40;
+
+/// What the scan found.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub(crate) struct HalfCreated {
+    /// Abandoned half-created static configs removed.
+    pub removed: u64,
+    /// Static configs still being created but younger than the threshold (left alone).
+    pub pending: u64,
+    /// Abandoned ones that could not be removed.
+    pub failed: u64,
+}
+
+/// Removes this instance's abandoned half-created static service configs under `root_dir`.
+///
+/// Only files named `<prefix><service hash>.service` whose remainder after the prefix is exactly
+/// one service hash count: another instance sharing the root has a different prefix, and when one
+/// prefix extends another (`planecal_a_` and `planecal_a_b_`) the longer one leaves more than a
+/// hash after the shorter.
+pub(crate) fn remove_half_created_services(
+    root_dir: &Path,
+    config: &Config,
+    now: SystemTime,
+) -> HalfCreated {
+    let mut found = HalfCreated::default();
+    let dir = services_dir(root_dir, config);
+    let entries = match std::fs::read_dir(&dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return found,
+        Err(e) => {
+            tracing::warn!(dir = %dir.display(), error = %e, "could not scan for half-created services");
+            return found;
+        }
+    };
+    let prefix = config.global.prefix.to_string();
+    let suffix = config
+        .global
+        .service
+        .static_config_storage_suffix
+        .to_string();
+    // Never below what this config's opens wait for a creator.
+    let threshold =
+        STALE_CREATION_AGE.max(config.global.creation_timeout * STALE_CREATION_TIMEOUTS);
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let Some(name) = name.to_str() else { continue };
+        if !is_own_static_config(name, &prefix, &suffix) {
+            continue;
+        }
+        let path = entry.path();
+        // symlink_metadata: never follow a link out of the root.
+        let Ok(meta) = std::fs::symlink_metadata(&path) else {
+            continue;
+        };
+        if !meta.file_type().is_file() || meta.permissions().mode() & 0o777 != IN_CREATION_MODE {
+            continue;
+        }
+        // A modification time in the future (clock stepped back) counts as young.
+        let age = meta
+            .modified()
+            .ok()
+            .and_then(|m| now.duration_since(m).ok())
+            .unwrap_or(Duration::ZERO);
+        if age <= threshold {
+            tracing::info!(file = %path.display(), age_s = age.as_secs_f64(), "service being created; left alone");
+            found.pending += 1;
+            continue;
+        }
+        match std::fs::remove_file(&path) {
+            Ok(()) => {
+                tracing::warn!(
+                    file = %path.display(),
+                    age_s = age.as_secs_f64(),
+                    "removed a service static config a killed process left half-created"
+                );
+                found.removed += 1;
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => {
+                tracing::warn!(file = %path.display(), error = %e, "could not remove a half-created service");
+                found.failed += 1;
+            }
+        }
+    }
+    found
+}
+
+/// `<root>/<service directory>`, the directory of the static service configs.
+fn services_dir(root_dir: &Path, config: &Config) -> PathBuf {
+    root_dir.join(config.global.service.directory.to_string())
+}
+
+/// Whether `name` is `<prefix><one service hash><suffix>`.
+fn is_own_static_config(name: &str, prefix: &str, suffix: &str) -> bool {
+    name.strip_prefix(prefix)
+        .and_then(|rest| rest.strip_suffix(suffix))
+        .is_some_and(|hash| {
+            hash.len() == SERVICE_HASH_LEN
+                && hash
+                    .bytes()
+                    .all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
+        })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_this_instances_hash_names_match() {
+        let h = "a".repeat(SERVICE_HASH_LEN);
+        assert!(is_own_static_config(
+            &format!("planecal_a_{h}.service"),
+            "planecal_a_",
+            ".service"
+        ));
+        // Another instance whose prefix extends this one's.
+        assert!(!is_own_static_config(
+            &format!("planecal_a_b_{h}.service"),
+            "planecal_a_",
+            ".service"
+        ));
+        assert!(!is_own_static_config(
+            &format!("planecal_b_{h}.service"),
+            "planecal_a_",
+            ".service"
+        ));
+        assert!(!is_own_static_config(
+            &format!("planecal_a_{h}.dynamic"),
+            "planecal_a_",
+            ".service"
+        ));
+        assert!(!is_own_static_config(
+            &format!("planecal_a_{}.service", "a".repeat(SERVICE_HASH_LEN - 1)),
+            "planecal_a_",
+            ".service"
+        ));
+    }
+}

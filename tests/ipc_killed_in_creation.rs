@@ -1,0 +1,412 @@
+//! A process SIGKILLed while it creates the instance's iceoryx2 services must not block every
+//! later start (issue 6).
+//!
+//! iceoryx2 0.10 writes a service's static config `<root>/services/<prefix><hash>.service` with
+//! mode 0600, fsyncs it and then sets it to 0400; a kill in between leaves a 0600 file and nothing
+//! else of that service (its dynamic config is created after the mode change), and every later
+//! open fails with `HangsInCreation`. The window is one write and one fsync, far too narrow to
+//! hit by a timed kill on an idle disk, so the main test reproduces the exact on-disk state: it
+//! takes the real static configs a real child created (names and bytes), and puts each back the
+//! way a kill leaves it — mode 0600, empty (killed in the fsync of the create) or complete (killed
+//! before the mode change), old. A second test kills a child at varied moments of its creation
+//! and checks the next start works either way (it reports how often the window was hit).
+
+// Test code: failing loudly is the point (clippy.toml allows this only inside #[test] fns).
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::indexing_slicing
+)]
+
+use planecal::ipc::{
+    CameraFrameHeader, Delivery, Ipc, IpcConfig, IpcError, Role, STALE_CREATION_AGE,
+};
+use std::io::Write;
+use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::time::{Duration, Instant, SystemTime};
+
+const CHILD_ROLE_ENV: &str = "PLANECAL_IPC_CHILD";
+const INSTANCE_ENV: &str = "PLANECAL_IPC_INSTANCE";
+const ROOT_ENV: &str = "PLANECAL_IPC_ROOT";
+const OUT_ENV: &str = "PLANECAL_IPC_OUT";
+
+/// Upper bound for anything a child waits for; only reached when something is broken.
+const CHILD_DEADLINE: Duration = Duration::from_secs(30);
+
+/// Kills and reaps the child when the test ends, however it ends.
+struct ChildGuard(Child);
+
+impl Drop for ChildGuard {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+impl ChildGuard {
+    fn kill9(&mut self) {
+        let pid = i32::try_from(self.0.id()).unwrap();
+        // SAFETY: signalling our own child, which is not reaped yet (its pid cannot be reused).
+        assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
+        let start = Instant::now();
+        while self.0.try_wait().unwrap().is_none() {
+            assert!(start.elapsed() < CHILD_DEADLINE, "child survived SIGKILL");
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+}
+
+struct Fixture {
+    instance: String,
+    root: tempfile::TempDir,
+}
+
+impl Drop for Fixture {
+    fn drop(&mut self) {
+        let prefix = format!("planecal_{}_", self.instance);
+        if let Ok(dir) = std::fs::read_dir("/dev/shm") {
+            for e in dir.flatten() {
+                if e.file_name().to_string_lossy().starts_with(&prefix) {
+                    let _ = std::fs::remove_file(e.path());
+                }
+            }
+        }
+    }
+}
+
+impl Fixture {
+    fn new(tag: &str) -> Self {
+        Self {
+            instance: format!("k{}{}", std::process::id(), tag),
+            root: tempfile::tempdir().unwrap(),
+        }
+    }
+
+    fn config(&self) -> IpcConfig {
+        IpcConfig::new(&self.instance)
+            .with_root(self.root.path())
+            .with_delivery(Delivery::Live)
+    }
+
+    fn out(&self) -> PathBuf {
+        self.root.path().join("child.out")
+    }
+
+    fn services_dir(&self) -> PathBuf {
+        self.root.path().join("services")
+    }
+
+    fn spawn(&self, role: &str) -> ChildGuard {
+        let _ = std::fs::remove_file(self.out());
+        let child = Command::new(std::env::current_exe().unwrap())
+            .args(["--exact", "child_entry", "--nocapture", "--test-threads=1"])
+            .env(CHILD_ROLE_ENV, role)
+            .env(INSTANCE_ENV, &self.instance)
+            .env(ROOT_ENV, self.root.path())
+            .env(OUT_ENV, self.out())
+            .spawn()
+            .unwrap();
+        ChildGuard(child)
+    }
+
+    fn wait_ready(&self, child: &mut ChildGuard) {
+        let start = Instant::now();
+        while std::fs::read_to_string(self.out())
+            .unwrap_or_default()
+            .trim()
+            != "ready"
+        {
+            assert!(child.0.try_wait().unwrap().is_none(), "child died early");
+            assert!(start.elapsed() < CHILD_DEADLINE, "child never got ready");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+
+    /// The static service configs of this instance: (file name, bytes, mode).
+    fn static_configs(&self) -> Vec<(String, Vec<u8>, u32)> {
+        let prefix = format!("planecal_{}_", self.instance);
+        let Ok(dir) = std::fs::read_dir(self.services_dir()) else {
+            return vec![];
+        };
+        let mut v: Vec<_> = dir
+            .flatten()
+            .filter_map(|e| {
+                let name = e.file_name().to_string_lossy().into_owned();
+                (name.starts_with(&prefix) && name.ends_with(".service")).then(|| {
+                    let mode = e.metadata().unwrap().permissions().mode() & 0o777;
+                    (name, std::fs::read(e.path()).unwrap(), mode)
+                })
+            })
+            .collect();
+        v.sort();
+        v
+    }
+
+    /// Puts a static config back the way a kill during its creation leaves it: mode 0600 with
+    /// `bytes`, last modified `age` ago.
+    fn plant_in_creation(&self, name: &str, bytes: &[u8], age: Duration) -> PathBuf {
+        let path = self.services_dir().join(name);
+        let mut f = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .mode(0o600)
+            .open(&path)
+            .unwrap();
+        f.write_all(bytes).unwrap();
+        f.set_modified(SystemTime::now() - age).unwrap();
+        assert_eq!(
+            std::fs::metadata(&path).unwrap().permissions().mode() & 0o777,
+            0o600
+        );
+        path
+    }
+}
+
+/// Opens the instance and uses the camera service both ways (what the restarted process does).
+fn open_and_use(config: &IpcConfig, seq: u64) -> Result<planecal::ipc::CleanupReport, IpcError> {
+    let ipc = Ipc::open(config, Role::Camera)?;
+    let report = ipc.cleanup_report();
+    let mut publisher = ipc.camera_publisher(16)?;
+    let subscriber = ipc.camera_subscriber()?;
+    publisher.publish_with(16, |h, bytes| {
+        *h = CameraFrameHeader {
+            sequence: seq,
+            width: 4,
+            height: 4,
+            grey_stride: 4,
+            ..Default::default()
+        };
+        bytes.fill(7);
+        Ok::<(), IpcError>(())
+    })?;
+    let got = subscriber.receive()?.expect("a sample was just published");
+    assert_eq!(got.header().sequence, seq);
+    assert_eq!(got.bytes(), &[7u8; 16]);
+    Ok(report)
+}
+
+#[test]
+fn service_left_half_created_by_a_killed_process_is_removed_at_next_start() {
+    let fx = Fixture::new("half");
+    // A real child creates the services (the control event service, the camera pub-sub and its
+    // event service) and is SIGKILLed: their real names and bytes.
+    let mut child = fx.spawn("create_then_hang");
+    fx.wait_ready(&mut child);
+    let created = fx.static_configs();
+    child.kill9();
+    assert!(created.len() >= 3, "{created:?}");
+    assert!(
+        created.iter().all(|(_, b, m)| !b.is_empty() && *m == 0o400),
+        "finished static configs are 0400 and non-empty"
+    );
+    // The dead node's own cleanup (iceoryx2) removes the finished services.
+    drop(Ipc::open(&fx.config(), Role::Tool).unwrap());
+    assert!(fx.static_configs().is_empty(), "{:?}", fx.static_configs());
+
+    let old = STALE_CREATION_AGE + Duration::from_secs(2);
+    let mut seq = 0;
+    for (name, bytes, _) in &created {
+        // Killed right after the exclusive create (empty) or after the write, before the chmod.
+        for content in [&[][..], &bytes[..]] {
+            seq += 1;
+            let path = fx.plant_in_creation(name, content, old);
+            let report = open_and_use(&fx.config(), seq)
+                .unwrap_or_else(|e| panic!("{name} ({} bytes): {e}", content.len()));
+            assert_eq!(report.half_created_removed, 1, "{name}: {report:?}");
+            assert_eq!(report.failed, 0, "{name}: {report:?}");
+            // The service is there again, created by this start, finished.
+            assert!(
+                !path.exists()
+                    || std::fs::metadata(&path).unwrap().permissions().mode() & 0o777 == 0o400
+            );
+            assert!(fx.static_configs().is_empty(), "left after a clean exit");
+        }
+    }
+}
+
+#[test]
+fn service_being_created_is_left_alone_until_it_is_old() {
+    let fx = Fixture::new("young");
+    let mut child = fx.spawn("create_then_hang");
+    fx.wait_ready(&mut child);
+    let created = fx.static_configs();
+    child.kill9();
+    drop(Ipc::open(&fx.config(), Role::Tool).unwrap());
+    // Any one that is not the control service (which every open needs): a camera service.
+    let ctl_hash = {
+        // Another start with only the control service alive, kept open while listing.
+        let ipc = Ipc::open(&fx.config(), Role::Tool).unwrap();
+        let names = fx.static_configs();
+        drop(ipc);
+        assert_eq!(names.len(), 1, "only the control service: {names:?}");
+        names[0].0.clone()
+    };
+    let (name, bytes, _) = created.iter().find(|(n, _, _)| *n != ctl_hash).unwrap();
+
+    // Fresh (a live process may be writing it): not touched, at open after open.
+    let path = fx.plant_in_creation(name, bytes, Duration::ZERO);
+    for _ in 0..2 {
+        let ipc = Ipc::open(&fx.config(), Role::Tool).unwrap();
+        let r = ipc.cleanup_report();
+        assert_eq!((r.half_created_removed, r.half_created_pending), (0, 1));
+        assert_eq!(
+            std::fs::metadata(&path).unwrap().permissions().mode() & 0o777,
+            0o600
+        );
+    }
+    // Just under the threshold: still left alone.
+    std::fs::File::options()
+        .write(true)
+        .open(&path)
+        .unwrap()
+        .set_modified(SystemTime::now() - (STALE_CREATION_AGE - Duration::from_millis(500)))
+        .unwrap();
+    let r = Ipc::open(&fx.config(), Role::Tool)
+        .unwrap()
+        .cleanup_report();
+    assert_eq!((r.half_created_removed, r.half_created_pending), (0, 1));
+    assert!(path.exists());
+    // Past it: removed, and the service works.
+    std::fs::File::options()
+        .write(true)
+        .open(&path)
+        .unwrap()
+        .set_modified(SystemTime::now() - (STALE_CREATION_AGE + Duration::from_millis(500)))
+        .unwrap();
+    let r = open_and_use(&fx.config(), 1).unwrap();
+    assert_eq!((r.half_created_removed, r.half_created_pending), (1, 0));
+}
+
+#[test]
+fn another_instance_sharing_the_root_is_never_touched() {
+    // Instance names where one prefix extends the other: "<x>" and "<x>_b".
+    let fx = Fixture::new("share");
+    let other = IpcConfig::new(&format!("{}_b", fx.instance)).with_root(fx.root.path());
+    let mut child = fx.spawn("create_then_hang");
+    fx.wait_ready(&mut child);
+    let created = fx.static_configs();
+    child.kill9();
+    drop(Ipc::open(&fx.config(), Role::Tool).unwrap());
+    // The other instance's copy of a half-created service, old.
+    let (name, bytes, _) = &created[0];
+    let hash_part = name
+        .strip_prefix(&format!("planecal_{}_", fx.instance))
+        .unwrap();
+    let other_name = format!("planecal_{}_b_{hash_part}", fx.instance);
+    let other_path = fx.plant_in_creation(&other_name, bytes, STALE_CREATION_AGE * 2);
+    let r = open_and_use(&fx.config(), 1).unwrap();
+    assert_eq!((r.half_created_removed, r.half_created_pending), (0, 0));
+    assert!(other_path.exists(), "another instance's file was removed");
+    // Its own start removes it.
+    let r = Ipc::open(&other, Role::Tool).unwrap().cleanup_report();
+    assert_eq!(r.half_created_removed, 1);
+    assert!(!other_path.exists());
+    let prefix = format!("planecal_{}_b_", fx.instance);
+    if let Ok(dir) = std::fs::read_dir("/dev/shm") {
+        for e in dir.flatten() {
+            if e.file_name().to_string_lossy().starts_with(&prefix) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+}
+
+#[test]
+fn child_killed_at_varied_moments_of_creation_does_not_block_the_next_start() {
+    let fx = Fixture::new("rand");
+    let mut hit = 0;
+    // Delays spread over the child's start (exec, node, services): a few land inside creation.
+    for i in 0..12u64 {
+        let delay = Duration::from_micros(2_000 + (i * 7_919) % 40_000);
+        let mut child = fx.spawn("create_loop");
+        std::thread::sleep(delay);
+        child.kill9();
+        let next = match open_and_use(&fx.config(), i) {
+            Ok(r) => r,
+            Err(e) => {
+                // Killed inside a creation: the next start after the threshold must work.
+                hit += 1;
+                eprintln!("kill after {delay:?} left a half-created service: {e}");
+                std::thread::sleep(STALE_CREATION_AGE + Duration::from_millis(200));
+                open_and_use(&fx.config(), i).unwrap()
+            }
+        };
+        assert_eq!(next.failed, 0, "{next:?}\n{}", listing(fx.root.path()));
+    }
+    eprintln!("{hit} of 12 kills left a half-created service");
+}
+
+/// Every file under `dir` with its mode and size, for failure messages.
+fn listing(dir: &Path) -> String {
+    let mut out = String::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
+            let m = e.metadata().unwrap();
+            if m.is_dir() {
+                stack.push(e.path());
+            } else {
+                out += &format!(
+                    "{:o} {:>6} {}\n",
+                    m.permissions().mode() & 0o777,
+                    m.len(),
+                    e.path().display()
+                );
+            }
+        }
+    }
+    out
+}
+
+// ------------------------------------------------------------ children ----
+
+/// Entry point of the child processes: does nothing unless spawned by a test with a role.
+#[test]
+fn child_entry() {
+    let Ok(role) = std::env::var(CHILD_ROLE_ENV) else {
+        return;
+    };
+    let out = PathBuf::from(std::env::var(OUT_ENV).unwrap());
+    let config = IpcConfig::new(&std::env::var(INSTANCE_ENV).unwrap())
+        .with_root(std::env::var(ROOT_ENV).unwrap())
+        .with_delivery(Delivery::Live);
+    let result = match role.as_str() {
+        "create_then_hang" => child_create_then_hang(&config, &out),
+        "create_loop" => child_create_loop(&config),
+        other => Err(format!("unknown role {other}")),
+    };
+    if let Err(e) = result {
+        std::fs::write(&out, format!("ERR {e}")).unwrap();
+        std::process::exit(2);
+    }
+    std::process::exit(0);
+}
+
+fn write_atomic(path: &Path, text: &str) {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, text).unwrap();
+    std::fs::rename(&tmp, path).unwrap();
+}
+
+fn child_create_then_hang(config: &IpcConfig, out: &Path) -> Result<(), String> {
+    let ipc = Ipc::open(config, Role::Solver).map_err(|e| e.to_string())?;
+    let _publisher = ipc.camera_publisher(16).map_err(|e| e.to_string())?;
+    let _subscriber = ipc.camera_subscriber().map_err(|e| e.to_string())?;
+    write_atomic(out, "ready");
+    loop {
+        std::thread::sleep(Duration::from_secs(1));
+    }
+}
+
+/// Opens and creates the services over and over until killed.
+fn child_create_loop(config: &IpcConfig) -> Result<(), String> {
+    loop {
+        let ipc = Ipc::open(config, Role::Solver).map_err(|e| e.to_string())?;
+        let publisher = ipc.camera_publisher(16).map_err(|e| e.to_string())?;
+        let subscriber = ipc.camera_subscriber().map_err(|e| e.to_string())?;
+        drop((subscriber, publisher, ipc));
+    }
+}
