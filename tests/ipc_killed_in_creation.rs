@@ -315,6 +315,51 @@ fn another_instance_sharing_the_root_is_never_touched() {
 }
 
 #[test]
+fn tags_a_killed_node_left_half_created_do_not_stop_its_cleanup() {
+    let fx = Fixture::new("tags");
+    let mut child = fx.spawn("create_then_hang");
+    fx.wait_ready(&mut child);
+    // The child's node directory: <root>/nodes/<node id>/.
+    let node_dirs: Vec<PathBuf> = std::fs::read_dir(fx.root.path().join("nodes"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.is_dir())
+        .collect();
+    assert_eq!(node_dirs.len(), 1, "{}", listing(fx.root.path()));
+    let prefix = format!("planecal_{}_", fx.instance);
+    // Killed while creating the tag of a new port, and of a new service: an empty 0600 tag, the
+    // first thing iceoryx2 creates for either (the write and fsync of `create(&[])` not finished).
+    let port_tag = node_dirs[0].join(format!("{prefix}314159265358979323846.port_tag"));
+    let service_tag = node_dirs[0].join(format!(
+        "{prefix}{}.service_tag",
+        "0123456789abcdef".repeat(3).get(..40).unwrap()
+    ));
+    for p in [&port_tag, &service_tag] {
+        std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .mode(0o600)
+            .open(p)
+            .unwrap();
+    }
+    child.kill9();
+    let r = open_and_use(&fx.config(), 1).unwrap();
+    assert_eq!(
+        (r.removed, r.failed),
+        (1, 0),
+        "{r:?}\n{}",
+        listing(fx.root.path())
+    );
+    assert_eq!(r.half_created_removed, 2, "{r:?}");
+    assert!(!node_dirs[0].exists(), "{}", listing(fx.root.path()));
+    let r = Ipc::open(&fx.config(), Role::Tool)
+        .unwrap()
+        .cleanup_report();
+    assert_eq!((r.removed, r.failed, r.half_created_removed), (0, 0, 0));
+}
+
+#[test]
 fn child_killed_at_varied_moments_of_creation_does_not_block_the_next_start() {
     let fx = Fixture::new("rand");
     let mut hit = 0;
@@ -330,8 +375,21 @@ fn child_killed_at_varied_moments_of_creation_does_not_block_the_next_start() {
                 // Killed inside a creation: the next start after the threshold must work.
                 hit += 1;
                 eprintln!("kill after {delay:?} left a half-created service: {e}");
-                std::thread::sleep(STALE_CREATION_AGE + Duration::from_millis(200));
-                open_and_use(&fx.config(), i).unwrap()
+                // Age what it left rather than sleep STALE_CREATION_AGE (keeps the test short);
+                // the threshold itself is checked in the test above.
+                let mut aged = 0;
+                for e in std::fs::read_dir(fx.services_dir()).unwrap().flatten() {
+                    if e.metadata().unwrap().permissions().mode() & 0o777 == 0o600 {
+                        let f = std::fs::File::options().write(true).open(e.path()).unwrap();
+                        f.set_modified(SystemTime::now() - STALE_CREATION_AGE * 2)
+                            .unwrap();
+                        aged += 1;
+                    }
+                }
+                assert_eq!(aged, 1, "{}", listing(fx.root.path()));
+                let r = open_and_use(&fx.config(), i).unwrap();
+                assert_eq!(r.half_created_removed, 1, "{r:?}");
+                r
             }
         };
         assert_eq!(next.failed, 0, "{next:?}\n{}", listing(fx.root.path()));

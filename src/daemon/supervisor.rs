@@ -433,20 +433,39 @@ fn supervise(children: &mut Children, set: &libc::sigset_t) -> Result<ReplayOutc
 }
 
 /// Removes the iceoryx2 resources of the instance's dead processes, retrying briefly while a
-/// cleanup fails (a process that is still being torn down).
+/// cleanup fails (a process that is still being torn down). A process killed while it created a
+/// service leaves it "being created", which `Ipc::open` removes only once older than
+/// [`crate::ipc::STALE_CREATION_AGE`]: wait that long rather than restart into `HangsInCreation`.
 fn clean_dead_nodes(ipc: &IpcArgs) {
     const ATTEMPTS: u32 = 20;
-    for attempt in 0..ATTEMPTS {
-        match crate::ipc::Ipc::open(&ipc.config(), crate::ipc::Role::Supervisor) {
+    let pending_deadline =
+        std::time::Instant::now() + crate::ipc::STALE_CREATION_AGE + Duration::from_secs(1);
+    let mut attempt = 0;
+    loop {
+        // An open fails too when the control service itself is the one being created.
+        let pending = match crate::ipc::Ipc::open(&ipc.config(), crate::ipc::Role::Supervisor) {
             Ok(i) => {
                 let r = i.cleanup_report();
                 drop(i);
-                if r.failed == 0 {
+                if r.failed == 0 && r.half_created_pending == 0 {
                     return;
                 }
-                tracing::info!(attempt, failed = r.failed, "stale resources left; retrying");
+                tracing::info!(
+                    attempt,
+                    failed = r.failed,
+                    being_created = r.half_created_pending,
+                    "stale resources left; retrying"
+                );
+                r.half_created_pending > 0
             }
-            Err(e) => tracing::warn!(error = %e, "cleaning the resources of dead processes"),
+            Err(e) => {
+                tracing::warn!(error = %e, "cleaning the resources of dead processes");
+                true
+            }
+        };
+        attempt += 1;
+        if attempt >= ATTEMPTS && (!pending || std::time::Instant::now() > pending_deadline) {
+            break;
         }
         std::thread::sleep(Duration::from_millis(50));
     }

@@ -370,8 +370,9 @@ pub struct CleanupReport {
     pub removed: u64,
     /// Dead nodes that could not be removed (permissions, unreadable details); their resources stay.
     pub failed: u64,
-    /// Services a killed process left half-created (static config still "being created" for longer
-    /// than [`STALE_CREATION_AGE`]) that were removed.
+    /// Resources a killed process left half-created that were removed: service static configs
+    /// still "being created" for longer than [`STALE_CREATION_AGE`], and a dead node's unfinished
+    /// service and port tags.
     pub half_created_removed: u64,
     /// Services still being created but not yet old enough to count as abandoned: left alone, since
     /// a live process may be creating them. A caller that needs them gone retries later.
@@ -401,7 +402,7 @@ impl Ipc {
             path: config.root_dir.clone(),
             detail: e.to_string(),
         })?;
-        let mut cleanup = remove_dead_nodes(&ice);
+        let mut cleanup = remove_dead_nodes(&config.root_dir, &ice);
         // After the dead-node cleanup (which drops the dead creator's service tag): what iceoryx2
         // cannot remove itself, a static config left "being created" by a killed process.
         let half = stale::remove_half_created_services(
@@ -409,7 +410,7 @@ impl Ipc {
             &ice,
             std::time::SystemTime::now(),
         );
-        cleanup.half_created_removed = half.removed;
+        cleanup.half_created_removed += half.removed;
         cleanup.half_created_pending = half.pending;
         cleanup.failed += half.failed;
         let name = NodeName::new(role.as_str()).map_err(|e| IpcError::Node {
@@ -494,11 +495,14 @@ impl Ipc {
 }
 
 /// Removes the resources of dead nodes of this instance (same root and prefix).
-fn remove_dead_nodes(config: &Config) -> CleanupReport {
+fn remove_dead_nodes(root_dir: &std::path::Path, config: &Config) -> CleanupReport {
     let mut report = CleanupReport::default();
     let listed = Node::<Svc>::list(config, |state| {
         if let NodeState::Dead(dead) = state {
             let id = *dead.id();
+            // Tags it was killed while creating would make iceoryx2's cleanup of it fail.
+            report.half_created_removed +=
+                stale::remove_half_created_tags(root_dir, config, id.value());
             if dead.details().is_none() {
                 // Without its details iceoryx2 would clean with the global config; skip instead.
                 tracing::warn!(node = %id, "dead node without readable details; not cleaned");

@@ -115,6 +115,59 @@ pub(crate) fn remove_half_created_services(
     found
 }
 
+/// Removes the service and port tags a dead node left "being created" (mode 0600) in its node
+/// directory `<root>/nodes/<id>/`; returns how many. iceoryx2 lists only finished tags, so its
+/// dead-node cleanup skips these, then fails to remove the non-empty node directory, and the node
+/// stays "dead, not cleaned" at every later start. No age threshold is needed: the node is dead
+/// (its monitor says so), and a tag is the first thing iceoryx2 creates for a port or a service,
+/// so an unfinished tag has nothing else behind it.
+pub(crate) fn remove_half_created_tags(root_dir: &Path, config: &Config, node_id: u128) -> u64 {
+    let dir = nodes_dir(root_dir, config).join(node_id.to_string());
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return 0;
+    };
+    let prefix = config.global.prefix.to_string();
+    let service_tag = config.global.node.service_tag_suffix.to_string();
+    let port_tag = config.global.node.port_tag_suffix.to_string();
+    let mut removed = 0;
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let Some(name) = name.to_str() else { continue };
+        let Some(rest) = name.strip_prefix(&prefix) else {
+            continue;
+        };
+        let is_tag = rest.strip_suffix(&service_tag).is_some_and(is_service_hash)
+            || rest
+                .strip_suffix(&port_tag)
+                .is_some_and(|id| !id.is_empty() && id.bytes().all(|b| b.is_ascii_digit()));
+        if !is_tag || !is_in_creation(&entry.path()) {
+            continue;
+        }
+        match std::fs::remove_file(entry.path()) {
+            Ok(()) => {
+                tracing::warn!(file = %entry.path().display(), "removed a tag a killed process left half-created");
+                removed += 1;
+            }
+            Err(e) => {
+                tracing::warn!(file = %entry.path().display(), error = %e, "could not remove a half-created tag")
+            }
+        }
+    }
+    removed
+}
+
+/// Whether `path` is a regular file (not followed if a link) with the "being created" mode.
+fn is_in_creation(path: &Path) -> bool {
+    std::fs::symlink_metadata(path).is_ok_and(|m| {
+        m.file_type().is_file() && m.permissions().mode() & 0o777 == IN_CREATION_MODE
+    })
+}
+
+/// `<root>/<node directory>`, the directory of the node monitors and node directories.
+fn nodes_dir(root_dir: &Path, config: &Config) -> PathBuf {
+    root_dir.join(config.global.node.directory.to_string())
+}
+
 /// `<root>/<service directory>`, the directory of the static service configs.
 fn services_dir(root_dir: &Path, config: &Config) -> PathBuf {
     root_dir.join(config.global.service.directory.to_string())
@@ -124,12 +177,14 @@ fn services_dir(root_dir: &Path, config: &Config) -> PathBuf {
 fn is_own_static_config(name: &str, prefix: &str, suffix: &str) -> bool {
     name.strip_prefix(prefix)
         .and_then(|rest| rest.strip_suffix(suffix))
-        .is_some_and(|hash| {
-            hash.len() == SERVICE_HASH_LEN
-                && hash
-                    .bytes()
-                    .all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
-        })
+        .is_some_and(is_service_hash)
+}
+
+/// Whether `s` is exactly one service hash.
+fn is_service_hash(s: &str) -> bool {
+    s.len() == SERVICE_HASH_LEN
+        && s.bytes()
+            .all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
 }
 
 #[cfg(test)]
