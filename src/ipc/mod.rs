@@ -504,9 +504,14 @@ fn remove_dead_nodes(root_dir: &std::path::Path, config: &Config) -> CleanupRepo
             report.half_created_removed +=
                 stale::remove_half_created_tags(root_dir, config, id.value());
             if dead.details().is_none() {
-                // Without its details iceoryx2 would clean with the global config; skip instead.
-                tracing::warn!(node = %id, "dead node without readable details; not cleaned");
-                report.failed += 1;
+                // Without its details iceoryx2 would clean with the global config; skip instead,
+                // unless only its monitor is left (killed while it shut down).
+                if stale::remove_orphaned_monitor(root_dir, config, id.value()) {
+                    report.removed += 1;
+                } else {
+                    tracing::warn!(node = %id, "dead node without readable details; not cleaned");
+                    report.failed += 1;
+                }
             } else {
                 match dead.blocking_remove_stale_resources(config.global.creation_timeout) {
                     Ok(()) => {

@@ -156,6 +156,42 @@ pub(crate) fn remove_half_created_tags(root_dir: &Path, config: &Config, node_id
     removed
 }
 
+/// Removes the monitor files of a dead node that has no node directory left; returns whether it
+/// did. A node removes its directory (details, tags) on drop and its monitor last, so a process
+/// killed in between leaves only the monitor: iceoryx2 then lists the node as dead without
+/// details, which this module does not clean through iceoryx2 (it would fall back to the global
+/// config). With no directory there is no tag, hence no service or port of it to clean.
+pub(crate) fn remove_orphaned_monitor(root_dir: &Path, config: &Config, node_id: u128) -> bool {
+    let nodes = nodes_dir(root_dir, config);
+    if std::fs::symlink_metadata(nodes.join(node_id.to_string())).is_ok() {
+        return false;
+    }
+    let monitor = format!(
+        "{}{node_id}{}",
+        config.global.prefix, config.global.node.monitor_suffix
+    );
+    // The file-lock monitor of iceoryx2-cal 0.10: the lock file and its two companions.
+    let mut removed_any = false;
+    for companion in ["", "_owner_lock", "_context"] {
+        let path = nodes.join(format!("{monitor}{companion}"));
+        match std::fs::remove_file(&path) {
+            Ok(()) => removed_any = true,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => {
+                tracing::warn!(file = %path.display(), error = %e, "could not remove a dead node's monitor");
+                return false;
+            }
+        }
+    }
+    if removed_any {
+        tracing::warn!(
+            node = node_id,
+            "removed the monitor of a node killed while it shut down"
+        );
+    }
+    removed_any
+}
+
 /// Whether `path` is a regular file (not followed if a link) with the "being created" mode.
 fn is_in_creation(path: &Path) -> bool {
     std::fs::symlink_metadata(path).is_ok_and(|m| {
