@@ -394,7 +394,7 @@ fn node_killed_while_it_shut_down_leaves_only_a_monitor_that_is_removed() {
 }
 
 #[test]
-#[ignore = "known failure, about 1 run in 6 on the 2-core VM: a kill leaves a finished (0400) static config with no node, tag or 0600 file left for it and the next open gets HangsInCreation; which kill moment leaves that is not found yet (the 0600 and tag cases this test also hits are fixed)"]
+#[ignore = "known failure, about 1 run in 6 on the 2-core VM: a kill during a service's drop (iceoryx2 0.10 removes the node's service tag, then the dynamic config, then the static config) leaves a finished 0400 static config with no tag and no dynamic config; every later open gets HangsInCreation. Not fixed yet (needs: parse unique_service_id, check no dynamic config and no tag of any node)"]
 fn child_killed_at_varied_moments_of_creation_does_not_block_the_next_start() {
     let fx = Fixture::new("rand");
     let mut hit = 0;
@@ -436,6 +436,23 @@ fn child_killed_at_varied_moments_of_creation_does_not_block_the_next_start() {
 /// Every file under `dir` with its mode and size, for failure messages.
 fn listing(dir: &Path) -> String {
     let mut out = String::new();
+    // Shared memory of all instances of this test binary (dynamic configs, data segments).
+    let pid = format!("k{}", std::process::id());
+    for e in std::fs::read_dir("/dev/shm")
+        .into_iter()
+        .flatten()
+        .flatten()
+    {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if name.contains(&pid) {
+            let m = e.metadata().unwrap();
+            out += &format!(
+                "{:o} {:>6} /dev/shm/{name}\n",
+                m.permissions().mode() & 0o777,
+                m.len()
+            );
+        }
+    }
     let mut stack = vec![dir.to_path_buf()];
     while let Some(d) = stack.pop() {
         for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
