@@ -310,9 +310,6 @@ pub struct Extractor {
     kept_px: Vec<u32>,
     kept_samples: Vec<BeamSample>,
     col_has_return: Vec<bool>,
-    /// Per row: the first and last column with a return (an azimuth window is staggered row by
-    /// row, so its edge is a row's, not a column's).
-    row_span: Vec<(usize, usize)>,
     seeds: Vec<u32>,
     visit: Vec<u32>,
     visit_stamp: u32,
@@ -350,7 +347,6 @@ impl Extractor {
             kept_px: Vec::new(),
             kept_samples: Vec::new(),
             col_has_return: Vec::new(),
-            row_span: Vec::new(),
             seeds: Vec::new(),
             visit: Vec::new(),
             visit_stamp: 0,
@@ -457,14 +453,10 @@ impl Extractor {
         self.row_gap_rad.clear();
         self.col_has_return.clear();
         self.col_has_return.resize(w, false);
-        self.row_span.clear();
         for row in scan.range_m.chunks_exact(w) {
             for (c, &r) in self.col_has_return.iter_mut().zip(row) {
                 *c |= r > 0.0;
             }
-            let lo = row.iter().position(|&r| r > 0.0).unwrap_or(w);
-            let hi = row.iter().rposition(|&r| r > 0.0).unwrap_or(0);
-            self.row_span.push((lo, hi));
         }
         // Validity once per pixel: the growth tests each pixel up to four times.
         let mut eff = std::mem::take(&mut self.eff_range);
@@ -1143,16 +1135,6 @@ impl Extractor {
                     // No return: a dropout inside the region, outside the field of view or
                     // azimuth window (no evidence either way), or open space behind the rim.
                     if beyond_in_region || !self.col_has_return[q % w] {
-                        continue;
-                    }
-                    // Beyond the edge of this row's azimuth window (staggered: its columns
-                    // have returns in other rows): the surface may go on unseen, so the side
-                    // cannot be shown to stand free (a box face cut by the window is no
-                    // board).
-                    let (lo, hi) = self.row_span[q / w];
-                    if q % w < lo || q % w > hi {
-                        same += 1;
-                        side_same[side] += 1;
                         continue;
                     }
                     match at(2) {
