@@ -108,7 +108,7 @@ fn killed_roles_are_restarted_and_the_run_still_solves() {
 
 /// A recording with more holds than the targets need (`calibrate` solves it), for the kill test.
 const KILL_SEED: u64 = 1;
-const KILL_HOLDS: usize = 10;
+const KILL_HOLDS: usize = 14;
 
 /// The supervisor by pid (the killer thread cannot share the `Child`).
 struct FakeChild(u32);
