@@ -469,7 +469,7 @@ fn marginalise_disagreement(blocks: &mut Blocks, q: &HoldDisagreement, lid_facto
 }
 
 /// EM iterations of [`estimate_disagreement`] per noise round.
-const DISAGREEMENT_EM_ITERATIONS: usize = 300;
+const DISAGREEMENT_EM_ITERATIONS: usize = 60;
 /// EM stops when both σ's change by less than this fraction.
 const DISAGREEMENT_EM_TOLERANCE: f64 = 1e-5;
 /// A change of the disagreement's σ's smaller than the noise-round tolerance times these
