@@ -52,33 +52,7 @@ pub fn run_replay(
             }
         };
         pace.wait_until_due(frame.t_ns, &ipc);
-        let header = CameraFrameHeader {
-            capture_time_ns: frame.t_ns,
-            sequence: frame.sequence,
-            width: frame.width,
-            height: frame.height,
-            grey_stride: frame.width,
-            ..CameraFrameHeader::default()
-        };
-        let len = frame.grey.len();
-        publisher.publish_with(len, |h, bytes| {
-            *h = header;
-            let (grey, _) = h.split_mut(bytes)?;
-            if grey.len() != frame.grey.len() {
-                return Err(IpcError::Malformed {
-                    service: "planecal/CameraFrame",
-                    detail: format!(
-                        "frame {} has {} grey bytes for {}×{}",
-                        frame.t_ns,
-                        frame.grey.len(),
-                        frame.width,
-                        frame.height
-                    ),
-                });
-            }
-            grey.copy_from_slice(&frame.grey);
-            Ok::<(), IpcError>(())
-        })?;
+        publish_frame(&mut publisher, &frame)?;
         summary.published += 1;
     }
     if !ipc.keep_running() {
@@ -122,4 +96,38 @@ pub(crate) fn stopped_or(ipc: &Ipc, what: &'static str) -> DaemonError {
             timeout: PEER_WAIT_TIMEOUT,
         }
     }
+}
+
+/// Publishes one frame's grey plane.
+pub fn publish_frame(
+    publisher: &mut crate::ipc::CameraPublisher,
+    frame: &::camera::Frame,
+) -> Result<(), DaemonError> {
+    let header = CameraFrameHeader {
+        capture_time_ns: frame.t_ns,
+        sequence: frame.sequence,
+        width: frame.width,
+        height: frame.height,
+        grey_stride: frame.width,
+        ..CameraFrameHeader::default()
+    };
+    publisher.publish_with(frame.grey.len(), |h, bytes| {
+        *h = header;
+        let (grey, _) = h.split_mut(bytes)?;
+        if grey.len() != frame.grey.len() {
+            return Err(IpcError::Malformed {
+                service: "planecal/CameraFrame",
+                detail: format!(
+                    "frame {} has {} grey bytes for {}×{}",
+                    frame.t_ns,
+                    frame.grey.len(),
+                    frame.width,
+                    frame.height
+                ),
+            });
+        }
+        grey.copy_from_slice(&frame.grey);
+        Ok::<(), IpcError>(())
+    })?;
+    Ok(())
 }

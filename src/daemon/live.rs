@@ -27,10 +27,7 @@ use super::recording::Recording;
 use super::solver::SolverCore;
 use super::{DaemonError, DetectorMessage, EXIT_NOT_REACHED, EXIT_OK};
 use crate::config::{CameraSourceKind, Config, MetadataSource};
-use crate::ipc::{
-    CameraFrameHeader, Delivery, FLAG_END_OF_STREAM, Flow, Ipc, IpcConfig, IpcError, Role, RunEnd,
-    Woken,
-};
+use crate::ipc::{Delivery, FLAG_END_OF_STREAM, Flow, Ipc, IpcConfig, Role, RunEnd, Woken};
 use crate::output::extrinsic::{
     Extrinsic, Mode, Provenance, Residuals, WriteOutcome, WritePolicy, input_digest,
     read_extrinsic, rfc3339_utc, write_extrinsic,
@@ -344,40 +341,6 @@ pub fn open_v4l2(config: &Config, config_path: &Path) -> Result<::camera::V4l2So
     Ok(::camera::V4l2Source::open(v4l2)?)
 }
 
-/// Publishes one frame's grey plane.
-pub fn publish_frame(
-    publisher: &mut crate::ipc::CameraPublisher,
-    frame: &Frame,
-) -> Result<(), DaemonError> {
-    let header = CameraFrameHeader {
-        capture_time_ns: frame.t_ns,
-        sequence: frame.sequence,
-        width: frame.width,
-        height: frame.height,
-        grey_stride: frame.width,
-        ..CameraFrameHeader::default()
-    };
-    publisher.publish_with(frame.grey.len(), |h, bytes| {
-        *h = header;
-        let (grey, _) = h.split_mut(bytes)?;
-        if grey.len() != frame.grey.len() {
-            return Err(IpcError::Malformed {
-                service: "planecal/CameraFrame",
-                detail: format!(
-                    "frame {} has {} grey bytes for {}×{}",
-                    frame.t_ns,
-                    frame.grey.len(),
-                    frame.width,
-                    frame.height
-                ),
-            });
-        }
-        grey.copy_from_slice(&frame.grey);
-        Ok::<(), IpcError>(())
-    })?;
-    Ok(())
-}
-
 /// The live camera driver: frames from the configured source, published until SIGTERM. A V4L2
 /// camera that goes away is reopened with bounded back-off by the source (its log says each
 /// attempt); when it does not come back the process fails and its supervisor restarts it.
@@ -398,7 +361,7 @@ pub fn run_camera(config: &Config, config_path: &Path) -> Result<(), DaemonError
         live.tick();
         match source.next_frame(SENSOR_POLL) {
             Ok(NextFrame::Frame(f)) => {
-                publish_frame(&mut publisher, &f)?;
+                super::camera::publish_frame(&mut publisher, &f)?;
                 published += 1;
             }
             Ok(NextFrame::TimedOut) => {}
