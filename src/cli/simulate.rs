@@ -39,6 +39,10 @@ pub struct Args {
     /// Use this Ouster metadata JSON for the beam geometry instead of the shipped one.
     #[arg(long)]
     pub lidar_meta: Option<PathBuf>,
+    /// The board to hold (a board.toml, DESIGN.md layout) instead of the shipped A3 board
+    /// `config/boards/a3_9x6_40mm.toml`; it is copied into the recording as its board.toml.
+    #[arg(long)]
+    pub board: Option<PathBuf>,
     /// LiDAR UDP profile.
     #[arg(long, default_value = "rng19", value_parser = ["rng19", "legacy"])]
     pub profile: String,
@@ -140,11 +144,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         }
     };
     let settings = settings(args)?;
-    let board = Board::from_toml_str(
-        include_str!("../../config/boards/a3_9x6_40mm.toml"),
-        "config/boards/a3_9x6_40mm.toml",
-    )
-    .context("reading the default board")?;
+    let board = board(args)?;
     let sim = simulate(&settings, &meta, &origin, &board, &args.out)
         .with_context(|| format!("simulating into {}", args.out.display()))?;
     let text = serde_json::to_string_pretty(&sim.truth).context("serialising the truth")?;
@@ -157,6 +157,18 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         "recording written"
     );
     Ok(())
+}
+
+/// The board of `--board`, or the shipped A3 board.
+fn board(args: &Args) -> anyhow::Result<Board> {
+    match &args.board {
+        Some(p) => Board::from_file(p).with_context(|| format!("reading --board {}", p.display())),
+        None => Board::from_toml_str(
+            include_str!("../../config/boards/a3_9x6_40mm.toml"),
+            "config/boards/a3_9x6_40mm.toml",
+        )
+        .context("reading the default board"),
+    }
 }
 
 /// The simulation settings of `args` (the defaults are [`Settings::default`]).
@@ -231,5 +243,31 @@ mod tests {
                 && s.lidar_half_window_deg.is_none()
                 && s.camera_window_s.is_none()
         );
+    }
+
+    /// `--board` replaces the A3 board; a missing file is an error naming it.
+    #[test]
+    fn board_option_reads_the_file_and_names_it_when_missing() {
+        let a4 = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/config/boards/a4_9x6_28mm.toml"
+        );
+        let cli =
+            Cli::try_parse_from(["simulate", "--out", "o", "--truth", "t", "--board", a4]).unwrap();
+        assert_eq!(board(&cli.args).unwrap().square_m, 0.028);
+        let cli = Cli::try_parse_from(["simulate", "--out", "o", "--truth", "t"]).unwrap();
+        assert_eq!(board(&cli.args).unwrap().square_m, 0.040);
+        let cli = Cli::try_parse_from([
+            "simulate",
+            "--out",
+            "o",
+            "--truth",
+            "t",
+            "--board",
+            "/nonexistent/b.toml",
+        ])
+        .unwrap();
+        let err = format!("{:#}", board(&cli.args).unwrap_err());
+        assert!(err.contains("/nonexistent/b.toml"), "{err}");
     }
 }
