@@ -461,7 +461,8 @@ fn degenerate_fisheye_and_no_person_recordings_decode_with_consistent_truth() {
             "fisheye",
             Settings {
                 lens: LensKind::Fisheye,
-                ..small(32)
+                // Seed 5's fourth hold finds no partial view: it failed before the fallback.
+                ..small(5)
             },
         ),
         (
@@ -474,7 +475,9 @@ fn degenerate_fisheye_and_no_person_recordings_decode_with_consistent_truth() {
     ] {
         let tmp = tempfile::tempdir().unwrap();
         let s = Settings {
-            holds: 3,
+            // Four holds for the fisheye: the fourth asks for a board partly outside the image,
+            // which its ~130° view rarely gives (the recording must still be written).
+            holds: if name == "fisheye" { 4 } else { 3 },
             fps: 1.0,
             move_fps: 0.0,
             size: [160, 100],

@@ -668,14 +668,16 @@ pub fn simulate(
     for k in 0..settings.holds {
         // Every fourth hold has the board partly outside the image (1–3 outline corners out).
         let partial = k % 4 == 3 && !settings.degenerate;
+        // A wide lens (the fisheye) sees the whole board wherever the scene puts it: a partial
+        // hold that finds no partial view in half the tries takes a whole one instead.
         let mut found = None;
-        for _ in 0..MAX_POSE_TRIES {
+        for attempt in 0..MAX_POSE_TRIES {
             let s = Scene::random(&spec, board, &mut rng);
             let Some(pose) = s.board_in_sensor else {
                 continue;
             };
             let inside = corners_inside(&lens, &camera_from_lidar, &pose, board);
-            let ok = if partial {
+            let ok = if partial && attempt < MAX_POSE_TRIES / 2 {
                 (2..4).contains(&inside)
             } else {
                 inside == 4
