@@ -1,5 +1,5 @@
-//! A process SIGKILLed while it creates the instance's iceoryx2 services must not block every
-//! later start (issue 6).
+//! A process SIGKILLed while it creates or drops the instance's iceoryx2 services must not block
+//! every later start (issue 6).
 //!
 //! iceoryx2 0.10 writes a service's static config `<root>/services/<prefix><hash>.service` with
 //! mode 0600, fsyncs it and then sets it to 0400; a kill in between leaves a 0600 file and nothing
@@ -10,6 +10,15 @@
 //! way a kill leaves it — mode 0600, empty (killed in the fsync of the create) or complete (killed
 //! before the mode change), old. A second test kills a child at varied moments of its creation
 //! and checks the next start works either way (it reports how often the window was hit).
+//!
+//! A service's drop (iceoryx2 0.10 `ServiceState::drop`, last owner) deregisters the node from the
+//! dynamic config (which locks it: nobody can register again), removes the node's service tag,
+//! then the dynamic config, then the static config. A kill after the tag is gone leaves a finished
+//! static config that no node's tag points to, so iceoryx2's dead-node cleanup never looks at it,
+//! and every later open waits for a dynamic config that never comes (or is locked) and fails with
+//! `HangsInCreation`. The drop test kills a real child with SIGKILL *inside* that real drop: the
+//! child's tracing layer sees iceoryx2's own trace line of the step just done and raises SIGKILL,
+//! so each kill point is hit every run.
 
 // Test code: failing loudly is the point (clippy.toml allows this only inside #[test] fns).
 #![allow(
@@ -24,6 +33,7 @@ use planecal::ipc::{
 };
 use std::io::Write;
 use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
+use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
 use std::time::{Duration, Instant, SystemTime};
@@ -32,6 +42,8 @@ const CHILD_ROLE_ENV: &str = "PLANECAL_IPC_CHILD";
 const INSTANCE_ENV: &str = "PLANECAL_IPC_INSTANCE";
 const ROOT_ENV: &str = "PLANECAL_IPC_ROOT";
 const OUT_ENV: &str = "PLANECAL_IPC_OUT";
+/// Where in a service's drop the `drop_killed_at` child kills itself (see [`KillPoint`]).
+const KILL_AT_ENV: &str = "PLANECAL_IPC_KILL_AT";
 
 /// Upper bound for anything a child waits for; only reached when something is broken.
 const CHILD_DEADLINE: Duration = Duration::from_secs(30);
@@ -47,6 +59,18 @@ impl Drop for ChildGuard {
 }
 
 impl ChildGuard {
+    /// Waits for the child to end by itself (bounded by [`CHILD_DEADLINE`]).
+    fn wait_exit(&mut self) -> std::process::ExitStatus {
+        let start = Instant::now();
+        loop {
+            if let Some(status) = self.0.try_wait().unwrap() {
+                return status;
+            }
+            assert!(start.elapsed() < CHILD_DEADLINE, "child did not end");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+
     fn kill9(&mut self) {
         let pid = i32::try_from(self.0.id()).unwrap();
         // SAFETY: signalling our own child, which is not reaped yet (its pid cannot be reused).
@@ -100,6 +124,10 @@ impl Fixture {
     }
 
     fn spawn(&self, role: &str) -> ChildGuard {
+        self.spawn_env(role, &[])
+    }
+
+    fn spawn_env(&self, role: &str, env: &[(&str, &str)]) -> ChildGuard {
         let _ = std::fs::remove_file(self.out());
         let child = Command::new(std::env::current_exe().unwrap())
             .args(["--exact", "child_entry", "--nocapture", "--test-threads=1"])
@@ -107,9 +135,63 @@ impl Fixture {
             .env(INSTANCE_ENV, &self.instance)
             .env(ROOT_ENV, self.root.path())
             .env(OUT_ENV, self.out())
+            .envs(env.iter().copied())
             .spawn()
             .unwrap();
         ChildGuard(child)
+    }
+
+    /// The file whose existence tells a waiting child to go on.
+    fn go_file(&self) -> PathBuf {
+        self.root.path().join("go")
+    }
+
+    /// The instance's dynamic configs in shared memory (`<prefix><type hash>_<id>.dynamic`).
+    fn dynamic_configs(&self) -> std::collections::BTreeSet<String> {
+        let prefix = format!("planecal_{}_", self.instance);
+        std::fs::read_dir("/dev/shm")
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.starts_with(&prefix) && n.ends_with(".dynamic"))
+            .collect()
+    }
+
+    /// The service tags of all nodes of the instance (`nodes/<id>/<prefix><hash>.service_tag`).
+    fn service_tags(&self) -> std::collections::BTreeSet<String> {
+        let prefix = format!("planecal_{}_", self.instance);
+        let mut tags = std::collections::BTreeSet::new();
+        for node in std::fs::read_dir(self.root.path().join("nodes"))
+            .into_iter()
+            .flatten()
+            .flatten()
+        {
+            for e in std::fs::read_dir(node.path())
+                .into_iter()
+                .flatten()
+                .flatten()
+            {
+                let n = e.file_name().to_string_lossy().into_owned();
+                if n.starts_with(&prefix) && n.ends_with(".service_tag") {
+                    tags.insert(n);
+                }
+            }
+        }
+        tags
+    }
+
+    /// Sets every static config of the instance to `age` old (no process of it may be alive).
+    fn age_static_configs(&self, age: Duration) -> u64 {
+        let mut n = 0;
+        for (name, _, _) in self.static_configs() {
+            // Read-only is enough: setting the times needs ownership, not write access (0400).
+            std::fs::File::open(self.services_dir().join(name))
+                .unwrap()
+                .set_modified(SystemTime::now() - age)
+                .unwrap();
+            n += 1;
+        }
+        n
     }
 
     fn wait_ready(&self, child: &mut ChildGuard) {
@@ -393,6 +475,127 @@ fn node_killed_while_it_shut_down_leaves_only_a_monitor_that_is_removed() {
     assert_eq!((r.removed, r.failed), (0, 0), "{r:?}");
 }
 
+/// Where in the drop of a service (iceoryx2 0.10 `ServiceState::drop`, last owner) a child is
+/// killed, each right after the step named, recognised by iceoryx2's own trace line of it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum KillPoint {
+    /// Deregistered from the dynamic config (now locked), its service tag still there.
+    Deregistered,
+    /// The node's service tag removed; dynamic and static config left.
+    TagRemoved,
+    /// The dynamic config removed too; only the finished static config left.
+    DynamicRemoved,
+}
+
+impl KillPoint {
+    const ALL: [KillPoint; 3] = [
+        KillPoint::Deregistered,
+        KillPoint::TagRemoved,
+        KillPoint::DynamicRemoved,
+    ];
+
+    fn name(self) -> &'static str {
+        match self {
+            KillPoint::Deregistered => "deregistered",
+            KillPoint::TagRemoved => "tag_removed",
+            KillPoint::DynamicRemoved => "dynamic_removed",
+        }
+    }
+
+    fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| k.name() == name)
+    }
+
+    /// Whether an iceoryx2 trace message reports this step done. The messages are iceoryx2 0.10's:
+    /// `ServiceState::drop()` "close and remove service: ...", `File::remove()` "\"<path>\"",
+    /// `SharedMemory::remove()` "\"<name>\"".
+    fn matches(self, message: &str) -> bool {
+        match self {
+            KillPoint::Deregistered => message.starts_with("close and remove service"),
+            KillPoint::TagRemoved => message.ends_with(".service_tag\""),
+            KillPoint::DynamicRemoved => message.ends_with(".dynamic\""),
+        }
+    }
+}
+
+#[test]
+fn service_whose_dropper_was_killed_does_not_block_the_next_start() {
+    let mut failures = vec![];
+    for (i, kill_at) in KillPoint::ALL.into_iter().enumerate() {
+        let fx = Fixture::new(&format!("drop{i}"));
+        let mut child = fx.spawn_env("drop_killed_at", &[(KILL_AT_ENV, kill_at.name())]);
+        fx.wait_ready(&mut child);
+        let statics = fx.static_configs();
+        let (dynamics, tags) = (fx.dynamic_configs(), fx.service_tags());
+        // Control event, camera pub-sub and camera event services, each with its dynamic config
+        // and the child's tag.
+        assert_eq!(
+            (statics.len(), dynamics.len(), tags.len()),
+            (3, 3, 3),
+            "{kill_at:?}"
+        );
+        // The camera pub-sub service is the one the child drops first (its publisher goes first).
+        let camera = statics
+            .iter()
+            .find(|(_, b, _)| {
+                let t = String::from_utf8_lossy(b);
+                t.contains("service_name = \"planecal/CameraFrame\"")
+                    && t.contains("[messaging_pattern.PublishSubscribe]")
+            })
+            .map(|(n, _, _)| n.clone())
+            .unwrap();
+        let camera_tag = camera.replace(".service", ".service_tag");
+        assert!(tags.contains(&camera_tag));
+
+        std::fs::write(fx.go_file(), "").unwrap();
+        let status = child.wait_exit();
+        assert_eq!(
+            status.signal(),
+            Some(libc::SIGKILL),
+            "{kill_at:?}: the child did not die at its kill point ({status:?}): {}",
+            std::fs::read_to_string(fx.out()).unwrap_or_default()
+        );
+
+        // The exact state the kill left: all static configs (none removed yet), and per kill point
+        // the camera service's tag and dynamic config gone or not.
+        let after = fx.static_configs();
+        assert_eq!(
+            after.iter().map(|s| &s.0).collect::<Vec<_>>(),
+            statics.iter().map(|s| &s.0).collect::<Vec<_>>(),
+            "{kill_at:?}"
+        );
+        assert!(after.iter().all(|(_, _, m)| *m == 0o400), "{kill_at:?}");
+        let tags_after = fx.service_tags();
+        let dynamics_after = fx.dynamic_configs();
+        let tag_gone = kill_at != KillPoint::Deregistered;
+        assert_eq!(!tags_after.contains(&camera_tag), tag_gone, "{kill_at:?}");
+        assert_eq!(tags_after.len(), 3 - usize::from(tag_gone), "{kill_at:?}");
+        let dynamic_gone = kill_at == KillPoint::DynamicRemoved;
+        assert_eq!(
+            dynamics_after.len(),
+            3 - usize::from(dynamic_gone),
+            "{kill_at:?}"
+        );
+
+        // No process of the instance is alive; the camera static config is seconds old at most.
+        // Made old, as it is when the next start comes after the supervisor's back-off.
+        fx.age_static_configs(STALE_CREATION_AGE + Duration::from_secs(2));
+        let before = listing(fx.root.path());
+        if let Err(e) = open_and_use(&fx.config(), 1) {
+            failures.push(format!("{kill_at:?}: {e}\nleft by the kill:\n{before}"));
+            continue;
+        }
+        // Everything was removed at the clean exit of that start: nothing stale was left behind.
+        assert!(
+            fx.static_configs().is_empty(),
+            "{kill_at:?}: {}",
+            listing(fx.root.path())
+        );
+        assert!(fx.dynamic_configs().is_empty(), "{kill_at:?}");
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
 #[test]
 #[ignore = "known failure, about 1 run in 6 on the 2-core VM: a kill during a service's drop (iceoryx2 0.10 removes the node's service tag, then the dynamic config, then the static config) leaves a finished 0400 static config with no tag and no dynamic config; every later open gets HangsInCreation. Not fixed yet (needs: parse unique_service_id, check no dynamic config and no tag of any node)"]
 fn child_killed_at_varied_moments_of_creation_does_not_block_the_next_start() {
@@ -487,6 +690,7 @@ fn child_entry() {
     let result = match role.as_str() {
         "create_then_hang" => child_create_then_hang(&config, &out),
         "create_loop" => child_create_loop(&config),
+        "drop_killed_at" => child_drop_killed_at(&config, &out),
         other => Err(format!("unknown role {other}")),
     };
     if let Err(e) = result {
@@ -520,4 +724,71 @@ fn child_create_loop(config: &IpcConfig) -> Result<(), String> {
         let subscriber = ipc.camera_subscriber().map_err(|e| e.to_string())?;
         drop((subscriber, publisher, ipc));
     }
+}
+
+/// Creates the camera services, waits for the go file, then drops the camera publisher and its
+/// services — and SIGKILLs itself inside the first service drop at the [`KillPoint`] named in
+/// [`KILL_AT_ENV`]. Ends with an error if the drop finished without reaching it.
+fn child_drop_killed_at(config: &IpcConfig, out: &Path) -> Result<(), String> {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use tracing_subscriber::layer::SubscriberExt;
+
+    /// Raises SIGKILL when armed and an iceoryx2 trace message matches the kill point.
+    struct KillLayer {
+        at: KillPoint,
+        armed: Arc<AtomicBool>,
+    }
+    struct Message(String);
+    impl tracing::field::Visit for Message {
+        fn record_debug(&mut self, field: &tracing::field::Field, value: &dyn std::fmt::Debug) {
+            if field.name() == "message" {
+                self.0 = format!("{value:?}");
+            }
+        }
+    }
+    impl<S: tracing::Subscriber> tracing_subscriber::Layer<S> for KillLayer {
+        fn on_event(
+            &self,
+            event: &tracing::Event<'_>,
+            _: tracing_subscriber::layer::Context<'_, S>,
+        ) {
+            if !self.armed.load(Ordering::SeqCst) {
+                return;
+            }
+            let mut m = Message(String::new());
+            event.record(&mut m);
+            if self.at.matches(&m.0) {
+                // SAFETY: raising a signal on this process; SIGKILL ends it here, mid-drop.
+                unsafe { libc::raise(libc::SIGKILL) };
+            }
+        }
+    }
+
+    let at = KillPoint::from_name(&std::env::var(KILL_AT_ENV).map_err(|e| e.to_string())?)
+        .ok_or("unknown kill point")?;
+    let armed = Arc::new(AtomicBool::new(false));
+    tracing::subscriber::set_global_default(tracing_subscriber::registry().with(KillLayer {
+        at,
+        armed: armed.clone(),
+    }))
+    .map_err(|e| e.to_string())?;
+    // iceoryx2 forwards only messages at or above its own level to tracing.
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Trace);
+
+    let ipc = Ipc::open(config, Role::Solver).map_err(|e| e.to_string())?;
+    let publisher = ipc.camera_publisher(16).map_err(|e| e.to_string())?;
+    write_atomic(out, "ready");
+    let go = out.with_file_name("go");
+    let start = Instant::now();
+    while !go.exists() {
+        if start.elapsed() > CHILD_DEADLINE {
+            return Err("no go".into());
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    armed.store(true, Ordering::SeqCst);
+    drop(publisher);
+    drop(ipc);
+    Err(format!("dropped everything without reaching {at:?}"))
 }
