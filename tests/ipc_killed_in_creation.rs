@@ -363,6 +363,32 @@ fn service_being_created_is_left_alone_until_it_is_old() {
 }
 
 #[test]
+fn old_services_of_a_live_process_are_never_removed() {
+    let fx = Fixture::new("live");
+    let mut child = fx.spawn("create_then_hang");
+    fx.wait_ready(&mut child);
+    let created = fx.static_configs();
+    // In use for long: written long ago, each with the live node's tag and registration.
+    fx.age_static_configs(STALE_CREATION_AGE * 10);
+    for _ in 0..2 {
+        let r = Ipc::open(&fx.config(), Role::Tool)
+            .unwrap()
+            .cleanup_report();
+        assert_eq!(
+            (r.removed, r.half_created_removed, r.orphaned_removed),
+            (0, 0, 0),
+            "{r:?}"
+        );
+        assert!(!r.has_pending(), "{r:?}");
+    }
+    assert_eq!(
+        fx.static_configs().iter().map(|s| &s.0).collect::<Vec<_>>(),
+        created.iter().map(|s| &s.0).collect::<Vec<_>>()
+    );
+    assert!(child.0.try_wait().unwrap().is_none(), "child died");
+}
+
+#[test]
 fn another_instance_sharing_the_root_is_never_touched() {
     // Instance names where one prefix extends the other: "<x>" and "<x>_b".
     let fx = Fixture::new("share");
@@ -379,13 +405,37 @@ fn another_instance_sharing_the_root_is_never_touched() {
         .unwrap();
     let other_name = format!("planecal_{}_b_{hash_part}", fx.instance);
     let other_path = fx.plant_in_creation(&other_name, bytes, STALE_CREATION_AGE * 2);
+    // And of a finished service left without users (killed in its drop), old.
+    let (name, bytes, _) = &created[1];
+    let hash_part = name
+        .strip_prefix(&format!("planecal_{}_", fx.instance))
+        .unwrap();
+    let other_orphan = fx.plant_in_creation(
+        &format!("planecal_{}_b_{hash_part}", fx.instance),
+        bytes,
+        STALE_CREATION_AGE * 2,
+    );
+    let mut perm = std::fs::metadata(&other_orphan).unwrap().permissions();
+    perm.set_mode(0o400);
+    std::fs::set_permissions(&other_orphan, perm).unwrap();
+    std::fs::File::open(&other_orphan)
+        .unwrap()
+        .set_modified(SystemTime::now() - STALE_CREATION_AGE * 2)
+        .unwrap();
     let r = open_and_use(&fx.config(), 1).unwrap();
     assert_eq!((r.half_created_removed, r.half_created_pending), (0, 0));
+    assert_eq!((r.orphaned_removed, r.orphaned_pending), (0, 0));
     assert!(other_path.exists(), "another instance's file was removed");
-    // Its own start removes it.
+    assert!(other_orphan.exists(), "another instance's file was removed");
+    // Its own start removes them.
     let r = Ipc::open(&other, Role::Tool).unwrap().cleanup_report();
-    assert_eq!(r.half_created_removed, 1);
+    assert_eq!(
+        (r.half_created_removed, r.orphaned_removed),
+        (1, 1),
+        "{r:?}"
+    );
     assert!(!other_path.exists());
+    assert!(!other_orphan.exists());
     let prefix = format!("planecal_{}_b_", fx.instance);
     if let Ok(dir) = std::fs::read_dir("/dev/shm") {
         for e in dir.flatten() {
@@ -577,13 +627,41 @@ fn service_whose_dropper_was_killed_does_not_block_the_next_start() {
             "{kill_at:?}"
         );
 
-        // No process of the instance is alive; the camera static config is seconds old at most.
-        // Made old, as it is when the next start comes after the supervisor's back-off.
+        // Left without users by the kill: no node's tag points to the camera service any more.
+        let orphaned = u64::from(tag_gone);
+        // A start right away (the dead node's cleanup is iceoryx2's) leaves the orphan alone: it
+        // was written moments ago, and a live creator or dropper may be at work on so young a one.
+        let r = Ipc::open(&fx.config(), Role::Tool)
+            .unwrap()
+            .cleanup_report();
+        assert_eq!((r.removed, r.failed), (1, 0), "{kill_at:?}: {r:?}");
+        assert_eq!(
+            (r.orphaned_removed, r.orphaned_pending),
+            (0, orphaned),
+            "{kill_at:?}: {r:?}"
+        );
+        assert_eq!(r.has_pending(), tag_gone);
+        assert!(
+            fx.services_dir().join(&camera).exists() || !tag_gone,
+            "{kill_at:?}"
+        );
+
+        // No process of the instance is alive; made old, as it is when the next start comes after
+        // the supervisor's retries.
         fx.age_static_configs(STALE_CREATION_AGE + Duration::from_secs(2));
         let before = listing(fx.root.path());
-        if let Err(e) = open_and_use(&fx.config(), 1) {
-            failures.push(format!("{kill_at:?}: {e}\nleft by the kill:\n{before}"));
-            continue;
+        match open_and_use(&fx.config(), 1) {
+            Ok(r) => {
+                assert_eq!(
+                    (r.orphaned_removed, r.orphaned_pending, r.failed),
+                    (orphaned, 0, 0),
+                    "{kill_at:?}: {r:?}"
+                );
+            }
+            Err(e) => {
+                failures.push(format!("{kill_at:?}: {e}\nleft by the kill:\n{before}"));
+                continue;
+            }
         }
         // Everything was removed at the clean exit of that start: nothing stale was left behind.
         assert!(
@@ -597,11 +675,11 @@ fn service_whose_dropper_was_killed_does_not_block_the_next_start() {
 }
 
 #[test]
-#[ignore = "known failure, about 1 run in 6 on the 2-core VM: a kill during a service's drop (iceoryx2 0.10 removes the node's service tag, then the dynamic config, then the static config) leaves a finished 0400 static config with no tag and no dynamic config; every later open gets HangsInCreation. Not fixed yet (needs: parse unique_service_id, check no dynamic config and no tag of any node)"]
-fn child_killed_at_varied_moments_of_creation_does_not_block_the_next_start() {
+fn child_killed_at_varied_moments_of_creation_or_drop_does_not_block_the_next_start() {
     let fx = Fixture::new("rand");
     let mut hit = 0;
-    // Delays spread over the child's start (exec, node, services): a few land inside creation.
+    // Delays spread over the child's start (exec, node, services) and its create-drop loop: a few
+    // land inside a creation or a drop.
     for i in 0..12u64 {
         let delay = Duration::from_micros(2_000 + (i * 7_919) % 40_000);
         let mut child = fx.spawn("create_loop");
@@ -610,30 +688,32 @@ fn child_killed_at_varied_moments_of_creation_does_not_block_the_next_start() {
         let next = match open_and_use(&fx.config(), i) {
             Ok(r) => r,
             Err(e) => {
-                // Killed inside a creation: the next start after the threshold must work.
+                // Killed inside a creation or a drop: the next start after the threshold must work.
                 hit += 1;
-                eprintln!("kill after {delay:?} left a half-created service: {e}");
+                eprintln!("kill after {delay:?} left a half-created or orphaned service: {e}");
                 // Age what it left rather than sleep STALE_CREATION_AGE (keeps the test short);
-                // the threshold itself is checked in the test above.
-                let mut aged = 0;
-                for e in std::fs::read_dir(fx.services_dir()).unwrap().flatten() {
-                    if e.metadata().unwrap().permissions().mode() & 0o777 == 0o600 {
-                        let f = std::fs::File::options().write(true).open(e.path()).unwrap();
-                        f.set_modified(SystemTime::now() - STALE_CREATION_AGE * 2)
-                            .unwrap();
-                        aged += 1;
-                    }
-                }
+                // the threshold itself is checked in the tests above. No process of the instance
+                // is alive, and that failed start removed all but what it could not.
+                let aged = fx.age_static_configs(STALE_CREATION_AGE * 2);
                 let before = listing(fx.root.path());
                 let r = open_and_use(&fx.config(), i)
                     .unwrap_or_else(|e| panic!("{e}; {aged} aged; before:\n{before}"));
-                assert_eq!(r.half_created_removed, aged, "{r:?}");
+                assert_eq!(
+                    r.half_created_removed + r.orphaned_removed,
+                    aged,
+                    "{r:?}\nbefore:\n{before}"
+                );
                 r
             }
         };
         assert_eq!(next.failed, 0, "{next:?}\n{}", listing(fx.root.path()));
+        assert!(
+            fx.static_configs().is_empty(),
+            "{}",
+            listing(fx.root.path())
+        );
     }
-    eprintln!("{hit} of 12 kills left a half-created service");
+    eprintln!("{hit} of 12 kills left a half-created or orphaned service");
 }
 
 /// Every file under `dir` with its mode and size, for failure messages.

@@ -459,16 +459,17 @@ fn clean_dead_nodes(ipc: &IpcArgs) {
             Ok(i) => {
                 let r = i.cleanup_report();
                 drop(i);
-                if r.failed == 0 && r.half_created_pending == 0 {
+                if r.failed == 0 && !r.has_pending() {
                     return;
                 }
                 tracing::info!(
                     attempt,
                     failed = r.failed,
                     being_created = r.half_created_pending,
+                    orphaned = r.orphaned_pending,
                     "stale resources left; retrying"
                 );
-                r.half_created_pending > 0
+                r.has_pending()
             }
             Err(e) => {
                 tracing::warn!(error = %e, "cleaning the resources of dead processes");

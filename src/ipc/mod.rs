@@ -34,7 +34,9 @@
 //!
 //! [`Ipc::open`] removes the stale resources of dead processes of the same instance (a process
 //! killed with SIGKILL leaves its shared memory behind; one killed while it created a service leaves
-//! that service "being created", which is removed once older than [`STALE_CREATION_AGE`]), installs the SIGTERM/SIGINT handling, and
+//! that service "being created", which is removed once older than [`STALE_CREATION_AGE`]; one
+//! killed while it dropped a service leaves it without users, removed under the same age rule once
+//! seen unchanged over [`ORPHAN_SETTLE`]), installs the SIGTERM/SIGINT handling, and
 //! creates the node. A termination request ends [`Waiter::run`] and sets the [`StopFlag`] that the
 //! process main loop checks.
 
@@ -346,6 +348,10 @@ pub const CREATION_TIMEOUT: Duration = Duration::from_secs(1);
 /// process: several [`CREATION_TIMEOUT`]s, so a live creator is never disturbed.
 pub const STALE_CREATION_AGE: Duration = stale::STALE_CREATION_AGE;
 
+/// How long [`Ipc::open`] watches a service found without users before it removes it: a live
+/// process dropping the service is done long before, one killed in the drop never is.
+pub const ORPHAN_SETTLE: Duration = stale::ORPHAN_SETTLE;
+
 /// Stop request shared between the signal handling, the control event and the process main loop.
 /// Sticky: once set it stays set (iceoryx2 reports a signal only once).
 #[derive(Debug, Clone, Default)]
@@ -377,6 +383,21 @@ pub struct CleanupReport {
     /// Services still being created but not yet old enough to count as abandoned: left alone, since
     /// a live process may be creating them. A caller that needs them gone retries later.
     pub half_created_pending: u64,
+    /// Services a process killed while it dropped them left without users (a finished static
+    /// config with no dynamic config, or a locked one with no node in it, and no node's tag),
+    /// written more than [`STALE_CREATION_AGE`] ago and unchanged over [`ORPHAN_SETTLE`]: removed.
+    pub orphaned_removed: u64,
+    /// Such services not yet old or settled enough (or the cleanup lock was busy): left alone. A
+    /// caller that needs them gone retries later.
+    pub orphaned_pending: u64,
+}
+
+impl CleanupReport {
+    /// Whether something stale was left alone for now and a later start may remove it (see
+    /// [`CleanupReport::half_created_pending`] and [`CleanupReport::orphaned_pending`]).
+    pub fn has_pending(&self) -> bool {
+        self.half_created_pending > 0 || self.orphaned_pending > 0
+    }
 }
 
 /// One process's connection to an IPC instance. Not `Send`: iceoryx2's single-threaded port
@@ -403,16 +424,27 @@ impl Ipc {
             detail: e.to_string(),
         })?;
         let mut cleanup = remove_dead_nodes(&config.root_dir, &ice);
-        // After the dead-node cleanup (which drops the dead creator's service tag): what iceoryx2
-        // cannot remove itself, a static config left "being created" by a killed process.
-        let half = stale::remove_half_created_services(
-            &config.root_dir,
-            &ice,
-            std::time::SystemTime::now(),
-        );
-        cleanup.half_created_removed += half.removed;
-        cleanup.half_created_pending = half.pending;
-        cleanup.failed += half.failed;
+        // After the dead-node cleanup (which handles every service a dead node still has a tag
+        // of): what iceoryx2 cannot remove itself, a static config left "being created" by a
+        // killed process, and a service left without users by a process killed while dropping it.
+        // Serialised between the processes of the instance (see `stale`).
+        if let Some(_lock) = stale::CleanupLock::acquire(&config.root_dir, &ice) {
+            let half = stale::remove_half_created_services(
+                &config.root_dir,
+                &ice,
+                std::time::SystemTime::now(),
+            );
+            cleanup.half_created_removed += half.removed;
+            cleanup.half_created_pending = half.pending;
+            cleanup.failed += half.failed;
+            let orphaned = stale::remove_orphaned_services(&config.root_dir, &ice);
+            cleanup.orphaned_removed = orphaned.removed;
+            cleanup.orphaned_pending = orphaned.pending;
+            cleanup.failed += orphaned.failed;
+        } else {
+            // Another start holds it for far too long (stopped?): leave it all for a later start.
+            cleanup.orphaned_pending += 1;
+        }
         let name = NodeName::new(role.as_str()).map_err(|e| IpcError::Node {
             role: role.as_str(),
             detail: format!("{e:?}"),
@@ -444,6 +476,7 @@ impl Ipc {
             role = role.as_str(),
             removed_dead_nodes = cleanup.removed,
             removed_half_created = cleanup.half_created_removed,
+            removed_orphaned = cleanup.orphaned_removed,
             "ipc open"
         );
         Ok(ipc)

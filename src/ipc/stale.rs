@@ -9,11 +9,58 @@
 //! The dynamic config and the data segments are created only after the file is set to 0400, so a
 //! 0600 static config is the whole of what such a kill leaves for that service (a kill after the
 //! mode change leaves a complete service whose dead-node cleanup iceoryx2 does itself).
+//!
+//! # Killed while dropping a service
+//!
+//! The last owner's drop of a service (`ServiceState::drop`) deregisters its node from the dynamic
+//! config (the last deregistration locks it: no node can register again), removes the node's
+//! service tag, then the dynamic config (shared memory), then the static config. A kill after the
+//! tag removal leaves a finished (0400) static config that no node's tag points to — iceoryx2's
+//! dead-node cleanup works from the tags and never sees it — with either no dynamic config (every
+//! open waits for one and fails with `HangsInCreation`) or a locked one with no node in it (every
+//! open fails with `IsMarkedForDestruction`). [`remove_orphaned_services`] removes such a service.
+//!
+//! ## Why removing an orphan never disturbs a live process
+//!
+//! An orphan here is a finished static config of this instance (exact name
+//! `<prefix><hash>.service`) with (a) no dynamic config, or one that no node is registered in,
+//! (b) no service tag `<prefix><hash>.service_tag` in any node directory, (c) last written more
+//! than [`STALE_CREATION_AGE`] ago, and (d) seen so twice, [`ORPHAN_SETTLE`] apart, as the same
+//! file (device, inode, modification time). Checked against every way iceoryx2 0.10 touches a
+//! service:
+//!
+//! - A creator creates its service tag *first*, then the static config, then the dynamic config
+//!   (with itself registered); on failure it removes the static config before the tag. So while a
+//!   static config is being created or finished without a dynamic config, its creator's tag exists
+//!   and (b) fails (the tags are listed after the static config is seen). (c) covers it again.
+//! - An opener reads the static config, creates its tag, then opens the dynamic config. With none
+//!   (or a locked one) the open cannot succeed whatever we do; once the orphan is gone its next
+//!   attempt finds no service and creates a fresh one. A service a live node is registered in has a
+//!   non-empty dynamic config, so (a) fails. A node is registered only while its monitor exists
+//!   (registration after node creation, deregistration before its removal), so every registered
+//!   node is listed.
+//! - A live last owner dropping the service passes through the same states, for the microseconds
+//!   between its steps; (d) waits for it to finish: a live dropper is long done after
+//!   [`ORPHAN_SETTLE`], a dead one never is. Removing the file first would only make its own
+//!   removal find nothing (a logged warning).
+//! - A newer generation of the same service (same static config name) is a new file: the identity
+//!   check just before the removal refuses it, and (c) refuses it besides (it is new). The dynamic
+//!   config is named after the service's unique id, so removing it by name cannot hit another
+//!   generation.
+//! - Two starting processes cleaning at once: a lock file of the instance serialises this cleanup,
+//!   so one cannot remove the newer generation the other just created.
+//!
+//! What remains is one system call between the last identity check and the removal, hit only if
+//! in that instant the old file were removed by someone else and a new generation created; with
+//! the cleanups serialised, only a live dropper descheduled for longer than [`ORPHAN_SETTLE`]
+//! could do the first.
 
 use iceoryx2::config::Config;
-use std::os::unix::fs::PermissionsExt;
+use iceoryx2::prelude::CallbackProgression;
+use iceoryx2::service::Service as _;
+use std::os::unix::fs::{MetadataExt, PermissionsExt};
 use std::path::{Path, PathBuf};
-use std::time::{Duration, SystemTime};
+use std::time::{Duration, Instant, SystemTime};
 
 /// How many times iceoryx2's `creation_timeout` a static config must have been "being created"
 /// before it counts as abandoned. A live creator needs one write and one fsync; five timeouts is
@@ -26,6 +73,22 @@ pub(crate) const STALE_CREATION_AGE: Duration =
 
 /// Mode iceoryx2 gives a static storage file while it is being created (owner read-write).
 const IN_CREATION_MODE: u32 = 0o600;
+
+/// Mode of a finished static storage file (iceoryx2-cal 0.10 without `dev_permissions`: owner read).
+const FINISHED_MODE: u32 = 0o400;
+
+/// How long a service must stay orphaned, unchanged, before it is removed. A live process dropping
+/// a service goes from removing its dynamic config to removing its static config in microseconds
+/// (milliseconds if descheduled on a loaded machine); only a dead one leaves it so for this long.
+/// Waited only when an orphan candidate was found, i.e. after a kill.
+pub(crate) const ORPHAN_SETTLE: Duration = Duration::from_millis(200);
+
+/// How long a start waits for another process of the instance to finish its cleanup (which takes
+/// about [`ORPHAN_SETTLE`] at most) before it skips its own removals and reports them pending.
+const CLEANUP_LOCK_WAIT: Duration = Duration::from_secs(3);
+
+/// Directory of POSIX shared memory objects on Linux (where iceoryx2's dynamic configs live).
+const SHM_DIR: &str = "/dev/shm";
 
 /// Length of a service hash in a file name (iceoryx2 0.10: SHA-1, 40 hex digits).
 const SERVICE_HASH_LEN: usize = 40;
@@ -113,6 +176,336 @@ pub(crate) fn remove_half_created_services(
         }
     }
     found
+}
+
+/// What the scan for orphaned services found.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub(crate) struct Orphaned {
+    /// Orphaned services removed.
+    pub removed: u64,
+    /// Orphans too young, or not yet seen unchanged for [`ORPHAN_SETTLE`]: left alone.
+    pub pending: u64,
+    /// Orphans (or services that might be) that could not be checked or removed.
+    pub failed: u64,
+}
+
+/// A file as it was seen: a different file at the same path (a newer generation) differs here.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct FileIdentity {
+    dev: u64,
+    ino: u64,
+    mtime_s: i64,
+    mtime_ns: i64,
+}
+
+impl FileIdentity {
+    fn of(meta: &std::fs::Metadata) -> Self {
+        Self {
+            dev: meta.dev(),
+            ino: meta.ino(),
+            mtime_s: meta.mtime(),
+            mtime_ns: meta.mtime_nsec(),
+        }
+    }
+}
+
+/// A service found without users, with what is needed to recheck and remove it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct Orphan {
+    /// Service name (for the log).
+    name: String,
+    /// Its static config file.
+    static_path: PathBuf,
+    /// The static config as seen.
+    identity: FileIdentity,
+    /// Age of the static config (since last written) when seen.
+    age: Duration,
+    /// Its dynamic config in [`SHM_DIR`], if one exists (locked, no node in it).
+    dynamic_path: Option<PathBuf>,
+}
+
+impl Orphan {
+    /// Whether `other` is the same service in the same state (same files).
+    fn is_same(&self, other: &Orphan) -> bool {
+        self.static_path == other.static_path
+            && self.identity == other.identity
+            && self.dynamic_path == other.dynamic_path
+    }
+}
+
+/// One scan: orphans old enough, and how many services were left alone or could not be checked.
+#[derive(Debug, Default)]
+struct OrphanScan {
+    orphans: Vec<Orphan>,
+    young: u64,
+    failed: u64,
+}
+
+/// Removes this instance's services that a process killed while it dropped them left without any
+/// user (see the module docs for the rule and why it never disturbs a live process). Call after
+/// the dead-node cleanup, which handles every service a dead node still has a tag of.
+pub(crate) fn remove_orphaned_services(root_dir: &Path, config: &Config) -> Orphaned {
+    let threshold =
+        STALE_CREATION_AGE.max(config.global.creation_timeout * STALE_CREATION_TIMEOUTS);
+    let first = scan_orphans(root_dir, config, threshold);
+    let mut found = Orphaned {
+        pending: first.young,
+        failed: first.failed,
+        ..Orphaned::default()
+    };
+    if first.orphans.is_empty() {
+        return found;
+    }
+    std::thread::sleep(ORPHAN_SETTLE);
+    let second = scan_orphans(root_dir, config, threshold);
+    // The second scan decides; the first only says which of its orphans have lasted.
+    found = Orphaned {
+        pending: second.young,
+        failed: second.failed,
+        ..Orphaned::default()
+    };
+    for orphan in second.orphans {
+        if !first.orphans.iter().any(|o| o.is_same(&orphan)) {
+            // New since the first look, or changed: look again at the next start.
+            found.pending += 1;
+            continue;
+        }
+        match remove_orphan(&orphan) {
+            Ok(true) => found.removed += 1,
+            Ok(false) => {}
+            Err(e) => {
+                tracing::warn!(service = %orphan.name, file = %orphan.static_path.display(), error = %e, "could not remove an orphaned service");
+                found.failed += 1;
+            }
+        }
+    }
+    found
+}
+
+/// Lists this instance's finished services without users, through iceoryx2's own reading of the
+/// static and dynamic configs, then checks the files and the nodes' tags.
+fn scan_orphans(root_dir: &Path, config: &Config, threshold: Duration) -> OrphanScan {
+    let mut scan = OrphanScan::default();
+    // (service name, hash, unique service id, has a dynamic config)
+    let mut unused: Vec<(String, String, u128, bool)> = vec![];
+    let listed = iceoryx2::service::ipc::Service::list(config, |details| {
+        let in_use = details
+            .dynamic_details
+            .as_ref()
+            .is_some_and(|d| !d.nodes.is_empty());
+        if !in_use {
+            let s = &details.static_details;
+            unused.push((
+                s.name().to_string(),
+                s.service_hash().as_str().to_owned(),
+                s.unique_service_id().value(),
+                details.dynamic_details.is_some(),
+            ));
+        }
+        CallbackProgression::Continue
+    });
+    if let Err(e) = listed {
+        tracing::warn!(error = ?e, "could not list services for the orphaned-service cleanup");
+        scan.failed += 1;
+        return scan;
+    }
+    if unused.is_empty() {
+        return scan;
+    }
+    let prefix = config.global.prefix.to_string();
+    let suffix = config
+        .global
+        .service
+        .static_config_storage_suffix
+        .to_string();
+    let now = SystemTime::now();
+    for (name, hash, unique_id, has_dynamic) in unused {
+        let file_name = format!("{prefix}{hash}{suffix}");
+        // Never anything but this instance's own file name (another instance's prefix may extend
+        // this one's, and a service hash is exactly 40 hex digits).
+        if !is_own_static_config(&file_name, &prefix, &suffix) {
+            continue;
+        }
+        let static_path = services_dir(root_dir, config).join(&file_name);
+        let Ok(meta) = std::fs::symlink_metadata(&static_path) else {
+            // Gone meanwhile (removed by its dropper or another cleanup).
+            continue;
+        };
+        if !meta.file_type().is_file() || meta.permissions().mode() & 0o777 != FINISHED_MODE {
+            continue;
+        }
+        // Listed after the static config was seen: a creator's tag predates its static config.
+        match any_node_has_service_tag(root_dir, config, &hash) {
+            Ok(false) => {}
+            Ok(true) => continue,
+            Err(e) => {
+                tracing::warn!(service = %name, error = %e, "could not list the nodes' service tags; service left alone");
+                scan.failed += 1;
+                continue;
+            }
+        }
+        let dynamic_path = match find_dynamic_config(config, unique_id) {
+            Ok(p) => p,
+            Err(e) => {
+                tracing::warn!(service = %name, error = %e, "could not look for a dynamic config; service left alone");
+                scan.failed += 1;
+                continue;
+            }
+        };
+        if has_dynamic && dynamic_path.is_none() {
+            // It existed a moment ago: in flux, look again later.
+            scan.young += 1;
+            continue;
+        }
+        // A modification time in the future (clock stepped back) counts as young.
+        let age = meta
+            .modified()
+            .ok()
+            .and_then(|m| now.duration_since(m).ok())
+            .unwrap_or(Duration::ZERO);
+        if age <= threshold {
+            tracing::info!(service = %name, file = %static_path.display(), age_s = age.as_secs_f64(), "service without users, recent; left alone");
+            scan.young += 1;
+            continue;
+        }
+        scan.orphans.push(Orphan {
+            name,
+            static_path,
+            identity: FileIdentity::of(&meta),
+            age,
+            dynamic_path,
+        });
+    }
+    scan
+}
+
+/// Removes an orphan as iceoryx2 removes a service (dynamic config, then static config last);
+/// returns whether its static config was removed here.
+fn remove_orphan(orphan: &Orphan) -> std::io::Result<bool> {
+    if let Some(dynamic) = &orphan.dynamic_path {
+        // Named after this generation's unique service id: never another generation's.
+        match std::fs::remove_file(dynamic) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(e),
+        }
+    }
+    // Only the very file judged orphaned, not a newer generation created at the same path.
+    match std::fs::symlink_metadata(&orphan.static_path) {
+        Ok(meta) if FileIdentity::of(&meta) == orphan.identity => {}
+        Ok(_) => return Ok(false),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(false),
+        Err(e) => return Err(e),
+    }
+    match std::fs::remove_file(&orphan.static_path) {
+        Ok(()) => {
+            tracing::warn!(
+                service = %orphan.name,
+                file = %orphan.static_path.display(),
+                dynamic_config = ?orphan.dynamic_path,
+                age_s = orphan.age.as_secs_f64(),
+                "removed a service a process killed while it dropped it left without users"
+            );
+            Ok(true)
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(false),
+        Err(e) => Err(e),
+    }
+}
+
+/// Whether any node directory under `<root>/nodes/` holds this instance's service tag of `hash`
+/// (finished or still being created).
+fn any_node_has_service_tag(root_dir: &Path, config: &Config, hash: &str) -> std::io::Result<bool> {
+    let tag = format!(
+        "{}{hash}{}",
+        config.global.prefix, config.global.node.service_tag_suffix
+    );
+    let entries = match std::fs::read_dir(nodes_dir(root_dir, config)) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(false),
+        Err(e) => return Err(e),
+    };
+    for entry in entries {
+        let entry = entry?;
+        // Node directories; the monitor files beside them are not.
+        if !entry.file_type()?.is_dir() {
+            continue;
+        }
+        match std::fs::symlink_metadata(entry.path().join(&tag)) {
+            Ok(_) => return Ok(true),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(false)
+}
+
+/// The dynamic config of the service with this unique id, if it exists: iceoryx2-cal 0.10 names
+/// it `<prefix><type hash>_<unique id><suffix>` in [`SHM_DIR`] (the type hash, 40 hex digits,
+/// is of the dynamic config's type).
+fn find_dynamic_config(config: &Config, unique_id: u128) -> std::io::Result<Option<PathBuf>> {
+    let prefix = config.global.prefix.to_string();
+    let tail = format!(
+        "_{unique_id}{}",
+        config.global.service.dynamic_config_storage_suffix
+    );
+    for entry in std::fs::read_dir(SHM_DIR)? {
+        let entry = entry?;
+        let name = entry.file_name();
+        let Some(name) = name.to_str() else { continue };
+        let is_it = name
+            .strip_prefix(&prefix)
+            .and_then(|rest| rest.strip_suffix(&tail))
+            .is_some_and(is_service_hash);
+        if is_it {
+            return Ok(Some(entry.path()));
+        }
+    }
+    Ok(None)
+}
+
+/// Exclusive lock of this instance's stale-resource cleanup (a lock file in the root directory,
+/// `<prefix>stale_cleanup.lock`); released when dropped, or by the kernel when the holder dies.
+#[derive(Debug)]
+pub(crate) struct CleanupLock {
+    // Held, never read: the lock lives as long as the open file.
+    _file: std::fs::File,
+}
+
+impl CleanupLock {
+    /// Takes the lock, waiting up to [`CLEANUP_LOCK_WAIT`] for another process's cleanup; `None`
+    /// if it could not (logged): the caller then skips its own removals.
+    pub(crate) fn acquire(root_dir: &Path, config: &Config) -> Option<Self> {
+        use std::os::unix::fs::OpenOptionsExt;
+        let path = root_dir.join(format!("{}stale_cleanup.lock", config.global.prefix));
+        let file = match std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .mode(0o600)
+            .open(&path)
+        {
+            Ok(f) => f,
+            Err(e) => {
+                tracing::warn!(file = %path.display(), error = %e, "could not open the cleanup lock");
+                return None;
+            }
+        };
+        let start = Instant::now();
+        loop {
+            match file.try_lock() {
+                Ok(()) => return Some(Self { _file: file }),
+                Err(std::fs::TryLockError::WouldBlock) if start.elapsed() < CLEANUP_LOCK_WAIT => {
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+                Err(e) => {
+                    tracing::warn!(file = %path.display(), error = %e, "could not take the cleanup lock; stale services left for a later start");
+                    return None;
+                }
+            }
+        }
+    }
 }
 
 /// Removes the service and port tags a dead node left "being created" (mode 0600) in its node
