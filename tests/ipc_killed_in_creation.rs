@@ -678,6 +678,7 @@ fn service_whose_dropper_was_killed_does_not_block_the_next_start() {
 fn child_killed_at_varied_moments_of_creation_or_drop_does_not_block_the_next_start() {
     let fx = Fixture::new("rand");
     let mut hit = 0;
+    let (mut half_created, mut orphaned) = (0, 0);
     // Delays spread over the child's start (exec, node, services) and its create-drop loop: a few
     // land inside a creation or a drop.
     for i in 0..12u64 {
@@ -703,6 +704,8 @@ fn child_killed_at_varied_moments_of_creation_or_drop_does_not_block_the_next_st
                     aged,
                     "{r:?}\nbefore:\n{before}"
                 );
+                half_created += r.half_created_removed;
+                orphaned += r.orphaned_removed;
                 r
             }
         };
@@ -713,7 +716,10 @@ fn child_killed_at_varied_moments_of_creation_or_drop_does_not_block_the_next_st
             listing(fx.root.path())
         );
     }
-    eprintln!("{hit} of 12 kills left a half-created or orphaned service");
+    eprintln!(
+        "{hit} of 12 kills left a half-created or orphaned service \
+         ({half_created} half-created and {orphaned} orphaned removed)"
+    );
 }
 
 /// Every file under `dir` with its mode and size, for failure messages.
