@@ -445,23 +445,29 @@ fn any_node_has_service_tag(root_dir: &Path, config: &Config, hash: &str) -> std
 /// is of the dynamic config's type).
 fn find_dynamic_config(config: &Config, unique_id: u128) -> std::io::Result<Option<PathBuf>> {
     let prefix = config.global.prefix.to_string();
-    let tail = format!(
-        "_{unique_id}{}",
-        config.global.service.dynamic_config_storage_suffix
-    );
+    let suffix = config
+        .global
+        .service
+        .dynamic_config_storage_suffix
+        .to_string();
     for entry in std::fs::read_dir(SHM_DIR)? {
         let entry = entry?;
         let name = entry.file_name();
         let Some(name) = name.to_str() else { continue };
-        let is_it = name
-            .strip_prefix(&prefix)
-            .and_then(|rest| rest.strip_suffix(&tail))
-            .is_some_and(is_service_hash);
-        if is_it {
+        if is_own_dynamic_config(name, &prefix, unique_id, &suffix) {
             return Ok(Some(entry.path()));
         }
     }
     Ok(None)
+}
+
+/// Whether `name` is `<prefix><40 hex digits>_<unique_id><suffix>`.
+fn is_own_dynamic_config(name: &str, prefix: &str, unique_id: u128, suffix: &str) -> bool {
+    name.strip_prefix(prefix)
+        .and_then(|rest| rest.strip_suffix(suffix))
+        .and_then(|rest| rest.strip_suffix(unique_id.to_string().as_str()))
+        .and_then(|rest| rest.strip_suffix('_'))
+        .is_some_and(is_service_hash)
 }
 
 /// Exclusive lock of this instance's stale-resource cleanup (a lock file in the root directory,
@@ -619,6 +625,20 @@ fn is_service_hash(s: &str) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn only_this_instances_dynamic_config_of_this_id_matches() {
+        let h = "0123456789abcdef0123456789abcdef01234567";
+        let ok = |name: &str| is_own_dynamic_config(name, "planecal_a_", 42, ".dynamic");
+        assert!(ok(&format!("planecal_a_{h}_42.dynamic")));
+        // Another id (another generation of the service, or another service).
+        assert!(!ok(&format!("planecal_a_{h}_420.dynamic")));
+        assert!(!ok(&format!("planecal_a_{h}_2.dynamic")));
+        // Another instance whose prefix extends this one's.
+        assert!(!ok(&format!("planecal_a_b_{h}_42.dynamic")));
+        assert!(!ok(&format!("planecal_a_{h}_42.dynamic_x")));
+        assert!(!ok(&format!("planecal_a_{h}42.dynamic")));
+    }
 
     #[test]
     fn only_this_instances_hash_names_match() {
