@@ -679,10 +679,11 @@ fn child_killed_at_varied_moments_of_creation_or_drop_does_not_block_the_next_st
     let fx = Fixture::new("rand");
     let mut hit = 0;
     let (mut half_created, mut orphaned) = (0, 0);
-    // Delays spread over the child's start (exec, node, services) and its create-drop loop: a few
-    // land inside a creation or a drop.
+    // Delays spread over the child's start (exec, node, services) and its create-drop loop (the
+    // child reaches its first service some 10-50 ms after the spawn on the loaded 2-core VM): a
+    // few land inside a creation or a drop.
     for i in 0..12u64 {
-        let delay = Duration::from_micros(2_000 + (i * 7_919) % 40_000);
+        let delay = Duration::from_micros(2_000 + i * 13_331);
         let mut child = fx.spawn("create_loop");
         std::thread::sleep(delay);
         child.kill9();
@@ -802,13 +803,18 @@ fn child_create_then_hang(config: &IpcConfig, out: &Path) -> Result<(), String> 
     }
 }
 
-/// Opens and creates the services over and over until killed.
+/// Opens and creates the services over and over until killed: the camera services are created and
+/// dropped several times per node, so a kill lands in a service's drop about as often as in its
+/// creation, and sometimes in the node's own start or end.
 fn child_create_loop(config: &IpcConfig) -> Result<(), String> {
     loop {
         let ipc = Ipc::open(config, Role::Solver).map_err(|e| e.to_string())?;
-        let publisher = ipc.camera_publisher(16).map_err(|e| e.to_string())?;
-        let subscriber = ipc.camera_subscriber().map_err(|e| e.to_string())?;
-        drop((subscriber, publisher, ipc));
+        for _ in 0..8 {
+            let publisher = ipc.camera_publisher(16).map_err(|e| e.to_string())?;
+            let subscriber = ipc.camera_subscriber().map_err(|e| e.to_string())?;
+            drop((subscriber, publisher));
+        }
+        drop(ipc);
     }
 }
 
