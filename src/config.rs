@@ -55,6 +55,12 @@ pub const ICEORYX2_EVENT_SOCKET_NAME_MAX_BYTES: usize = 39 + ".event".len();
 /// Ouster's default UDP port for lidar packets (`udp_port_lidar`).
 pub const DEFAULT_LIDAR_UDP_PORT: u16 = 7502;
 
+/// How long the live LiDAR driver keeps asking a `sensor_host` for its metadata by default: an
+/// Ouster takes some tens of seconds from power-on to serve its HTTP API, and the vehicle
+/// computer may come up first. Below systemd's default start timeout (90 s) with room for the
+/// detector and the solver, which wait for the driver's copy before they report READY.
+pub const DEFAULT_METADATA_FETCH_TIMEOUT_S: f64 = 60.0;
+
 /// Default socket receive buffer: 32 MiB absorbs a 0.8 s stall at a 128-beam sensor's 42 MB/s.
 pub const DEFAULT_RECV_BUFFER_BYTES: u64 = 32 << 20;
 
@@ -288,8 +294,12 @@ pub struct LidarSection {
     /// here, not the struct default, so that naming only `sensor_host` is enough.)
     #[serde(default)]
     pub metadata: Option<PathBuf>,
-    /// Host name or IP address of the sensor to fetch the metadata from.
+    /// Host name or IP address of the sensor to fetch the metadata from (`GET
+    /// /api/v1/sensor/metadata`, firmware ≥ 2.2), optionally with `:port` (default 80).
     pub sensor_host: Option<String>,
+    /// With `sensor_host`: how long to keep trying the sensor (it may still be booting) before
+    /// giving up, seconds.
+    pub metadata_fetch_timeout_s: f64,
     /// Local address to bind.
     pub bind_address: IpAddr,
     /// Local UDP port of the lidar packets.
@@ -305,6 +315,7 @@ impl Default for LidarSection {
         Self {
             metadata: Some(PathBuf::from(DEFAULT_METADATA_FILE)),
             sensor_host: None,
+            metadata_fetch_timeout_s: DEFAULT_METADATA_FETCH_TIMEOUT_S,
             bind_address: IpAddr::V4(Ipv4Addr::UNSPECIFIED),
             udp_port: DEFAULT_LIDAR_UDP_PORT,
             sensor_address: None,
@@ -331,6 +342,13 @@ impl LidarSection {
             (None, Some(h)) => Some(MetadataSource::Sensor(h)),
             (None, None) => None,
         }
+    }
+
+    /// [`Self::metadata_fetch_timeout_s`] as a duration.
+    pub fn metadata_fetch_timeout(&self) -> std::time::Duration {
+        std::time::Duration::try_from_secs_f64(self.metadata_fetch_timeout_s).unwrap_or(
+            std::time::Duration::from_secs_f64(DEFAULT_METADATA_FETCH_TIMEOUT_S),
+        )
     }
 
     /// The address and port to bind.
@@ -684,8 +702,8 @@ impl Config {
                 if !host_ok {
                     return Err(invalid(
                         "lidar.sensor_host",
-                        "a host name or IP address, without scheme, port or path \
-                         (\"os-122201000123.local\", \"169.254.10.20\")",
+                        "a host name or IP address, optionally with :port, without scheme or \
+                         path (\"os-122201000123.local\", \"169.254.10.20\")",
                     ));
                 }
             }
@@ -710,6 +728,15 @@ impl Config {
             return Err(invalid(
                 "lidar.sensor_address",
                 "the sensor's unicast source address (leave it out to accept any sender)",
+            ));
+        }
+        if !(l.metadata_fetch_timeout_s.is_finite()
+            && l.metadata_fetch_timeout_s > 0.0
+            && l.metadata_fetch_timeout_s <= 3600.0)
+        {
+            return Err(invalid(
+                "lidar.metadata_fetch_timeout_s",
+                "seconds in (0, 3600] (default 60)",
             ));
         }
         if !(MIN_RECV_BUFFER_BYTES..=MAX_RECV_BUFFER_BYTES).contains(&l.recv_buffer_bytes) {
@@ -1062,6 +1089,11 @@ file = "b.toml"
                 "[lidar]\nsensor_address = \"239.1.1.1\"\n",
                 "lidar.sensor_address",
                 "unicast",
+            ),
+            (
+                "[lidar]\nmetadata_fetch_timeout_s = 0\n",
+                "lidar.metadata_fetch_timeout_s",
+                "seconds",
             ),
             (
                 "[lidar]\nrecv_buffer_bytes = 100\n",

@@ -73,10 +73,12 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let metadata = match config.lidar.metadata_source() {
         Some(MetadataSource::File(p)) => std::fs::read_to_string(p)
             .with_context(|| format!("reading the LiDAR metadata {}", p.display()))?,
-        Some(MetadataSource::Sensor(host)) => bail!(
-            "lidar.sensor_host = {host:?}: fetching the metadata from the sensor is not \
-             implemented; save it (http://{host}/api/v1/sensor/metadata) and set lidar.metadata"
-        ),
+        // The recording keeps the metadata exactly as the sensor sent it (its lidar.json).
+        Some(MetadataSource::Sensor(host)) => {
+            crate::daemon::live::fetch_sensor_metadata(&config, host)
+                .with_context(|| format!("fetching the LiDAR metadata from {host}"))?
+                .0
+        }
         None => bail!("the configuration names no LiDAR metadata (lidar.metadata)"),
     };
     let inputs = RecordingInputs {

@@ -105,8 +105,15 @@ pub fn ipc_config(config: &Config) -> IpcConfig {
 /// The inputs the detector and the solver need (intrinsics, board, LiDAR metadata), from the
 /// configuration, in the shape the replay processes take. `capture` is empty (there is none);
 /// `frames_dir` is the frame directory of a `frames` camera, else empty.
-pub fn inputs(config: &Config, config_path: &Path) -> Result<Recording, DaemonError> {
-    let metadata = metadata_file(config, config_path)?;
+///
+/// `keep_running` is asked while waiting for the LiDAR driver's copy of a fetched metadata (a
+/// stop request ends the wait with [`DaemonError::Stopped`]).
+pub fn inputs(
+    config: &Config,
+    config_path: &Path,
+    keep_running: &dyn Fn() -> bool,
+) -> Result<Recording, DaemonError> {
+    let metadata = metadata_file(config, config_path, keep_running)?;
     let intrinsics = crate::camera::intrinsics::load_intrinsics(&config.camera.intrinsics)
         .map_err(|e| DaemonError::Input(e.into()))?;
     let board = crate::board::Board::from_file(&config.board.file)
@@ -130,25 +137,133 @@ pub fn inputs(config: &Config, config_path: &Path) -> Result<Recording, DaemonEr
     })
 }
 
-/// The metadata file of `[lidar]`. Fetching it from `sensor_host` is not implemented: that is
-/// an error naming the field and what to do instead.
-pub fn metadata_file(config: &Config, config_path: &Path) -> Result<PathBuf, DaemonError> {
+/// The copy of a `sensor_host`'s metadata the LiDAR driver leaves for the detector and the
+/// solver: `<ipc root>/planecal_<instance>_sensor_metadata.json`. In the IPC root because every
+/// live process can read it and the LiDAR driver can write it (the detector's and the solver's
+/// units have no network, the LiDAR driver's has no state directory); `/run` is emptied at boot,
+/// so a copy never outlives the sensor power cycle it was fetched in.
+pub fn fetched_metadata_path(config: &Config) -> PathBuf {
+    config
+        .ipc
+        .root_dir
+        .join(format!("{}sensor_metadata.json", config.ipc.prefix()))
+}
+
+/// The solver's copy of the metadata a result was computed with, inside the state directory
+/// (the IPC root's copy is volatile; a result's provenance names a file that stays).
+pub const STATE_METADATA_FILE_NAME: &str = "lidar.json";
+
+/// How long past the fetch deadline the detector and the solver wait for the LiDAR driver's copy
+/// of the metadata (the driver starts, fetches, writes).
+pub const FETCHED_METADATA_GRACE: Duration = Duration::from_secs(10);
+
+/// How often the detector and the solver look for the LiDAR driver's copy of the metadata.
+const FETCHED_METADATA_POLL: Duration = Duration::from_millis(100);
+
+/// Fetches the metadata of `[lidar] sensor_host` (retrying a sensor that is not up yet, until
+/// `metadata_fetch_timeout_s`): the text as the sensor sent it, already checked to parse. An
+/// error names the host and what failed.
+pub fn fetch_sensor_metadata(
+    config: &Config,
+    host: &str,
+) -> Result<(String, ouster::SensorInfo), DaemonError> {
+    let deadline = config.lidar.metadata_fetch_timeout();
+    tracing::info!(
+        host,
+        ?deadline,
+        "fetching the LiDAR metadata from the sensor"
+    );
+    let (text, info) = ouster::http::fetch_metadata(host, deadline)?;
+    tracing::info!(
+        host,
+        serial = info.serial,
+        firmware = %info.firmware,
+        bytes = text.len(),
+        "LiDAR metadata fetched"
+    );
+    Ok((text, info))
+}
+
+/// The LiDAR driver's metadata: the file of `lidar.metadata`, or, with `lidar.sensor_host`, the
+/// sensor's, fetched and written to [`fetched_metadata_path`] for the other processes.
+pub fn driver_metadata_file(config: &Config, config_path: &Path) -> Result<PathBuf, DaemonError> {
+    match config.lidar.metadata_source() {
+        Some(MetadataSource::Sensor(host)) => {
+            let (text, _) = fetch_sensor_metadata(config, host)?;
+            let path = fetched_metadata_path(config);
+            if let Some(dir) = path.parent() {
+                std::fs::create_dir_all(dir).map_err(|error| DaemonError::Io {
+                    path: dir.to_path_buf(),
+                    op: "creating the IPC root for the fetched metadata",
+                    error,
+                })?;
+            }
+            write_atomic(&path, text.as_bytes())?;
+            Ok(path)
+        }
+        _ => metadata_file(config, config_path, &|| true),
+    }
+}
+
+/// The metadata file of `[lidar]` for the detector and the solver: `lidar.metadata`, or with
+/// `lidar.sensor_host` the LiDAR driver's copy ([`fetched_metadata_path`]), waited for until the
+/// fetch deadline (plus [`FETCHED_METADATA_GRACE`]) since these processes have no network.
+pub fn metadata_file(
+    config: &Config,
+    config_path: &Path,
+    keep_running: &dyn Fn() -> bool,
+) -> Result<PathBuf, DaemonError> {
     match config.lidar.metadata_source() {
         Some(MetadataSource::File(p)) => Ok(p.to_path_buf()),
-        Some(MetadataSource::Sensor(host)) => Err(DaemonError::Config {
-            path: config_path.to_path_buf(),
-            field: "lidar.sensor_host",
-            detail: format!(
-                "fetching the metadata from the sensor is not implemented; save it \
-                 (http://{host}/api/v1/sensor/metadata) and set lidar.metadata"
-            ),
-        }),
+        Some(MetadataSource::Sensor(host)) => {
+            let path = fetched_metadata_path(config);
+            let wait = config.lidar.metadata_fetch_timeout() + FETCHED_METADATA_GRACE;
+            let start = Instant::now();
+            while !path.is_file() {
+                if !keep_running() {
+                    return Err(DaemonError::Stopped);
+                }
+                if start.elapsed() >= wait {
+                    return Err(DaemonError::Config {
+                        path: config_path.to_path_buf(),
+                        field: "lidar.sensor_host",
+                        detail: format!(
+                            "the LiDAR driver has not fetched the metadata of {host} within                              {wait:?} (no {}; is `planecal lidar` running, and is the sensor up?)",
+                            path.display()
+                        ),
+                    });
+                }
+                std::thread::sleep(FETCHED_METADATA_POLL);
+            }
+            Ok(path)
+        }
         None => Err(DaemonError::Config {
             path: config_path.to_path_buf(),
             field: "lidar.metadata",
             detail: "no LiDAR metadata named".into(),
         }),
     }
+}
+
+/// The solver keeps the metadata it computes with in the state directory (a fetched copy lives in
+/// the volatile IPC root): copies `rec.metadata` to `<state>/lidar.json` when it came from the
+/// sensor, and points `rec.metadata` at the copy.
+fn keep_fetched_metadata(config: &Config, rec: &mut Recording) -> Result<(), DaemonError> {
+    if !matches!(
+        config.lidar.metadata_source(),
+        Some(MetadataSource::Sensor(_))
+    ) {
+        return Ok(());
+    }
+    let text = std::fs::read(&rec.metadata).map_err(|error| DaemonError::Io {
+        path: rec.metadata.clone(),
+        op: "reading the fetched metadata",
+        error,
+    })?;
+    let kept = config.state.dir.join(STATE_METADATA_FILE_NAME);
+    write_atomic(&kept, &text)?;
+    rec.metadata = kept;
+    Ok(())
 }
 
 /// systemd liveness of one process: READY once, WATCHDOG at the manager's period, STOPPING.
@@ -393,7 +508,7 @@ pub fn run_camera(config: &Config, config_path: &Path) -> Result<(), DaemonError
 /// until SIGTERM.
 pub fn run_lidar(config: &Config, config_path: &Path) -> Result<(), DaemonError> {
     let ipc = Ipc::open(&ipc_config(config), Role::Lidar)?;
-    let metadata = metadata_file(config, config_path)?;
+    let metadata = driver_metadata_file(config, config_path)?;
     let info = ouster::SensorInfo::from_path(&metadata).map_err(|source| {
         DaemonError::Input(crate::pipeline::PipelineError::Metadata {
             path: metadata.clone(),
@@ -478,7 +593,7 @@ pub fn run_lidar(config: &Config, config_path: &Path) -> Result<(), DaemonError>
 /// restores its log and takes what comes next).
 pub fn run_detector(config: &Config, config_path: &Path) -> Result<(), DaemonError> {
     let ipc = Ipc::open(&ipc_config(config), Role::Detector)?;
-    let rec = inputs(config, config_path)?;
+    let rec = inputs(config, config_path, &|| ipc.keep_running())?;
     let mut core = DetectorCore::new(&rec, Merger::live(LIVE_MERGE_WAIT))?;
     let mut publisher = ipc.observation_publisher::<DetectorMessage>()?;
     let camera = ipc.camera_subscriber()?;
@@ -1020,13 +1135,15 @@ pub fn run_solver(
     boot_check: bool,
 ) -> Result<LiveSolverReport, DaemonError> {
     let ipc = Ipc::open(&ipc_config(config), Role::Solver)?;
-    let rec = inputs(config, config_path)?;
+    let mut rec = inputs(config, config_path, &|| ipc.keep_running())?;
     let state = &config.state.dir;
     std::fs::create_dir_all(state).map_err(|error| DaemonError::Io {
         path: state.clone(),
         op: "creating the state directory",
         error,
     })?;
+    keep_fetched_metadata(config, &mut rec)?;
+    let rec = rec;
     let log_path = if boot_check {
         state.join(BOOT_CHECK_LOG_FILE_NAME)
     } else {

@@ -120,6 +120,9 @@ pub enum DaemonError {
     /// The live camera failed (and did not come back).
     #[error(transparent)]
     Camera(#[from] ::camera::source::SourceError),
+    /// The LiDAR's metadata could not be fetched from the sensor (names the host).
+    #[error("lidar.sensor_host: {0}")]
+    SensorMetadata(#[from] ouster::http::FetchError),
     /// The LiDAR's UDP socket failed.
     #[error("lidar: {0}")]
     Udp(#[from] ouster::udp::UdpError),

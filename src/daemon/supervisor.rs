@@ -554,8 +554,14 @@ pub fn preflight_live(config: &crate::config::Config, path: &Path) -> Result<(),
             }
         }
     }
+    // A sensor's metadata is fetched now: an unreachable sensor, a firmware without the endpoint
+    // or a bad answer fails here, before anything starts, naming the host (the LiDAR driver
+    // fetches again when it starts and rewrites the same copy).
+    if let Some(crate::config::MetadataSource::Sensor(_)) = config.lidar.metadata_source() {
+        super::live::driver_metadata_file(config, path)?;
+    }
     // Intrinsics, board and metadata, each error naming its file.
-    super::live::inputs(config, path)?;
+    super::live::inputs(config, path, &|| true)?;
     let state = &config.state.dir;
     std::fs::create_dir_all(state).map_err(|e| {
         field_err(

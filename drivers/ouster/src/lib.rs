@@ -1,5 +1,6 @@
 //! Ouster LiDAR driver: sensor metadata, lidar packet decoding for every UDP profile, scan assembly,
-//! the xyz lookup table, the pcap/pcapng reader with IPv4 reassembly, the live UDP receiver and the
+//! the xyz lookup table, the pcap/pcapng reader with IPv4 reassembly, the live UDP receiver, the
+//! metadata fetch over the sensor's HTTP API ([`http`]) and the
 //! packet/pcap writer. Knows the sensor and nothing of IPC.
 //!
 //! Decoding data flow (each step checked against the vendor SDK's output on the shared captures):
@@ -10,6 +11,7 @@
 //! ```
 
 pub mod capture;
+pub mod http;
 pub mod meta;
 pub mod packet;
 pub mod scan;
