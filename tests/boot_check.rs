@@ -247,3 +247,70 @@ fn with_nothing_stored_the_check_calibrates() {
         "calibrated"
     );
 }
+
+/// The timeout of the restart test: long enough that the kill lands well inside it.
+const RESTART_TIMEOUT_S: f64 = 8.0;
+
+/// The pid of `parent`'s child whose first argument is `role`.
+fn child_pid(parent: u32, role: &str) -> Option<i32> {
+    let list = std::fs::read_to_string(format!("/proc/{parent}/task/{parent}/children")).ok()?;
+    list.split_whitespace().find_map(|p| {
+        let pid: i32 = p.parse().ok()?;
+        let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
+        (cmdline.split(|b| *b == 0).nth(1) == Some(role.as_bytes())).then_some(pid)
+    })
+}
+
+/// kill -9 of the boot check's solver half-way to the timeout, with no board in view: the
+/// supervisor restarts it, and the restarted solver gives up at the check's deadline, counted
+/// from the check's start (kept in the state directory), not a whole timeout after its own start
+/// (which would be at ≥ 12.5 s: kill at 4 s, restart delay 0.5 s, then 8 s). The stored
+/// calibration is untouched and the clock file is gone once the check concluded.
+#[test]
+fn a_restarted_solver_keeps_the_boot_checks_deadline() {
+    let _one = serial();
+    let sim = recording();
+    let s = setup(&sim.rec, "bk", RESTART_TIMEOUT_S);
+    let before = store(&s.state, &sim.truth);
+    let start = Instant::now();
+    let child = spawn_run(&s, true);
+    std::thread::sleep(Duration::from_secs_f64(RESTART_TIMEOUT_S / 2.0));
+    let old = child_pid(child.id(), "solver").expect("the solver is running");
+    // SAFETY: kill has no memory preconditions; old is a child of our child.
+    assert_eq!(unsafe { libc::kill(old, libc::SIGKILL) }, 0);
+    let mut restarted = None;
+    while restarted.is_none() && start.elapsed() < Duration::from_secs(20) {
+        restarted = child_pid(child.id(), "solver").filter(|p| *p != old);
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let (code, out, err) = finish(child, Duration::from_secs(30));
+    let took = start.elapsed();
+    assert!(
+        restarted.is_some(),
+        "the solver was not restarted\nstderr:\n{err}"
+    );
+    assert_eq!(code, Some(2), "stdout:\n{out}\nstderr:\n{err}");
+    assert!(
+        out.contains("no board in view"),
+        "stdout:\n{out}\nstderr:\n{err}"
+    );
+    assert!(
+        took >= Duration::from_secs_f64(RESTART_TIMEOUT_S)
+            && took < Duration::from_secs_f64(RESTART_TIMEOUT_S * 1.4),
+        "gave up after {took:?}: the deadline did not survive the restart\nstderr:\n{err}"
+    );
+    assert_eq!(
+        std::fs::read(s.state.join("extrinsic.json")).unwrap(),
+        before
+    );
+    assert!(history(&s.state).is_empty());
+    assert_eq!(
+        boot_record(&s.state, BOOT_CHECK_FILE_NAME).outcome,
+        "gave_up"
+    );
+    assert!(
+        !s.state
+            .join(planecal::daemon::live::BOOT_CHECK_CLOCK_FILE_NAME)
+            .exists()
+    );
+}

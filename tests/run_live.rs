@@ -52,6 +52,65 @@ fn live_run_solves_and_matches_the_truth() {
     .unwrap_or_else(|e| panic!("{e}\nstdout:\n{stdout}\nstderr:\n{stderr}"));
     // Every accepted observation is in the session's log.
     assert!(s.state.join("observations.log").exists());
+
+    // A restarted solver restores that log, meets the stop rule again at once and finds the
+    // stored result to be this very one: it writes nothing, so history/ gets no duplicate and
+    // extrinsic.json stays byte for byte.
+    let history = || {
+        std::fs::read_dir(s.state.join("history"))
+            .map(|d| d.count())
+            .unwrap_or(0)
+    };
+    let (bytes, entries) = (std::fs::read(&path).unwrap(), history());
+    let (message, stderr) = restart_solver(&s);
+    assert!(
+        message.contains(planecal::daemon::live::ALREADY_WRITTEN),
+        "stdout: {message}\nstderr:\n{stderr}"
+    );
+    assert_eq!(history(), entries, "a duplicate went to history/");
+    assert_eq!(
+        std::fs::read(&path).unwrap(),
+        bytes,
+        "extrinsic.json rewritten"
+    );
+}
+
+/// `planecal solver --config` on the state of a finished session, as the supervisor restarts it:
+/// runs until its log line says the restored result was decided, then SIGTERM. Returns its stdout
+/// (the report line) and stderr.
+fn restart_solver(s: &Setup) -> (String, String) {
+    use std::io::BufRead as _;
+    let mut child = std::process::Command::new(EXE)
+        .args(["solver", "--config"])
+        .arg(&s.config)
+        .env("PLANECAL_LOG", "info")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let reader = std::thread::spawn(move || {
+        let mut all = String::new();
+        for line in std::io::BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+        {
+            if line.contains("not written again") || line.contains("previous result kept") {
+                let _ = tx.send(());
+            }
+            all.push_str(&line);
+            all.push('\n');
+        }
+        all
+    });
+    let decided = rx.recv_timeout(RESULT_DEADLINE).is_ok();
+    terminate(&child);
+    let (code, stdout, _) = finish(child, Duration::from_secs(20));
+    let stderr = reader.join().unwrap();
+    assert!(decided, "the restarted solver decided nothing:\n{stderr}");
+    assert_eq!(code, Some(0), "{stderr}");
+    (stdout, stderr)
 }
 
 /// kill -9 of the detector and, later, of the solver during a live session: the supervisor

@@ -92,6 +92,113 @@ pub const BOOT_CHECK_FILE_NAME: &str = "boot_check.json";
 /// The record of the last successful verification inside the state directory.
 pub const VERIFIED_FILE_NAME: &str = "verified.json";
 
+/// When the boot check in progress started, inside the state directory
+/// ([`BootCheckClock`]): a solver restarted during the check resumes its deadline instead of
+/// starting a new `timeout_s`. `planecal run --boot-check` writes it fresh; the solver removes it
+/// when the check concludes.
+pub const BOOT_CHECK_CLOCK_FILE_NAME: &str = "boot_check_started.json";
+
+/// Schema of [`BOOT_CHECK_CLOCK_FILE_NAME`].
+pub const BOOT_CHECK_CLOCK_SCHEMA: &str = "planecal.boot_check_started/1";
+
+/// The start of a boot check, on a clock that every process of this boot shares and that no
+/// clock setting moves: `CLOCK_BOOTTIME` (a vehicle computer's wall clock often jumps at start,
+/// when NTP or GNSS time arrives). Only meaningful within the boot `boot_id` names.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, serde::Deserialize)]
+pub struct BootCheckClock {
+    /// Always [`BOOT_CHECK_CLOCK_SCHEMA`].
+    pub schema: String,
+    /// `/proc/sys/kernel/random/boot_id` of the boot the check runs in.
+    pub boot_id: String,
+    /// `CLOCK_BOOTTIME` at the start, ns.
+    pub started_boottime_ns: u64,
+    /// The wall-clock time of the start, RFC 3339 UTC (for people; not used).
+    pub started_utc: String,
+}
+
+/// `CLOCK_BOOTTIME`, ns.
+fn boottime_ns() -> Result<u64, DaemonError> {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: ts is a valid out pointer; CLOCK_BOOTTIME exists on every Linux planecal runs on.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_BOOTTIME, &mut ts) };
+    if rc != 0 {
+        return Err(DaemonError::Io {
+            path: PathBuf::from("CLOCK_BOOTTIME"),
+            op: "reading the boot-time clock",
+            error: std::io::Error::last_os_error(),
+        });
+    }
+    let secs = u64::try_from(ts.tv_sec).unwrap_or(0);
+    let nanos = u64::try_from(ts.tv_nsec).unwrap_or(0);
+    Ok(secs.saturating_mul(1_000_000_000).saturating_add(nanos))
+}
+
+/// This boot's id (empty when the kernel does not say: then a clock file is never resumed
+/// across a reboot by mistake, since an empty id matches only another empty one, and
+/// `CLOCK_BOOTTIME` restarts at 0, making a stale start lie in the future, which is refused).
+fn boot_id() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/random/boot_id")
+        .map(|s| s.trim().to_owned())
+        .unwrap_or_default()
+}
+
+/// Starts a new boot check's clock in `state` (`planecal run --boot-check`, before the solver
+/// starts): a new check has a whole `timeout_s`.
+pub fn start_boot_check_clock(state: &Path) -> Result<BootCheckClock, DaemonError> {
+    std::fs::create_dir_all(state).map_err(|error| DaemonError::Io {
+        path: state.to_path_buf(),
+        op: "creating the state directory",
+        error,
+    })?;
+    let clock = BootCheckClock {
+        schema: BOOT_CHECK_CLOCK_SCHEMA.into(),
+        boot_id: boot_id(),
+        started_boottime_ns: boottime_ns()?,
+        started_utc: rfc3339_utc(SystemTime::now()),
+    };
+    let json = serde_json::to_string_pretty(&clock).unwrap_or_default() + "\n";
+    write_atomic(&state.join(BOOT_CHECK_CLOCK_FILE_NAME), json.as_bytes())?;
+    Ok(clock)
+}
+
+/// How long the boot check in progress has run: from its clock file in `state` when that is of
+/// this boot and not in the future; otherwise (a solver started by hand, a file of another boot,
+/// an unreadable one) the check starts now and the file is written.
+pub fn boot_check_clock(state: &Path) -> Result<Duration, DaemonError> {
+    let path = state.join(BOOT_CHECK_CLOCK_FILE_NAME);
+    let now = boottime_ns()?;
+    let resumed = std::fs::read_to_string(&path)
+        .ok()
+        .and_then(|t| serde_json::from_str::<BootCheckClock>(&t).ok())
+        .filter(|c| c.schema == BOOT_CHECK_CLOCK_SCHEMA && c.boot_id == boot_id())
+        .and_then(|c| now.checked_sub(c.started_boottime_ns));
+    match resumed {
+        Some(ns) => {
+            let ran = Duration::from_nanos(ns);
+            tracing::info!(already_ran = ?ran, "boot check resumed: its deadline counts from its start");
+            Ok(ran)
+        }
+        None => {
+            start_boot_check_clock(state)?;
+            Ok(Duration::ZERO)
+        }
+    }
+}
+
+/// Removes the clock of a concluded boot check (a failure is logged: a leftover file is
+/// replaced by the next `planecal run --boot-check`).
+fn end_boot_check_clock(state: &Path) {
+    let path = state.join(BOOT_CHECK_CLOCK_FILE_NAME);
+    if let Err(e) = std::fs::remove_file(&path)
+        && e.kind() != std::io::ErrorKind::NotFound
+    {
+        tracing::warn!(path = %path.display(), error = %e, "removing the boot check's clock");
+    }
+}
+
 /// Schema of [`BOOT_CHECK_FILE_NAME`] and [`VERIFIED_FILE_NAME`].
 pub const BOOT_CHECK_SCHEMA: &str = "planecal.boot_check/1";
 
@@ -814,6 +921,23 @@ fn summary_of(path: &Path, ex: &Extrinsic, drift: Option<[f64; 2]>) -> ResultSum
     }
 }
 
+/// Said after the path of a result that a restarted solver found already written.
+pub const ALREADY_WRITTEN: &str = "(written from these same observations before a restart)";
+
+/// The stored result at `path` when it is `new` written before: the same inputs (the digest
+/// covers the metadata, intrinsics, board and the observation log byte for byte), the same mode
+/// and the same number of observations. An unreadable stored result is not (it gets replaced).
+fn already_written(path: &Path, new: &Extrinsic) -> Option<Extrinsic> {
+    if !path.exists() {
+        return None;
+    }
+    let old = read_extrinsic(path).ok()?;
+    let same = old.provenance.input == new.provenance.input
+        && old.provenance.mode == new.provenance.mode
+        && old.observations == new.observations;
+    same.then_some(old)
+}
+
 /// What the solver loop concluded.
 struct Concluded {
     exit: u8,
@@ -829,7 +953,17 @@ struct LiveSolver<'a> {
     log_path: PathBuf,
     boot_check: bool,
     stored: Option<Extrinsic>,
+    /// How long the boot check had already run when this process started (a restarted solver
+    /// resumes the check's deadline, [`boot_check_clock`]).
+    already_ran: Duration,
     started: Instant,
+}
+
+impl LiveSolver<'_> {
+    /// Time since the boot check started, across restarts of this process.
+    fn running_for(&self) -> Duration {
+        self.already_ran + self.started.elapsed()
+    }
 }
 
 impl LiveSolver<'_> {
@@ -867,12 +1001,13 @@ impl LiveSolver<'_> {
     }
 
     /// Writes a solution as the new result. `force`: the stored one was shown to have drifted.
+    /// `Ok(Ok((summary, true)))`: the stored result already is this one (not written again).
     fn write(
         &self,
         s: &Solution,
         force: bool,
         drift: Option<[f64; 2]>,
-    ) -> Result<Result<ResultSummary, String>, DaemonError> {
+    ) -> Result<Result<(ResultSummary, bool), String>, DaemonError> {
         let mode = if self.boot_check {
             Mode::BootCheck
         } else {
@@ -880,6 +1015,13 @@ impl LiveSolver<'_> {
         };
         let ex = extrinsic_of(s, self.rec, &self.log_path, mode)?;
         let path = self.extrinsic_path();
+        // A restarted solver restores the log it had when it wrote its result and concludes
+        // again at once: the stored result is then this very result (same inputs byte for byte,
+        // the log included), and writing it again would push a duplicate into history/.
+        if let Some(old) = already_written(&path, &ex) {
+            tracing::info!(path = %path.display(), created = %old.created_utc, "result already written from these observations (restored after a restart); not written again");
+            return Ok(Ok((summary_of(&path, &old, drift), true)));
+        }
         match write_extrinsic(&path, &ex, WritePolicy { force })? {
             WriteOutcome::Written {
                 previous_in_history,
@@ -887,7 +1029,7 @@ impl LiveSolver<'_> {
                 if let Some(p) = previous_in_history {
                     tracing::info!(previous = %p.display(), "previous result kept in history");
                 }
-                Ok(Ok(summary_of(&path, &ex, drift)))
+                Ok(Ok((summary_of(&path, &ex, drift), false)))
             }
             WriteOutcome::KeptExisting { reason } => Ok(Err(format!(
                 "kept the existing {}: {reason}",
@@ -949,11 +1091,16 @@ impl LiveSolver<'_> {
             // Calibrating (live, or a boot check with nothing stored).
             return match (solution, meets_targets) {
                 (Some(s), true) => match self.write(s, false, None)? {
-                    Ok(summary) => {
-                        let message = if self.boot_check {
-                            format!("no stored calibration: calibrated, wrote {}", summary.path)
+                    Ok((summary, again)) => {
+                        let wrote = if again {
+                            format!("kept {} {ALREADY_WRITTEN}", summary.path)
                         } else {
                             format!("wrote {}", summary.path)
+                        };
+                        let message = if self.boot_check {
+                            format!("no stored calibration: calibrated, {wrote}")
+                        } else {
+                            wrote
                         };
                         if self.boot_check {
                             self.record("calibrated", &message, accepted, None)?;
@@ -1044,7 +1191,7 @@ impl LiveSolver<'_> {
                     "calibration drift"
                 );
                 match self.write(s, true, Some([mm, deg]))? {
-                    Ok(summary) => {
+                    Ok((summary, _)) => {
                         let message = format!(
                             "drift: {mm:.1} mm, {deg:.3}° (χ² {:.1} > {:.2} at level {level}); recalibrated, wrote {} (the old one is in history/)",
                             t.chi2, t.threshold, summary.path
@@ -1171,6 +1318,11 @@ pub fn run_solver(
         log_path: log_path.clone(),
         boot_check,
         stored,
+        already_ran: if boot_check {
+            boot_check_clock(state)?
+        } else {
+            Duration::ZERO
+        },
         started: Instant::now(),
     };
     let collecting = if boot_check {
@@ -1220,7 +1372,7 @@ pub fn run_solver(
                         status_pub.serve_late_joiners()?;
                         last_status = Instant::now();
                     }
-                    if boot_check && concluded.is_none() && solver.started.elapsed() >= timeout {
+                    if boot_check && concluded.is_none() && solver.running_for() >= timeout {
                         let c = solver.conclude(&core, true)?.unwrap_or(Concluded {
                             exit: EXIT_NOT_REACHED,
                             phase: Phase::GaveUp,
@@ -1282,6 +1434,10 @@ pub fn run_solver(
     live.stopping();
     if let Some(e) = failure {
         return Err(e);
+    }
+    if boot_check && concluded.is_some() {
+        // The check is over: the next one (a later boot, or by hand) starts its own clock.
+        end_boot_check_clock(state);
     }
     match concluded {
         Some(c) => {

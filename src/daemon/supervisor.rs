@@ -607,6 +607,9 @@ pub fn run_live(options: &RunOptions) -> Result<ReplayOutcome, DaemonError> {
     set_aside_old_log(&config.state.dir)?;
     if options.boot_check {
         set_aside(&config.state.dir, super::live::BOOT_CHECK_LOG_FILE_NAME)?;
+        // A new check, with fresh observations and a whole timeout; a solver restarted during it
+        // resumes both (its log, this clock).
+        super::live::start_boot_check_clock(&config.state.dir)?;
     }
     let common: Vec<OsString> = vec!["--config".into(), config_path.into()];
     let mut solver = common.clone();
