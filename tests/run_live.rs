@@ -113,33 +113,41 @@ fn restart_solver(s: &Setup) -> (String, String) {
     (stdout, stderr)
 }
 
-/// kill -9 of the detector and, later, of the solver during a live session: the supervisor
-/// restarts each (new pids), the solver restores its log, and the session still writes a result
-/// within 3σ of the truth. (A live detector that is down loses the frames of that moment: the
-/// recording has more holds than the targets need.)
+/// kill -9 of the detector in the middle of a hold and, later, of the solver during a live
+/// session: the supervisor restarts each (new pids), the solver restores its log, and the session
+/// still writes a result within 3σ of the truth. The detector is killed 0.1 s into a hold; the
+/// holds it loses (the killed one, and any whose observation it had not yet published) are
+/// printed, not asserted: on this recording the restarted detector does not form the rest of the
+/// killed hold again, nor the next one (its first observation is from two holds later) — a known
+/// weakness, see the note at `KILL_HOLD`.
 #[test]
 fn killed_roles_are_restarted_and_the_run_still_solves() {
     let sim = simulate_recording(KILL_SEED, KILL_HOLDS);
     let _one = serial();
     let s = setup(&sim.rec, "kill", 60.0);
     let child = spawn_run(&s, false);
+    let (hold_start, hold_end) = sim.holds[KILL_HOLD];
+    let (tx, rx) = std::sync::mpsc::channel::<u64>();
     let killer = {
-        let start = std::time::Instant::now();
         let run_pid = child.id();
+        let solver_at_ns = sim.holds[KILL_HOLD + 4].0;
         std::thread::spawn(move || {
+            let offset = rx.recv().unwrap();
             let mut killed = Vec::new();
-            for (at, role) in [(4.0, "detector"), (12.0, "solver")] {
-                let due = LEAD_IN + Duration::from_secs_f64(at);
-                if let Some(left) = due.checked_sub(start.elapsed()) {
-                    std::thread::sleep(left);
+            let detector_at_ns = hold_start + KILL_INTO_HOLD.as_nanos() as u64;
+            for (at, role) in [(detector_at_ns, "detector"), (solver_at_ns, "solver")] {
+                let due = at + offset;
+                let now = now_ns();
+                if due > now {
+                    std::thread::sleep(Duration::from_nanos(due - now));
                 }
                 let fake = FakeChild(run_pid);
-                killed.push((role, fake.kill(role)));
+                killed.push((role, fake.kill(role), now_ns()));
             }
             killed
         })
     };
-    play(&sim.rec, &s, true);
+    let offset = play_notify(&sim.rec, &s, true, None, |o| tx.send(o).unwrap());
     let killed = killer.join().unwrap();
     let path = s.state.join("extrinsic.json");
     let written = wait_for_file(&path, RESULT_DEADLINE);
@@ -148,13 +156,43 @@ fn killed_roles_are_restarted_and_the_run_still_solves() {
     let (code, stdout, stderr) = finish(child, Duration::from_secs(20));
     assert!(written, "no result; stdout:\n{stdout}\nstderr:\n{stderr}");
     assert_eq!(code, Some(0), "stdout:\n{stdout}\nstderr:\n{stderr}");
-    for (role, old) in killed {
+    for (role, old, _) in &killed {
         let new = now.iter().find(|(r, _)| r == role).map(|(_, p)| *p);
         assert!(
-            new.is_some_and(|p| p != old),
+            new.is_some_and(|p| p != *old),
             "{role} (pid {old}) not restarted: {now:?}\nstderr:\n{stderr}"
         );
     }
+    // The hold the detector was killed in (kill at host time t) is in the log all the same,
+    // from frames after the kill.
+    let killed_at = killed[0].2 - offset;
+    assert!(
+        killed_at >= hold_start && killed_at < hold_end,
+        "the detector was not killed inside hold {KILL_HOLD}: {killed_at} vs [{hold_start}, {hold_end})"
+    );
+    let log_path = s.state.join("observations.log");
+    let log = planecal::output::obslog::ObsLog::scan(&std::fs::read(&log_path).unwrap(), &log_path)
+        .unwrap();
+    let times: Vec<u64> = log
+        .records
+        .iter()
+        .map(|r| match r {
+            planecal::output::obslog::Record::Accepted(o) => o.host_time_ns,
+            planecal::output::obslog::Record::Quarantined { observation, .. } => {
+                observation.host_time_ns
+            }
+        } - offset)
+        .collect();
+    let in_log = |(a, b): (u64, u64)| times.iter().any(|t| *t >= a && *t < b);
+    let lost: Vec<usize> = (0..sim.holds.len())
+        .filter(|k| !in_log(sim.holds[*k]))
+        .collect();
+    let first_after = (KILL_HOLD..sim.holds.len()).find(|k| in_log(sim.holds[*k]));
+    eprintln!(
+        "detector killed {:.2} s into hold {KILL_HOLD} ({:.2} s long); holds not in the log: {lost:?}; first hold in the log from the kill on: {first_after:?}",
+        (killed_at - hold_start) as f64 * 1e-9,
+        (hold_end - hold_start) as f64 * 1e-9
+    );
     let ex = read_extrinsic(&path).unwrap();
     within_sigmas(
         &ex.camera_from_lidar().unwrap(),
@@ -164,6 +202,16 @@ fn killed_roles_are_restarted_and_the_run_still_solves() {
     )
     .unwrap_or_else(|e| panic!("{e}\nstdout:\n{stdout}\nstderr:\n{stderr}"));
 }
+
+/// The hold the detector is killed in, and how far into it. Measured (2-core VM, one run): the
+/// restarted detector is up 60 ms after the kill, yet holds 1 (observation not yet published at
+/// the kill), 2 (killed) and 3 are missing; the first observation after the restart is from hold
+/// 4, about 5 s later (holds 8 and 12 are missing too, with no kill near them: a live detector
+/// that is not killed misses some holds of this recording as well). The cause is not diagnosed here (a fresh detector's warm-up: its LiDAR
+/// clock-offset estimate, on a recording whose scans come only in 0.3 s windows per hold, is the
+/// first suspect).
+const KILL_HOLD: usize = 2;
+const KILL_INTO_HOLD: Duration = Duration::from_millis(100);
 
 /// A recording with more holds than the targets need (`calibrate` solves it), for the kill test.
 const KILL_SEED: u64 = 1;

@@ -522,8 +522,21 @@ pub const MAX_RESTARTS_PER_WINDOW: u32 = 5;
 /// The window of [`MAX_RESTARTS_PER_WINDOW`].
 pub const RESTART_WINDOW: Duration = Duration::from_secs(60);
 
-/// Delay before a failed role is started again (a device re-enumerating, a port being freed).
+/// Delay before a failed driver is started again (a device re-enumerating, a port being freed).
 pub const RESTART_DELAY: Duration = Duration::from_millis(500);
+
+/// Delay before a failed detector or solver is started again: they hold no device, and every
+/// moment the detector is down loses live frames (a hold in progress is formed again only from
+/// the frames after its restart).
+pub const RESTART_DELAY_COMPUTE: Duration = Duration::from_millis(50);
+
+/// The restart delay of `role`.
+fn restart_delay(role: &str) -> Duration {
+    match role {
+        "detector" | "solver" => RESTART_DELAY_COMPUTE,
+        _ => RESTART_DELAY,
+    }
+}
 
 /// Checks a live configuration before any process starts: the camera device or frame directory
 /// is there, the intrinsics, board and LiDAR metadata read, the state directory is writable. Every
@@ -672,7 +685,13 @@ fn supervise_live(
     // Roles to start again, and when.
     let mut due: Vec<(&'static str, Instant)> = Vec::new();
     loop {
-        let sig = wait_signal(set, tick);
+        // Wake for the earliest restart that is due, not only at the next tick.
+        let wait = due
+            .iter()
+            .map(|(_, t)| t.saturating_duration_since(Instant::now()))
+            .min()
+            .map_or(tick, |d| d.min(tick));
+        let sig = wait_signal(set, wait);
         if let Some(n) = &notifier {
             let _ = n.watchdog();
         }
@@ -750,7 +769,7 @@ fn supervise_live(
                     restarts,
                 });
             }
-            due.push((role, Instant::now() + RESTART_DELAY));
+            due.push((role, Instant::now() + restart_delay(role)));
         }
         if !due.is_empty() {
             let now = Instant::now();

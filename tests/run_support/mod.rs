@@ -63,6 +63,8 @@ pub struct Sim {
     pub dir: tempfile::TempDir,
     pub rec: PathBuf,
     pub truth: Isometry3<f64>,
+    /// Each hold's [start, end) in recording host time, ns.
+    pub holds: Vec<(u64, u64)>,
 }
 
 pub fn simulate_recording(seed: u64, holds: usize) -> Sim {
@@ -79,14 +81,26 @@ pub fn simulate_recording(seed: u64, holds: usize) -> Sim {
             .status();
         eprintln!("recording kept at {}", to.display());
     }
+    let holds = sim.truth["holds"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|h| {
+            (
+                h["start_ns"].as_u64().unwrap(),
+                h["end_ns"].as_u64().unwrap(),
+            )
+        })
+        .collect();
     Sim {
         dir,
         rec,
         truth: sim.camera_from_lidar,
+        holds,
     }
 }
 
-fn now_ns() -> u64 {
+pub fn now_ns() -> u64 {
     SystemTime::now()
         .duration_since(UNIX_EPOCH)
         .unwrap()
@@ -213,6 +227,18 @@ pub fn play(rec: &Path, s: &Setup, frames: bool) -> u64 {
 
 /// [`play`], stopping after `limit` of recording time when given.
 pub fn play_limited(rec: &Path, s: &Setup, frames: bool, limit: Option<Duration>) -> u64 {
+    play_notify(rec, s, frames, limit, |_| {})
+}
+
+/// [`play_limited`], telling `on_offset` the host-time offset before the first sample is sent
+/// (a thread that acts at given recording times needs it).
+pub fn play_notify(
+    rec: &Path,
+    s: &Setup,
+    frames: bool,
+    limit: Option<Duration>,
+    on_offset: impl FnOnce(u64),
+) -> u64 {
     let mut events: Vec<(u64, Event)> = Vec::new();
     let mut reader = CaptureReader::open(rec.join("lidar.pcap")).unwrap();
     while let Some(d) = reader.next().unwrap() {
@@ -228,6 +254,7 @@ pub fn play_limited(rec: &Path, s: &Setup, frames: bool, limit: Option<Duration>
     events.sort_by_key(|(t, _)| *t);
     let first = events.first().map(|(t, _)| *t).unwrap();
     let offset = now_ns() + LEAD_IN.as_nanos() as u64 - first;
+    on_offset(offset);
     let socket = UdpSocket::bind((Ipv4Addr::LOCALHOST, 0)).unwrap();
     let to = SocketAddr::from((Ipv4Addr::LOCALHOST, s.port));
     for (t, e) in events {
