@@ -10,12 +10,15 @@ use crate::daemon::{IpcArgs, Pace};
 use anyhow::{Context, bail};
 use std::path::{Path, PathBuf};
 
-/// Arguments of a driver or the detector (`planecal camera|lidar|detector`).
+/// The flags every process (`planecal camera|lidar|detector|solver`) shares: live from a
+/// configuration, or replay of a recording over the IPC settings the supervisor passes. Flattened
+/// into each process's `Args`; the names are those the systemd units and the supervisor use.
 #[derive(Debug, clap::Args)]
-pub struct Args {
-    /// Live: the configuration naming the sensors, the IPC instance and the inputs. Without it
-    /// the process replays `--recording`.
-    #[arg(long, conflicts_with_all = ["instance", "ipc_root", "lossless", "recording", "board", "pace_origin"])]
+pub struct ProcessArgs {
+    /// Live: the configuration naming the sensors, the IPC instance, the inputs (and for the
+    /// solver the state directory, targets and boot check). Without it the process replays
+    /// `--recording`.
+    #[arg(long, conflicts_with_all = ["instance", "ipc_root", "lossless", "recording", "board"])]
     pub config: Option<PathBuf>,
     /// Replay: iceoryx2 instance name (resource prefix `planecal_<instance>_`).
     #[arg(long, required_unless_present = "config")]
@@ -33,9 +36,17 @@ pub struct Args {
     /// command line).
     #[arg(long)]
     pub board: Option<PathBuf>,
+}
+
+/// Arguments of a driver or the detector (`planecal camera|lidar|detector`).
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Live or replay, and the inputs of either.
+    #[command(flatten)]
+    pub process: ProcessArgs,
     /// Replay: publish at the recorded times: recording time REC_NS maps to host time WALL_NS
     /// (both ns since the unix epoch). Without it, as fast as the detector takes the samples.
-    #[arg(long, value_name = "REC_NS:WALL_NS")]
+    #[arg(long, value_name = "REC_NS:WALL_NS", conflicts_with = "config")]
     pub pace_origin: Option<String>,
 }
 
@@ -48,7 +59,7 @@ pub enum Work<'a> {
     Replay(IpcArgs, &'a Path),
 }
 
-impl Args {
+impl ProcessArgs {
     /// Live or replay, with the inputs of either.
     pub fn work(&self) -> anyhow::Result<Work<'_>> {
         if let Some(path) = &self.config {
@@ -68,6 +79,13 @@ impl Args {
                 "give --config FILE (live), or --recording, --instance and --ipc-root (replay)"
             ),
         }
+    }
+}
+
+impl Args {
+    /// Live or replay, with the inputs of either.
+    pub fn work(&self) -> anyhow::Result<Work<'_>> {
+        self.process.work()
     }
 }
 

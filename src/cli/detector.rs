@@ -15,7 +15,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             crate::daemon::live::run_detector(&config, path).context("detector")?;
         }
         Work::Replay(ipc, recording) => {
-            let rec = Recording::open(recording, args.board.as_deref())
+            let rec = Recording::open(recording, args.process.board.as_deref())
                 .with_context(|| format!("reading {}", recording.display()))?;
             crate::daemon::detector::run(&ipc.config(), &rec).context("detector")?;
         }

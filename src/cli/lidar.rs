@@ -16,7 +16,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         }
         Work::Replay(ipc, recording) => {
             let pace = super::camera::pace(args.pace_origin.as_deref())?;
-            let rec = Recording::open(recording, args.board.as_deref())
+            let rec = Recording::open(recording, args.process.board.as_deref())
                 .with_context(|| format!("reading {}", recording.display()))?;
             crate::daemon::lidar::run_replay(&ipc.config(), &rec, pace)
                 .with_context(|| format!("lidar replay of {}", rec.capture.display()))?;

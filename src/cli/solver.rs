@@ -8,6 +8,7 @@
 //! Exit 0: a result was written (or, boot check: verified or recalibrated); 2: coverage not
 //! reached (the reason names the weak directions), or the boot check gave up; 1: an error.
 
+use super::camera::ProcessArgs;
 use crate::config::Config;
 use crate::daemon::solver::SolverOptions;
 use crate::daemon::{EXIT_INPUT_ERROR, IpcArgs, recording::Recording};
@@ -21,38 +22,23 @@ use std::time::Duration;
 /// Arguments of `planecal solver`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Live: the configuration (IPC instance, inputs, state directory, targets, boot check).
-    #[arg(long, conflicts_with_all = ["instance", "ipc_root", "lossless", "recording", "board", "out", "mode", "force", "status_rate_hz"])]
-    pub config: Option<PathBuf>,
+    /// Live (`--config`) or replay, and the inputs of either.
+    #[command(flatten)]
+    pub process: ProcessArgs,
     /// Live: the boot-time check of the stored calibration instead of a calibration.
     #[arg(long, requires = "config")]
     pub boot_check: bool,
-    /// Replay: iceoryx2 instance name.
-    #[arg(long, required_unless_present = "config")]
-    pub instance: Option<String>,
-    /// Replay: iceoryx2 root directory (absolute).
-    #[arg(long, required_unless_present = "config")]
-    pub ipc_root: Option<PathBuf>,
-    /// Replay: lossless delivery.
-    #[arg(long)]
-    pub lossless: bool,
-    /// Replay: the recording (intrinsics, board, provenance).
-    #[arg(long, required_unless_present = "config")]
-    pub recording: Option<PathBuf>,
-    /// Replay: board when the recording has none.
-    #[arg(long)]
-    pub board: Option<PathBuf>,
     /// Replay: output directory: extrinsic.json, history/, observations.log.
-    #[arg(long, required_unless_present = "config")]
+    #[arg(long, required_unless_present = "config", conflicts_with = "config")]
     pub out: Option<PathBuf>,
     /// Replay: estimator.
-    #[arg(long, default_value = "ml", value_parser = ["ml", "plane"])]
+    #[arg(long, default_value = "ml", value_parser = ["ml", "plane"], conflicts_with = "config")]
     pub mode: String,
     /// Replay: replace an existing result even if the new one has a larger uncertainty.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "config")]
     pub force: bool,
     /// Replay: status messages per second ([status] update_rate_hz).
-    #[arg(long, default_value_t = 2.0)]
+    #[arg(long, default_value_t = 2.0, conflicts_with = "config")]
     pub status_rate_hz: f64,
 }
 
@@ -68,7 +54,11 @@ pub fn main(args: &Args) -> ExitCode {
 }
 
 fn run(args: &Args) -> anyhow::Result<u8> {
-    if let Some(path) = &args.config {
+    let p = &args.process;
+    if args.boot_check && p.config.is_none() {
+        bail!("--boot-check checks the live calibration: give it with --config FILE, not a replay");
+    }
+    if let Some(path) = &p.config {
         let config = Config::from_file(path).context("reading the configuration")?;
         let report = crate::daemon::live::run_solver(&config, path, args.boot_check).context(
             if args.boot_check {
@@ -81,7 +71,7 @@ fn run(args: &Args) -> anyhow::Result<u8> {
         return Ok(report.exit);
     }
     let (Some(instance), Some(ipc_root), Some(recording), Some(out)) =
-        (&args.instance, &args.ipc_root, &args.recording, &args.out)
+        (&p.instance, &p.ipc_root, &p.recording, &args.out)
     else {
         bail!(
             "give --config FILE (live), or --recording, --out, --instance and --ipc-root (replay)"
@@ -90,9 +80,9 @@ fn run(args: &Args) -> anyhow::Result<u8> {
     let ipc = IpcArgs {
         instance: instance.clone(),
         ipc_root: ipc_root.clone(),
-        lossless: args.lossless,
+        lossless: p.lossless,
     };
-    let rec = Recording::open(recording, args.board.as_deref())
+    let rec = Recording::open(recording, p.board.as_deref())
         .with_context(|| format!("reading {}", recording.display()))?;
     let rate = if args.status_rate_hz.is_finite() && args.status_rate_hz > 0.0 {
         args.status_rate_hz
@@ -129,4 +119,92 @@ fn run(args: &Args) -> anyhow::Result<u8> {
     )?;
     writeln!(out, "{}", report.message)?;
     Ok(report.exit)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    /// The process CLIs as `main` mounts them (a subcommand each).
+    #[derive(Debug, clap::Parser)]
+    enum Cli {
+        Camera(super::super::camera::Args),
+        Lidar(super::super::lidar::Args),
+        Detector(super::super::detector::Args),
+        Solver(Args),
+    }
+
+    fn parse(line: &str) -> Result<Cli, clap::Error> {
+        Cli::try_parse_from(std::iter::once("planecal").chain(line.split_whitespace()))
+    }
+
+    /// The command lines the supervisor and the systemd units give (`daemon::supervisor`,
+    /// `systemd/*.service`) parse to the same fields; the conflicts live/replay hold.
+    #[test]
+    fn the_supervisor_and_unit_command_lines_parse() {
+        let replay = "--instance i --ipc-root /r --lossless --recording /rec --board /b.toml";
+        let Cli::Camera(a) = parse(&format!("camera {replay} --pace-origin 5:6")).unwrap() else {
+            panic!()
+        };
+        let p = &a.process;
+        assert_eq!(p.instance.as_deref(), Some("i"));
+        assert_eq!(p.ipc_root.as_deref(), Some(std::path::Path::new("/r")));
+        assert!(p.lossless && p.config.is_none());
+        assert_eq!(p.recording.as_deref(), Some(std::path::Path::new("/rec")));
+        assert_eq!(p.board.as_deref(), Some(std::path::Path::new("/b.toml")));
+        assert_eq!(a.pace_origin.as_deref(), Some("5:6"));
+        assert!(matches!(
+            parse(&format!("lidar {replay}")),
+            Ok(Cli::Lidar(_))
+        ));
+        assert!(matches!(
+            parse(&format!("detector {replay}")),
+            Ok(Cli::Detector(_))
+        ));
+        let Cli::Solver(s) = parse(&format!(
+            "solver {replay} --out /o --mode plane --force --status-rate-hz 4"
+        ))
+        .unwrap() else {
+            panic!()
+        };
+        assert_eq!(s.out.as_deref(), Some(std::path::Path::new("/o")));
+        assert_eq!(
+            (s.mode.as_str(), s.force, s.status_rate_hz),
+            ("plane", true, 4.0)
+        );
+        assert!(!s.boot_check);
+        // Live, as the units and `planecal run` start them.
+        for role in ["camera", "lidar", "detector", "solver"] {
+            assert!(parse(&format!("{role} --config /etc/planecal/planecal.toml")).is_ok());
+        }
+        let Cli::Solver(s) = parse("solver --config /c.toml --boot-check").unwrap() else {
+            panic!()
+        };
+        assert!(s.boot_check && s.process.config.is_some());
+        // Live excludes every replay flag; replay needs its inputs; --boot-check needs --config.
+        for bad in [
+            "camera --config /c --instance i",
+            "camera --config /c --pace-origin 1:2",
+            "detector --config /c --recording /r",
+            "solver --config /c --out /o",
+            "solver --config /c --mode plane",
+            "solver --config /c --force",
+            "solver --config /c --lossless",
+            "solver --instance i --ipc-root /r --recording /rec",
+            "lidar --instance i --ipc-root /r",
+        ] {
+            assert!(parse(bad).is_err(), "{bad} parsed");
+        }
+        // clap drops `requires = "config"` once a flag that conflicts with --config is given, so
+        // a replay with --boot-check parses; `run` refuses it.
+        let Cli::Solver(s) =
+            parse("solver --boot-check --instance i --ipc-root /r --recording /rec --out /o")
+                .unwrap()
+        else {
+            panic!()
+        };
+        let e = run(&s).unwrap_err().to_string();
+        assert!(e.contains("--boot-check"), "{e}");
+    }
 }
