@@ -264,7 +264,8 @@ fn child_pid(parent: u32, role: &str) -> Option<i32> {
 /// kill -9 of the boot check's solver half-way to the timeout, with no board in view: the
 /// supervisor restarts it, and the restarted solver gives up at the check's deadline, counted
 /// from the check's start (kept in the state directory), not a whole timeout after its own start
-/// (which would be at ≥ 12.5 s: kill at 4 s, restart delay 0.5 s, then 8 s). The stored
+/// (which would be at ≥ 12 s: kill at 4 s, then 8 s; measured 12.2 s with the resume disabled,
+/// the test failing as it should). The stored
 /// calibration is untouched and the clock file is gone once the check concluded.
 #[test]
 fn a_restarted_solver_keeps_the_boot_checks_deadline() {
