@@ -92,6 +92,113 @@ pub const BOOT_CHECK_FILE_NAME: &str = "boot_check.json";
 /// The record of the last successful verification inside the state directory.
 pub const VERIFIED_FILE_NAME: &str = "verified.json";
 
+/// When the boot check in progress started, inside the state directory
+/// ([`BootCheckClock`]): a solver restarted during the check resumes its deadline instead of
+/// starting a new `timeout_s`. `planecal run --boot-check` writes it fresh; the solver removes it
+/// when the check concludes.
+pub const BOOT_CHECK_CLOCK_FILE_NAME: &str = "boot_check_started.json";
+
+/// Schema of [`BOOT_CHECK_CLOCK_FILE_NAME`].
+pub const BOOT_CHECK_CLOCK_SCHEMA: &str = "planecal.boot_check_started/1";
+
+/// The start of a boot check, on a clock that every process of this boot shares and that no
+/// clock setting moves: `CLOCK_BOOTTIME` (a vehicle computer's wall clock often jumps at start,
+/// when NTP or GNSS time arrives). Only meaningful within the boot `boot_id` names.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, serde::Deserialize)]
+pub struct BootCheckClock {
+    /// Always [`BOOT_CHECK_CLOCK_SCHEMA`].
+    pub schema: String,
+    /// `/proc/sys/kernel/random/boot_id` of the boot the check runs in.
+    pub boot_id: String,
+    /// `CLOCK_BOOTTIME` at the start, ns.
+    pub started_boottime_ns: u64,
+    /// The wall-clock time of the start, RFC 3339 UTC (for people; not used).
+    pub started_utc: String,
+}
+
+/// `CLOCK_BOOTTIME`, ns.
+fn boottime_ns() -> Result<u64, DaemonError> {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: ts is a valid out pointer; CLOCK_BOOTTIME exists on every Linux planecal runs on.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_BOOTTIME, &mut ts) };
+    if rc != 0 {
+        return Err(DaemonError::Io {
+            path: PathBuf::from("CLOCK_BOOTTIME"),
+            op: "reading the boot-time clock",
+            error: std::io::Error::last_os_error(),
+        });
+    }
+    let secs = u64::try_from(ts.tv_sec).unwrap_or(0);
+    let nanos = u64::try_from(ts.tv_nsec).unwrap_or(0);
+    Ok(secs.saturating_mul(1_000_000_000).saturating_add(nanos))
+}
+
+/// This boot's id (empty when the kernel does not say: then a clock file is never resumed
+/// across a reboot by mistake, since an empty id matches only another empty one, and
+/// `CLOCK_BOOTTIME` restarts at 0, making a stale start lie in the future, which is refused).
+fn boot_id() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/random/boot_id")
+        .map(|s| s.trim().to_owned())
+        .unwrap_or_default()
+}
+
+/// Starts a new boot check's clock in `state` (`planecal run --boot-check`, before the solver
+/// starts): a new check has a whole `timeout_s`.
+pub fn start_boot_check_clock(state: &Path) -> Result<BootCheckClock, DaemonError> {
+    std::fs::create_dir_all(state).map_err(|error| DaemonError::Io {
+        path: state.to_path_buf(),
+        op: "creating the state directory",
+        error,
+    })?;
+    let clock = BootCheckClock {
+        schema: BOOT_CHECK_CLOCK_SCHEMA.into(),
+        boot_id: boot_id(),
+        started_boottime_ns: boottime_ns()?,
+        started_utc: rfc3339_utc(SystemTime::now()),
+    };
+    let json = serde_json::to_string_pretty(&clock).unwrap_or_default() + "\n";
+    write_atomic(&state.join(BOOT_CHECK_CLOCK_FILE_NAME), json.as_bytes())?;
+    Ok(clock)
+}
+
+/// How long the boot check in progress has run: from its clock file in `state` when that is of
+/// this boot and not in the future; otherwise (a solver started by hand, a file of another boot,
+/// an unreadable one) the check starts now and the file is written.
+pub fn boot_check_clock(state: &Path) -> Result<Duration, DaemonError> {
+    let path = state.join(BOOT_CHECK_CLOCK_FILE_NAME);
+    let now = boottime_ns()?;
+    let resumed = std::fs::read_to_string(&path)
+        .ok()
+        .and_then(|t| serde_json::from_str::<BootCheckClock>(&t).ok())
+        .filter(|c| c.schema == BOOT_CHECK_CLOCK_SCHEMA && c.boot_id == boot_id())
+        .and_then(|c| now.checked_sub(c.started_boottime_ns));
+    match resumed {
+        Some(ns) => {
+            let ran = Duration::from_nanos(ns);
+            tracing::info!(already_ran = ?ran, "boot check resumed: its deadline counts from its start");
+            Ok(ran)
+        }
+        None => {
+            start_boot_check_clock(state)?;
+            Ok(Duration::ZERO)
+        }
+    }
+}
+
+/// Removes the clock of a concluded boot check (a failure is logged: a leftover file is
+/// replaced by the next `planecal run --boot-check`).
+fn end_boot_check_clock(state: &Path) {
+    let path = state.join(BOOT_CHECK_CLOCK_FILE_NAME);
+    if let Err(e) = std::fs::remove_file(&path)
+        && e.kind() != std::io::ErrorKind::NotFound
+    {
+        tracing::warn!(path = %path.display(), error = %e, "removing the boot check's clock");
+    }
+}
+
 /// Schema of [`BOOT_CHECK_FILE_NAME`] and [`VERIFIED_FILE_NAME`].
 pub const BOOT_CHECK_SCHEMA: &str = "planecal.boot_check/1";
 
@@ -105,8 +212,15 @@ pub fn ipc_config(config: &Config) -> IpcConfig {
 /// The inputs the detector and the solver need (intrinsics, board, LiDAR metadata), from the
 /// configuration, in the shape the replay processes take. `capture` is empty (there is none);
 /// `frames_dir` is the frame directory of a `frames` camera, else empty.
-pub fn inputs(config: &Config, config_path: &Path) -> Result<Recording, DaemonError> {
-    let metadata = metadata_file(config, config_path)?;
+///
+/// `keep_running` is asked while waiting for the LiDAR driver's copy of a fetched metadata (a
+/// stop request ends the wait with [`DaemonError::Stopped`]).
+pub fn inputs(
+    config: &Config,
+    config_path: &Path,
+    keep_running: &dyn Fn() -> bool,
+) -> Result<Recording, DaemonError> {
+    let metadata = metadata_file(config, config_path, keep_running)?;
     let intrinsics = crate::camera::intrinsics::load_intrinsics(&config.camera.intrinsics)
         .map_err(|e| DaemonError::Input(e.into()))?;
     let board = crate::board::Board::from_file(&config.board.file)
@@ -130,25 +244,133 @@ pub fn inputs(config: &Config, config_path: &Path) -> Result<Recording, DaemonEr
     })
 }
 
-/// The metadata file of `[lidar]`. Fetching it from `sensor_host` is not implemented: that is
-/// an error naming the field and what to do instead.
-pub fn metadata_file(config: &Config, config_path: &Path) -> Result<PathBuf, DaemonError> {
+/// The copy of a `sensor_host`'s metadata the LiDAR driver leaves for the detector and the
+/// solver: `<ipc root>/planecal_<instance>_sensor_metadata.json`. In the IPC root because every
+/// live process can read it and the LiDAR driver can write it (the detector's and the solver's
+/// units have no network, the LiDAR driver's has no state directory); `/run` is emptied at boot,
+/// so a copy never outlives the sensor power cycle it was fetched in.
+pub fn fetched_metadata_path(config: &Config) -> PathBuf {
+    config
+        .ipc
+        .root_dir
+        .join(format!("{}sensor_metadata.json", config.ipc.prefix()))
+}
+
+/// The solver's copy of the metadata a result was computed with, inside the state directory
+/// (the IPC root's copy is volatile; a result's provenance names a file that stays).
+pub const STATE_METADATA_FILE_NAME: &str = "lidar.json";
+
+/// How long past the fetch deadline the detector and the solver wait for the LiDAR driver's copy
+/// of the metadata (the driver starts, fetches, writes).
+pub const FETCHED_METADATA_GRACE: Duration = Duration::from_secs(10);
+
+/// How often the detector and the solver look for the LiDAR driver's copy of the metadata.
+const FETCHED_METADATA_POLL: Duration = Duration::from_millis(100);
+
+/// Fetches the metadata of `[lidar] sensor_host` (retrying a sensor that is not up yet, until
+/// `metadata_fetch_timeout_s`): the text as the sensor sent it, already checked to parse. An
+/// error names the host and what failed.
+pub fn fetch_sensor_metadata(
+    config: &Config,
+    host: &str,
+) -> Result<(String, ouster::SensorInfo), DaemonError> {
+    let deadline = config.lidar.metadata_fetch_timeout();
+    tracing::info!(
+        host,
+        ?deadline,
+        "fetching the LiDAR metadata from the sensor"
+    );
+    let (text, info) = ouster::http::fetch_metadata(host, deadline)?;
+    tracing::info!(
+        host,
+        serial = info.serial,
+        firmware = %info.firmware,
+        bytes = text.len(),
+        "LiDAR metadata fetched"
+    );
+    Ok((text, info))
+}
+
+/// The LiDAR driver's metadata: the file of `lidar.metadata`, or, with `lidar.sensor_host`, the
+/// sensor's, fetched and written to [`fetched_metadata_path`] for the other processes.
+pub fn driver_metadata_file(config: &Config, config_path: &Path) -> Result<PathBuf, DaemonError> {
+    match config.lidar.metadata_source() {
+        Some(MetadataSource::Sensor(host)) => {
+            let (text, _) = fetch_sensor_metadata(config, host)?;
+            let path = fetched_metadata_path(config);
+            if let Some(dir) = path.parent() {
+                std::fs::create_dir_all(dir).map_err(|error| DaemonError::Io {
+                    path: dir.to_path_buf(),
+                    op: "creating the IPC root for the fetched metadata",
+                    error,
+                })?;
+            }
+            write_atomic(&path, text.as_bytes())?;
+            Ok(path)
+        }
+        _ => metadata_file(config, config_path, &|| true),
+    }
+}
+
+/// The metadata file of `[lidar]` for the detector and the solver: `lidar.metadata`, or with
+/// `lidar.sensor_host` the LiDAR driver's copy ([`fetched_metadata_path`]), waited for until the
+/// fetch deadline (plus [`FETCHED_METADATA_GRACE`]) since these processes have no network.
+pub fn metadata_file(
+    config: &Config,
+    config_path: &Path,
+    keep_running: &dyn Fn() -> bool,
+) -> Result<PathBuf, DaemonError> {
     match config.lidar.metadata_source() {
         Some(MetadataSource::File(p)) => Ok(p.to_path_buf()),
-        Some(MetadataSource::Sensor(host)) => Err(DaemonError::Config {
-            path: config_path.to_path_buf(),
-            field: "lidar.sensor_host",
-            detail: format!(
-                "fetching the metadata from the sensor is not implemented; save it \
-                 (http://{host}/api/v1/sensor/metadata) and set lidar.metadata"
-            ),
-        }),
+        Some(MetadataSource::Sensor(host)) => {
+            let path = fetched_metadata_path(config);
+            let wait = config.lidar.metadata_fetch_timeout() + FETCHED_METADATA_GRACE;
+            let start = Instant::now();
+            while !path.is_file() {
+                if !keep_running() {
+                    return Err(DaemonError::Stopped);
+                }
+                if start.elapsed() >= wait {
+                    return Err(DaemonError::Config {
+                        path: config_path.to_path_buf(),
+                        field: "lidar.sensor_host",
+                        detail: format!(
+                            "the LiDAR driver has not fetched the metadata of {host} within                              {wait:?} (no {}; is `planecal lidar` running, and is the sensor up?)",
+                            path.display()
+                        ),
+                    });
+                }
+                std::thread::sleep(FETCHED_METADATA_POLL);
+            }
+            Ok(path)
+        }
         None => Err(DaemonError::Config {
             path: config_path.to_path_buf(),
             field: "lidar.metadata",
             detail: "no LiDAR metadata named".into(),
         }),
     }
+}
+
+/// The solver keeps the metadata it computes with in the state directory (a fetched copy lives in
+/// the volatile IPC root): copies `rec.metadata` to `<state>/lidar.json` when it came from the
+/// sensor, and points `rec.metadata` at the copy.
+fn keep_fetched_metadata(config: &Config, rec: &mut Recording) -> Result<(), DaemonError> {
+    if !matches!(
+        config.lidar.metadata_source(),
+        Some(MetadataSource::Sensor(_))
+    ) {
+        return Ok(());
+    }
+    let text = std::fs::read(&rec.metadata).map_err(|error| DaemonError::Io {
+        path: rec.metadata.clone(),
+        op: "reading the fetched metadata",
+        error,
+    })?;
+    let kept = config.state.dir.join(STATE_METADATA_FILE_NAME);
+    write_atomic(&kept, &text)?;
+    rec.metadata = kept;
+    Ok(())
 }
 
 /// systemd liveness of one process: READY once, WATCHDOG at the manager's period, STOPPING.
@@ -393,7 +615,7 @@ pub fn run_camera(config: &Config, config_path: &Path) -> Result<(), DaemonError
 /// until SIGTERM.
 pub fn run_lidar(config: &Config, config_path: &Path) -> Result<(), DaemonError> {
     let ipc = Ipc::open(&ipc_config(config), Role::Lidar)?;
-    let metadata = metadata_file(config, config_path)?;
+    let metadata = driver_metadata_file(config, config_path)?;
     let info = ouster::SensorInfo::from_path(&metadata).map_err(|source| {
         DaemonError::Input(crate::pipeline::PipelineError::Metadata {
             path: metadata.clone(),
@@ -478,7 +700,7 @@ pub fn run_lidar(config: &Config, config_path: &Path) -> Result<(), DaemonError>
 /// restores its log and takes what comes next).
 pub fn run_detector(config: &Config, config_path: &Path) -> Result<(), DaemonError> {
     let ipc = Ipc::open(&ipc_config(config), Role::Detector)?;
-    let rec = inputs(config, config_path)?;
+    let rec = inputs(config, config_path, &|| ipc.keep_running())?;
     let mut core = DetectorCore::new(&rec, Merger::live(LIVE_MERGE_WAIT))?;
     let mut publisher = ipc.observation_publisher::<DetectorMessage>()?;
     let camera = ipc.camera_subscriber()?;
@@ -699,6 +921,23 @@ fn summary_of(path: &Path, ex: &Extrinsic, drift: Option<[f64; 2]>) -> ResultSum
     }
 }
 
+/// Said after the path of a result that a restarted solver found already written.
+pub const ALREADY_WRITTEN: &str = "(written from these same observations before a restart)";
+
+/// The stored result at `path` when it is `new` written before: the same inputs (the digest
+/// covers the metadata, intrinsics, board and the observation log byte for byte), the same mode
+/// and the same number of observations. An unreadable stored result is not (it gets replaced).
+fn already_written(path: &Path, new: &Extrinsic) -> Option<Extrinsic> {
+    if !path.exists() {
+        return None;
+    }
+    let old = read_extrinsic(path).ok()?;
+    let same = old.provenance.input == new.provenance.input
+        && old.provenance.mode == new.provenance.mode
+        && old.observations == new.observations;
+    same.then_some(old)
+}
+
 /// What the solver loop concluded.
 struct Concluded {
     exit: u8,
@@ -714,7 +953,17 @@ struct LiveSolver<'a> {
     log_path: PathBuf,
     boot_check: bool,
     stored: Option<Extrinsic>,
+    /// How long the boot check had already run when this process started (a restarted solver
+    /// resumes the check's deadline, [`boot_check_clock`]).
+    already_ran: Duration,
     started: Instant,
+}
+
+impl LiveSolver<'_> {
+    /// Time since the boot check started, across restarts of this process.
+    fn running_for(&self) -> Duration {
+        self.already_ran + self.started.elapsed()
+    }
 }
 
 impl LiveSolver<'_> {
@@ -752,12 +1001,13 @@ impl LiveSolver<'_> {
     }
 
     /// Writes a solution as the new result. `force`: the stored one was shown to have drifted.
+    /// `Ok(Ok((summary, true)))`: the stored result already is this one (not written again).
     fn write(
         &self,
         s: &Solution,
         force: bool,
         drift: Option<[f64; 2]>,
-    ) -> Result<Result<ResultSummary, String>, DaemonError> {
+    ) -> Result<Result<(ResultSummary, bool), String>, DaemonError> {
         let mode = if self.boot_check {
             Mode::BootCheck
         } else {
@@ -765,6 +1015,13 @@ impl LiveSolver<'_> {
         };
         let ex = extrinsic_of(s, self.rec, &self.log_path, mode)?;
         let path = self.extrinsic_path();
+        // A restarted solver restores the log it had when it wrote its result and concludes
+        // again at once: the stored result is then this very result (same inputs byte for byte,
+        // the log included), and writing it again would push a duplicate into history/.
+        if let Some(old) = already_written(&path, &ex) {
+            tracing::info!(path = %path.display(), created = %old.created_utc, "result already written from these observations (restored after a restart); not written again");
+            return Ok(Ok((summary_of(&path, &old, drift), true)));
+        }
         match write_extrinsic(&path, &ex, WritePolicy { force })? {
             WriteOutcome::Written {
                 previous_in_history,
@@ -772,7 +1029,7 @@ impl LiveSolver<'_> {
                 if let Some(p) = previous_in_history {
                     tracing::info!(previous = %p.display(), "previous result kept in history");
                 }
-                Ok(Ok(summary_of(&path, &ex, drift)))
+                Ok(Ok((summary_of(&path, &ex, drift), false)))
             }
             WriteOutcome::KeptExisting { reason } => Ok(Err(format!(
                 "kept the existing {}: {reason}",
@@ -834,11 +1091,16 @@ impl LiveSolver<'_> {
             // Calibrating (live, or a boot check with nothing stored).
             return match (solution, meets_targets) {
                 (Some(s), true) => match self.write(s, false, None)? {
-                    Ok(summary) => {
-                        let message = if self.boot_check {
-                            format!("no stored calibration: calibrated, wrote {}", summary.path)
+                    Ok((summary, again)) => {
+                        let wrote = if again {
+                            format!("kept {} {ALREADY_WRITTEN}", summary.path)
                         } else {
                             format!("wrote {}", summary.path)
+                        };
+                        let message = if self.boot_check {
+                            format!("no stored calibration: calibrated, {wrote}")
+                        } else {
+                            wrote
                         };
                         if self.boot_check {
                             self.record("calibrated", &message, accepted, None)?;
@@ -929,7 +1191,7 @@ impl LiveSolver<'_> {
                     "calibration drift"
                 );
                 match self.write(s, true, Some([mm, deg]))? {
-                    Ok(summary) => {
+                    Ok((summary, _)) => {
                         let message = format!(
                             "drift: {mm:.1} mm, {deg:.3}° (χ² {:.1} > {:.2} at level {level}); recalibrated, wrote {} (the old one is in history/)",
                             t.chi2, t.threshold, summary.path
@@ -1020,13 +1282,15 @@ pub fn run_solver(
     boot_check: bool,
 ) -> Result<LiveSolverReport, DaemonError> {
     let ipc = Ipc::open(&ipc_config(config), Role::Solver)?;
-    let rec = inputs(config, config_path)?;
+    let mut rec = inputs(config, config_path, &|| ipc.keep_running())?;
     let state = &config.state.dir;
     std::fs::create_dir_all(state).map_err(|error| DaemonError::Io {
         path: state.clone(),
         op: "creating the state directory",
         error,
     })?;
+    keep_fetched_metadata(config, &mut rec)?;
+    let rec = rec;
     let log_path = if boot_check {
         state.join(BOOT_CHECK_LOG_FILE_NAME)
     } else {
@@ -1054,6 +1318,11 @@ pub fn run_solver(
         log_path: log_path.clone(),
         boot_check,
         stored,
+        already_ran: if boot_check {
+            boot_check_clock(state)?
+        } else {
+            Duration::ZERO
+        },
         started: Instant::now(),
     };
     let collecting = if boot_check {
@@ -1103,7 +1372,7 @@ pub fn run_solver(
                         status_pub.serve_late_joiners()?;
                         last_status = Instant::now();
                     }
-                    if boot_check && concluded.is_none() && solver.started.elapsed() >= timeout {
+                    if boot_check && concluded.is_none() && solver.running_for() >= timeout {
                         let c = solver.conclude(&core, true)?.unwrap_or(Concluded {
                             exit: EXIT_NOT_REACHED,
                             phase: Phase::GaveUp,
@@ -1165,6 +1434,10 @@ pub fn run_solver(
     live.stopping();
     if let Some(e) = failure {
         return Err(e);
+    }
+    if boot_check && concluded.is_some() {
+        // The check is over: the next one (a later boot, or by hand) starts its own clock.
+        end_boot_check_clock(state);
     }
     match concluded {
         Some(c) => {
