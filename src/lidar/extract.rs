@@ -65,6 +65,8 @@ const OCCLUDER_MARGIN_PX: usize = 2;
 const LOCAL_HALF: usize = 1;
 const LOCAL_MIN_COUNT: usize = 5;
 const LOCAL_MEAN_SIGMAS: f64 = 4.0;
+/// Blob tests, each against the plane refitted without the previous one's blobs.
+const BLOB_PASSES: usize = 2;
 /// Least fraction of a side seen when the board reaches the edge of the vertical field of view.
 const FOV_EDGE_MIN_VISIBLE_FRACTION: f64 = 0.3;
 /// Size fit credited to the cut side of a board at the edge of the field of view.
@@ -879,58 +881,67 @@ impl Extractor {
             self.resid.clear();
             self.resid.resize(n_px, 0.0);
         }
-        for &p in &self.first_px {
-            let p = p as usize;
-            self.resid[p] = beam_residual(scan, &first.plane, p).unwrap_or(0.0) as f32;
-        }
         let local_gate2 = (LOCAL_MEAN_SIGMAS * cfg.range_sigma_m).powi(2);
-        self.blob.clear();
-        for &p in &self.first_px {
-            let p = p as usize;
-            let (row, col) = (p / w, p % w);
-            let (mut sum, mut n) = (0.0f64, 0usize);
-            for r in row.saturating_sub(LOCAL_HALF)..=(row + LOCAL_HALF).min(h - 1) {
-                for dc in -(LOCAL_HALF as isize)..=LOCAL_HALF as isize {
-                    let c = (col as isize + dc).rem_euclid(w as isize) as usize;
-                    let q = r * w + c;
-                    if self.visit[q] == member {
-                        sum += self.resid[q] as f64;
-                        n += 1;
+        // Twice: the first plane is pulled towards whatever of the hands and arms lies in its
+        // gate, which biases the residuals of the board's far corners into false blobs; the
+        // residuals against the plane refitted without the first blobs take the board back
+        // and the arm out.
+        let mut fit = first;
+        for _ in 0..BLOB_PASSES {
+            let plane = fit.plane;
+            for &p in &self.first_px {
+                let p = p as usize;
+                self.resid[p] = beam_residual(scan, &plane, p).unwrap_or(0.0) as f32;
+            }
+            self.blob.clear();
+            for &p in &self.first_px {
+                let p = p as usize;
+                let (row, col) = (p / w, p % w);
+                let (mut sum, mut n) = (0.0f64, 0usize);
+                for r in row.saturating_sub(LOCAL_HALF)..=(row + LOCAL_HALF).min(h - 1) {
+                    for dc in -(LOCAL_HALF as isize)..=LOCAL_HALF as isize {
+                        let c = (col as isize + dc).rem_euclid(w as isize) as usize;
+                        let q = r * w + c;
+                        if self.visit[q] == member {
+                            sum += self.resid[q] as f64;
+                            n += 1;
+                        }
                     }
                 }
+                // Mean of n residuals: standard error σ/√n.
+                if n >= LOCAL_MIN_COUNT && sum * sum > local_gate2 * n as f64 {
+                    self.blob.push(p as u32);
+                }
             }
-            // Mean of n residuals: standard error σ/√n.
-            if n >= LOCAL_MIN_COUNT && sum * sum > local_gate2 * n as f64 {
-                self.blob.push(p as u32);
+            // Marked after the pass (the pass reads the neighbours' residuals): left out of the
+            // fit and, as not board, out of the measured extent (NaN residual).
+            for &p in &self.blob {
+                self.resid[p as usize] = f32::NAN;
             }
-        }
-        // Marked after the pass (the pass reads the neighbours' residuals): left out of the fit
-        // and, as not board, out of the measured extent (NaN residual).
-        for &p in &self.blob {
-            self.excl[p as usize] = member;
-            self.resid[p as usize] = f32::NAN;
-        }
-        for &p in &self.first_px {
-            let p = p as usize;
-            if self.excl[p] != member {
-                let o = scan.beam_origin_m[p];
-                let u = scan.beam_dir[p];
-                self.kept_px.push(p as u32);
-                self.kept_samples.push(BeamSample {
-                    origin: Vector3::new(o[0] as f64, o[1] as f64, o[2] as f64),
-                    dir: Vector3::new(u[0] as f64, u[1] as f64, u[2] as f64),
-                    range: scan.range_m[p] as f64,
-                });
+            self.kept_px.clear();
+            self.kept_samples.clear();
+            for &p in &self.first_px {
+                let p = p as usize;
+                if self.excl[p] != member && !self.resid[p].is_nan() {
+                    let o = scan.beam_origin_m[p];
+                    let u = scan.beam_dir[p];
+                    self.kept_px.push(p as u32);
+                    self.kept_samples.push(BeamSample {
+                        origin: Vector3::new(o[0] as f64, o[1] as f64, o[2] as f64),
+                        dir: Vector3::new(u[0] as f64, u[1] as f64, u[2] as f64),
+                        range: scan.range_m[p] as f64,
+                    });
+                }
             }
+            fit = refine_plane_on_beams(
+                &self.kept_samples,
+                plane,
+                cfg.range_sigma_m,
+                OUTLIER_SIGMAS,
+                &mut self.keep,
+            )
+            .ok_or(Reject::FitFailed)?;
         }
-        let fit = refine_plane_on_beams(
-            &self.kept_samples,
-            first.plane,
-            cfg.range_sigma_m,
-            OUTLIER_SIGMAS,
-            &mut self.keep,
-        )
-        .ok_or(Reject::FitFailed)?;
         let normal = fit.plane.normal;
 
         // Inliers: their centroid, in-plane principal axes, beams, time and reflectivity.
@@ -1075,6 +1086,7 @@ impl Extractor {
 
         // Boundary: classify each outside neighbour (stepping over a one-pixel hole).
         let (mut far, mut near, mut same) = (0usize, 0usize, 0usize);
+        let mut near_blob = 0usize;
         // Per side of the outline (+long, −long, +short, −short): steps (far or near) and
         // continuations (`same`). A held board stands free: every side it shows ends in a step.
         let mut side_step = [0usize; 4];
@@ -1112,6 +1124,7 @@ impl Extractor {
                     // rim, however close in range.
                     if self.resid[q].is_nan() {
                         near += 1;
+                        near_blob += 1;
                         side_step[side] += 1;
                     }
                     continue;
@@ -1168,7 +1181,17 @@ impl Extractor {
             .map(|(a, b)| *a as f64 / (*a + *b) as f64)
             .fold(1.0f64, f64::min);
         if front < cfg.min_front_edge_fraction {
-            tracing::debug!(far, near, same, ?side_step, ?side_same, "not in front");
+            tracing::debug!(
+                far,
+                near,
+                near_blob,
+                blob = self.blob.len(),
+                first = self.first_px.len(),
+                same,
+                ?side_step,
+                ?side_same,
+                "not in front"
+            );
             return Err(Reject::NotInFront);
         }
 
