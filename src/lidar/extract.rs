@@ -1079,10 +1079,28 @@ impl Extractor {
             }
             size_fit[k] = seen.min(1.0);
         }
-        let footprint = dh.cross(&dv).norm();
-        // Returns before the hands' surroundings were left out: those are the board too.
-        let fill = (self.first_px.len() - self.blob.len()) as f64 * footprint
-            / ((extent[0] + spacing[0]) * (extent[1] + spacing[1]));
+        // Returns before the hands' surroundings were left out: those are the board too. Each
+        // return covers its own footprint on the plane (r²·Δaz·Δel / cos of its incidence): beam
+        // spacing is not uniform on every sensor (the OS1-32 "gradient" layout spaces its beams
+        // 0.33°–2.8° apart), so one footprint taken at the centre would misjudge the fill.
+        let col_gap = std::f64::consts::TAU / w as f64;
+        let mut covered = 0.0;
+        for &p in &self.first_px {
+            let p = p as usize;
+            if self.resid[p].is_nan() {
+                continue;
+            }
+            let row = p / w;
+            let del = 0.5 * (self.row_gap_rad[row.saturating_sub(1)] + self.row_gap_rad[row]);
+            let u = scan.beam_dir[p];
+            let cos_p = normal
+                .dot(&Vector3::new(u[0] as f64, u[1] as f64, u[2] as f64))
+                .abs()
+                .max(MAX_INCIDENCE_DEG.to_radians().cos());
+            let r = scan.range_m[p] as f64;
+            covered += r * r * col_gap * del / cos_p;
+        }
+        let fill = covered / ((extent[0] + spacing[0]) * (extent[1] + spacing[1]));
 
         // Boundary: classify each outside neighbour (stepping over a one-pixel hole).
         let (mut far, mut near, mut same) = (0usize, 0usize, 0usize);
