@@ -112,6 +112,11 @@ const FREE_SIDE_NONE: f64 = 0.05;
 const FREE_SIDE_FULL: f64 = 0.2;
 /// A side of the outline is judged from at least this many boundary neighbours.
 const MIN_SIDE_EVIDENCE: usize = 3;
+/// How far beyond the rim a surface in the board's plane must go on to be a continuation and not
+/// the hand and wrist gripping the rim (a forearm is ~9 cm across, its wrist a few cm out),
+/// metres; probed at most this many pixels out.
+const GRIP_WIDTH_M: f64 = 0.12;
+const MAX_PROBE_PX: isize = 48;
 /// A board spans at least this many beams (three rows pin a plane's tilt).
 const MIN_BEAMS: usize = 3;
 
@@ -616,6 +621,25 @@ impl Extractor {
         self.seeds = seeds;
     }
 
+    /// Most beams (rows) within an elevation span of `span_rad`, from the measured row gaps.
+    fn rows_within(&self, span_rad: f64) -> usize {
+        let mut best = 1;
+        let mut lo = 0;
+        // Elevation of row k below row 0 is the sum of the gaps above it; both ends move down.
+        let (mut pos_lo, mut pos_hi) = (0.0, 0.0);
+        for hi in 0..self.row_gap_rad.len() {
+            if hi > 0 {
+                pos_hi += self.row_gap_rad.get(hi - 1).copied().unwrap_or(0.0);
+            }
+            while pos_hi - pos_lo > span_rad && lo < hi {
+                pos_lo += self.row_gap_rad.get(lo).copied().unwrap_or(0.0);
+                lo += 1;
+            }
+            best = best.max(hi + 1 - lo);
+        }
+        best
+    }
+
     /// The plane of the patch around a seed, if the patch is planar (anchor-relative: normal,
     /// offset, centroid, smaller in-plane variance, point count).
     // Indices: the seed lattice keeps the patch inside the grid.
@@ -696,9 +720,15 @@ impl Extractor {
         // times more are walls, ground or box faces, rejected before any fit.
         let r0 = centroid0.norm().max(cfg.min_range_m);
         let row0 = (self.order[region.start] as usize / w).min(h - 1);
-        let footprint_min =
-            r0 * r0 * (std::f64::consts::TAU / w as f64) * self.row_gap_rad[row0].max(1e-4);
-        let max_board_px = (long * short / footprint_min).ceil() as usize + 64;
+        // Counted over the beams the board can span where they are densest: beam spacing is not
+        // uniform on every sensor (the OS1-32 gradient layout: 0.33°–2.8°), and a count from
+        // one row's spacing caps the regrowth of a near board below its own returns.
+        let col_gap0 = std::f64::consts::TAU / w as f64;
+        let cols = |side: f64| side / (r0 * col_gap0) + 1.0;
+        let max_board_px = (self.rows_within(long / r0) as f64 * cols(short))
+            .max(self.rows_within(short / r0) as f64 * cols(long))
+            .ceil() as usize
+            + 64;
         let max_board_px = max_board_px.min(w * h);
         if region.end - region.start > QUICK_REJECT_PIXELS * max_board_px {
             return Err(Reject::TooLarge);
@@ -1148,6 +1178,28 @@ impl Extractor {
                     continue;
                 }
                 let beyond_in_region = at(2).is_some_and(|q2| self.visit[q2] == member);
+                // A surface goes on only if it is still there a forearm's width further out:
+                // the hand and the wrist gripping the rim lie in or near the plane beyond it
+                // (and at half a metre cover many pixels) but end within that width, where what
+                // the board stands in front of shows. The probe: that pixel's range, residual and
+                // whether its column is cast at all.
+                let probe = || {
+                    let gap = if dr == 0 {
+                        col_gap
+                    } else {
+                        self.row_gap_rad[row]
+                    };
+                    let k = ((GRIP_WIDTH_M / (rp * gap).max(1e-6)).ceil() as isize)
+                        .clamp(2, MAX_PROBE_PX);
+                    at(k).map(|qk| {
+                        (
+                            scan.range_m[qk] as f64,
+                            beam_residual(scan, &fit.plane, qk),
+                            self.col_has_return[qk % w],
+                        )
+                    })
+                };
+                let gate = OUTLIER_SIGMAS * cfg.range_sigma_m;
                 let rq = scan.range_m[q] as f64;
                 let rq = if rq > 0.0 {
                     // The same surface going on: a hole the growth left (noise beyond its gate)
@@ -1155,9 +1207,22 @@ impl Extractor {
                     if beam_residual(scan, &fit.plane, q)
                         .is_some_and(|e| e.abs() <= OUTLIER_SIGMAS * cfg.range_sigma_m)
                     {
-                        if !beyond_in_region {
-                            same += 1;
-                            side_same[side] += 1;
+                        if beyond_in_region {
+                            continue;
+                        }
+                        match probe() {
+                            Some((rk, _, true)) if rk <= 0.0 || rk > rp + edge_jump => {
+                                far += 1;
+                                side_step[side] += 1;
+                            }
+                            Some((rk, Some(e), _)) if rk < rp - edge_jump && e.abs() > gate => {
+                                near += 1;
+                                side_step[side] += 1;
+                            }
+                            _ => {
+                                same += 1;
+                                side_same[side] += 1;
+                            }
                         }
                         continue;
                     }
@@ -1179,6 +1244,13 @@ impl Extractor {
                     is_edge = true;
                 } else if rq < rp - edge_jump {
                     near += 1;
+                    side_step[side] += 1;
+                } else if probe()
+                    .is_some_and(|(rk, _, cast)| cast && (rk <= 0.0 || rk > rp + edge_jump))
+                {
+                    // Near the plane but not on it (a hand or wrist at the rim), and beyond it
+                    // what the board stands in front of.
+                    far += 1;
                     side_step[side] += 1;
                 } else {
                     same += 1;
