@@ -341,8 +341,9 @@ fn finds_the_held_board_with_128_beams() {
 /// holds it only near the sensor's height: the sensor is put at the height of the board's centre
 /// (drawn in 0.9–1.5 m) so that most scans are eligible.
 #[test]
-#[ignore = "target not yet met: 53 of 55 eligible found (96 %); the misses are boards merged in \
-            segmentation with the forearm lying in their plane (NotInFront / TooLarge)"]
+#[ignore = "target not yet met: 53 of 55 eligible found (96 %; >= 30 returns 89 of 100); the two \
+            misses: a board tilted ~60° whose far edge meets the torso and forearm in its plane \
+            (seed 76: their blob borders make it NotInFront) and one with fill 0.51 (seed 41)"]
 fn finds_the_held_board_with_64_beams() {
     let scene = SceneSpec {
         sensor_height_m: (1.2, 1.2),
@@ -358,7 +359,7 @@ fn finds_the_held_board_with_64_beams() {
 /// (`finds_the_held_board_with_32_beams_near` holds it where they can), so this is judged by the
 /// looser returns reading.
 #[test]
-#[ignore = "no eligible scans under the issue's >= 30 beams rule at 1-4 m; >= 30 returns: 37 of 46 found (80 %)"]
+#[ignore = "no eligible scans under the issue's >= 30 beams rule at 1-4 m; >= 30 returns: 41 of 46 found (89 %)"]
 fn finds_the_held_board_with_32_beams() {
     let t = run(&os1_32(), &spec(true, true, HOLD), 0.01, 0..50, 3);
     report("OS1-32", &t);
@@ -757,7 +758,7 @@ fn sweep_no_board() {
 /// on, so a board held at 0.45–0.65 m at the sensor's height can be eligible under the issue's
 /// rule (18 of 100 scans are).
 #[test]
-#[ignore = "target not met: 3 of 18 eligible found at 0.45-0.65 m (1 false board in 100 scans)"]
+#[ignore = "target not met: 15 of 18 eligible found at 0.45-0.65 m (2 false boards, box faces, in 100 scans)"]
 fn finds_the_held_board_with_32_beams_near() {
     let scene = SceneSpec {
         sensor_height_m: (1.2, 1.2),
