@@ -65,8 +65,12 @@ const OCCLUDER_MARGIN_PX: usize = 2;
 const LOCAL_HALF: usize = 1;
 const LOCAL_MIN_COUNT: usize = 5;
 const LOCAL_MEAN_SIGMAS: f64 = 4.0;
-/// Blob tests, each against the plane refitted without the previous one's blobs.
-const BLOB_PASSES: usize = 2;
+/// Blob tests, each against the plane refitted without the previous one's blobs. Two passes
+/// (the first plane is pulled by what of the hands lies in its gate) cut the normal error
+/// (RMS/bound 1.54 -> 1.13 at OS1-128 1-2 m) but lifted a patch in the real OS1-128 capture
+/// (frame 1797, 6 m, 62 returns) from confidence 0.35 to 0.73: one pass until a second can
+/// be had without it.
+const BLOB_PASSES: usize = 1;
 /// Least fraction of a side seen when the board reaches the edge of the vertical field of view.
 const FOV_EDGE_MIN_VISIBLE_FRACTION: f64 = 0.3;
 /// Size fit credited to the cut side of a board at the edge of the field of view.
@@ -912,10 +916,7 @@ impl Extractor {
             self.resid.resize(n_px, 0.0);
         }
         let local_gate2 = (LOCAL_MEAN_SIGMAS * cfg.range_sigma_m).powi(2);
-        // Twice: the first plane is pulled towards whatever of the hands and arms lies in its
-        // gate, which biases the residuals of the board's far corners into false blobs; the
-        // residuals against the plane refitted without the first blobs take the board back
-        // and the arm out.
+        // BLOB_PASSES rounds, each against the plane refitted without the last round's blobs.
         let mut fit = first;
         for _ in 0..BLOB_PASSES {
             let plane = fit.plane;
