@@ -343,7 +343,8 @@ fn finds_the_held_board_with_128_beams() {
 #[test]
 #[ignore = "target not yet met: 53 of 55 eligible found (96 %; >= 30 returns 89 of 100); the two \
             misses: a board tilted ~60° whose far edge meets the torso and forearm in its plane \
-            (seed 76: their blob borders make it NotInFront) and one with fill 0.51 (seed 41)"]
+            (seed 76: their blob borders make it NotInFront) and one whose arm in its plane \
+            takes it to 45 rows and fill 0.45 (seed 41)"]
 fn finds_the_held_board_with_64_beams() {
     let scene = SceneSpec {
         sensor_height_m: (1.2, 1.2),
