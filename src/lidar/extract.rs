@@ -65,6 +65,12 @@ const OCCLUDER_MARGIN_PX: usize = 2;
 const LOCAL_HALF: usize = 1;
 const LOCAL_MIN_COUNT: usize = 5;
 const LOCAL_MEAN_SIGMAS: f64 = 4.0;
+/// Blob tests, each against the plane refitted without the previous one's blobs. Two passes
+/// (the first plane is pulled by what of the hands lies in its gate) cut the normal error
+/// (RMS/bound 1.54 -> 1.13 at OS1-128 1-2 m) but lifted a patch in the real OS1-128 capture
+/// (frame 1797, 6 m, 62 returns) from confidence 0.35 to 0.73: one pass until a second can
+/// be had without it.
+const BLOB_PASSES: usize = 1;
 /// Least fraction of a side seen when the board reaches the edge of the vertical field of view.
 const FOV_EDGE_MIN_VISIBLE_FRACTION: f64 = 0.3;
 /// Size fit credited to the cut side of a board at the edge of the field of view.
@@ -110,6 +116,11 @@ const FREE_SIDE_NONE: f64 = 0.05;
 const FREE_SIDE_FULL: f64 = 0.2;
 /// A side of the outline is judged from at least this many boundary neighbours.
 const MIN_SIDE_EVIDENCE: usize = 3;
+/// How far beyond the rim a surface in the board's plane must go on to be a continuation and not
+/// the hand and wrist gripping the rim (a forearm is ~9 cm across, its wrist a few cm out),
+/// metres; probed at most this many pixels out.
+const GRIP_WIDTH_M: f64 = 0.12;
+const MAX_PROBE_PX: isize = 48;
 /// A board spans at least this many beams (three rows pin a plane's tilt).
 const MIN_BEAMS: usize = 3;
 
@@ -614,6 +625,25 @@ impl Extractor {
         self.seeds = seeds;
     }
 
+    /// Most beams (rows) within an elevation span of `span_rad`, from the measured row gaps.
+    fn rows_within(&self, span_rad: f64) -> usize {
+        let mut best = 1;
+        let mut lo = 0;
+        // Elevation of row k below row 0 is the sum of the gaps above it; both ends move down.
+        let (mut pos_lo, mut pos_hi) = (0.0, 0.0);
+        for hi in 0..self.row_gap_rad.len() {
+            if hi > 0 {
+                pos_hi += self.row_gap_rad.get(hi - 1).copied().unwrap_or(0.0);
+            }
+            while pos_hi - pos_lo > span_rad && lo < hi {
+                pos_lo += self.row_gap_rad.get(lo).copied().unwrap_or(0.0);
+                lo += 1;
+            }
+            best = best.max(hi + 1 - lo);
+        }
+        best
+    }
+
     /// The plane of the patch around a seed, if the patch is planar (anchor-relative: normal,
     /// offset, centroid, smaller in-plane variance, point count).
     // Indices: the seed lattice keeps the patch inside the grid.
@@ -694,9 +724,15 @@ impl Extractor {
         // times more are walls, ground or box faces, rejected before any fit.
         let r0 = centroid0.norm().max(cfg.min_range_m);
         let row0 = (self.order[region.start] as usize / w).min(h - 1);
-        let footprint_min =
-            r0 * r0 * (std::f64::consts::TAU / w as f64) * self.row_gap_rad[row0].max(1e-4);
-        let max_board_px = (long * short / footprint_min).ceil() as usize + 64;
+        // Counted over the beams the board can span where they are densest: beam spacing is not
+        // uniform on every sensor (the OS1-32 gradient layout: 0.33°–2.8°), and a count from
+        // one row's spacing caps the regrowth of a near board below its own returns.
+        let col_gap0 = std::f64::consts::TAU / w as f64;
+        let cols = |side: f64| side / (r0 * col_gap0) + 1.0;
+        let max_board_px = (self.rows_within(long / r0) as f64 * cols(short))
+            .max(self.rows_within(short / r0) as f64 * cols(long))
+            .ceil() as usize
+            + 64;
         let max_board_px = max_board_px.min(w * h);
         if region.end - region.start > QUICK_REJECT_PIXELS * max_board_px {
             return Err(Reject::TooLarge);
@@ -879,58 +915,64 @@ impl Extractor {
             self.resid.clear();
             self.resid.resize(n_px, 0.0);
         }
-        for &p in &self.first_px {
-            let p = p as usize;
-            self.resid[p] = beam_residual(scan, &first.plane, p).unwrap_or(0.0) as f32;
-        }
         let local_gate2 = (LOCAL_MEAN_SIGMAS * cfg.range_sigma_m).powi(2);
-        self.blob.clear();
-        for &p in &self.first_px {
-            let p = p as usize;
-            let (row, col) = (p / w, p % w);
-            let (mut sum, mut n) = (0.0f64, 0usize);
-            for r in row.saturating_sub(LOCAL_HALF)..=(row + LOCAL_HALF).min(h - 1) {
-                for dc in -(LOCAL_HALF as isize)..=LOCAL_HALF as isize {
-                    let c = (col as isize + dc).rem_euclid(w as isize) as usize;
-                    let q = r * w + c;
-                    if self.visit[q] == member {
-                        sum += self.resid[q] as f64;
-                        n += 1;
+        // BLOB_PASSES rounds, each against the plane refitted without the last round's blobs.
+        let mut fit = first;
+        for _ in 0..BLOB_PASSES {
+            let plane = fit.plane;
+            for &p in &self.first_px {
+                let p = p as usize;
+                self.resid[p] = beam_residual(scan, &plane, p).unwrap_or(0.0) as f32;
+            }
+            self.blob.clear();
+            for &p in &self.first_px {
+                let p = p as usize;
+                let (row, col) = (p / w, p % w);
+                let (mut sum, mut n) = (0.0f64, 0usize);
+                for r in row.saturating_sub(LOCAL_HALF)..=(row + LOCAL_HALF).min(h - 1) {
+                    for dc in -(LOCAL_HALF as isize)..=LOCAL_HALF as isize {
+                        let c = (col as isize + dc).rem_euclid(w as isize) as usize;
+                        let q = r * w + c;
+                        if self.visit[q] == member {
+                            sum += self.resid[q] as f64;
+                            n += 1;
+                        }
                     }
                 }
+                // Mean of n residuals: standard error σ/√n.
+                if n >= LOCAL_MIN_COUNT && sum * sum > local_gate2 * n as f64 {
+                    self.blob.push(p as u32);
+                }
             }
-            // Mean of n residuals: standard error σ/√n.
-            if n >= LOCAL_MIN_COUNT && sum * sum > local_gate2 * n as f64 {
-                self.blob.push(p as u32);
+            // Marked after the pass (the pass reads the neighbours' residuals): left out of the
+            // fit and, as not board, out of the measured extent (NaN residual).
+            for &p in &self.blob {
+                self.resid[p as usize] = f32::NAN;
             }
-        }
-        // Marked after the pass (the pass reads the neighbours' residuals): left out of the fit
-        // and, as not board, out of the measured extent (NaN residual).
-        for &p in &self.blob {
-            self.excl[p as usize] = member;
-            self.resid[p as usize] = f32::NAN;
-        }
-        for &p in &self.first_px {
-            let p = p as usize;
-            if self.excl[p] != member {
-                let o = scan.beam_origin_m[p];
-                let u = scan.beam_dir[p];
-                self.kept_px.push(p as u32);
-                self.kept_samples.push(BeamSample {
-                    origin: Vector3::new(o[0] as f64, o[1] as f64, o[2] as f64),
-                    dir: Vector3::new(u[0] as f64, u[1] as f64, u[2] as f64),
-                    range: scan.range_m[p] as f64,
-                });
+            self.kept_px.clear();
+            self.kept_samples.clear();
+            for &p in &self.first_px {
+                let p = p as usize;
+                if self.excl[p] != member && !self.resid[p].is_nan() {
+                    let o = scan.beam_origin_m[p];
+                    let u = scan.beam_dir[p];
+                    self.kept_px.push(p as u32);
+                    self.kept_samples.push(BeamSample {
+                        origin: Vector3::new(o[0] as f64, o[1] as f64, o[2] as f64),
+                        dir: Vector3::new(u[0] as f64, u[1] as f64, u[2] as f64),
+                        range: scan.range_m[p] as f64,
+                    });
+                }
             }
+            fit = refine_plane_on_beams(
+                &self.kept_samples,
+                plane,
+                cfg.range_sigma_m,
+                OUTLIER_SIGMAS,
+                &mut self.keep,
+            )
+            .ok_or(Reject::FitFailed)?;
         }
-        let fit = refine_plane_on_beams(
-            &self.kept_samples,
-            first.plane,
-            cfg.range_sigma_m,
-            OUTLIER_SIGMAS,
-            &mut self.keep,
-        )
-        .ok_or(Reject::FitFailed)?;
         let normal = fit.plane.normal;
 
         // Inliers: their centroid, in-plane principal axes, beams, time and reflectivity.
@@ -1068,13 +1110,32 @@ impl Extractor {
             }
             size_fit[k] = seen.min(1.0);
         }
-        let footprint = dh.cross(&dv).norm();
-        // Returns before the hands' surroundings were left out: those are the board too.
-        let fill = (self.first_px.len() - self.blob.len()) as f64 * footprint
-            / ((extent[0] + spacing[0]) * (extent[1] + spacing[1]));
+        // Returns before the hands' surroundings were left out: those are the board too. Each
+        // return covers its own footprint on the plane (r²·Δaz·Δel / cos of its incidence): beam
+        // spacing is not uniform on every sensor (the OS1-32 "gradient" layout spaces its beams
+        // 0.33°–2.8° apart), so one footprint taken at the centre would misjudge the fill.
+        let col_gap = std::f64::consts::TAU / w as f64;
+        let mut covered = 0.0;
+        for &p in &self.first_px {
+            let p = p as usize;
+            if self.resid[p].is_nan() {
+                continue;
+            }
+            let row = p / w;
+            let del = 0.5 * (self.row_gap_rad[row.saturating_sub(1)] + self.row_gap_rad[row]);
+            let u = scan.beam_dir[p];
+            let cos_p = normal
+                .dot(&Vector3::new(u[0] as f64, u[1] as f64, u[2] as f64))
+                .abs()
+                .max(MAX_INCIDENCE_DEG.to_radians().cos());
+            let r = scan.range_m[p] as f64;
+            covered += r * r * col_gap * del / cos_p;
+        }
+        let fill = covered / ((extent[0] + spacing[0]) * (extent[1] + spacing[1]));
 
         // Boundary: classify each outside neighbour (stepping over a one-pixel hole).
         let (mut far, mut near, mut same) = (0usize, 0usize, 0usize);
+        let mut near_blob = 0usize;
         // Per side of the outline (+long, −long, +short, −short): steps (far or near) and
         // continuations (`same`). A held board stands free: every side it shows ends in a step.
         let mut side_step = [0usize; 4];
@@ -1112,11 +1173,34 @@ impl Extractor {
                     // rim, however close in range.
                     if self.resid[q].is_nan() {
                         near += 1;
+                        near_blob += 1;
                         side_step[side] += 1;
                     }
                     continue;
                 }
                 let beyond_in_region = at(2).is_some_and(|q2| self.visit[q2] == member);
+                // A surface goes on only if it is still there a forearm's width further out:
+                // the hand and the wrist gripping the rim lie in or near the plane beyond it
+                // (and at half a metre cover many pixels) but end within that width, where what
+                // the board stands in front of shows. The probe: that pixel's range, residual and
+                // whether its column is cast at all.
+                let probe = || {
+                    let gap = if dr == 0 {
+                        col_gap
+                    } else {
+                        self.row_gap_rad[row]
+                    };
+                    let k = ((GRIP_WIDTH_M / (rp * gap).max(1e-6)).ceil() as isize)
+                        .clamp(2, MAX_PROBE_PX);
+                    at(k).map(|qk| {
+                        (
+                            scan.range_m[qk] as f64,
+                            beam_residual(scan, &fit.plane, qk),
+                            self.col_has_return[qk % w],
+                        )
+                    })
+                };
+                let gate = OUTLIER_SIGMAS * cfg.range_sigma_m;
                 let rq = scan.range_m[q] as f64;
                 let rq = if rq > 0.0 {
                     // The same surface going on: a hole the growth left (noise beyond its gate)
@@ -1124,9 +1208,22 @@ impl Extractor {
                     if beam_residual(scan, &fit.plane, q)
                         .is_some_and(|e| e.abs() <= OUTLIER_SIGMAS * cfg.range_sigma_m)
                     {
-                        if !beyond_in_region {
-                            same += 1;
-                            side_same[side] += 1;
+                        if beyond_in_region {
+                            continue;
+                        }
+                        match probe() {
+                            Some((rk, _, true)) if rk <= 0.0 || rk > rp + edge_jump => {
+                                far += 1;
+                                side_step[side] += 1;
+                            }
+                            Some((rk, Some(e), _)) if rk < rp - edge_jump && e.abs() > gate => {
+                                near += 1;
+                                side_step[side] += 1;
+                            }
+                            _ => {
+                                same += 1;
+                                side_same[side] += 1;
+                            }
                         }
                         continue;
                     }
@@ -1149,6 +1246,13 @@ impl Extractor {
                 } else if rq < rp - edge_jump {
                     near += 1;
                     side_step[side] += 1;
+                } else if probe()
+                    .is_some_and(|(rk, _, cast)| cast && (rk <= 0.0 || rk > rp + edge_jump))
+                {
+                    // Near the plane but not on it (a hand or wrist at the rim), and beyond it
+                    // what the board stands in front of.
+                    far += 1;
+                    side_step[side] += 1;
                 } else {
                     same += 1;
                     side_same[side] += 1;
@@ -1168,7 +1272,17 @@ impl Extractor {
             .map(|(a, b)| *a as f64 / (*a + *b) as f64)
             .fold(1.0f64, f64::min);
         if front < cfg.min_front_edge_fraction {
-            tracing::debug!(far, near, same, ?side_step, ?side_same, "not in front");
+            tracing::debug!(
+                far,
+                near,
+                near_blob,
+                blob = self.blob.len(),
+                first = self.first_px.len(),
+                same,
+                ?side_step,
+                ?side_same,
+                "not in front"
+            );
             return Err(Reject::NotInFront);
         }
 
