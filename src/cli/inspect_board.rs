@@ -71,6 +71,8 @@ pub struct InspectOutput {
     pub ambiguous_180: bool,
     /// Detection time (decoding excluded), milliseconds.
     pub time_ms: f64,
+    /// When not found: why, one entry per stage or grid that refused (empty when found).
+    pub refusals: Vec<String>,
 }
 
 /// Runs the subcommand.
@@ -82,8 +84,9 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         .view()
         .with_context(|| format!("image {}", args.image.display()))?;
     let t0 = Instant::now();
-    let det = detect::detect(&view, &board, &DetectorConfig::default())
+    let outcome = detect::detect_explained(&view, &board, &DetectorConfig::default())
         .with_context(|| format!("image {}", args.image.display()))?;
+    let det = outcome.detection;
     let time_ms = t0.elapsed().as_secs_f64() * 1e3;
     let mut out = InspectOutput {
         found: false,
@@ -94,6 +97,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         complete: false,
         ambiguous_180: false,
         time_ms,
+        refusals: outcome.refusals,
     };
     if let Some(d) = det {
         match fit_detection(lens.as_ref(), &board, &d) {
@@ -108,7 +112,9 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
                 out.ambiguous_180 = d.ambiguous_180;
             }
             Err(reason) => {
-                tracing::info!(reason = %format!("{reason:#}"), "detection refused by the pose fit")
+                let reason = format!("{reason:#}");
+                tracing::info!(%reason, "detection refused by the pose fit");
+                out.refusals.push(format!("pose fit: {reason}"));
             }
         }
     }

@@ -246,6 +246,28 @@ pub fn detect_timed(
     board: &Board,
     config: &DetectorConfig,
 ) -> Result<(Option<Detection>, StageTimes), DetectError> {
+    detect_explained(image, board, config).map(|o| (o.detection, o.times))
+}
+
+/// What one [`detect_explained`] call found, how long it took, and why nothing was found.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DetectOutcome {
+    /// The board, or `None`.
+    pub detection: Option<Detection>,
+    /// Time spent in each stage.
+    pub times: StageTimes,
+    /// When `detection` is `None`: why — too few candidates, no grid grown, or for each grid
+    /// tried (largest first) the reason it was refused, prefixed with its corner count.
+    pub refusals: Vec<String>,
+}
+
+/// [`detect`], with the stage times and, when no board is reported, the reasons.
+pub fn detect_explained(
+    image: &GreyView<'_>,
+    board: &Board,
+    config: &DetectorConfig,
+) -> Result<DetectOutcome, DetectError> {
+    let mut refusals = Vec::new();
     let mut times = StageTimes::default();
     let mut clock = std::time::Instant::now();
     let mut lap = |slot: &mut f64| {
@@ -253,45 +275,84 @@ pub fn detect_timed(
         *slot += (now - clock).as_secs_f64();
         clock = now;
     };
-    let level = response::WorkingLevel::new(image, config.max_working_side_px);
-    lap(&mut times.level_s);
-    let resp = response::chess_response(&level);
-    lap(&mut times.response_s);
-    let candidates = response::candidates(&level, &resp, config.min_contrast);
-    lap(&mut times.candidates_s);
-    times.candidates = candidates.len();
-    tracing::debug!(
-        candidates = candidates.len(),
-        scale = level.scale,
-        "checkerboard candidates"
-    );
-    if candidates.len() < config.min_corners {
-        return Ok((None, times));
-    }
-    let full = refine::FloatImage::from_view(image);
-    let grids = grid::grow_grids(
-        &candidates,
-        config.max_seeds,
-        config.min_corners,
-        board.corner_count(),
-    );
-    lap(&mut times.grid_s);
-    for g in grids {
-        times.grids_tried += 1;
-        let scaled = g.scaled(level.scale);
-        let refined = refine::refine_grid(&full, &scaled);
-        lap(&mut times.refine_s);
-        let Some(refined) = refined else {
-            continue;
-        };
-        let labelled = label::validate_and_label(&full, &refined, board, config);
-        lap(&mut times.label_s);
-        match labelled {
-            Ok(det) => return Ok((Some(det), times)),
-            Err(reason) => {
-                tracing::debug!(%reason, corners = refined.len(), "grid refused");
+    let mut full: Option<refine::FloatImage<'_>> = None;
+    // The configured working level first; when it finds nothing and is downsampled, the full
+    // resolution: a far board's squares (under 14 px) are under the ChESS ring's 7 px at a 2×
+    // level and give no candidates there.
+    let mut max_side = config.max_working_side_px;
+    loop {
+        let level = response::WorkingLevel::new(image, max_side);
+        lap(&mut times.level_s);
+        let resp = response::chess_response(&level);
+        lap(&mut times.response_s);
+        let candidates = response::candidates(&level, &resp, config.min_contrast);
+        lap(&mut times.candidates_s);
+        times.candidates += candidates.len();
+        tracing::debug!(
+            candidates = candidates.len(),
+            scale = level.scale,
+            "checkerboard candidates"
+        );
+        let at = format!("at scale {}", level.scale);
+        if candidates.len() < config.min_corners {
+            refusals.push(format!(
+                "{at}: {} X-corner candidates, fewer than {}",
+                candidates.len(),
+                config.min_corners
+            ));
+        } else {
+            let full = full.get_or_insert_with(|| refine::FloatImage::from_view(image));
+            let grids = grid::grow_grids(
+                &candidates,
+                config.max_seeds,
+                config.min_corners,
+                board.corner_count(),
+            );
+            lap(&mut times.grid_s);
+            if grids.is_empty() {
+                refusals.push(format!(
+                    "{at}: no grid of at least {} corners grown from {} candidates",
+                    config.min_corners,
+                    candidates.len()
+                ));
+            }
+            for g in grids {
+                times.grids_tried += 1;
+                let scaled = g.scaled(level.scale);
+                let refined = refine::refine_grid(full, &scaled);
+                lap(&mut times.refine_s);
+                let Some(refined) = refined else {
+                    refusals.push(format!(
+                        "{at}: grid of {} corners: too few corners left after subpixel refinement",
+                        scaled.corners.len()
+                    ));
+                    continue;
+                };
+                let labelled = label::validate_and_label(full, &refined, board, config);
+                lap(&mut times.label_s);
+                match labelled {
+                    Ok(det) => {
+                        return Ok(DetectOutcome {
+                            detection: Some(det),
+                            times,
+                            refusals: Vec::new(),
+                        });
+                    }
+                    Err(reason) => {
+                        tracing::debug!(%reason, corners = refined.len(), scale = level.scale, "grid refused");
+                        refusals.push(format!("{at}: grid of {} corners: {reason}", refined.len()));
+                    }
+                }
             }
         }
+        if level.scale == 1 {
+            break;
+        }
+        max_side = usize::MAX;
     }
-    Ok((None, times))
+    Ok(DetectOutcome {
+        detection: None,
+        times,
+        refusals,
+    })
 }
