@@ -167,6 +167,9 @@ pub struct DetectorConfig {
     pub min_corners: usize,
     /// Most seeds tried before giving up (strongest responses first).
     pub max_seeds: usize,
+    /// When the downsampled working level finds no board, search again at full resolution: a far
+    /// board's squares (under ~14 px) are too small for the ChESS ring at a 2× level.
+    pub full_resolution_retry: bool,
 }
 
 impl Default for DetectorConfig {
@@ -176,6 +179,7 @@ impl Default for DetectorConfig {
             min_contrast: 20.0,
             min_corners: 6,
             max_seeds: 24,
+            full_resolution_retry: true,
         }
     }
 }
@@ -345,7 +349,7 @@ pub fn detect_explained(
                 }
             }
         }
-        if level.scale == 1 {
+        if level.scale == 1 || !config.full_resolution_retry {
             break;
         }
         max_side = usize::MAX;
