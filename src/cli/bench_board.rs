@@ -116,6 +116,11 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         cases.retain(|c| c.name.contains(only.as_str()));
     }
     let cfg = DetectorConfig::default();
+    // The detector as it was before the full-resolution retry, timed in the same run.
+    let cfg_before = DetectorConfig {
+        full_resolution_retry: false,
+        ..DetectorConfig::default()
+    };
     let repeats = args.repeats.max(1);
     let tmp = tempfile_dir()?;
     let opencv = match &args.opencv_python {
@@ -125,11 +130,14 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let mut stdout = std::io::stdout().lock();
     writeln!(
         stdout,
-        "{:<28} {:>5} {:>5} {:>8} {:>9} {:>9} {:>7} {:>7} {:>9} {:>9} {:>8} {:>8}",
+        "{:<28} {:>5} {:>5} {:>8} {:>6} {:>8} {:>6} {:>9} {:>9} {:>7} {:>7} {:>9} {:>9} {:>8} {:>8}",
         "image",
         "found",
         "n",
         "ms",
+        "found0",
+        "ms0",
+        "ms/ms0",
         "ref_cls",
         "ref_SB",
         "vsCls",
@@ -140,6 +148,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         "ocvSB_ms"
     )?;
     let (mut sum_ours, mut sum_cls, mut sum_sb) = (0.0, 0.0, 0.0);
+    let (mut sum_now, mut sum_before) = (0.0, 0.0);
     let mut stages: Vec<(String, StageTimes)> = Vec::with_capacity(cases.len());
     for case in &cases {
         let view = case.image.view()?;
@@ -156,6 +165,18 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         stages.push((case.name.clone(), median_stages(&runs)));
         times.sort_by(f64::total_cmp);
         let ms = times.get(times.len() / 2).copied().unwrap_or(0.0);
+        let mut times0 = Vec::with_capacity(repeats);
+        let mut found0 = false;
+        for _ in 0..repeats {
+            let t0 = Instant::now();
+            let d = detect::detect(&view, &case.board, &cfg_before)?;
+            times0.push(t0.elapsed().as_secs_f64() * 1e3);
+            found0 = d.is_some();
+        }
+        times0.sort_by(f64::total_cmp);
+        let ms0 = times0.get(times0.len() / 2).copied().unwrap_or(0.0);
+        sum_now += ms;
+        sum_before += ms0;
         let n = last.as_ref().map_or(0, |d| d.corners.len());
         let rms = match (&last, &case.truth) {
             (Some(d), Some(t)) => corner_rms(d, t, &case.board),
@@ -187,11 +208,14 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         let f = |v: Option<f64>, p: usize| v.map_or("-".to_string(), |x| format!("{x:.p$}"));
         writeln!(
             stdout,
-            "{:<28} {:>5} {:>5} {:>8.2} {:>9} {:>9} {:>7} {:>7} {:>9} {:>9} {:>8} {:>8}",
+            "{:<28} {:>5} {:>5} {:>8.2} {:>6} {:>8.2} {:>6.2} {:>9} {:>9} {:>7} {:>7} {:>9} {:>9} {:>8} {:>8}",
             case.name,
             last.is_some(),
             n,
             ms,
+            found0,
+            ms0,
+            ms / ms0.max(1e-9),
             f(case.reference_ms.map(|r| r.0), 2),
             f(case.reference_ms.map(|r| r.1), 2),
             f(cls.map(|c| c / ms), 2),
@@ -216,7 +240,14 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     )?;
     writeln!(
         stdout,
-        "columns: ms = our median; ref_* = shipped OpenCV times; vsCls/vsSB = OpenCV time / ours; \
+        "all images: ours {sum_now:.1} ms, without the full-resolution retry {sum_before:.1} ms \
+         ({:.2}x)",
+        sum_now / sum_before.max(1e-9)
+    )?;
+    writeln!(
+        stdout,
+        "columns: ms = our median; found0/ms0 = without the full-resolution retry (the detector \
+         before it), same run; ms/ms0 = their ratio; ref_* = shipped OpenCV times; vsCls/vsSB = OpenCV time / ours; \
          rms_px = our corners against the OpenCV classic+cornerSubPix corners (real images) or the \
          exact truth (renders); ocv_rms = OpenCV classic+cornerSubPix against the exact truth"
     )?;
@@ -384,6 +415,80 @@ fn render_cases() -> anyhow::Result<Vec<Case>> {
                 reference_ms: None,
             });
         }
+    }
+    out.extend(far_held_cases()?);
+    Ok(out)
+}
+
+/// Boards held by both hands (the simulator's hand model) 3.2 m away at 1280×800, f = 960 px: the
+/// squares are 10–12 px, too small for the ChESS ring at the 2× working level.
+fn far_held_cases() -> anyhow::Result<Vec<Case>> {
+    let lens = CameraModel::plumb_bob(
+        1280,
+        800,
+        960.0,
+        960.0,
+        642.5,
+        397.5,
+        [-0.12, 0.05, 0.0005, -0.0003, 0.0],
+    )?;
+    let a4 = Board {
+        inner_corners: [8, 5],
+        square_m: 0.028,
+        outline_m: Some([-0.0505, -0.049, 0.2465, 0.161]),
+    };
+    let mut out = Vec::new();
+    for (name, board, z) in [("A3", a3_board(), 3.2), ("A4", a4, 2.6)] {
+        let o = board.outline();
+        let centre = Vector3::new(0.5 * (o[0] + o[2]), 0.5 * (o[1] + o[3]), 0.0);
+        let rot = UnitQuaternion::from_scaled_axis(Vector3::new(0.2, -0.3, 0.25));
+        let target = Vector3::new(0.3, -0.1, z);
+        let pose = Isometry3::from_parts(Translation3::from(target - rot * centre), rot);
+        let mut look = Appearance {
+            noise_sigma: 2.0,
+            defocus_sigma_px: 0.6,
+            light_gradient: [0.1, -0.05],
+            vignetting: 0.15,
+            supersampling: 8,
+            seed: 5,
+            ..Appearance::default()
+        }
+        .with_random_clutter([1280, 800], 12, 10.0, 13);
+        // The simulator's grip: a hand at the middle of the outline's left and right edges.
+        let ymid = 0.5 * (o[1] + o[3]);
+        for (x, inward_m) in [(o[0], 0.05), (o[2], -0.05)] {
+            use crate::camera::Projection;
+            let g = lens.project(&(pose * nalgebra::Point3::new(x, ymid, 0.0)).coords);
+            let i = lens.project(&(pose * nalgebra::Point3::new(x + inward_m, ymid, 0.0)).coords);
+            if let (Some(g), Some(i)) = (g, i) {
+                let size = ((i - g).norm() * 1.6).max(4.0);
+                let ang = (i.y - g.y).atan2(i.x - g.x);
+                look.occluders
+                    .extend(render::hand([g.x, g.y], size, ang, 75.0));
+            }
+        }
+        let r = render::render(
+            &Scene {
+                board: &board,
+                camera_from_board: pose,
+                lens: &lens,
+            },
+            &look,
+        )?;
+        let truth: Vec<[f64; 2]> = r
+            .corners
+            .iter()
+            .filter(|c| c.visible)
+            .filter_map(|c| c.pixel.map(|p| [p.x, p.y]))
+            .collect();
+        out.push(Case {
+            name: format!("render held {name} {z} m"),
+            image: r.image,
+            board,
+            truth: Some(truth),
+            truth_is_exact: true,
+            reference_ms: None,
+        });
     }
     Ok(out)
 }
