@@ -278,3 +278,42 @@ fn bad_input_gives_one_line_and_nonzero_exit() {
         assert!(stderr.contains(needle), "{needle} not in: {stderr}");
     }
 }
+
+/// A board that is not found says why: the OpenCV sample's 9 × 6 corners with their white margin
+/// seen on all four sides cannot be placed on a 10 × 7 board, and the JSON's `refusals` names the
+/// labelling stage; the same image with the right board is found with no refusals.
+#[test]
+fn not_found_says_why() {
+    let dir = tempfile::tempdir().unwrap();
+    let wrong = write_board(
+        dir.path(),
+        "wrong.toml",
+        "[board]\npattern = \"checkerboard\"\ninner_corners = [10, 7]\nsquare_m = 0.025\n",
+    );
+    let right = write_board(
+        dir.path(),
+        "right.toml",
+        "[board]\npattern = \"checkerboard\"\ninner_corners = [9, 6]\nsquare_m = 0.025\n",
+    );
+    let camera = data().join("opencv/left_intrinsics.yml");
+    let image = data().join("opencv/left01.jpg");
+    let (ok, json, stderr) = inspect(&image, &camera, &wrong);
+    assert!(ok, "{stderr}");
+    assert_eq!(json["found"], false);
+    let refusals: Vec<&str> = json["refusals"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r.as_str().unwrap())
+        .collect();
+    assert!(
+        refusals
+            .iter()
+            .any(|r| r.contains("grid of 54 corners") && r.contains("placement")),
+        "{refusals:?}"
+    );
+    let (ok, json, stderr) = inspect(&image, &camera, &right);
+    assert!(ok, "{stderr}");
+    assert_eq!(json["found"], true);
+    assert_eq!(json["refusals"].as_array().map(Vec::len), Some(0));
+}
