@@ -5,7 +5,9 @@
 //! 1. `response`: on a working level (the image, or a 2×/4× box-downsampled copy for large images),
 //!    the ChESS X-corner response (Bennett & Lasenby 2014) on a 16-sample ring, non-maximum
 //!    suppression, and for each candidate the two edge directions through it (sign changes of the
-//!    intensity on a ring).
+//!    intensity on a ring). When a downsampled level yields no board, the whole search runs again
+//!    at full resolution ([`DetectorConfig::full_resolution_retry`]): a board 2–4 m away at
+//!    1280×800 has squares of 7–16 px, too small for the radius-5 ring on a 2× level.
 //! 2. `grid`: grid growing from seeds — a seed is a candidate with neighbours along both of its edge
 //!    directions and the diagonal; the grid grows cell by cell, each new corner predicted by
 //!    quadratic/linear extrapolation along rows and columns and by the parallelogram rule, so the
