@@ -5,7 +5,9 @@
 //! 1. `response`: on a working level (the image, or a 2×/4× box-downsampled copy for large images),
 //!    the ChESS X-corner response (Bennett & Lasenby 2014) on a 16-sample ring, non-maximum
 //!    suppression, and for each candidate the two edge directions through it (sign changes of the
-//!    intensity on a ring).
+//!    intensity on a ring). When a downsampled level yields no board, the whole search runs again
+//!    at full resolution ([`DetectorConfig::full_resolution_retry`]): a board 2–4 m away at
+//!    1280×800 has squares of 7–16 px, too small for the radius-5 ring on a 2× level.
 //! 2. `grid`: grid growing from seeds — a seed is a candidate with neighbours along both of its edge
 //!    directions and the diagonal; the grid grows cell by cell, each new corner predicted by
 //!    quadratic/linear extrapolation along rows and columns and by the parallelogram rule, so the
@@ -167,6 +169,9 @@ pub struct DetectorConfig {
     pub min_corners: usize,
     /// Most seeds tried before giving up (strongest responses first).
     pub max_seeds: usize,
+    /// When the downsampled working level finds no board, search again at full resolution: a far
+    /// board's squares (under ~14 px) are too small for the ChESS ring at a 2× level.
+    pub full_resolution_retry: bool,
 }
 
 impl Default for DetectorConfig {
@@ -176,6 +181,7 @@ impl Default for DetectorConfig {
             min_contrast: 20.0,
             min_corners: 6,
             max_seeds: 24,
+            full_resolution_retry: true,
         }
     }
 }
@@ -246,6 +252,28 @@ pub fn detect_timed(
     board: &Board,
     config: &DetectorConfig,
 ) -> Result<(Option<Detection>, StageTimes), DetectError> {
+    detect_explained(image, board, config).map(|o| (o.detection, o.times))
+}
+
+/// What one [`detect_explained`] call found, how long it took, and why nothing was found.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DetectOutcome {
+    /// The board, or `None`.
+    pub detection: Option<Detection>,
+    /// Time spent in each stage.
+    pub times: StageTimes,
+    /// When `detection` is `None`: why — too few candidates, no grid grown, or for each grid
+    /// tried (largest first) the reason it was refused, prefixed with its corner count.
+    pub refusals: Vec<String>,
+}
+
+/// [`detect`], with the stage times and, when no board is reported, the reasons.
+pub fn detect_explained(
+    image: &GreyView<'_>,
+    board: &Board,
+    config: &DetectorConfig,
+) -> Result<DetectOutcome, DetectError> {
+    let mut refusals = Vec::new();
     let mut times = StageTimes::default();
     let mut clock = std::time::Instant::now();
     let mut lap = |slot: &mut f64| {
@@ -253,45 +281,84 @@ pub fn detect_timed(
         *slot += (now - clock).as_secs_f64();
         clock = now;
     };
-    let level = response::WorkingLevel::new(image, config.max_working_side_px);
-    lap(&mut times.level_s);
-    let resp = response::chess_response(&level);
-    lap(&mut times.response_s);
-    let candidates = response::candidates(&level, &resp, config.min_contrast);
-    lap(&mut times.candidates_s);
-    times.candidates = candidates.len();
-    tracing::debug!(
-        candidates = candidates.len(),
-        scale = level.scale,
-        "checkerboard candidates"
-    );
-    if candidates.len() < config.min_corners {
-        return Ok((None, times));
-    }
-    let full = refine::FloatImage::from_view(image);
-    let grids = grid::grow_grids(
-        &candidates,
-        config.max_seeds,
-        config.min_corners,
-        board.corner_count(),
-    );
-    lap(&mut times.grid_s);
-    for g in grids {
-        times.grids_tried += 1;
-        let scaled = g.scaled(level.scale);
-        let refined = refine::refine_grid(&full, &scaled);
-        lap(&mut times.refine_s);
-        let Some(refined) = refined else {
-            continue;
-        };
-        let labelled = label::validate_and_label(&full, &refined, board, config);
-        lap(&mut times.label_s);
-        match labelled {
-            Ok(det) => return Ok((Some(det), times)),
-            Err(reason) => {
-                tracing::debug!(%reason, corners = refined.len(), "grid refused");
+    let mut full: Option<refine::FloatImage<'_>> = None;
+    // The configured working level first; when it finds nothing and is downsampled, the full
+    // resolution: a far board's squares (under 14 px) are under the ChESS ring's 7 px at a 2×
+    // level and give no candidates there.
+    let mut max_side = config.max_working_side_px;
+    loop {
+        let level = response::WorkingLevel::new(image, max_side);
+        lap(&mut times.level_s);
+        let resp = response::chess_response(&level);
+        lap(&mut times.response_s);
+        let candidates = response::candidates(&level, &resp, config.min_contrast);
+        lap(&mut times.candidates_s);
+        times.candidates += candidates.len();
+        tracing::debug!(
+            candidates = candidates.len(),
+            scale = level.scale,
+            "checkerboard candidates"
+        );
+        let at = format!("at scale {}", level.scale);
+        if candidates.len() < config.min_corners {
+            refusals.push(format!(
+                "{at}: {} X-corner candidates, fewer than {}",
+                candidates.len(),
+                config.min_corners
+            ));
+        } else {
+            let full = full.get_or_insert_with(|| refine::FloatImage::from_view(image));
+            let grids = grid::grow_grids(
+                &candidates,
+                config.max_seeds,
+                config.min_corners,
+                board.corner_count(),
+            );
+            lap(&mut times.grid_s);
+            if grids.is_empty() {
+                refusals.push(format!(
+                    "{at}: no grid of at least {} corners grown from {} candidates",
+                    config.min_corners,
+                    candidates.len()
+                ));
+            }
+            for g in grids {
+                times.grids_tried += 1;
+                let scaled = g.scaled(level.scale);
+                let refined = refine::refine_grid(full, &scaled);
+                lap(&mut times.refine_s);
+                let Some(refined) = refined else {
+                    refusals.push(format!(
+                        "{at}: grid of {} corners: too few corners left after subpixel refinement",
+                        scaled.corners.len()
+                    ));
+                    continue;
+                };
+                let labelled = label::validate_and_label(full, &refined, board, config);
+                lap(&mut times.label_s);
+                match labelled {
+                    Ok(det) => {
+                        return Ok(DetectOutcome {
+                            detection: Some(det),
+                            times,
+                            refusals: Vec::new(),
+                        });
+                    }
+                    Err(reason) => {
+                        tracing::debug!(%reason, corners = refined.len(), scale = level.scale, "grid refused");
+                        refusals.push(format!("{at}: grid of {} corners: {reason}", refined.len()));
+                    }
+                }
             }
         }
+        if level.scale == 1 || !config.full_resolution_retry {
+            break;
+        }
+        max_side = usize::MAX;
     }
-    Ok((None, times))
+    Ok(DetectOutcome {
+        detection: None,
+        times,
+        refusals,
+    })
 }
