@@ -52,6 +52,14 @@ fn small_observation(rng: &mut SynthRng, id: u64) -> Observation {
             rms_m: rng.range(0.001, 0.02),
         },
         sigma_range_m: 0.01,
+        camera_scatter: planecal::solve::WithinHoldScatter {
+            samples: 5,
+            tilt_variance_rad2: 1e-6,
+            offset_variance_m2: 4e-6,
+            noise_tilt_variance_rad2: 2e-7,
+            noise_offset_variance_m2: 1e-7,
+        },
+        lidar_scatter: Default::default(),
     }
 }
 

@@ -123,7 +123,7 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, beams: u32) -> anyho
         root.display()
     );
     println!(
-        "seed   holds obs acc  verdict    ML err/σ rot x,y,z tr x,y,z              NEES   ML/plane err (target units)  disagreement offset mm, tilt mrad"
+        "seed   holds obs acc  verdict    ML err/σ rot x,y,z tr x,y,z              NEES   ML/plane err (target units)  disagreement offset mm, tilt mrad | measured per-sample tremor offset mm, tilt mrad: camera; lidar"
     );
     let (mut solved, mut nees_sum, mut nees_over, mut ml_sq, mut plane_sq) = (0, 0.0, 0, 0.0, 0.0);
     let mut calibrate_s = 0.0;
@@ -181,6 +181,14 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, beams: u32) -> anyho
                 d.tilt_sigma_rad * 1e3
             )
         });
+        let tremor = crate::solve::ml::MeasuredTremor::pooled(&report.observations);
+        let measured = format!(
+            "{:.2}, {:.2}; {:.2}, {:.2}",
+            tremor.camera_offset_variance_m2.sqrt() * 1e3,
+            tremor.camera_tilt_variance_rad2.sqrt() * 1e3,
+            tremor.lidar_offset_variance_m2.sqrt() * 1e3,
+            tremor.lidar_tilt_variance_rad2.sqrt() * 1e3
+        );
         let (verdict, detail, nees) = match &report.outcome {
             SolverOutcome::Solved(sol) => {
                 let e = left_delta(&sim.camera_from_lidar, &sol.camera_from_lidar);
@@ -213,7 +221,7 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, beams: u32) -> anyho
             }
         }
         println!(
-            "{seed}  {:>5} {:>3} {:>3}  {verdict:<9}  {detail:<38} {nees:>6.2}  {:.2} / {:.2}  {disagreement}",
+            "{seed}  {:>5} {:>3} {:>3}  {verdict:<9}  {detail:<38} {nees:>6.2}  {:.2} / {:.2}  {disagreement} | {measured}",
             report.holds.holds,
             report.observations.len(),
             report.accepted,

@@ -1,11 +1,11 @@
 //! The solver's append-only observation log: every accepted (and every quarantined) observation is
 //! appended and fsynced before it is acknowledged, so a killed solver restarts with all of them.
 //!
-//! # File format (version 1), all integers little-endian
+//! # File format (version 2), all integers little-endian
 //!
 //! ```text
 //! header   8 bytes  magic "PCOBSLOG"
-//!          4 bytes  version (u32) = 1
+//!          4 bytes  version (u32) = 2 (1: observations without the within-hold scatter)
 //!          4 bytes  CRC-32C of the 12 bytes above
 //! record   4 bytes  payload length n (u32), at most MAX_RECORD_BYTES
 //!          1 byte   kind: 1 = accepted observation, 2 = quarantined observation
@@ -45,7 +45,9 @@ use std::path::{Path, PathBuf};
 
 const MAGIC: &[u8; 8] = b"PCOBSLOG";
 /// The format version this code writes and reads.
-pub const VERSION: u32 = 1;
+/// 2: the observation gained `camera_scatter` and `lidar_scatter`; a version-1 log is refused
+/// (its observations cannot say how much the board shook within each hold).
+pub const VERSION: u32 = 2;
 const FILE_HEADER_BYTES: usize = 16;
 const RECORD_HEADER_BYTES: usize = 9;
 const RECORD_CRC_BYTES: usize = 4;
@@ -112,7 +114,9 @@ pub enum ObsLogError {
         found: Vec<u8>,
     },
     /// The log was written by a different format version.
-    #[error("{path}: observation log version {found}, this build reads version {VERSION}")]
+    #[error(
+        "{path}: observation log version {found}, this build reads version {VERSION} only (move the file aside: the solver then starts a new log)"
+    )]
     UnsupportedVersion {
         /// The file.
         path: PathBuf,

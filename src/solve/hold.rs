@@ -52,7 +52,7 @@ use super::pairing::{
     CameraDetection, ClockConfig, ClockOffsetEstimator, FrameBoard, LidarBoardScan, PacketTime,
 };
 use super::plane::fit_lidar_plane;
-use super::{Corner, LidarPoint, Observation};
+use super::{Corner, LidarPoint, Observation, WithinHoldScatter};
 
 /// χ²₃ at 99.9 %: a pose change (rotation, or the board centre's displacement) whose Mahalanobis
 /// distance² exceeds this is motion.
@@ -90,11 +90,23 @@ const FRAME_PERIOD_WINDOW: usize = 15;
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HoldConfig {
     /// Tremor allowed in a still hold: displacement of the board's centre from the hold's pose,
-    /// metres, at 99.9 % (3 dof). 3 mm ≈ 0.74 mm RMS per axis: a steady hand shakes a board by
-    /// about a millimetre in each direction, and two frames at opposite phases are twice that apart.
+    /// metres, at 99.9 % (3 dof). 10 mm ≈ 2.5 mm RMS per axis: a hand shakes a board by a
+    /// millimetre to a few (a tired arm, a large board), and a sinusoidal tremor of amplitude `a`
+    /// on each axis puts a frame up to `√3·a` off the mean, so 10 mm lets a 5 mm-amplitude tremor
+    /// through. A slow move within this allowance is caught by the drift test
+    /// ([`HoldConfig::max_drift_translation_m`]), a fast one by this test.
     pub tremor_translation_m: f64,
-    /// Tremor allowed in a still hold: rotation, radians.
+    /// Tremor allowed in a still hold: rotation, radians (0.5°: a few mm of tremor at the edge of
+    /// an A3 sheet held at one side).
     pub tremor_rotation_rad: f64,
+    /// A run of frames whose board centre drifts (least-squares line through the frames' centre
+    /// against time, significant at 95 % against the run's own scatter about it) by more than
+    /// this over the run is not all hold: its averaged pose would be smeared. The hold is its
+    /// longest stretch that does not drift, if long enough. Metres.
+    /// (The rotation is not tested: a planar PnP's rotation noise is large and strongly
+    /// correlated with its translation, and a rotation that smears the board moves its centre's
+    /// plane offset, or its edges, by less than the centre test sees at the board's size.)
+    pub max_drift_translation_m: f64,
     /// Shortest hold that gives an observation, ns.
     pub min_hold_ns: u64,
     /// A hold that lasts this long gives its observation and the rest of it is ignored, ns.
@@ -124,8 +136,9 @@ pub struct HoldConfig {
 impl Default for HoldConfig {
     fn default() -> Self {
         HoldConfig {
-            tremor_translation_m: 0.003,
-            tremor_rotation_rad: 0.1_f64.to_radians(),
+            tremor_translation_m: 0.010,
+            tremor_rotation_rad: 0.5_f64.to_radians(),
+            max_drift_translation_m: 0.003,
             min_hold_ns: 500_000_000,
             max_hold_ns: 4_000_000_000,
             max_frame_gap_ns: 600_000_000,
@@ -153,6 +166,9 @@ pub struct HoldStats {
     pub scans_straddling_motion: usize,
     /// Camera frames whose pose was ambiguous (treated as frames without the board).
     pub ambiguous_frames: usize,
+    /// Runs of frames within the tremor allowance that drifted (a slow move, or a move creeping
+    /// into or out of a hold): trimmed to their flat stretch, or dropped.
+    pub drifting_runs: usize,
 }
 
 #[derive(Debug, Clone)]
@@ -174,6 +190,84 @@ struct Run {
     emitted: bool,
     /// A frame off the run's pose, not yet confirmed as motion by the next one.
     suspect: Option<TimedFrame>,
+    /// The least-squares line of the frames' pose against time.
+    trend: Trend,
+}
+
+/// Running sums of a least-squares line `x(t) = x₀ + v t` through the frames' board centre
+/// (relative to the run's anchor, camera frame) against time: the drift test.
+#[derive(Debug, Clone, Default)]
+struct Trend {
+    n: f64,
+    st: f64,
+    stt: f64,
+    sx: Vector3<f64>,
+    stx: Vector3<f64>,
+    sxx: Matrix3<f64>,
+}
+
+/// Fewest frames the drift test judges: the line and its residual scatter need a few degrees of
+/// freedom (n − 2 per axis).
+const MIN_TREND_FRAMES: usize = 8;
+
+/// χ²₃ at 95 %: a stretch of frames is flat (a hold) when its line's slope is less significant
+/// than this, or drifts by less than the allowance. Strict, since a run admitted by the tremor
+/// allowance may carry the end of the move into it or the start of the move out of it (a hand
+/// slows down into a hold and speeds up out of it); a truly still run fails it 5 % of the time
+/// and then loses a few frames at an end, not the hold.
+const FLAT_CHI2_3DOF: f64 = 7.81;
+
+/// Median of χ²₃.
+const MEDIAN_CHI2_3DOF: f64 = 2.366;
+
+/// Bisections of the end trim's tremor variance (to 2⁻³⁰ of the allowance²).
+const TREMOR_BISECTIONS: usize = 30;
+
+/// Shortest run the drift test judges, s: over a fraction of a tremor period (a hand's tremor is
+/// 4–12 Hz) a sinusoid looks like a line.
+const MIN_TREND_SPAN_S: f64 = 0.3;
+
+impl Trend {
+    /// The sums of the frames in `self` but not in `earlier` (a prefix of them).
+    fn minus(&self, earlier: &Trend) -> Trend {
+        Trend {
+            n: self.n - earlier.n,
+            st: self.st - earlier.st,
+            stt: self.stt - earlier.stt,
+            sx: self.sx - earlier.sx,
+            stx: self.stx - earlier.stx,
+            sxx: self.sxx - earlier.sxx,
+        }
+    }
+
+    fn push(&mut self, t_s: f64, x: &Vector3<f64>) {
+        self.n += 1.0;
+        self.st += t_s;
+        self.stt += t_s * t_s;
+        self.sx += x;
+        self.stx += x * t_s;
+        self.sxx += x * x.transpose();
+    }
+
+    /// Whether the line's drift over `span_s` exceeds `allowance_m` significantly: `|v|·span`
+    /// above the allowance and `S_tt vᵀ R⁻¹ v` above `chi2_threshold`, `R` the 3×3 covariance of
+    /// the residuals about the line (the tremor and the PnP noise, measured: anisotropic and
+    /// correlated across axes, a far board's depth is noisier than its position across the image).
+    fn drifts(&self, span_s: f64, allowance_m: f64, chi2_threshold: f64) -> bool {
+        let n = self.n;
+        if n < MIN_TREND_FRAMES as f64 || span_s < MIN_TREND_SPAN_S {
+            return false;
+        }
+        let s_tt = self.stt - self.st * self.st / n;
+        if s_tt <= 0.0 {
+            return false;
+        }
+        let v = (self.stx - self.sx * (self.st / n)) / s_tt;
+        let s_xx = self.sxx - self.sx * self.sx.transpose() / n;
+        let residual = (s_xx - v * v.transpose() * s_tt) / (n - 2.0);
+        let chi2 = mahalanobis2(&v, &residual).map_or(0.0, |m| m * s_tt);
+        v.norm() * span_s > allowance_m && chi2 > chi2_threshold
+    }
 }
 
 impl Run {
@@ -187,7 +281,16 @@ impl Run {
             frames: vec![frame],
             emitted: false,
             suspect: None,
+            trend: Trend::default(),
         }
+    }
+
+    /// Feeds the drift test with a frame (`centre_in_board` is the point whose drift counts).
+    fn push_trend(&mut self, frame: &TimedFrame, centre_in_board: &Point3<f64>) {
+        let pose = &frame.board.pose.camera_from_board;
+        let centre = (pose * centre_in_board) - (self.anchor * centre_in_board);
+        let t_s = frame.t_ns.saturating_sub(self.first_ns) as f64 * 1e-9;
+        self.trend.push(t_s, &centre);
     }
 
     fn mean(&self) -> Isometry3<f64> {
@@ -343,12 +446,14 @@ impl HoldTracker {
     /// off the run is dropped rather than allowed to split a hold.
     fn add_frame(&mut self, frame: TimedFrame) {
         let Some(run) = &self.run else {
-            self.run = Some(Run::start(frame));
+            self.run = Some(self.start_run(frame));
             return;
         };
         if self.is_still(run, &frame) {
+            let centre = self.centre_in_board;
             if let Some(run) = &mut self.run {
                 run.suspect = None;
+                run.push_trend(&frame, &centre);
                 run.add(frame);
             }
             return;
@@ -365,16 +470,162 @@ impl HoldTracker {
         self.close_run();
         match suspect {
             Some(first_moving) => {
-                let mut new = Run::start(first_moving);
+                let mut new = self.start_run(first_moving);
                 if self.is_still(&new, &frame) {
+                    new.push_trend(&frame, &self.centre_in_board);
                     new.add(frame);
                     self.run = Some(new);
                 } else {
-                    self.run = Some(Run::start(frame));
+                    self.run = Some(self.start_run(frame));
                 }
             }
-            None => self.run = Some(Run::start(frame)),
+            None => self.run = Some(self.start_run(frame)),
         }
+    }
+
+    fn start_run(&self, frame: TimedFrame) -> Run {
+        let mut run = Run::start(frame.clone());
+        run.push_trend(&frame, &self.centre_in_board);
+        run
+    }
+
+    /// Drops the frames at either end of a run whose board centre is off the run's (median)
+    /// centre by more than the run's own scatter allows: the tremor allowance that admits a
+    /// shaking hand's frames also admits the last ones of the move into the hold and the first of
+    /// the move out of it. The scatter is measured: each frame's PnP covariance plus the tremor,
+    /// an isotropic variance that puts the frames' median Mahalanobis distance² at χ²₃'s median
+    /// (robust to the ends being judged), and an end frame is off beyond [`STILL_CHI2_3DOF`].
+    fn trim_ends(&self, mut frames: Vec<TimedFrame>) -> Vec<TimedFrame> {
+        if frames.len() < MIN_TREND_FRAMES {
+            return frames;
+        }
+        let c = self.centre_in_board;
+        let centres: Vec<(Vector3<f64>, Matrix3<f64>)> = frames
+            .iter()
+            .map(|f| {
+                let pose = &f.board.pose.camera_from_board;
+                let p = (pose * c).coords;
+                let mut j = SMatrix::<f64, 3, 6>::zeros();
+                j.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-skew(&p)));
+                j.fixed_view_mut::<3, 3>(0, 3)
+                    .copy_from(&Matrix3::identity());
+                (p, j * f.board.pose.covariance * j.transpose())
+            })
+            .collect();
+        let median = |mut v: Vec<f64>| {
+            v.sort_unstable_by(f64::total_cmp);
+            v.get(v.len() / 2).copied().unwrap_or(0.0)
+        };
+        let m = Vector3::from_fn(|k, _| median(centres.iter().map(|(p, _)| p[k]).collect()));
+        // The tremor variance that puts the frames' median Mahalanobis distance² at χ²₃'s median
+        // (bisection: the median falls as the variance grows).
+        let median_d2 = |tremor: f64| {
+            median(
+                centres
+                    .iter()
+                    .map(|(p, cov)| {
+                        mahalanobis2(&(p - m), &(cov + Matrix3::identity() * tremor))
+                            .unwrap_or(f64::INFINITY)
+                    })
+                    .collect(),
+            )
+        };
+        let (mut lo_var, mut hi_var) = (0.0, self.config.tremor_translation_m.powi(2));
+        let tremor = if median_d2(0.0) <= MEDIAN_CHI2_3DOF {
+            0.0
+        } else {
+            for _ in 0..TREMOR_BISECTIONS {
+                let mid = 0.5 * (lo_var + hi_var);
+                if median_d2(mid) > MEDIAN_CHI2_3DOF {
+                    lo_var = mid;
+                } else {
+                    hi_var = mid;
+                }
+            }
+            hi_var
+        };
+        let off = |k: usize| {
+            centres.get(k).is_some_and(|(p, cov)| {
+                mahalanobis2(&(p - m), &(cov + Matrix3::identity() * tremor))
+                    .is_none_or(|d| d > STILL_CHI2_3DOF)
+            })
+        };
+        let mut lo = 0;
+        let mut hi = frames.len();
+        while lo < hi && off(lo) {
+            lo += 1;
+        }
+        while hi > lo && off(hi - 1) {
+            hi -= 1;
+        }
+        if lo > 0 || hi < frames.len() {
+            tracing::debug!(
+                dropped_first = lo,
+                dropped_last = frames.len() - hi,
+                "run's ends off its centre"
+            );
+        }
+        frames.truncate(hi);
+        frames.drain(..lo);
+        frames
+    }
+
+    /// The frames of a closed run that make a hold, by the drift test: a run that drifts is a
+    /// slow move, or a hold with the end of the move into it or the start of the move out of it
+    /// creeping in. Its longest stretch that is flat ([`FLAT_CHI2_3DOF`]) is the hold, if it
+    /// lasts [`HoldConfig::min_hold_ns`].
+    fn still_part(&mut self, frames: Vec<TimedFrame>) -> Option<Vec<TimedFrame>> {
+        let allowance = self.config.max_drift_translation_m;
+        let span_ns = |f: &[TimedFrame]| match (f.first(), f.last()) {
+            (Some(a), Some(b)) => b.t_ns.saturating_sub(a.t_ns),
+            _ => 0,
+        };
+        // Cumulative sums, so that any stretch's line is a difference of two (a max hold has a
+        // few hundred frames at most: the n²/2 stretches are cheap).
+        let first = frames.first()?;
+        let mut probe = Run::start(first.clone());
+        let mut cumulative = vec![Trend::default()];
+        for f in &frames {
+            probe.push_trend(f, &self.centre_in_board);
+            cumulative.push(probe.trend.clone());
+        }
+        if !probe
+            .trend
+            .drifts(span_ns(&frames) as f64 * 1e-9, allowance, FLAT_CHI2_3DOF)
+        {
+            return (span_ns(&frames) >= self.config.min_hold_ns).then_some(frames);
+        }
+        self.stats.drifting_runs += 1;
+        let n = frames.len();
+        for len in (MIN_TREND_FRAMES..=n).rev() {
+            for start in 0..=(n - len) {
+                let (Some(window), Some(lo), Some(hi)) = (
+                    frames.get(start..start + len),
+                    cumulative.get(start),
+                    cumulative.get(start + len),
+                ) else {
+                    continue;
+                };
+                let span = span_ns(window);
+                if span < self.config.min_hold_ns {
+                    continue;
+                }
+                if !hi
+                    .minus(lo)
+                    .drifts(span as f64 * 1e-9, allowance, FLAT_CHI2_3DOF)
+                {
+                    tracing::debug!(
+                        frames = n,
+                        kept_from = start,
+                        kept = len,
+                        "run of frames drifts: its flat stretch is the hold"
+                    );
+                    return Some(window.to_vec());
+                }
+            }
+        }
+        tracing::debug!(frames = n, "run of frames drifts: a slow move");
+        None
     }
 
     /// A LiDAR scan, with or without the board. Returns the observations that became complete.
@@ -456,14 +707,31 @@ impl HoldTracker {
         let reached = self.run.as_ref().is_some_and(|r| {
             !r.emitted && r.last_ns.saturating_sub(r.first_ns) >= self.config.max_hold_ns
         });
-        if reached && let Some(run) = &mut self.run {
-            let frames = std::mem::take(&mut run.frames);
+        if !reached {
+            return;
+        }
+        let Some(frames) = self.run.as_mut().map(|run| {
             run.emitted = true;
+            std::mem::take(&mut run.frames)
+        }) else {
+            return;
+        };
+        self.push_hold(frames);
+    }
+
+    /// Queues the still part of a run's frames as a hold.
+    fn push_hold(&mut self, frames: Vec<TimedFrame>) {
+        let frames = self.trim_ends(frames);
+        let Some(frames) = self.still_part(frames) else {
+            return;
+        };
+        if let (Some(first), Some(last)) = (frames.first(), frames.last()) {
+            let (start_ns, end_ns) = (first.t_ns, last.t_ns);
             self.stats.holds += 1;
             self.pending.push(ClosedHold {
                 frames,
-                start_ns: run.first_ns,
-                end_ns: run.last_ns,
+                start_ns,
+                end_ns,
             });
         }
     }
@@ -482,12 +750,7 @@ impl HoldTracker {
             "still run closed"
         );
         if !run.emitted && long_enough {
-            self.stats.holds += 1;
-            self.pending.push(ClosedHold {
-                start_ns: run.first_ns,
-                end_ns: run.last_ns,
-                frames: run.frames,
-            });
+            self.push_hold(run.frames);
         }
     }
 
@@ -569,13 +832,29 @@ impl HoldTracker {
             tracing::debug!(points = points.len(), "hold with too few board returns");
             return None;
         };
+        let lidar_scatter = self.lidar_scatter(hold, &lidar_plane, &points);
+        // The tremor the plane of the scans keeps: what their planes scatter by beyond their own
+        // fit noise, over their count; never less than the configured allowance.
+        let (tilt_var, offset_var) = if lidar_scatter.is_measured() {
+            let k = f64::from(lidar_scatter.samples);
+            (
+                (lidar_scatter.tilt_variance_rad2 - lidar_scatter.noise_tilt_variance_rad2)
+                    .max(0.0)
+                    / k,
+                (lidar_scatter.offset_variance_m2 - lidar_scatter.noise_offset_variance_m2)
+                    .max(0.0)
+                    / k,
+            )
+        } else {
+            (0.0, 0.0)
+        };
         let n = lidar_plane.normal;
         let tangent = Matrix3::identity() - n * n.transpose();
         let mut tremor = nalgebra::Matrix4::zeros();
         tremor
             .fixed_view_mut::<3, 3>(0, 0)
-            .copy_from(&(tangent * self.config.lidar_tremor_sigma_rad.powi(2)));
-        tremor.m44 = self.config.lidar_tremor_sigma_m.powi(2);
+            .copy_from(&(tangent * self.config.lidar_tremor_sigma_rad.powi(2).max(tilt_var)));
+        tremor.m44 = self.config.lidar_tremor_sigma_m.powi(2).max(offset_var);
         lidar_plane.covariance += tremor;
         // The frames around the scans: the last at or before the first hit to the first at or
         // after the last hit, so the camera averages over the same stretch the LiDAR saw.
@@ -598,7 +877,11 @@ impl HoldTracker {
             .iter()
             .filter(|f| f.t_ns >= t_lo && f.t_ns <= t_hi)
             .collect();
-        let camera = average_frames(&frames, self.config.systematic_variance_fraction)?;
+        let camera = average_frames(
+            &frames,
+            self.config.systematic_variance_fraction,
+            &self.centre_in_board,
+        )?;
         self.stats.observations += 1;
         tracing::debug!(
             start_ns = hold.start_ns,
@@ -621,8 +904,116 @@ impl HoldTracker {
             lidar_edge_points: edge_points,
             lidar_plane,
             sigma_range_m,
+            camera_scatter: camera.scatter,
+            lidar_scatter,
         })
     }
+
+    /// The scatter of the per-scan planes of the scans a hold used (each refitted alone with its
+    /// scan's σ) about the plane of all of them: tilt in the plane's tangent basis, offset along
+    /// the normal at the returns' centroid (where the board's centre is, near enough).
+    fn lidar_scatter(
+        &self,
+        hold: &ClosedHold,
+        joint: &super::PlaneFit,
+        points: &[LidarPoint],
+    ) -> WithinHoldScatter {
+        let count = points.len().max(1) as f64;
+        let centroid = points.iter().map(|p| p.p_in_lidar).sum::<Vector3<f64>>() / count;
+        let (e1, e2) = super::plane::tangent_basis(&joint.normal);
+        let mut samples: Vec<Vector3<f64>> = Vec::new();
+        let mut noise = Vector3::zeros();
+        for scan in &self.scans {
+            let (Some((lo, hi)), Some(board)) = (self.board_span_host(scan), scan.board.as_ref())
+            else {
+                continue;
+            };
+            if lo < hold.start_ns || hi > hold.end_ns || board.points.len() < MIN_SCAN_PLANE_POINTS
+            {
+                continue;
+            }
+            let Some(plane) = fit_lidar_plane(&board.points, board.sigma_range_m) else {
+                continue;
+            };
+            let n = if plane.normal.dot(&joint.normal) < 0.0 {
+                -plane.normal
+            } else {
+                plane.normal
+            };
+            let d = if plane.normal.dot(&joint.normal) < 0.0 {
+                -plane.d_m
+            } else {
+                plane.d_m
+            };
+            samples.push(Vector3::new(e1.dot(&n), e2.dot(&n), n.dot(&centroid) - d));
+            let cn = plane.covariance.fixed_view::<3, 3>(0, 0).into_owned();
+            let g = nalgebra::Vector4::new(centroid.x, centroid.y, centroid.z, -1.0);
+            noise += Vector3::new(
+                e1.dot(&(cn * e1)),
+                e2.dot(&(cn * e2)),
+                g.dot(&(plane.covariance * g)),
+            );
+        }
+        scatter_of(&samples, &noise)
+    }
+}
+
+/// Fewest returns of one scan whose plane enters the within-hold scatter: a plane of a handful of
+/// returns says little about the tilt.
+const MIN_SCAN_PLANE_POINTS: usize = 20;
+
+/// The within-hold scatter of samples `[tilt_1, tilt_2, offset]` and the sum of their noise
+/// variances (same order).
+fn scatter_of(samples: &[Vector3<f64>], noise_sum: &Vector3<f64>) -> WithinHoldScatter {
+    let k = samples.len();
+    if k < 2 {
+        return WithinHoldScatter::default();
+    }
+    let mean = samples.iter().sum::<Vector3<f64>>() / k as f64;
+    let var = samples
+        .iter()
+        .map(|v| (v - mean).component_mul(&(v - mean)))
+        .sum::<Vector3<f64>>()
+        / (k - 1) as f64;
+    let noise = noise_sum / k as f64;
+    WithinHoldScatter {
+        samples: u32::try_from(k).unwrap_or(u32::MAX),
+        tilt_variance_rad2: 0.5 * (var.x + var.y),
+        offset_variance_m2: var.z,
+        noise_tilt_variance_rad2: 0.5 * (noise.x + noise.y),
+        noise_offset_variance_m2: noise.z,
+    }
+}
+
+/// The scatter of the frames' board poses about their mean `mean`: tilt about the board's x and
+/// y, offset along its normal at `centre_in_board`, from each frame's left perturbation
+/// `[ω, t]` off the mean (`tilt = Rᵀω`, offset `= ω·(p_c × n) + n·t`), with the frames' own PnP
+/// covariances mapped the same way as the noise.
+fn camera_scatter(
+    frames: &[&TimedFrame],
+    mean: &Isometry3<f64>,
+    centre_in_board: &Point3<f64>,
+) -> WithinHoldScatter {
+    let r = mean.rotation.to_rotation_matrix().into_inner();
+    let n = r * Vector3::z();
+    let pc = (mean * centre_in_board).coords;
+    let mut j = SMatrix::<f64, 3, 6>::zeros();
+    j.fixed_view_mut::<1, 3>(0, 0)
+        .copy_from(&(r * Vector3::x()).transpose());
+    j.fixed_view_mut::<1, 3>(1, 0)
+        .copy_from(&(r * Vector3::y()).transpose());
+    j.fixed_view_mut::<1, 3>(2, 0)
+        .copy_from(&pc.cross(&n).transpose());
+    j.fixed_view_mut::<1, 3>(2, 3).copy_from(&n.transpose());
+    let mut noise = Vector3::zeros();
+    let samples: Vec<Vector3<f64>> = frames
+        .iter()
+        .map(|f| {
+            noise += (j * f.board.pose.covariance * j.transpose()).diagonal();
+            j * left_delta(mean, &f.board.pose.camera_from_board)
+        })
+        .collect();
+    scatter_of(&samples, &noise)
 }
 
 /// The corner noise of a hold's averaged corners, from the frames' own PnP residuals.
@@ -693,10 +1084,15 @@ struct AveragedCamera {
     sigma_px: f64,
     camera_from_board: Isometry3<f64>,
     covariance: Matrix6<f64>,
+    scatter: WithinHoldScatter,
 }
 
 /// Mean pose on SE(3), per-index mean corners and the honest σ of the mean (module docs).
-fn average_frames(frames: &[&TimedFrame], systematic_fraction: f64) -> Option<AveragedCamera> {
+fn average_frames(
+    frames: &[&TimedFrame],
+    systematic_fraction: f64,
+    centre_in_board: &Point3<f64>,
+) -> Option<AveragedCamera> {
     let middle = frames.get(frames.len() / 2)?;
     let n = frames.len();
     let best_frame = || AveragedCamera {
@@ -704,6 +1100,7 @@ fn average_frames(frames: &[&TimedFrame], systematic_fraction: f64) -> Option<Av
         sigma_px: middle.board.pose.sigma_px,
         camera_from_board: middle.board.pose.camera_from_board,
         covariance: middle.board.pose.covariance,
+        scatter: WithinHoldScatter::default(),
     };
     let mut mean = middle.board.pose.camera_from_board;
     for _ in 0..MEAN_ITERATIONS {
@@ -784,6 +1181,7 @@ fn average_frames(frames: &[&TimedFrame], systematic_fraction: f64) -> Option<Av
         sigma_px: sigma_mean2.sqrt(),
         camera_from_board: mean,
         covariance,
+        scatter: camera_scatter(frames, &mean, centre_in_board),
     })
 }
 

@@ -160,8 +160,99 @@ pub struct MlSolution {
     /// LM iterations run in total.
     pub iterations: usize,
     /// The estimated per-hold disagreement between the board pose the camera sees and the one
-    /// the LiDAR sees (zero when not modelled).
+    /// the LiDAR sees beyond what the holds' own scatter measured (zero when not modelled).
     pub hold_disagreement: HoldDisagreement,
+    /// The tremor measured inside the holds (the observations' within-hold scatter, pooled).
+    pub measured_tremor: MeasuredTremor,
+}
+
+/// The hand's tremor as the data inside the holds measure it, per sample (one camera frame, one
+/// LiDAR scan) and pooled over the holds (a hand shakes alike wherever it holds the board; one
+/// hold's few frames would give a variance good to ±70 %): each sensor's within-hold scatter minus
+/// its per-sample measurement noise, weighted by the scatter's degrees of freedom.
+///
+/// What enters the disagreement of hold `i`: the camera's averaged corners place the board at the
+/// mean of its frames' poses, which keeps `τ_c²/N_i` of the tremor (`N_i` frames); the LiDAR's
+/// plane of `K_i` scans keeps `τ_l²/K_i`; the two sensors sample at different instants (a 6–12 Hz
+/// tremor is aliased, not averaged, by 10 Hz scans and by a camera frame rate), so the two are
+/// independent and the LiDAR sees the board off the camera's pose by `τ_c²/N_i + τ_l²/K_i` in the
+/// directions a plane shows. A tremor correlated across a whole hold (a slow drift both sensors
+/// follow) cancels in the difference and is overstated here; what the sensors disagree by beyond
+/// it is the REML estimate of [`HoldDisagreement`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct MeasuredTremor {
+    /// Camera frames' tilt variance per frame beyond their PnP noise, rad².
+    pub camera_tilt_variance_rad2: f64,
+    /// Camera frames' offset variance per frame beyond their PnP noise, m².
+    pub camera_offset_variance_m2: f64,
+    /// LiDAR scans' tilt variance per scan beyond their plane-fit noise, rad².
+    pub lidar_tilt_variance_rad2: f64,
+    /// LiDAR scans' offset variance per scan beyond their plane-fit noise, m².
+    pub lidar_offset_variance_m2: f64,
+}
+
+/// Standard errors the measured tremor must exceed to count (see [`MeasuredTremor::pooled`]).
+const TREMOR_SIGNIFICANCE: f64 = 2.0;
+
+impl MeasuredTremor {
+    /// Pools the observations' within-hold scatter (those that measured it).
+    pub fn pooled(observations: &[Observation]) -> MeasuredTremor {
+        let pool = |pick: fn(&Observation) -> &super::WithinHoldScatter| {
+            let (mut tilt, mut offset, mut dof) = (0.0, 0.0, 0.0);
+            let (mut tilt_raw, mut offset_raw) = (0.0, 0.0);
+            for s in observations.iter().map(pick).filter(|s| s.is_measured()) {
+                let k = f64::from(s.samples) - 1.0;
+                tilt += k * (s.tilt_variance_rad2 - s.noise_tilt_variance_rad2);
+                offset += k * (s.offset_variance_m2 - s.noise_offset_variance_m2);
+                tilt_raw += k * s.tilt_variance_rad2;
+                offset_raw += k * s.offset_variance_m2;
+                dof += k;
+            }
+            if dof <= 0.0 {
+                return (0.0, 0.0);
+            }
+            // The excess is a difference of the scatter and the noise; a sample variance of
+            // `dof` degrees of freedom is good to √(2/dof) of itself. An excess within
+            // TREMOR_SIGNIFICANCE of that says nothing (a LiDAR scan's tilt noise is ten
+            // times a steady hand's tremor): zero, and the residual-based estimate has it.
+            let significant = |excess: f64, raw: f64| {
+                let se = (2.0 / dof).sqrt() * raw / dof;
+                let v = excess / dof;
+                if v > TREMOR_SIGNIFICANCE * se { v } else { 0.0 }
+            };
+            (significant(tilt, tilt_raw), significant(offset, offset_raw))
+        };
+        let (ct, co) = pool(|o| &o.camera_scatter);
+        let (lt, lo) = pool(|o| &o.lidar_scatter);
+        MeasuredTremor {
+            camera_tilt_variance_rad2: ct,
+            camera_offset_variance_m2: co,
+            lidar_tilt_variance_rad2: lt,
+            lidar_offset_variance_m2: lo,
+        }
+    }
+
+    /// The disagreement variance the tremor leaves in one hold, board frame `[φ_x, φ_y, w_z]`:
+    /// `τ_c²/N + τ_l²/K` (zero for a sensor whose scatter the observation did not measure).
+    pub fn hold_variances(&self, observation: &Observation) -> Vector3<f64> {
+        let part = |s: &super::WithinHoldScatter, tilt: f64, offset: f64| {
+            if s.is_measured() {
+                let n = f64::from(s.samples);
+                Vector3::new(tilt / n, tilt / n, offset / n)
+            } else {
+                Vector3::zeros()
+            }
+        };
+        part(
+            &observation.camera_scatter,
+            self.camera_tilt_variance_rad2,
+            self.camera_offset_variance_m2,
+        ) + part(
+            &observation.lidar_scatter,
+            self.lidar_tilt_variance_rad2,
+            self.lidar_offset_variance_m2,
+        )
+    }
 }
 
 /// The spread of the per-hold disagreement between the board pose the camera sees and the one
@@ -221,6 +312,9 @@ struct Blocks {
     gl_gauss: Vec<Vector6<f64>>,
     /// Per board, the basis `A_i` of the disagreement's left perturbation (camera frame).
     bases: Vec<Matrix6x3<f64>>,
+    /// Per board, the disagreement's variance measured inside the hold (board frame
+    /// [φ_x, φ_y, w_z], see [`MeasuredTremor`]), added to the estimated `Q`.
+    measured: Vec<Vector3<f64>>,
     cost: f64,
     /// Residual statistics at these poses.
     stats: Stats,
@@ -272,6 +366,7 @@ fn accumulate(
     boards: &[Isometry3<f64>],
     wt: &Weighting,
     disagreement: &HoldDisagreement,
+    measured: &[Vector3<f64>],
     stats: Option<&mut Stats>,
 ) -> Result<Blocks, SolveError> {
     let m = observations.len();
@@ -286,6 +381,7 @@ fn accumulate(
         l_gauss: vec![Matrix6::zeros(); m],
         gl_gauss: vec![Vector6::zeros(); m],
         bases: Vec::new(),
+        measured: Vec::new(),
         cost: 0.0,
         stats: Stats::default(),
     };
@@ -397,7 +493,12 @@ fn accumulate(
         .iter()
         .map(|b| disagreement_basis(b, &centre))
         .collect();
-    if *disagreement != HoldDisagreement::default() {
+    blocks.measured = (0..m)
+        .map(|i| measured.get(i).copied().unwrap_or_else(Vector3::zeros))
+        .collect();
+    if *disagreement != HoldDisagreement::default()
+        || blocks.measured.iter().any(|w| w.iter().any(|v| *v > 0.0))
+    {
         marginalise_disagreement(&mut blocks, disagreement, wt.lid_factor);
     }
     if let Some(out) = stats {
@@ -438,21 +539,18 @@ fn disagreement_basis(
 /// over η); the range residuals' sum of squares by what the fitted η explains, and the
 /// residuals spend `tr(K L)` more degrees of freedom: both enter the noise re-estimation.
 fn marginalise_disagreement(blocks: &mut Blocks, q: &HoldDisagreement, lid_factor: f64) {
-    let q3 = Matrix3::from_diagonal(&q.variances());
     let mut absorbed_sq = 0.0;
     let mut dof = 0.0;
-    for ((l, g), a) in blocks
+    for (((l, g), a), w) in blocks
         .l
         .iter_mut()
         .zip(blocks.gl.iter_mut())
         .zip(&blocks.bases)
+        .zip(&blocks.measured)
     {
-        let qi = a * q3 * a.transpose();
-        let Some(inv) = (Matrix6::identity() + qi * *l).try_inverse() else {
+        let Some(k) = woodbury_gain(l, a, &(q.variances() + w)) else {
             continue;
         };
-        let k = inv * qi;
-        let k = (k + k.transpose()) * 0.5;
         let kg = k * *g;
         // The fitted disagreement explains ‖J δ‖² − 2·(…) of the residuals: r − Jδ with δ = K g.
         absorbed_sq += (2.0 * g.dot(&kg) - kg.dot(&(*l * kg))) * lid_factor * lid_factor;
@@ -466,6 +564,19 @@ fn marginalise_disagreement(blocks: &mut Blocks, q: &HoldDisagreement, lid_facto
     st.lid3_sq = (st.lid3_sq - absorbed_sq).max(0.0);
     st.lid_sq = (st.lid_sq - absorbed_sq).max(0.0);
     st.disagreement_dof = dof;
+}
+
+/// `K = (I + Q_i L)⁻¹ Q_i` (symmetrised) with `Q_i = A diag(variances) Aᵀ`: the gain of the
+/// Woodbury update that integrates a disagreement of those variances out of a range block.
+fn woodbury_gain(
+    l: &Matrix6<f64>,
+    a: &Matrix6x3<f64>,
+    variances: &Vector3<f64>,
+) -> Option<Matrix6<f64>> {
+    let qi = a * Matrix3::from_diagonal(variances) * a.transpose();
+    let inv = (Matrix6::identity() + qi * l).try_inverse()?;
+    let k = inv * qi;
+    Some((k + k.transpose()) * 0.5)
 }
 
 /// EM iterations of [`estimate_disagreement`] per noise round.
@@ -502,8 +613,18 @@ fn estimate_disagreement(blocks: &Blocks, start: &HoldDisagreement) -> HoldDisag
         .iter()
         .zip(&blocks.l_gauss)
         .zip(blocks.gc_gauss.iter().zip(&blocks.gl_gauss))
-        .zip(&blocks.bases)
-        .filter_map(|(((c, l), (gc, gl)), a)| {
+        .zip(blocks.bases.iter().zip(&blocks.measured))
+        .filter_map(|(((c, l), (gc, gl)), (a, w))| {
+            // The measured part of the disagreement is known: integrated out first, so that `Q`
+            // is what the data show beyond it.
+            let (l, gl) = match woodbury_gain(l, a, w) {
+                Some(k) if w.iter().any(|v| *v > 0.0) => {
+                    let lkl = l * k * l;
+                    (l - (lkl + lkl.transpose()) * 0.5, gl - l * (k * gl))
+                }
+                _ => (*l, *gl),
+            };
+            let (l, gl) = (&l, &gl);
             let a_inv = spd_inverse6(&(c + l))?;
             let n = l - l * a_inv * l;
             let u = gl + l * a_inv * (gc - gl);
@@ -721,6 +842,15 @@ pub fn solve_ml(
         penalty: config.loss.rho(config.outlier_sigmas),
         outline_margin_m: config.outline_margin_m,
     };
+    let tremor = MeasuredTremor::pooled(observations);
+    let measured: Vec<Vector3<f64>> = if config.model_hold_disagreement {
+        observations
+            .iter()
+            .map(|o| tremor.hold_variances(o))
+            .collect()
+    } else {
+        Vec::new()
+    };
     // The disagreement starts at zero (one shared pose per hold, as the closed form assumes) and
     // is estimated after the first round.
     let mut disagreement = HoldDisagreement::default();
@@ -733,6 +863,7 @@ pub fn solve_ml(
         &boards,
         &wt,
         &disagreement,
+        &measured,
         None,
     )?);
     if let Some(f) = &first {
@@ -757,6 +888,7 @@ pub fn solve_ml(
                 &boards,
                 &wt,
                 &disagreement,
+                &measured,
                 None,
             )?,
         };
@@ -783,6 +915,7 @@ pub fn solve_ml(
                 &boards_new,
                 &wt,
                 &disagreement,
+                &measured,
                 None,
             )?;
             if trial.cost <= current.cost {
@@ -868,6 +1001,7 @@ pub fn solve_ml(
         &boards,
         &wt,
         &disagreement,
+        &measured,
         Some(&mut stats),
     )?;
     let information = schur_information(&b.c, &b.l);
@@ -898,5 +1032,6 @@ pub fn solve_ml(
         lidar_outliers: stats.outliers,
         iterations,
         hold_disagreement: disagreement,
+        measured_tremor: tremor,
     })
 }

@@ -23,7 +23,7 @@ pub mod pairing;
 pub mod plane;
 pub mod synth;
 
-pub use observation::{Corner, LidarPoint, Observation, PlaneFit};
+pub use observation::{Corner, LidarPoint, Observation, PlaneFit, WithinHoldScatter};
 
 use nalgebra::{Matrix6, SymmetricEigen, Vector6};
 

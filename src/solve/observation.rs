@@ -62,6 +62,46 @@ pub struct Observation {
     pub lidar_plane: PlaneFit,
     /// The extractor's estimate of the range noise (1σ along the beam), metres.
     pub sigma_range_m: f64,
+    /// The scatter of the camera frames' board poses within the hold (what the averaged pose keeps
+    /// of the hand's tremor is this over the frame count). Empty (zero samples) when the
+    /// observation is not an average over frames.
+    pub camera_scatter: WithinHoldScatter,
+    /// The scatter of the LiDAR scans' board planes within the hold. Empty when not measured.
+    pub lidar_scatter: WithinHoldScatter,
+}
+
+/// How much one sensor's per-sample board measurements (a camera frame's PnP pose, a LiDAR scan's
+/// plane) scatter within a hold, in the three directions a plane can show: the tilt of the board
+/// about its in-plane axes and its offset along its normal at the board's centre. The scatter is
+/// the hand's tremor plus the per-sample measurement noise; the latter is given separately (the
+/// mean of the samples' own covariances) so that the tremor is `scatter − noise`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct WithinHoldScatter {
+    /// Samples the hold's measurement averages (frames or scans); below 2 nothing was measured.
+    pub samples: u32,
+    /// Sample variance (n − 1 denominator) of the tilt, mean over the two in-plane axes, rad².
+    pub tilt_variance_rad2: f64,
+    /// Sample variance of the offset along the normal at the board's centre, m².
+    pub offset_variance_m2: f64,
+    /// The per-sample measurement noise's share of `tilt_variance_rad2`, rad².
+    pub noise_tilt_variance_rad2: f64,
+    /// The per-sample measurement noise's share of `offset_variance_m2`, m².
+    pub noise_offset_variance_m2: f64,
+}
+
+impl WithinHoldScatter {
+    /// Whether the scatter was measured (two samples or more, finite values).
+    pub fn is_measured(&self) -> bool {
+        self.samples >= 2
+            && [
+                self.tilt_variance_rad2,
+                self.offset_variance_m2,
+                self.noise_tilt_variance_rad2,
+                self.noise_offset_variance_m2,
+            ]
+            .iter()
+            .all(|v| v.is_finite() && *v >= 0.0)
+    }
 }
 
 impl Observation {
@@ -77,5 +117,6 @@ impl Observation {
 
 impl crate::ipc::WireMessage for Observation {
     // Bump when a field is added, removed or changes type: the solver refuses other versions.
-    const SCHEMA_VERSION: u32 = 1;
+    // 2: `camera_scatter` and `lidar_scatter` added.
+    const SCHEMA_VERSION: u32 = 2;
 }

@@ -500,6 +500,9 @@ pub fn simulate(
             lidar_edge_points: Vec::new(),
             lidar_plane,
             sigma_range_m: cfg.sigma_range_m,
+            // One frame and one scan per hold, the board exactly still: nothing to scatter.
+            camera_scatter: Default::default(),
+            lidar_scatter: Default::default(),
         });
         truths.push(pose);
     }

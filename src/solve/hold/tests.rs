@@ -39,6 +39,10 @@ struct Timeline {
     segments: Vec<Segment>,
     tremor_phase: [f64; 6],
     tremor_hz: [f64; 6],
+    /// Tremor amplitude per axis: rotation (rad), translation (m).
+    tremor: [f64; 2],
+    /// Holds' velocity of a slow drift of the board, board frame, m/s (zero: none).
+    drift_m_per_s: Vector3<f64>,
 }
 
 impl Timeline {
@@ -51,10 +55,18 @@ impl Timeline {
             let ts = (t_ns - HOST_T0_NS) as f64 * 1e-9;
             let mut d = Vector6::zeros();
             for k in 0..6 {
-                let amp = if k < 3 { TREMOR_RAD } else { TREMOR_M };
+                let amp = if k < 3 {
+                    self.tremor[0]
+                } else {
+                    self.tremor[1]
+                };
                 d[k] = amp
                     * (2.0 * std::f64::consts::PI * self.tremor_hz[k] * ts + self.tremor_phase[k])
                         .sin();
+            }
+            let dt = (t_ns - s.start_ns) as f64 * 1e-9;
+            for k in 0..3 {
+                d[3 + k] += self.drift_m_per_s[k] * dt;
             }
             // Tremor about the board's own origin (a hand shakes the board, not the camera).
             Some(s.from * perturb_left(&Isometry3::identity(), &d))
@@ -166,6 +178,25 @@ fn cast_column(
 
 /// Holds of 1–3 s, moves of 0.5–2 s between them, from the solver's synthetic scene poses.
 fn make_stream(seed: u64, holds: usize, hold_s: [f64; 2]) -> Stream {
+    make_stream_with(
+        seed,
+        holds,
+        hold_s,
+        [TREMOR_RAD, TREMOR_M],
+        Vector3::zeros(),
+    )
+}
+
+/// [`make_stream`] with the tremor amplitudes `[rad, m]` per axis, and a drift of the board along
+/// `drift_m_per_s` (board frame) during the holds (a slow move the tracker must not take for a
+/// hold).
+fn make_stream_with(
+    seed: u64,
+    holds: usize,
+    hold_s: [f64; 2],
+    tremor: [f64; 2],
+    drift_m_per_s: Vector3<f64>,
+) -> Stream {
     let mut rng = SynthRng::new(seed);
     let camera = PinholeCamera::default_automotive();
     let truth = random_extrinsic(&mut rng);
@@ -204,6 +235,8 @@ fn make_stream(seed: u64, holds: usize, hold_s: [f64; 2]) -> Stream {
         segments: segments.clone(),
         tremor_phase: std::array::from_fn(|_| rng.range(0.0, std::f64::consts::TAU)),
         tremor_hz: std::array::from_fn(|_| rng.range(6.0, 12.0)),
+        tremor,
+        drift_m_per_s,
     };
     // Camera: 30 fps with a little jitter, 5 % of frames without a detection.
     let mut camera_frames = Vec::new();
@@ -528,7 +561,7 @@ fn averaging_shrinks_only_the_noise_that_changes_between_frames() {
             .map(|k| frame_with(&camera, k * FRAME_PERIOD_NS, fixed.clone()))
             .collect();
         let refs: Vec<&TimedFrame> = same.iter().collect();
-        let avg = average_frames(&refs, floor).unwrap();
+        let avg = average_frames(&refs, floor, &Point3::origin()).unwrap();
         // Not shrunk by averaging (√30 would be 0.18×); the median-based scale of 80 residual
         // components is within ±40 % of the truth at 3σ.
         assert!(
@@ -544,7 +577,7 @@ fn averaging_shrinks_only_the_noise_that_changes_between_frames() {
             })
             .collect();
         let refs: Vec<&TimedFrame> = fresh.iter().collect();
-        let avg = average_frames(&refs, floor).unwrap();
+        let avg = average_frames(&refs, floor, &Point3::origin()).unwrap();
         let expected = SIGMA_PX * (1.0f64 / 30.0).sqrt();
         assert!(
             (avg.sigma_px / expected - 1.0).abs() < 0.4,
@@ -677,8 +710,12 @@ fn averaged_corner_sigma_is_honest_on_renders() {
             continue;
         }
         let refs: Vec<&TimedFrame> = frames.iter().collect();
-        let avg =
-            average_frames(&refs, HoldConfig::default().systematic_variance_fraction).unwrap();
+        let avg = average_frames(
+            &refs,
+            HoldConfig::default().systematic_variance_fraction,
+            &Point3::origin(),
+        )
+        .unwrap();
         for c in &avg.corners {
             let e = c.pixel - truth[&c.index];
             err_sq += e.norm_squared();
@@ -725,4 +762,158 @@ fn averaged_corner_sigma_is_honest_on_renders() {
         "actual {actual:.4} px vs reported {reported:.4} px"
     );
     assert!(mean_nees / 6.0 < 2.0, "{nees:?}");
+}
+
+/// The within-hold scatter measures the tremor: pooled over the holds, the camera frames' and the
+/// LiDAR scans' scatter beyond their own noise against the truth's per-sample variance (a sinusoid
+/// of amplitude `a` has variance `a²/2`; the offset at the board's centre `c` adds the tilts'
+/// lever arm `|c|`), and nearly nothing for a still board.
+#[test]
+fn within_hold_scatter_measures_the_tremor() {
+    let centre = Point3::new(0.16, 0.10, 0.0);
+    for (tremor, seeds) in [([0.001, 0.001], 10..13), ([0.0, 0.0], 20..22)] {
+        let truth_tilt = tremor[0] * tremor[0] / 2.0;
+        let truth_offset = tremor[1] * tremor[1] / 2.0 + truth_tilt * centre.coords.norm_squared();
+        for seed in seeds {
+            let stream = make_stream_with(seed, 5, [1.5, 3.0], tremor, Vector3::zeros());
+            let (obs, _) = run_tracker(&stream, HoldConfig::default());
+            assert!(obs.len() >= 4, "seed {seed}: {} observations", obs.len());
+            let samples: Vec<_> = obs
+                .iter()
+                .map(|o| (o.camera_scatter.samples, o.lidar_scatter.samples))
+                .collect();
+            assert!(
+                samples.iter().all(|(c, l)| *c >= 10 && *l >= 3),
+                "seed {seed}: {samples:?}"
+            );
+            let m = crate::solve::ml::MeasuredTremor::pooled(&obs);
+            // The estimate is a difference of the scatter and the noise: its own sampling error
+            // is √(2/dof) of the scatter (pooled over the holds' n − 1 degrees of freedom).
+            let tolerance = |pick: fn(&Observation) -> (u32, f64, f64), truth: f64| {
+                let (mut dof, mut raw) = (0.0, 0.0);
+                for o in &obs {
+                    let (n, tilt, offset) = pick(o);
+                    let k = f64::from(n) - 1.0;
+                    dof += k;
+                    raw += k * if truth.is_nan() { tilt } else { offset };
+                }
+                3.0 * (2.0 / dof).sqrt() * raw / dof
+            };
+            let cam = |o: &Observation| {
+                let s = o.camera_scatter;
+                (s.samples, s.tilt_variance_rad2, s.offset_variance_m2)
+            };
+            let lid = |o: &Observation| {
+                let s = o.lidar_scatter;
+                (s.samples, s.tilt_variance_rad2, s.offset_variance_m2)
+            };
+            let checks = [
+                (
+                    "camera tilt",
+                    m.camera_tilt_variance_rad2,
+                    truth_tilt,
+                    tolerance(cam, f64::NAN),
+                ),
+                (
+                    "camera offset",
+                    m.camera_offset_variance_m2,
+                    truth_offset,
+                    tolerance(cam, 0.0),
+                ),
+                (
+                    "lidar tilt",
+                    m.lidar_tilt_variance_rad2,
+                    truth_tilt,
+                    tolerance(lid, f64::NAN),
+                ),
+                (
+                    "lidar offset",
+                    m.lidar_offset_variance_m2,
+                    truth_offset,
+                    tolerance(lid, 0.0),
+                ),
+            ];
+            for (name, got, truth, sampling) in checks {
+                eprintln!("seed {seed} {name}: {got:.3e} vs truth {truth:.3e} (± {sampling:.1e})");
+                // The LiDAR's 10 Hz scans alias a tremor near 10 Hz into a constant: they may
+                // see less of it than the truth, never (beyond sampling) more.
+                let low = if name.starts_with("lidar") {
+                    0.0
+                } else {
+                    0.6 * truth - sampling
+                };
+                assert!(
+                    got >= low && got <= 1.4 * truth + sampling,
+                    "seed {seed}: {name} {got:e} vs truth {truth:e} (sampling ± {sampling:e})"
+                );
+            }
+        }
+    }
+}
+
+/// Holds under a few millimetres of tremor: at 0, 1, 3 and 5 mm amplitude per axis (a
+/// sinusoid of 6–12 Hz on each axis, the rotation's 0.35 mrad per mm), every hold of the truth
+/// gives exactly one observation inside it, and its averaged pose is within a fraction of the
+/// tremor of the hold's pose.
+#[test]
+fn holds_are_found_under_a_few_mm_of_tremor() {
+    for tremor_mm in [0.0, 1.0, 3.0, 5.0] {
+        let tremor = [0.00035 * tremor_mm, 0.001 * tremor_mm];
+        for seed in 60..64u64 {
+            let stream = make_stream_with(seed, 4, [1.0, 3.0], tremor, Vector3::zeros());
+            let (obs, tracker) = run_tracker(&stream, HoldConfig::default());
+            let mut found = vec![0usize; stream.holds.len()];
+            for o in &obs {
+                let hold = stream
+                    .holds
+                    .iter()
+                    .position(|h| o.host_time_ns >= h.start_ns && o.host_time_ns < h.end_ns);
+                let Some(k) = hold else {
+                    panic!("tremor {tremor_mm} mm, seed {seed}: an observation outside every hold");
+                };
+                found[k] += 1;
+                let h = &stream.holds[k];
+                let c = Point3::new(0.16, 0.10, 0.0);
+                let off = (o.camera_from_board * c - h.from * c).norm();
+                // The mean of ≥ 15 frames of a sinusoid keeps well under its amplitude.
+                assert!(
+                    off < 0.002 + 0.5e-3 * tremor_mm,
+                    "tremor {tremor_mm} mm, seed {seed}: averaged pose {off} m off the hold's"
+                );
+            }
+            assert!(
+                found.iter().all(|&f| f == 1),
+                "tremor {tremor_mm} mm, seed {seed}: observations per hold {found:?} ({:?})",
+                tracker.stats()
+            );
+        }
+    }
+}
+
+/// A board moved slowly, with 1 mm of tremor, is a slow move, not a hold: no observation comes
+/// from it. Across the image at 2 cm/s (a smear of 3–6 cm over a hold); along its normal, the
+/// depth a PnP measures worst (several mm per frame at 3 m), at 5 cm/s. (At 1 cm/s a far board's
+/// 0.5 s stretch drifts by 5 mm, within the 30 fps PnP's noise: such a stretch can pass.)
+#[test]
+fn a_slow_move_is_not_a_hold() {
+    for velocity in [
+        Vector3::new(0.02, 0.0, 0.0),
+        Vector3::new(0.0, 0.02, 0.0),
+        Vector3::new(0.0, 0.0, 0.05),
+    ] {
+        for seed in 70..73u64 {
+            let stream = make_stream_with(seed, 4, [1.5, 3.0], [0.00035, 0.001], velocity);
+            let (obs, tracker) = run_tracker(&stream, HoldConfig::default());
+            let stats = tracker.stats();
+            assert!(
+                obs.is_empty(),
+                "{velocity:?} m/s, seed {seed}: {} observations from slow moves ({stats:?})",
+                obs.len()
+            );
+            assert!(
+                stats.drifting_runs > 0,
+                "{velocity:?} m/s, seed {seed}: {stats:?}"
+            );
+        }
+    }
 }
