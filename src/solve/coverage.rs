@@ -14,7 +14,10 @@ use nalgebra::{Isometry3, Matrix3, Matrix6, SMatrix, Vector2, Vector3, Vector4};
 use serde::{Deserialize, Serialize};
 
 use super::closed_form::closed_form;
-use super::ml::{MlConfig, observation_blocks, schur_information, solve_ml};
+use super::ml::{
+    HoldDisagreement, MeasuredTremor, MlConfig, marginal_information, observation_blocks,
+    schur_information, solve_ml,
+};
 use super::model::{corner_in_board, corner_residual};
 use super::{
     Axis, Observation, Targets, WeakDirection, spd_inverse6, weak_directions,
@@ -197,6 +200,11 @@ pub struct Coverage {
     /// Covariance of `estimate` (the ML solve's, or the predicted one about an explicit estimate).
     estimate_covariance: Option<Matrix6<f64>>,
     explicit_estimate: bool,
+    /// The hold disagreement the last ML solve of the set estimated (beyond the measured
+    /// tremor): it enters every observation's information, as in the solve's covariance.
+    disagreement: HoldDisagreement,
+    /// The tremor measured inside the accepted holds.
+    tremor: MeasuredTremor,
 }
 
 impl Coverage {
@@ -211,6 +219,8 @@ impl Coverage {
             estimate: prior,
             estimate_covariance: None,
             explicit_estimate: prior.is_some(),
+            disagreement: HoldDisagreement::default(),
+            tremor: MeasuredTremor::default(),
         }
     }
 
@@ -251,17 +261,48 @@ impl Coverage {
             let ml =
                 start.and_then(|s| solve_ml(camera, board, &obs, &s, &MlConfig::default()).ok());
             self.estimate = ml.as_ref().map(|m| m.camera_from_lidar).or(start);
+            if let Some(m) = &ml {
+                self.disagreement = m.hold_disagreement;
+            }
             self.estimate_covariance = ml.map(|m| m.covariance);
         }
+        let obs: Vec<Observation> = self.kept.iter().map(|k| k.observation.clone()).collect();
+        self.tremor = MeasuredTremor::pooled(&obs);
         if let Some(t) = self.estimate {
+            let (disagreement, tremor) = (self.disagreement, self.tremor);
             for k in &mut self.kept {
-                k.information = observation_information(camera, board, &k.observation, &t)
-                    .unwrap_or_else(|_| Matrix6::zeros());
+                let variances = disagreement.variances() + tremor.hold_variances(&k.observation);
+                k.information = observation_information_with_disagreement(
+                    camera,
+                    board,
+                    &k.observation,
+                    &t,
+                    &variances,
+                )
+                .unwrap_or_else(|_| Matrix6::zeros());
             }
         }
         if self.explicit_estimate {
             self.estimate_covariance = self.predicted_covariance();
         }
+    }
+
+    /// Sets the hold disagreement the set's observations are weighed with (an explicit
+    /// estimate's caller has it from its own ML solve; without one the set's solve gives it).
+    pub fn set_hold_disagreement(
+        &mut self,
+        camera: &dyn Projection,
+        board: &Board,
+        disagreement: HoldDisagreement,
+    ) {
+        self.disagreement = disagreement;
+        self.refresh(camera, board);
+    }
+
+    /// The disagreement variances (board frame) an observation's range block is integrated
+    /// over: the estimated one plus what its hold's tremor leaves.
+    fn disagreement_variances(&self, o: &Observation) -> nalgebra::Vector3<f64> {
+        self.disagreement.variances() + self.tremor.hold_variances(o)
     }
 
     /// Information about the extrinsic of the accepted set.
@@ -284,9 +325,19 @@ impl Coverage {
         let decision = self.judge(camera, board, &observation);
         match &decision {
             Decision::Accepted { .. } => {
+                let variances = self.disagreement_variances(&observation);
                 let information = self
                     .estimate
-                    .and_then(|t| observation_information(camera, board, &observation, &t).ok())
+                    .and_then(|t| {
+                        observation_information_with_disagreement(
+                            camera,
+                            board,
+                            &observation,
+                            &t,
+                            &variances,
+                        )
+                        .ok()
+                    })
                     .unwrap_or_else(Matrix6::zeros);
                 self.kept.push(Kept {
                     observation,
@@ -353,7 +404,9 @@ impl Coverage {
                 return q(QuarantineReason::PlaneMismatch { chi2 });
             }
         }
-        let Ok(info) = observation_information(camera, board, o, &t) else {
+        let variances = self.disagreement_variances(o);
+        let Ok(info) = observation_information_with_disagreement(camera, board, o, &t, &variances)
+        else {
             return q(QuarantineReason::InvalidData(
                 "corner index outside the board".into(),
             ));
@@ -602,6 +655,34 @@ pub fn observation_information(
         o.sigma_range_m,
     )?;
     Ok(schur_information(&[c], &[l]))
+}
+
+/// [`observation_information`] with a disagreement between the sensors' board poses of the
+/// given variances (board frame `[φ_x, φ_y, w_z]`) integrated out, as the ML solve's covariance
+/// has it: what the observation adds to the solve's information.
+pub fn observation_information_with_disagreement(
+    camera: &dyn Projection,
+    board: &Board,
+    o: &Observation,
+    camera_from_lidar: &Isometry3<f64>,
+    variances: &nalgebra::Vector3<f64>,
+) -> Result<Matrix6<f64>, super::SolveError> {
+    let (c, l) = observation_blocks(
+        camera,
+        board,
+        o,
+        camera_from_lidar,
+        &o.camera_from_board,
+        o.sigma_px,
+        o.sigma_range_m,
+    )?;
+    Ok(marginal_information(
+        board,
+        &o.camera_from_board,
+        &c,
+        &l,
+        variances,
+    ))
 }
 
 /// Relative shrink of the trace of the target-scaled predicted covariance when `candidate` is

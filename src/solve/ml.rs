@@ -267,7 +267,7 @@ pub struct HoldDisagreement {
 
 impl HoldDisagreement {
     /// `Q = diag(σ_tilt², σ_tilt², σ_offset²)` in the board-frame coordinates [φ_x, φ_y, w_z].
-    fn variances(&self) -> Vector3<f64> {
+    pub fn variances(&self) -> Vector3<f64> {
         Vector3::new(
             self.tilt_sigma_rad.powi(2),
             self.tilt_sigma_rad.powi(2),
@@ -703,6 +703,29 @@ pub fn schur_information(c: &[Matrix6<f64>], l: &[Matrix6<f64>]) -> Matrix6<f64>
             None => acc,
         }
     })
+}
+
+/// The information about the extrinsic of one board's blocks (`C`, `L` of
+/// [`observation_blocks`]) with a disagreement between the sensors' board poses of the given
+/// variances (board frame `[φ_x, φ_y, w_z]` about the outline's centre, as [`HoldDisagreement`]
+/// and [`MeasuredTremor::hold_variances`] give them) integrated out of the range block: what
+/// the ML adjustment's covariance counts for that board.
+pub fn marginal_information(
+    board: &Board,
+    camera_from_board: &Isometry3<f64>,
+    c: &Matrix6<f64>,
+    l: &Matrix6<f64>,
+    variances: &Vector3<f64>,
+) -> Matrix6<f64> {
+    let a = disagreement_basis(camera_from_board, &outline_centre(board));
+    let l = match woodbury_gain(l, &a, variances) {
+        Some(k) if variances.iter().any(|v| *v > 0.0) => {
+            let lkl = l * k * l;
+            l - (lkl + lkl.transpose()) * 0.5
+        }
+        _ => *l,
+    };
+    schur_information(&[*c], &[l])
 }
 
 /// One observation's information blocks (`C_i`, `L_i`) at the given poses, with all weights one

@@ -917,3 +917,56 @@ fn a_slow_move_is_not_a_hold() {
         }
     }
 }
+
+/// The stop rule predicts what the solve reports: with 2 mm of tremor, the coverage's predicted
+/// 1σ of the accepted set (with the hold disagreement and the measured tremor integrated out of
+/// each hold, as the ML covariance has them) against the final ML solve's, per axis, within
+/// ×/÷ 1.35 — where the information without them predicts up to several times smaller σ.
+#[test]
+fn predicted_sigma_matches_the_final_solve() {
+    use crate::solve::coverage::{Coverage, CoverageConfig, observation_information};
+    let camera = PinholeCamera::default_automotive();
+    let board = a3_board();
+    let mut worst_nominal = 1.0_f64;
+    for seed in 80..83u64 {
+        let stream = make_stream_with(seed, 7, [1.0, 2.0], [0.0007, 0.002], Vector3::zeros());
+        let (obs, _) = run_tracker(&stream, HoldConfig::default());
+        let mut coverage = Coverage::new(CoverageConfig::default(), None);
+        for o in obs {
+            coverage.consider(&camera, &board, o);
+        }
+        let kept: Vec<Observation> = coverage.accepted().into_iter().cloned().collect();
+        assert!(kept.len() >= 5, "seed {seed}: {} accepted", kept.len());
+        let start = crate::solve::closed_form::closed_form(&kept).unwrap();
+        let ml = crate::solve::ml::solve_ml(
+            &camera,
+            &board,
+            &kept,
+            &start,
+            &crate::solve::ml::MlConfig::default(),
+        )
+        .unwrap();
+        let predicted = coverage.predicted_covariance().unwrap();
+        let nominal: Matrix6<f64> = kept
+            .iter()
+            .map(|o| observation_information(&camera, &board, o, &ml.camera_from_lidar).unwrap())
+            .sum::<Matrix6<f64>>()
+            .try_inverse()
+            .unwrap();
+        for k in 0..6 {
+            let ratio = (predicted[(k, k)] / ml.covariance[(k, k)]).sqrt();
+            let nominal_ratio = (nominal[(k, k)] / ml.covariance[(k, k)]).sqrt();
+            worst_nominal = worst_nominal.min(nominal_ratio);
+            eprintln!(
+                "seed {seed} axis {k}: predicted/final σ {ratio:.2} (without Q {nominal_ratio:.2})"
+            );
+            assert!(
+                (1.0 / 1.35..1.35).contains(&ratio),
+                "seed {seed} axis {k}: predicted σ {ratio} × the final solve's"
+            );
+        }
+    }
+    eprintln!(
+        "without the disagreement the prediction is down to {worst_nominal:.2} × the solve's σ"
+    );
+}
