@@ -4,7 +4,13 @@
 //! The camera sees the board 30 times a second with a pose and covariance (planar PnP); a LiDAR
 //! scan sweeps it in a few milliseconds once every 100 ms. A hold is a run of frames whose poses
 //! stay, relative to the run's mean, within the PnP's own uncertainty plus a tremor allowance
-//! (a hand-held board shakes by a millimetre or so); it must last [`HoldConfig::min_hold_ns`].
+//! (a hand-held board shakes by a millimetre to a few: the allowance lets 5 mm through); it must
+//! last [`HoldConfig::min_hold_ns`]. What so wide an allowance would also let in is taken out
+//! when the run closes: its ends where a frame is off the run's median centre by more than the
+//! run's own measured scatter (the move slowing into the hold, speeding out of it), and a drift
+//! of the centre (a slow move): a run whose least-squares line drifts by more than
+//! [`HoldConfig::max_drift_translation_m`], significantly against the run's scatter about it,
+//! keeps only its longest flat stretch.
 //! Only scans whose board columns were measured (sensor clock, mapped to the host clock by the
 //! [`ClockOffsetEstimator`]) between two still frames of the hold are used: a board that moved
 //! during a scan is thereby skipped, since the frames around that scan disagree and end the hold.
@@ -39,9 +45,19 @@
 //! # The LiDAR side
 //!
 //! The board returns of the scans used are concatenated and the plane refitted
-//! ([`fit_lidar_plane`]) with the scans' range σ; its covariance gets the hold's tremor added
-//! ([`HoldConfig::lidar_tremor_sigma_m`]): thousands of returns pin the plane at each scan's
-//! instant to a fraction of a millimetre, finer than the board stays still.
+//! ([`fit_lidar_plane`]) with the scans' range σ; its covariance gets the hold's tremor added:
+//! thousands of returns pin the plane at each scan's instant to a fraction of a millimetre,
+//! finer than the board stays still. The tremor is measured, from the scatter of the scans'
+//! own planes beyond their fit noise over their count, with
+//! [`HoldConfig::lidar_tremor_sigma_m`] as its floor.
+//!
+//! # The within-hold scatter
+//!
+//! Both sides report how much their per-sample measurements scattered within the hold
+//! ([`Observation::camera_scatter`], [`Observation::lidar_scatter`]): the frames' PnP poses and
+//! the scans' planes, in tilt and offset at the board's centre, with their own noise beside it.
+//! What exceeds the noise is the hand's tremor, which the ML adjustment counts in each hold's
+//! disagreement between the two sensors ([`super::ml::MeasuredTremor`]).
 
 use crate::board::Board;
 use crate::geometry::{left_delta, perturb_left, skew};
