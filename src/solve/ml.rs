@@ -167,7 +167,8 @@ pub struct MlSolution {
 }
 
 /// The hand's tremor as the data inside the holds measure it, per sample (one camera frame, one
-/// LiDAR scan) and pooled over the holds (a hand shakes alike wherever it holds the board; one
+/// LiDAR scan: the board's motion between samples, the same whichever sensor samples it) and
+/// pooled over the holds (a hand shakes alike wherever it holds the board; one
 /// hold's few frames would give a variance good to ±70 %): each sensor's within-hold scatter minus
 /// its per-sample measurement noise, weighted by the scatter's degrees of freedom.
 ///
@@ -176,12 +177,18 @@ pub struct MlSolution {
 /// plane of `K_i` scans keeps `τ_l²/K_i`; the two sensors sample at different instants (a 6–12 Hz
 /// tremor is aliased, not averaged, by 10 Hz scans and by a camera frame rate), so the two are
 /// independent and the LiDAR sees the board off the camera's pose by `τ_c²/N_i + τ_l²/K_i` in the
-/// directions a plane shows. A tremor correlated across a whole hold (a slow drift both sensors
+/// directions a plane shows, `τ_c = τ_l = τ` the board's own. A tremor correlated across a whole hold (a slow drift both sensors
 /// follow) cancels in the difference and is overstated here; what the sensors disagree by beyond
 /// it is the REML estimate of [`HoldDisagreement`].
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct MeasuredTremor {
-    /// Camera frames' tilt variance per frame beyond their PnP noise, rad².
+    /// The board's tilt variance per sample (frame or scan) beyond the sensors' noise, rad²: the
+    /// two sensors' estimates combined by their precision (they see the same hand), zero unless
+    /// significant.
+    pub tilt_variance_rad2: f64,
+    /// The board's offset variance per sample beyond the sensors' noise, m², combined likewise.
+    pub offset_variance_m2: f64,
+    /// Camera frames' tilt variance per frame beyond their PnP noise (clamped at zero), rad².
     pub camera_tilt_variance_rad2: f64,
     /// Camera frames' offset variance per frame beyond their PnP noise, m².
     pub camera_offset_variance_m2: f64,
@@ -194,8 +201,40 @@ pub struct MeasuredTremor {
 /// Standard errors the measured tremor must exceed to count (see [`MeasuredTremor::pooled`]).
 const TREMOR_SIGNIFICANCE: f64 = 2.0;
 
+/// One sensor's pooled excess variance and its standard error.
+#[derive(Debug, Clone, Copy)]
+struct Excess {
+    value: f64,
+    se: f64,
+}
+
+impl Excess {
+    /// Precision-weighted combination of two estimates of the same variance, zero unless
+    /// significant at [`TREMOR_SIGNIFICANCE`].
+    fn combine(estimates: &[Excess]) -> f64 {
+        let (mut num, mut den) = (0.0, 0.0);
+        for e in estimates.iter().filter(|e| e.se > 0.0 && e.se.is_finite()) {
+            let w = 1.0 / (e.se * e.se);
+            num += w * e.value;
+            den += w;
+        }
+        if den <= 0.0 {
+            return 0.0;
+        }
+        let (v, se) = (num / den, den.sqrt().recip());
+        if v > TREMOR_SIGNIFICANCE * se { v } else { 0.0 }
+    }
+}
+
 impl MeasuredTremor {
-    /// Pools the observations' within-hold scatter (those that measured it).
+    /// Pools the observations' within-hold scatter (those that measured it): per sensor the
+    /// scatter minus the noise, weighted by the holds' degrees of freedom. The excess is a
+    /// difference of the scatter and the noise; a sample variance of `dof` degrees of freedom
+    /// is good to √(2/dof) of itself, so the sensors' estimates are combined by that precision
+    /// (at 5 fps a camera frame's PnP noise hides a millimetre of tremor that a LiDAR scan's
+    /// plane offset shows; a scan's tilt noise is ten times a steady hand's tremor), and a
+    /// combination within [`TREMOR_SIGNIFICANCE`] standard errors of zero says nothing: zero,
+    /// and the residual-based estimate has what there is.
     pub fn pooled(observations: &[Observation]) -> MeasuredTremor {
         let pool = |pick: fn(&Observation) -> &super::WithinHoldScatter| {
             let (mut tilt, mut offset, mut dof) = (0.0, 0.0, 0.0);
@@ -208,50 +247,46 @@ impl MeasuredTremor {
                 offset_raw += k * s.offset_variance_m2;
                 dof += k;
             }
-            if dof <= 0.0 {
-                return (0.0, 0.0);
-            }
-            // The excess is a difference of the scatter and the noise; a sample variance of
-            // `dof` degrees of freedom is good to √(2/dof) of itself. An excess within
-            // TREMOR_SIGNIFICANCE of that says nothing (a LiDAR scan's tilt noise is ten
-            // times a steady hand's tremor): zero, and the residual-based estimate has it.
-            let significant = |excess: f64, raw: f64| {
-                let se = (2.0 / dof).sqrt() * raw / dof;
-                let v = excess / dof;
-                if v > TREMOR_SIGNIFICANCE * se { v } else { 0.0 }
+            let excess = |sum: f64, raw: f64| {
+                if dof > 0.0 {
+                    Excess {
+                        value: sum / dof,
+                        se: (2.0 / dof).sqrt() * raw / dof,
+                    }
+                } else {
+                    Excess {
+                        value: 0.0,
+                        se: f64::INFINITY,
+                    }
+                }
             };
-            (significant(tilt, tilt_raw), significant(offset, offset_raw))
+            (excess(tilt, tilt_raw), excess(offset, offset_raw))
         };
         let (ct, co) = pool(|o| &o.camera_scatter);
         let (lt, lo) = pool(|o| &o.lidar_scatter);
         MeasuredTremor {
-            camera_tilt_variance_rad2: ct,
-            camera_offset_variance_m2: co,
-            lidar_tilt_variance_rad2: lt,
-            lidar_offset_variance_m2: lo,
+            tilt_variance_rad2: Excess::combine(&[ct, lt]),
+            offset_variance_m2: Excess::combine(&[co, lo]),
+            camera_tilt_variance_rad2: ct.value.max(0.0),
+            camera_offset_variance_m2: co.value.max(0.0),
+            lidar_tilt_variance_rad2: lt.value.max(0.0),
+            lidar_offset_variance_m2: lo.value.max(0.0),
         }
     }
 
     /// The disagreement variance the tremor leaves in one hold, board frame `[φ_x, φ_y, w_z]`:
-    /// `τ_c²/N + τ_l²/K` (zero for a sensor whose scatter the observation did not measure).
+    /// `τ²/N + τ²/K` for `N` frames and `K` scans (a sensor whose scatter the observation did
+    /// not measure contributes nothing).
     pub fn hold_variances(&self, observation: &Observation) -> Vector3<f64> {
-        let part = |s: &super::WithinHoldScatter, tilt: f64, offset: f64| {
-            if s.is_measured() {
+        let (tilt, offset) = (self.tilt_variance_rad2, self.offset_variance_m2);
+        [&observation.camera_scatter, &observation.lidar_scatter]
+            .iter()
+            .filter(|s| s.is_measured())
+            .map(|s| {
                 let n = f64::from(s.samples);
                 Vector3::new(tilt / n, tilt / n, offset / n)
-            } else {
-                Vector3::zeros()
-            }
-        };
-        part(
-            &observation.camera_scatter,
-            self.camera_tilt_variance_rad2,
-            self.camera_offset_variance_m2,
-        ) + part(
-            &observation.lidar_scatter,
-            self.lidar_tilt_variance_rad2,
-            self.lidar_offset_variance_m2,
-        )
+            })
+            .sum()
     }
 }
 
