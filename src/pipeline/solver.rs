@@ -329,6 +329,7 @@ mod tests {
         let mut cfg = SceneConfig::a3_default();
         // Enough holds for the stop rule (12 leave rotation about z at ≈1.4× target).
         cfg.poses = 25;
+        let mut refused_near_target = 0;
         for mode in [SolveMode::Ml, SolveMode::Plane] {
             for seed in 0..4u64 {
                 let (truth, outcome) = run(&cfg, 100 + seed, mode);
@@ -340,15 +341,27 @@ mod tests {
                         solution: Some(sol),
                         ..
                     }) if mode == SolveMode::Plane => sol,
-                    // The ML's covariance includes the hold disagreement it estimates from the
-                    // data, which the coverage's prediction does not; on a scene without one
-                    // the estimate is at the level of the per-board noise and can leave a
-                    // direction just above target (seed 2: 1.04×). Only just, and honest.
+                    // The ML's covariance re-estimates the noise and the hold disagreement
+                    // from the residuals, the coverage's prediction uses the nominal noise: on a
+                    // scene without disagreement the estimate is at the level of the per-board
+                    // noise and can leave a direction just above target. Only just, and honest.
                     SolverOutcome::Refused(Refusal {
                         solution: Some(sol),
                         weak,
                         ..
                     }) if weak.iter().all(|w| w.sigma_over_target < 1.1) => sol,
+                    // The coverage counts the hold disagreement the accepted holds show, as
+                    // the solve does, and may stop just short of the target (seed 2: 1.02×):
+                    // nothing to check against the truth then, but only just short (the
+                    // coverage is the same for both modes: the same seed for each).
+                    SolverOutcome::Refused(Refusal {
+                        solution: None,
+                        weak,
+                        ..
+                    }) if !weak.is_empty() && weak.iter().all(|w| w.sigma_over_target < 1.1) => {
+                        refused_near_target += 1;
+                        continue;
+                    }
                     other => panic!("{mode:?} seed {seed}: {other:?}"),
                 };
                 let e = left_delta(&truth, &sol.camera_from_lidar);
@@ -367,6 +380,11 @@ mod tests {
                 }
             }
         }
+        // Most seeds must solve: a stop rule that refused them all would pass the loop above.
+        assert!(
+            refused_near_target <= 2,
+            "{refused_near_target} of 8 runs refused"
+        );
     }
 
     /// Boards all facing the camera (parallel normals) leave the rotation about the normal and
