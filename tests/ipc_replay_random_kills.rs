@@ -230,7 +230,10 @@ fn assert_same_as_calibrate(report: &CalibrationReport, out: &Path, output: &Out
 #[test]
 fn each_process_killed_at_a_random_moment_leaves_the_result_unchanged() {
     let mut kills = 0;
-    for (seed, holds) in [(11u64, 6usize), (29, 5), (47, 5)] {
+    // Seed 47 with 5 holds kept only one accepted observation once the hold tracker's drift
+    // test came in: a 9 Hz tremor filmed at 10 fps aliases to a 1 Hz wander of ~3.5 mm, which
+    // the drift test takes for a slow move (a known weakness, README). Six holds keep the case.
+    for (seed, holds) in [(11u64, 6usize), (29, 5), (47, 6)] {
         let t = Instant::now();
         let work = tempfile::tempdir().unwrap();
         let rec = work.path().join("rec");

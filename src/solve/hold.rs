@@ -226,12 +226,74 @@ struct Trend {
 /// freedom (n − 2 per axis).
 const MIN_TREND_FRAMES: usize = 8;
 
-/// χ²₃ at 95 %: a stretch of frames is flat (a hold) when its line's slope is less significant
-/// than this, or drifts by less than the allowance. Strict, since a run admitted by the tremor
+/// χ²₃ at 95 % (the limit of [`flat_threshold_3dof`] with many frames): a stretch of frames is
+/// flat (a hold) when its line's slope is less significant than that, or drifts by less than the
+/// allowance. Strict, since a run admitted by the tremor
 /// allowance may carry the end of the move into it or the start of the move out of it (a hand
 /// slows down into a hold and speeds up out of it); a truly still run fails it 5 % of the time
 /// and then loses a few frames at an end, not the hold.
 const FLAT_CHI2_3DOF: f64 = 7.81;
+
+/// F(3, k) at 95 % for k = 1..=20 denominator degrees of freedom (standard tables), then at
+/// k = 24, 30, 40, 60, 120; beyond, `FLAT_CHI2_3DOF / 3`.
+const F3_95: [(f64, f64); 25] = [
+    (1.0, 215.7),
+    (2.0, 19.16),
+    (3.0, 9.28),
+    (4.0, 6.59),
+    (5.0, 5.41),
+    (6.0, 4.76),
+    (7.0, 4.35),
+    (8.0, 4.07),
+    (9.0, 3.86),
+    (10.0, 3.71),
+    (11.0, 3.59),
+    (12.0, 3.49),
+    (13.0, 3.41),
+    (14.0, 3.34),
+    (15.0, 3.29),
+    (16.0, 3.24),
+    (17.0, 3.20),
+    (18.0, 3.16),
+    (19.0, 3.13),
+    (20.0, 3.10),
+    (24.0, 3.01),
+    (30.0, 2.92),
+    (40.0, 2.84),
+    (60.0, 2.76),
+    (120.0, 2.68),
+];
+
+/// The 95 % point of the drift statistic `S_tt vᵀ R̂⁻¹ v` when `R̂` is estimated from `m`
+/// residual degrees of freedom: Hotelling's T²(3, m) = 3m/(m − 2) · F(3, m − 2), not χ²₃. A
+/// 3 × 3 covariance from the 8 residuals of a 10-frame run is so uncertain that χ²₃'s 7.81 is
+/// exceeded by about a third of truly still runs (T² gives 19.0 there); with many frames it
+/// tends to χ²₃. `None`: too few degrees of freedom to judge.
+fn flat_threshold_3dof(m: f64) -> Option<f64> {
+    let k = m - 2.0;
+    if k < 1.0 {
+        return None;
+    }
+    let f = match F3_95.iter().position(|&(kk, _)| kk >= k) {
+        Some(0) => F3_95.first().map_or(FLAT_CHI2_3DOF / 3.0, |&(_, f)| f),
+        // Linear in 1/k between table rows (how F quantiles are interpolated).
+        Some(i) => match (F3_95.get(i - 1), F3_95.get(i)) {
+            (Some(&(k0, f0)), Some(&(k1, f1))) => {
+                let w = (1.0 / k0 - 1.0 / k) / (1.0 / k0 - 1.0 / k1);
+                f0 + w * (f1 - f0)
+            }
+            _ => FLAT_CHI2_3DOF / 3.0,
+        },
+        None => match F3_95.last() {
+            Some(&(k0, f0)) => {
+                let f_inf = FLAT_CHI2_3DOF / 3.0;
+                f_inf + (f0 - f_inf) * k0 / k
+            }
+            None => FLAT_CHI2_3DOF / 3.0,
+        },
+    };
+    Some(3.0 * m / k * f)
+}
 
 /// Median of χ²₃.
 const MEDIAN_CHI2_3DOF: f64 = 2.366;
@@ -266,14 +328,18 @@ impl Trend {
     }
 
     /// Whether the line's drift over `span_s` exceeds `allowance_m` significantly: `|v|·span`
-    /// above the allowance and `S_tt vᵀ R⁻¹ v` above `chi2_threshold`, `R` the 3×3 covariance of
-    /// the residuals about the line (the tremor and the PnP noise, measured: anisotropic and
-    /// correlated across axes, a far board's depth is noisier than its position across the image).
-    fn drifts(&self, span_s: f64, allowance_m: f64, chi2_threshold: f64) -> bool {
+    /// above the allowance and `S_tt vᵀ R⁻¹ v` above its 95 % point ([`flat_threshold_3dof`]:
+    /// `R` is estimated), `R` the 3×3 covariance of the residuals about the line (the tremor and
+    /// the PnP noise, measured: anisotropic and correlated across axes, a far board's depth is
+    /// noisier than its position across the image).
+    fn drifts(&self, span_s: f64, allowance_m: f64) -> bool {
         let n = self.n;
         if n < MIN_TREND_FRAMES as f64 || span_s < MIN_TREND_SPAN_S {
             return false;
         }
+        let Some(chi2_threshold) = flat_threshold_3dof(n - 2.0) else {
+            return false;
+        };
         let s_tt = self.stt - self.st * self.st / n;
         if s_tt <= 0.0 {
             return false;
@@ -588,7 +654,7 @@ impl HoldTracker {
 
     /// The frames of a closed run that make a hold, by the drift test: a run that drifts is a
     /// slow move, or a hold with the end of the move into it or the start of the move out of it
-    /// creeping in. Its longest stretch that is flat ([`FLAT_CHI2_3DOF`]) is the hold, if it
+    /// creeping in. Its longest stretch that is flat ([`flat_threshold_3dof`]) is the hold, if it
     /// lasts [`HoldConfig::min_hold_ns`].
     fn still_part(&mut self, frames: Vec<TimedFrame>) -> Option<Vec<TimedFrame>> {
         let allowance = self.config.max_drift_translation_m;
@@ -607,7 +673,7 @@ impl HoldTracker {
         }
         if !probe
             .trend
-            .drifts(span_ns(&frames) as f64 * 1e-9, allowance, FLAT_CHI2_3DOF)
+            .drifts(span_ns(&frames) as f64 * 1e-9, allowance)
         {
             return (span_ns(&frames) >= self.config.min_hold_ns).then_some(frames);
         }
@@ -626,10 +692,7 @@ impl HoldTracker {
                 if span < self.config.min_hold_ns {
                     continue;
                 }
-                if !hi
-                    .minus(lo)
-                    .drifts(span as f64 * 1e-9, allowance, FLAT_CHI2_3DOF)
-                {
+                if !hi.minus(lo).drifts(span as f64 * 1e-9, allowance) {
                     tracing::debug!(
                         frames = n,
                         kept_from = start,

@@ -970,3 +970,47 @@ fn predicted_sigma_matches_the_final_solve() {
         "without the disagreement the prediction is down to {worst_nominal:.2} × the solve's σ"
     );
 }
+
+/// The drift test's threshold is Hotelling's T²(3, m) at 95 %: the table's values where they
+/// are known, decreasing to χ²₃'s 7.81 with many frames.
+#[test]
+fn flat_threshold_is_hotellings_t2() {
+    // 3m/(m−2)·F(3, m−2): m = 8 → 4·4.76, m = 22 → 3.3·3.10.
+    assert!((flat_threshold_3dof(8.0).unwrap() - 19.04).abs() < 0.01);
+    assert!((flat_threshold_3dof(22.0).unwrap() - 10.23).abs() < 0.01);
+    assert!(flat_threshold_3dof(2.5).is_none());
+    let mut last = f64::INFINITY;
+    for m in 3..2000 {
+        let t = flat_threshold_3dof(f64::from(m)).unwrap();
+        assert!(t < last && t > FLAT_CHI2_3DOF, "m {m}: {t}");
+        last = t;
+    }
+    assert!(last - FLAT_CHI2_3DOF < 0.05, "{last}");
+}
+
+/// A truly still run (anisotropic, correlated noise about a fixed centre, as a far board's PnP
+/// gives) is judged drifting about 5 % of the time whatever its length — with χ²₃'s threshold a
+/// 10-frame run was judged drifting in about a third of the trials and its hold was lost.
+#[test]
+fn still_runs_are_judged_drifting_about_five_percent_of_the_time() {
+    let mut rng = SynthRng::new(77);
+    for frames in [8usize, 10, 15, 30] {
+        let trials = 2000;
+        let mut drifting = 0;
+        for _ in 0..trials {
+            let mut trend = Trend::default();
+            for i in 0..frames {
+                let (a, b, c) = (rng.normal(), rng.normal(), rng.normal());
+                // 1 mm across the image, 6 mm in depth, correlated.
+                let x = Vector3::new(0.001 * a, 0.001 * b, 0.006 * c + 0.002 * a);
+                trend.push(i as f64 / 10.0, &x);
+            }
+            // An allowance of zero: only the significance decides.
+            if trend.drifts((frames - 1) as f64 / 10.0, 0.0) {
+                drifting += 1;
+            }
+        }
+        let rate = f64::from(drifting) / f64::from(trials as u32);
+        assert!((0.03..0.07).contains(&rate), "{frames} frames: {rate}");
+    }
+}
