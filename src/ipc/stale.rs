@@ -125,12 +125,7 @@ pub(crate) fn remove_half_created_services(
             return found;
         }
     };
-    let prefix = config.global.prefix.to_string();
-    let suffix = config
-        .global
-        .service
-        .static_config_storage_suffix
-        .to_string();
+    let (prefix, suffix) = static_config_affixes(config);
     // Never below what this config's opens wait for a creator.
     let threshold =
         STALE_CREATION_AGE.max(config.global.creation_timeout * STALE_CREATION_TIMEOUTS);
@@ -312,13 +307,9 @@ fn scan_orphans(root_dir: &Path, config: &Config, threshold: Duration) -> Orphan
     if unused.is_empty() {
         return scan;
     }
-    let prefix = config.global.prefix.to_string();
-    let suffix = config
-        .global
-        .service
-        .static_config_storage_suffix
-        .to_string();
+    let (prefix, suffix) = static_config_affixes(config);
     let now = SystemTime::now();
+    let dir = services_dir(root_dir, config);
     for (name, hash, unique_id, has_dynamic) in unused {
         let file_name = format!("{prefix}{hash}{suffix}");
         // Never anything but this instance's own file name (another instance's prefix may extend
@@ -326,7 +317,7 @@ fn scan_orphans(root_dir: &Path, config: &Config, threshold: Duration) -> Orphan
         if !is_own_static_config(&file_name, &prefix, &suffix) {
             continue;
         }
-        let static_path = services_dir(root_dir, config).join(&file_name);
+        let static_path = dir.join(&file_name);
         let Ok(meta) = std::fs::symlink_metadata(&static_path) else {
             // Gone meanwhile (removed by its dropper or another cleanup).
             continue;
@@ -606,6 +597,18 @@ fn nodes_dir(root_dir: &Path, config: &Config) -> PathBuf {
 /// `<root>/<service directory>`, the directory of the static service configs.
 fn services_dir(root_dir: &Path, config: &Config) -> PathBuf {
     root_dir.join(config.global.service.directory.to_string())
+}
+
+/// The prefix and suffix of this config's static service config file names.
+fn static_config_affixes(config: &Config) -> (String, String) {
+    (
+        config.global.prefix.to_string(),
+        config
+            .global
+            .service
+            .static_config_storage_suffix
+            .to_string(),
+    )
 }
 
 /// Whether `name` is `<prefix><one service hash><suffix>`.
