@@ -12,12 +12,16 @@
 //!
 //! The tests share one recording and run one at a time (a live-paced pipeline each: run side by
 //! side on a shared 2-core machine they would compete for the CPU the detector needs in time).
+
 #![allow(
     clippy::unwrap_used,
     clippy::expect_used,
     clippy::panic,
     clippy::indexing_slicing
 )]
+
+mod common;
+use common::child_pid;
 
 mod run_support;
 
@@ -250,16 +254,6 @@ fn with_nothing_stored_the_check_calibrates() {
 
 /// The timeout of the restart test: long enough that the kill lands well inside it.
 const RESTART_TIMEOUT_S: f64 = 8.0;
-
-/// The pid of `parent`'s child whose first argument is `role`.
-fn child_pid(parent: u32, role: &str) -> Option<i32> {
-    let list = std::fs::read_to_string(format!("/proc/{parent}/task/{parent}/children")).ok()?;
-    list.split_whitespace().find_map(|p| {
-        let pid: i32 = p.parse().ok()?;
-        let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
-        (cmdline.split(|b| *b == 0).nth(1) == Some(role.as_bytes())).then_some(pid)
-    })
-}
 
 /// kill -9 of the boot check's solver half-way to the timeout, with no board in view: the
 /// supervisor restarts it, and the restarted solver gives up at the check's deadline, counted

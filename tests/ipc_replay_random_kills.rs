@@ -9,12 +9,16 @@
 //! SIGKILLs the upstream processes itself). The moment is drawn uniformly over [`KILL_WINDOW`] of
 //! the unkilled run's duration (seeded, printed), so over the seeds and roles the kills cover
 //! start-up and the steady state.
+
 #![allow(
     clippy::unwrap_used,
     clippy::expect_used,
     clippy::panic,
     clippy::indexing_slicing
 )]
+
+mod common;
+use common::child_pid;
 
 use planecal::board::Board;
 use planecal::output::extrinsic::read_extrinsic;
@@ -91,35 +95,6 @@ fn replay_cmd(rec: &Path, out: &Path, instance: &str, root: &Path) -> Command {
         .stdout(Stdio::piped())
         .stderr(Stdio::piped());
     c
-}
-
-/// The pid of `parent`'s child whose first argument is `role`.
-fn child_pid(parent: u32, role: &str) -> Option<i32> {
-    for e in std::fs::read_dir("/proc").ok()?.flatten() {
-        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
-            continue;
-        };
-        let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
-            continue;
-        };
-        // Fields after the parenthesised command: state, ppid, …
-        let Some(rest) = stat.rsplit_once(')').map(|(_, r)| r) else {
-            continue;
-        };
-        let ppid: u32 = rest
-            .split_whitespace()
-            .nth(1)
-            .and_then(|p| p.parse().ok())
-            .unwrap_or(0);
-        if ppid != parent {
-            continue;
-        }
-        let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
-        if cmdline.split(|b| *b == 0).nth(1) == Some(role.as_bytes()) {
-            return Some(pid);
-        }
-    }
-    None
 }
 
 /// SplitMix64: the kill moments from the seed, reproducible from the printed seed.

@@ -6,12 +6,16 @@
 //! The recordings are small (640×400 frames, 32 beams, few holds) with every simulator option
 //! given explicitly, and the assertions compare with `calibrate` on the same recording rather than
 //! with a particular accuracy, so fixes elsewhere in the pipeline do not break them.
+
 #![allow(
     clippy::unwrap_used,
     clippy::expect_used,
     clippy::panic,
     clippy::indexing_slicing
 )]
+
+mod common;
+use common::child_pid;
 
 use planecal::board::Board;
 use planecal::output::extrinsic::read_extrinsic;
@@ -315,35 +319,6 @@ fn bad_recordings_are_refused_naming_the_file_and_nothing_is_written() {
         );
         assert!(!out.exists(), "{what}: {} was created", out.display());
     }
-}
-
-/// The pids of `parent`'s children whose first argument is `role`.
-fn child_pid(parent: u32, role: &str) -> Option<i32> {
-    for e in std::fs::read_dir("/proc").ok()?.flatten() {
-        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
-            continue;
-        };
-        let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
-            continue;
-        };
-        // Fields after the parenthesised command: state, ppid, …
-        let Some(rest) = stat.rsplit_once(')').map(|(_, r)| r) else {
-            continue;
-        };
-        let ppid: u32 = rest
-            .split_whitespace()
-            .nth(1)
-            .and_then(|p| p.parse().ok())
-            .unwrap_or(0);
-        if ppid != parent {
-            continue;
-        }
-        let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
-        if cmdline.split(|b| *b == 0).nth(1) == Some(role.as_bytes()) {
-            return Some(pid);
-        }
-    }
-    None
 }
 
 fn kill_mid_run(role: &str) {

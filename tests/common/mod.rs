@@ -1,5 +1,8 @@
 //! Helpers shared by the integration tests of this crate (`mod common;` in each test file).
 
+// Each test file uses some of these helpers, not all.
+#![allow(dead_code)]
+
 use std::path::{Path, PathBuf};
 
 /// The real third-party test data (`shared/data`, see its README). It sits beside the workspace
@@ -21,4 +24,34 @@ pub fn shared_data() -> PathBuf {
             canonical.display()
         )
     }
+}
+
+/// The pid of `parent`'s child whose first argument is `role` (a planecal subcommand: the
+/// supervisor's children are `planecal camera|lidar|detector|solver ...`).
+pub fn child_pid(parent: u32, role: &str) -> Option<i32> {
+    for e in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+            continue;
+        };
+        // Fields after the parenthesised command: state, ppid, …
+        let Some(rest) = stat.rsplit_once(')').map(|(_, r)| r) else {
+            continue;
+        };
+        let ppid: u32 = rest
+            .split_whitespace()
+            .nth(1)
+            .and_then(|p| p.parse().ok())
+            .unwrap_or(0);
+        if ppid != parent {
+            continue;
+        }
+        let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+        if cmdline.split(|b| *b == 0).nth(1) == Some(role.as_bytes()) {
+            return Some(pid);
+        }
+    }
+    None
 }
