@@ -16,35 +16,27 @@ use planecal::camera::{CameraModel, Projection};
 use planecal::sim::Rng;
 use planecal::sim::render::{Appearance, Scene, hand, render};
 
+/// The shipped A3 board, `config/boards/a3_9x6_40mm.toml`.
 fn a3() -> Board {
-    Board {
-        inner_corners: [8, 5],
-        square_m: 0.040,
-        outline_m: Some([-0.070, -0.0685, 0.350, 0.2285]),
-    }
-}
-
-/// config/boards/a4_9x6_28mm.toml.
-fn a4() -> Board {
-    Board {
-        inner_corners: [8, 5],
-        square_m: 0.028,
-        outline_m: Some([-0.0505, -0.049, 0.2465, 0.161]),
-    }
-}
-
-/// The simulator's default pinhole lens (`sim::recording::camera_model`).
-fn lens() -> CameraModel {
-    CameraModel::plumb_bob(
-        1280,
-        800,
-        960.0,
-        960.0,
-        642.5,
-        397.5,
-        [-0.12, 0.05, 0.0005, -0.0003, 0.0],
+    Board::from_toml_str(
+        include_str!("../config/boards/a3_9x6_40mm.toml"),
+        "a3_9x6_40mm.toml",
     )
     .unwrap()
+}
+
+/// The shipped A4 board, `config/boards/a4_9x6_28mm.toml`.
+fn a4() -> Board {
+    Board::from_toml_str(
+        include_str!("../config/boards/a4_9x6_28mm.toml"),
+        "a4_9x6_28mm.toml",
+    )
+    .unwrap()
+}
+
+/// The simulator's default lens (`planecal simulate` at 1280×800, pinhole).
+fn lens() -> CameraModel {
+    planecal::sim::recording::camera_model(&planecal::sim::recording::Settings::default()).unwrap()
 }
 
 /// A held board: facing the camera within `tilt`, turned in its plane by up to ±0.5 rad, its
