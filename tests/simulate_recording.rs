@@ -187,6 +187,69 @@ fn hold_board_points_lie_on_the_true_plane() {
     }
 }
 
+/// Each LiDAR column sees the board where it is at that column's own time, tremor included: with
+/// no range noise, every simulated board return lies on the plane of the truth's pose at its
+/// column's time (nominal hold pose plus the truth's tremor model), to well under the tremor.
+/// The camera is rendered from the same function of time, so a LiDAR that saw another tremor (as
+/// it once did: a second tremor restarting at every scan, the same offset in every scan of a hold)
+/// would give each hold a LiDAR-only bias.
+#[test]
+fn hold_board_returns_follow_the_truths_tremor_at_their_column_time() {
+    for seed in 20..23u64 {
+        let tmp = tempfile::tempdir().unwrap();
+        let s = Settings {
+            fps: 0.5,
+            size: [64, 48],
+            range_sigma_m: 0.0,
+            tremor_m: 0.003,
+            ..small(seed)
+        };
+        let sim = run(&s, META_32, tmp.path());
+        let mut checked = 0;
+        let mut worst = 0.0f64;
+        for scan in &sim.scans {
+            let Some(h) = scan.hold else { continue };
+            let hold = &sim.truth["holds"][h];
+            let nominal = iso(&hold["lidar_from_board"]);
+            let start_ns = hold["start_ns"].as_u64().unwrap();
+            let amp = hold["tremor_m"].as_f64().unwrap();
+            let hz = hold["tremor_hz"].as_f64().unwrap();
+            let phase: Vec<f64> = hold["tremor_phase_rad"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+            let columns = scan.xyz_m.len() / 32;
+            for (i, (xyz, surface)) in scan.xyz_m.iter().zip(&scan.surface).enumerate() {
+                if *surface != Surface::Board {
+                    continue;
+                }
+                let v = i % columns;
+                let t_ns = scan.host_ns as f64 + v as f64 * 1e8 / columns as f64;
+                let w = std::f64::consts::TAU * hz * (t_ns - start_ns as f64) * 1e-9;
+                let shift = Vector3::new(
+                    (w + phase[0]).sin(),
+                    (w + phase[1]).sin(),
+                    (w + phase[2]).sin(),
+                ) * amp;
+                let n = nominal.rotation * Vector3::z();
+                let c = nominal.translation.vector + shift;
+                let p = Vector3::new(f64::from(xyz[0]), f64::from(xyz[1]), f64::from(xyz[2]));
+                worst = worst.max((p - c).dot(&n).abs());
+                checked += 1;
+            }
+        }
+        assert!(checked > 50, "seed {seed}: only {checked} board returns");
+        // f32 points at a few metres: ~1e-6 m; the tremor is 3 mm.
+        assert!(
+            worst < 2e-5,
+            "seed {seed}: a board return {:.3} mm off the plane of the truth's pose at its time",
+            worst * 1e3
+        );
+    }
+}
+
 #[test]
 fn camera_files_read_back_and_corners_are_where_the_truth_says() {
     let tmp = tempfile::tempdir().unwrap();

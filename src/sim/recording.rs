@@ -47,8 +47,8 @@ const VISIBLE_MARGIN_PX: f64 = 20.0;
 const MAX_POSE_TRIES: usize = 2000;
 /// Tremor amplitude of the hand-held board, m (the default of [`Settings::tremor_m`]).
 pub const TREMOR_M: f64 = 0.001;
-/// Tremor frequency, Hz.
-pub const TREMOR_HZ: f64 = 9.0;
+/// Tremor frequency, Hz (the LiDAR scene simulator's, so that both sensors see one tremor).
+pub const TREMOR_HZ: f64 = crate::lidar::sim::scene::TREMOR_HZ;
 
 /// The LiDAR UDP profile to write.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -815,7 +815,24 @@ pub fn simulate(
             settings.tremor_m,
             seg_start,
         );
-        scene.board_in_sensor = Some(pose0);
+        if seg.moving {
+            scene.board_in_sensor = Some(pose0);
+        } else {
+            // The scene adds the tremor at each column's own time: give it the hold's nominal pose
+            // and the hold's tremor phase advanced to this scan's start, so that column v sees
+            // exactly `board_at(seg_start + v·col_ns)`, the pose the camera frames are rendered
+            // from. (Starting from `pose0`, which already holds the tremor at the scan's start,
+            // the scene added a second tremor that restarted at every scan: the same offset in
+            // every scan of a hold, a per-hold LiDAR bias of up to `tremor_m` per axis that the
+            // camera never saw.)
+            scene.board_in_sensor = hold_poses.get(seg.hold).copied().or(Some(pose0));
+            let advance = std::f64::consts::TAU
+                * TREMOR_HZ
+                * (seg_start.saturating_sub(seg.start_ns)) as f64
+                * 1e-9;
+            let ph = tremor_phase.get(seg.hold).copied().unwrap_or([0.0; 3]);
+            scene.set_tremor_phase(ph.map(|p| p + advance));
+        }
         scene.motion = if seg.moving {
             let a = hold_poses.get(seg.hold).copied().unwrap_or(pose0);
             let b = hold_poses.get(seg.hold + 1).copied().unwrap_or(a);
@@ -1060,6 +1077,8 @@ pub fn simulate(
                 "lidar_from_board": rows4(&pose),
                 "tremor_m": settings.tremor_m,
                 "tremor_hz": TREMOR_HZ,
+                "tremor_phase_rad": tremor_phase.get(s.hold).copied().unwrap_or([0.0; 3]),
+                "tremor_model": "lidar_from_board(t) = Translation(tremor_m · sin(2π·tremor_hz·(t − start_ns)·1e-9 + tremor_phase_rad[i]), per LiDAR axis i) · lidar_from_board",
             })
         })
         .collect();

@@ -80,7 +80,7 @@ pub struct Scene {
 }
 
 /// Tremor frequency, Hz (physiological tremor is 8–12 Hz).
-const TREMOR_HZ: f64 = 9.0;
+pub const TREMOR_HZ: f64 = 9.0;
 
 /// What a scene should contain.
 #[derive(Debug, Clone)]
@@ -262,6 +262,13 @@ impl Scene {
                 uniform(rng, (0.0, 6.3)),
             ],
         }
+    }
+
+    /// Sets the tremor's phases (per axis, radians, at the scan's reference time), so that a scene
+    /// drawn for one scan of a longer hold continues the hold's tremor instead of restarting its
+    /// own at every scan.
+    pub fn set_tremor_phase(&mut self, phase: [f64; 3]) {
+        self.tremor_phase = phase;
     }
 
     /// The board's pose `dt_s` seconds after the scan's reference time.
