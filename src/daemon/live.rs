@@ -708,6 +708,11 @@ pub fn run_detector(config: &Config, config_path: &Path) -> Result<(), DaemonErr
     let waiter = ipc.waiter()?;
     let mut live = Liveness::from_env();
     live.ready("detecting the board");
+    // The restart timeline of a killed detector (kill, start, ports up, first inputs) is read
+    // from these lifecycle lines.
+    tracing::info!("detector subscribed to the sensors");
+    let mut first_frame_logged = false;
+    let mut first_scan_logged = false;
     let mut failure: Option<DaemonError> = None;
     let mut last_input = Instant::now();
     let mut idle_flushed = true;
@@ -724,6 +729,13 @@ pub fn run_detector(config: &Config, config_path: &Path) -> Result<(), DaemonErr
                     progress = true;
                     let h = *sample.header();
                     if h.flags & FLAG_END_OF_STREAM == 0 {
+                        if !first_frame_logged {
+                            first_frame_logged = true;
+                            tracing::info!(
+                                capture_time_ns = h.capture_time_ns,
+                                "first camera frame"
+                            );
+                        }
                         let (grey, _) = sample.planes()?;
                         core.frame(
                             h.capture_time_ns,
@@ -738,6 +750,10 @@ pub fn run_detector(config: &Config, config_path: &Path) -> Result<(), DaemonErr
                     progress = true;
                     let h = *sample.header();
                     if h.flags & FLAG_END_OF_STREAM == 0 {
+                        if !first_scan_logged {
+                            first_scan_logged = true;
+                            tracing::info!(frame_id = h.frame_id, "first lidar scan");
+                        }
                         let view = sample.scan()?;
                         core.scan(&h, &view)?;
                     }

@@ -200,12 +200,17 @@ drift_significance_level = 0.01
 
 /// Starts `planecal run` on the setup.
 pub fn spawn_run(s: &Setup, boot_check: bool) -> Child {
+    let log = std::env::var("PLANECAL_TEST_LOG").unwrap_or_else(|_| "warn".into());
+    spawn_run_logged(s, boot_check, &log)
+}
+
+/// [`spawn_run`] with the processes' log filter (`PLANECAL_LOG`) given.
+pub fn spawn_run_logged(s: &Setup, boot_check: bool, log: &str) -> Child {
     let mut c = Command::new(EXE);
     c.arg("run").arg("--config").arg(&s.config);
     if boot_check {
         c.arg("--boot-check");
     }
-    let log = std::env::var("PLANECAL_TEST_LOG").unwrap_or_else(|_| "warn".into());
     c.env("PLANECAL_LOG", log)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
