@@ -2,8 +2,10 @@
 //! real time and never wait for the detector: the simulated recording's packets over UDP loopback,
 //! its frames into the camera's frame directory, as in `run_live.rs`): the holds of the
 //! simulator's truth that reach the solver's observation log are those `calibrate` observes on the
-//! same recording, except at most the hold a detector, camera or LiDAR driver was killed in (the
-//! frames or scans of it that went by while the process was down are gone, live); a solver kill
+//! same recording, except at most the hold a camera or LiDAR driver was killed in (the frames or
+//! scans of it that went by while the driver was down, 0.5 s and more, are gone, live). A detector
+//! kill loses nothing: the restarted detector resumes from its journal (`daemon::journal`) and
+//! forms the hold in progress from its start, whatever the moment of the kill. A solver kill
 //! loses nothing (the detector resends its recent observations, the restarted solver restores its
 //! log). The hold after every kill is observed. Each role's restart timeline (kill seen, started,
 //! IPC open, subscribed, first frame, first scan, first observation) is printed from the logs.
@@ -90,6 +92,18 @@ fn session(sim: &Sim, tag: &str, kills: Vec<(&'static str, u64)>) -> Session {
         })
         .map(|t| t - offset)
         .collect();
+    let quarantined: Vec<String> = log
+        .records
+        .iter()
+        .filter_map(|r| match r {
+            Record::Quarantined { reason, .. } => Some(reason.clone()),
+            Record::Accepted(_) => None,
+        })
+        .collect();
+    eprintln!(
+        "log: {} records, quarantined {quarantined:?}",
+        log.records.len()
+    );
     let observed = (0..sim.holds.len())
         .filter(|k| {
             let (a, b) = sim.holds[*k];
@@ -183,7 +197,7 @@ fn timeline(stderr: &str, role: &str, killed_s: f64) -> String {
             .lines()
             .filter(|l| l.contains(&needle))
             .filter_map(log_time_s)
-            .find(|t| *t >= killed_s - 0.05);
+            .find(|t| *t >= killed_s);
         if let Some(t) = t {
             parts.push(format!("{name} +{:.0} ms", (t - killed_s) * 1e3));
         }
@@ -219,8 +233,9 @@ fn kills_lose_at_most_their_hold(seed: u64, holds: usize, plan: &[(&'static str,
             "{role} was killed at {at}, outside hold {k} {:?}",
             sim.holds[*k]
         );
-        // The solver's kill loses nothing; a kill of the others at most the hold it hit.
-        if *role != "solver" {
+        // A detector or solver kill loses nothing (the detector's journal, the solver's log);
+        // a driver's at most the hold it hit (what went by while it was down is gone).
+        if *role == "camera" || *role == "lidar" {
             may_lose.push(*k);
         }
         let killed_host_s = epoch_s(*at + r.offset);
@@ -242,7 +257,7 @@ fn kills_lose_at_most_their_hold(seed: u64, holds: usize, plan: &[(&'static str,
     for k in &lost {
         assert!(
             may_lose.contains(k),
-            "seed {seed}: hold {k} lost, though no detector or driver was killed in it (kills {plan:?}; observed {:?} vs calibrate's {reference:?})\n{}",
+            "seed {seed}: hold {k} lost, though no driver was killed in it (kills {plan:?}; observed {:?} vs calibrate's {reference:?})\n{}",
             r.observed,
             r.stderr
         );

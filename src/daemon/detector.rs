@@ -169,6 +169,8 @@ pub struct DetectorCore {
     tracker: HoldTracker,
     merger: Merger,
     summary: DetectorSummary,
+    /// Live: the stages' outputs are journaled for a restarted detector ([`super::journal`]).
+    journal: Option<super::journal::Journal>,
 }
 
 impl DetectorCore {
@@ -200,6 +202,7 @@ impl DetectorCore {
             tracker: HoldTracker::new(&rec.board, HoldConfig::default()),
             merger,
             summary: DetectorSummary::default(),
+            journal: None,
         })
     }
 
@@ -213,6 +216,9 @@ impl DetectorCore {
             Ok(d) => {
                 if d.board.is_some() {
                     self.summary.frames_with_board += 1;
+                }
+                if let Some(j) = &mut self.journal {
+                    j.record_frame(&d);
                 }
                 self.merger.push_frame(d);
             }
@@ -260,16 +266,32 @@ impl DetectorCore {
                     self.summary.scans_with_board += 1;
                 }
                 let arrival_host_ns = packets.iter().map(|p| p.host_ns).max().unwrap_or(0);
-                self.merger.push_scan(TimedScan {
+                let timed = TimedScan {
                     arrival_host_ns,
                     scan,
                     packets,
-                });
+                };
+                if let Some(j) = &mut self.journal {
+                    j.record_scan(&timed);
+                }
+                self.merger.push_scan(timed);
             }
             Ok(None) => {}
             Err(e) => tracing::warn!(frame_id = header.frame_id, error = %e, "skipping lidar scan"),
         }
         Ok(())
+    }
+
+    /// Live: journals every later stage output in `journal`, after queueing `restored` (the
+    /// outputs a crashed predecessor journaled, in their order) ahead of them.
+    pub fn resume_from_journal(&mut self, journal: super::journal::Journal, restored: Vec<Merged>) {
+        for item in restored {
+            match item {
+                Merged::Frame(d) => self.merger.push_frame(d),
+                Merged::Scan(s) => self.merger.push_scan(s),
+            }
+        }
+        self.journal = Some(journal);
     }
 
     /// The merger (to end streams).

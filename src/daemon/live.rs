@@ -702,6 +702,16 @@ pub fn run_detector(config: &Config, config_path: &Path) -> Result<(), DaemonErr
     let ipc = Ipc::open(&ipc_config(config), Role::Detector)?;
     let rec = inputs(config, config_path, &|| ipc.keep_running())?;
     let mut core = DetectorCore::new(&rec, Merger::live(LIVE_MERGE_WAIT))?;
+    // A crashed predecessor's recent stage outputs: the hold in progress is formed again.
+    let journal_path = super::journal::journal_path(&config.ipc.root_dir, &config.ipc.prefix());
+    let (journal, restored) = super::journal::Journal::open(&journal_path, super::now_ns());
+    if !restored.is_empty() {
+        tracing::info!(
+            entries = restored.len(),
+            "resuming from the detector journal of a crashed predecessor"
+        );
+    }
+    core.resume_from_journal(journal, restored);
     let mut publisher = ipc.observation_publisher::<DetectorMessage>()?;
     let camera = ipc.camera_subscriber()?;
     let lidar = ipc.lidar_subscriber()?;

@@ -24,6 +24,7 @@ pub mod bench;
 pub mod boot;
 pub mod camera;
 pub mod detector;
+pub mod journal;
 pub mod lidar;
 pub mod live;
 pub mod notify;

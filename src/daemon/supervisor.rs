@@ -619,6 +619,11 @@ pub fn run_live(options: &RunOptions) -> Result<ReplayOutcome, DaemonError> {
     // another mounting) is moved aside, never deleted. A boot check has its own log; it also ends
     // the previous session's, since the daemon's units start after it.
     set_aside_old_log(&config.state.dir)?;
+    // Nor does it resume the last session's hold in progress.
+    super::journal::remove_journal(&super::journal::journal_path(
+        &config.ipc.root_dir,
+        &config.ipc.prefix(),
+    ));
     if options.boot_check {
         set_aside(&config.state.dir, super::live::BOOT_CHECK_LOG_FILE_NAME)?;
         // A new check, with fresh observations and a whole timeout; a solver restarted during it
