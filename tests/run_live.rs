@@ -115,11 +115,9 @@ fn restart_solver(s: &Setup) -> (String, String) {
 
 /// kill -9 of the detector in the middle of a hold and, later, of the solver during a live
 /// session: the supervisor restarts each (new pids), the solver restores its log, and the session
-/// still writes a result within 3σ of the truth. The detector is killed 0.1 s into a hold; the
-/// holds it loses (the killed one, and any whose observation it had not yet published) are
-/// printed, not asserted: on this recording the restarted detector does not form the rest of the
-/// killed hold again, nor the next one (its first observation is from two holds later) — a known
-/// weakness, see the note at `KILL_HOLD`.
+/// still writes a result within 3σ of the truth. The holds missing from the log are printed (on
+/// this recording `calibrate` itself misses holds 1, 2, 8 and 12: the camera detector finds no
+/// board there); `tests/run_live_kills.rs` checks against `calibrate` that a kill loses nothing.
 #[test]
 fn killed_roles_are_restarted_and_the_run_still_solves() {
     let sim = simulate_recording(KILL_SEED, KILL_HOLDS);
@@ -203,13 +201,10 @@ fn killed_roles_are_restarted_and_the_run_still_solves() {
     .unwrap_or_else(|e| panic!("{e}\nstdout:\n{stdout}\nstderr:\n{stderr}"));
 }
 
-/// The hold the detector is killed in, and how far into it. Measured (2-core VM, one run): the
-/// restarted detector is up 60 ms after the kill, yet holds 1 (observation not yet published at
-/// the kill), 2 (killed) and 3 are missing; the first observation after the restart is from hold
-/// 4, about 5 s later (holds 8 and 12 are missing too, with no kill near them: a live detector
-/// that is not killed misses some holds of this recording as well). The cause is not diagnosed here (a fresh detector's warm-up: its LiDAR
-/// clock-offset estimate, on a recording whose scans come only in 0.3 s windows per hold, is the
-/// first suspect).
+/// The hold the detector is killed in, and how far into it. The restarted detector is subscribed
+/// about 0.1 s after the kill and has its first frame 0.15 s after it (`run_live_kills.rs` prints
+/// the timeline); last session's "the killed hold and the next two are lost" were holds 1 and 2,
+/// which `calibrate` does not observe on this recording either.
 const KILL_HOLD: usize = 2;
 const KILL_INTO_HOLD: Duration = Duration::from_millis(100);
 
