@@ -702,12 +702,27 @@ pub fn run_detector(config: &Config, config_path: &Path) -> Result<(), DaemonErr
     let ipc = Ipc::open(&ipc_config(config), Role::Detector)?;
     let rec = inputs(config, config_path, &|| ipc.keep_running())?;
     let mut core = DetectorCore::new(&rec, Merger::live(LIVE_MERGE_WAIT))?;
+    // A crashed predecessor's recent stage outputs: the hold in progress is formed again.
+    let journal_path = super::journal::journal_path(&config.ipc.root_dir, &config.ipc.prefix());
+    let (journal, restored) = super::journal::Journal::open(&journal_path, super::now_ns());
+    if !restored.is_empty() {
+        tracing::info!(
+            entries = restored.len(),
+            "resuming from the detector journal of a crashed predecessor"
+        );
+    }
+    core.resume_from_journal(journal, restored);
     let mut publisher = ipc.observation_publisher::<DetectorMessage>()?;
     let camera = ipc.camera_subscriber()?;
     let lidar = ipc.lidar_subscriber()?;
     let waiter = ipc.waiter()?;
     let mut live = Liveness::from_env();
     live.ready("detecting the board");
+    // The restart timeline of a killed detector (kill, start, ports up, first inputs) is read
+    // from these lifecycle lines.
+    tracing::info!("detector subscribed to the sensors");
+    let mut first_frame_logged = false;
+    let mut first_scan_logged = false;
     let mut failure: Option<DaemonError> = None;
     let mut last_input = Instant::now();
     let mut idle_flushed = true;
@@ -724,6 +739,13 @@ pub fn run_detector(config: &Config, config_path: &Path) -> Result<(), DaemonErr
                     progress = true;
                     let h = *sample.header();
                     if h.flags & FLAG_END_OF_STREAM == 0 {
+                        if !first_frame_logged {
+                            first_frame_logged = true;
+                            tracing::info!(
+                                capture_time_ns = h.capture_time_ns,
+                                "first camera frame"
+                            );
+                        }
                         let (grey, _) = sample.planes()?;
                         core.frame(
                             h.capture_time_ns,
@@ -738,6 +760,10 @@ pub fn run_detector(config: &Config, config_path: &Path) -> Result<(), DaemonErr
                     progress = true;
                     let h = *sample.header();
                     if h.flags & FLAG_END_OF_STREAM == 0 {
+                        if !first_scan_logged {
+                            first_scan_logged = true;
+                            tracing::info!(frame_id = h.frame_id, "first lidar scan");
+                        }
                         let view = sample.scan()?;
                         core.scan(&h, &view)?;
                     }
