@@ -123,6 +123,31 @@ const GRIP_WIDTH_M: f64 = 0.12;
 const MAX_PROBE_PX: isize = 48;
 /// A board spans at least this many beams (three rows pin a plane's tilt).
 const MIN_BEAMS: usize = 3;
+/// The board's rectangle inside a region that outgrew it (a forearm in its plane): a limb
+/// crosses the rectangle's outline over at most this length per side, metres (a forearm is
+/// ~9 cm across, a hand over the rim a little more, both seen obliquely); a larger surface
+/// crosses it along whole sides and is not cut.
+const MAX_LIMB_CROSSING_M: f64 = 0.2;
+/// ... and over at most this fraction of the side as far as it is seen (a box face a little
+/// larger than the board crosses all of it).
+const MAX_LIMB_CROSSING_FRACTION: f64 = 0.6;
+/// Cutting fewer returns than this (or than `1/MIN_CUT_SHARE` of those kept) is not worth the
+/// evidence it removes from the outline: a few stray returns do not make a limb.
+const MIN_CUT_RETURNS: usize = 10;
+const MIN_CUT_SHARE: usize = 20;
+/// The rectangle is searched at this many orientations over 180° (10° apart), then refined in
+/// `RECT_FINE_STEPS` steps of 1° either side of the best.
+const RECT_COARSE_ANGLES: usize = 18;
+const RECT_FINE_STEPS: i32 = 5;
+/// The coarse search counts at most this many of the region's points (a subsample).
+const RECT_SEARCH_POINTS: usize = 1000;
+/// Grid cell of the coarse search: at least the sample spacing and the board's long side over
+/// `RECT_CELLS_ALONG`, within these bounds, metres (the exact placement follows on all points).
+const RECT_CELLS_ALONG: f64 = 24.0;
+/// The cut needs this many samples across the board's short side (a forearm then spans ≥ 4).
+const RECT_MIN_SAMPLES_ACROSS: f64 = 16.0;
+const RECT_CELL_MIN_M: f64 = 0.01;
+const RECT_CELL_MAX_M: f64 = 0.05;
 
 /// Tunables of the extractor.
 #[derive(Debug, Clone)]
@@ -336,6 +361,12 @@ pub struct Extractor {
     resid: Vec<f32>,
     /// Returns of the candidate whose neighbourhood lies off its plane (hands, forearms).
     blob: Vec<u32>,
+    /// In-plane coordinates of the candidate's returns (the rectangle fit).
+    rect_uv: Vec<[f64; 2]>,
+    /// Summed-area table of the rectangle fit's grid.
+    rect_sat: Vec<u32>,
+    /// Sorted coordinates for the rectangle fit's one-dimensional windows.
+    rect_sorted: Vec<f64>,
 }
 
 impl Extractor {
@@ -369,6 +400,9 @@ impl Extractor {
             refl: Vec::new(),
             resid: Vec::new(),
             blob: Vec::new(),
+            rect_uv: Vec::new(),
+            rect_sat: Vec::new(),
+            rect_sorted: Vec::new(),
         }
     }
 
@@ -625,6 +659,281 @@ impl Extractor {
         self.seeds = seeds;
     }
 
+    /// Cuts a candidate that outgrew the board down to the board's rectangle (see the call).
+    /// `first_px` holds the candidate's returns on `plane`; returns cut are taken out of it and
+    /// marked `cut` in `visit`.
+    // Indices: pixels from `first_px` (< h·w); grid indices are bounded by the grid's own
+    // dimensions, computed from the same coordinates.
+    #[allow(clippy::indexing_slicing)]
+    fn cut_to_board_rectangle(&mut self, scan: &ScanView, plane: &Plane, cut: u32) {
+        let n = self.first_px.len();
+        if n < self.config.min_board_returns {
+            return;
+        }
+        let [long, short] = self.sides_m;
+        let (b1, b2) = plane.tangent_basis();
+        let xyz = |p: u32| {
+            let x = scan.xyz_m[p as usize];
+            Vector3::new(x[0] as f64, x[1] as f64, x[2] as f64)
+        };
+        let mut mean = Vector3::zeros();
+        for &p in &self.first_px {
+            mean += xyz(p);
+        }
+        mean /= n as f64;
+        let mut uv = std::mem::take(&mut self.rect_uv);
+        uv.clear();
+        let (mut saa, mut sab, mut sbb) = (0.0, 0.0, 0.0);
+        for &p in &self.first_px {
+            let v = xyz(p) - mean;
+            let (a, b) = (v.dot(&b1), v.dot(&b2));
+            saa += a * a;
+            sab += a * b;
+            sbb += b * b;
+            uv.push([a, b]);
+        }
+        // Principal direction of the in-plane scatter: the angles are searched from it.
+        let theta0 = 0.5 * (2.0 * sab).atan2(saa - sbb);
+        let range = mean.norm().max(self.config.min_range_m);
+        let cos_inc = (plane.normal.dot(&mean) / range).abs().max(0.2);
+        // In-plane smear of the range noise, and the sample spacing along a row.
+        let smear = 3.0 * self.config.range_sigma_m * (1.0 - cos_inc * cos_inc).sqrt() / cos_inc;
+        // Sample spacing on the plane (the coarser of row and column, at the region's first row):
+        // the grid is no finer, so a crossing limb marks every cell it spans.
+        let row0 = (self.first_px[0] as usize / scan.width).min(self.row_gap_rad.len() - 1);
+        let spacing = range
+            * (std::f64::consts::TAU / scan.width as f64).max(self.row_gap_rad[row0])
+            / cos_inc;
+        let cell = spacing
+            .max(long / RECT_CELLS_ALONG)
+            .clamp(RECT_CELL_MIN_M, RECT_CELL_MAX_M);
+        // The cut compares a limb's width with the side it crosses: where the short side has
+        // fewer than RECT_MIN_SAMPLES_ACROSS samples a forearm is a sample or two wide and a
+        // limb cannot be told from the edge of a larger plate, and nothing is cut.
+        if short / spacing < RECT_MIN_SAMPLES_ACROSS {
+            self.rect_uv = uv;
+            return;
+        }
+        let slack = smear + RECT_CELL_MIN_M;
+        let (len_u, len_v) = (long + slack, short + slack);
+        let extent_at = |uv: &[[f64; 2]], th: f64| {
+            let (c, s) = (th.cos(), th.sin());
+            let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
+            for q in uv {
+                let (u, v) = (q[0] * c + q[1] * s, -q[0] * s + q[1] * c);
+                lo = [lo[0].min(u), lo[1].min(v)];
+                hi = [hi[0].max(u), hi[1].max(v)];
+            }
+            [hi[0] - lo[0], hi[1] - lo[1]]
+        };
+        // Fits as it is (along its principal axes, the usual case): nothing to cut.
+        let ext = extent_at(&uv, theta0);
+        let fits = |e: [f64; 2]| {
+            (e[0] <= len_u + 2.0 * cell && e[1] <= len_v + 2.0 * cell)
+                || (e[1] <= len_u + 2.0 * cell && e[0] <= len_v + 2.0 * cell)
+        };
+        if fits(ext) {
+            self.rect_uv = uv;
+            return;
+        }
+        // Coarse: the most (subsampled) returns in an L × S window, over orientations and
+        // positions, from a summed-area table of counts per cell.
+        let stride = n.div_ceil(RECT_SEARCH_POINTS).max(1);
+        let mut sat = std::mem::take(&mut self.rect_sat);
+        let mut best = (0u32, theta0);
+        let search = |th: f64, sat: &mut Vec<u32>| {
+            let (c, s) = (th.cos(), th.sin());
+            let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
+            for q in uv.iter().step_by(stride) {
+                let (u, v) = (q[0] * c + q[1] * s, -q[0] * s + q[1] * c);
+                lo = [lo[0].min(u), lo[1].min(v)];
+                hi = [hi[0].max(u), hi[1].max(v)];
+            }
+            let nu = ((hi[0] - lo[0]) / cell) as usize + 1;
+            let nv = ((hi[1] - lo[1]) / cell) as usize + 1;
+            sat.clear();
+            sat.resize((nu + 1) * (nv + 1), 0);
+            for q in uv.iter().step_by(stride) {
+                let (u, v) = (q[0] * c + q[1] * s, -q[0] * s + q[1] * c);
+                let iu = (((u - lo[0]) / cell) as usize).min(nu - 1);
+                let iv = (((v - lo[1]) / cell) as usize).min(nv - 1);
+                sat[(iv + 1) * (nu + 1) + iu + 1] += 1;
+            }
+            for iv in 1..=nv {
+                for iu in 1..=nu {
+                    let k = iv * (nu + 1) + iu;
+                    sat[k] = sat[k] + sat[k - 1] + sat[k - nu - 1] - sat[k - nu - 2];
+                }
+            }
+            let wu = ((len_u / cell).round() as usize).clamp(1, nu);
+            let wv = ((len_v / cell).round() as usize).clamp(1, nv);
+            let mut top = 0u32;
+            for iv in wv..=nv {
+                for iu in wu..=nu {
+                    let at = |r: usize, c: usize| sat[r * (nu + 1) + c];
+                    let cnt = at(iv, iu) + at(iv - wv, iu - wu) - at(iv - wv, iu) - at(iv, iu - wu);
+                    top = top.max(cnt);
+                }
+            }
+            top
+        };
+        for k in 0..RECT_COARSE_ANGLES {
+            let th = theta0 + std::f64::consts::PI * k as f64 / RECT_COARSE_ANGLES as f64;
+            let c = search(th, &mut sat);
+            if c > best.0 {
+                best = (c, th);
+            }
+        }
+        let coarse = best.1;
+        for k in -RECT_FINE_STEPS..=RECT_FINE_STEPS {
+            let th = coarse + (k as f64).to_radians();
+            let c = search(th, &mut sat);
+            if c > best.0 {
+                best = (c, th);
+            }
+        }
+        self.rect_sat = sat;
+        // Exact placement at the best orientation: alternate one-dimensional windows (the most
+        // returns within L along u among those within the v window, and back).
+        let th = best.1;
+        let (c, s) = (th.cos(), th.sin());
+        let to_uv = |q: &[f64; 2]| (q[0] * c + q[1] * s, -q[0] * s + q[1] * c);
+        let mut sorted = std::mem::take(&mut self.rect_sorted);
+        let best_window = |vals: &mut Vec<f64>, len: f64| -> Option<f64> {
+            vals.sort_by(f64::total_cmp);
+            let (mut j, mut top, mut at) = (0usize, 0usize, None);
+            for i in 0..vals.len() {
+                while vals[i] - vals[j] > len {
+                    j += 1;
+                }
+                if i + 1 - j > top {
+                    top = i + 1 - j;
+                    // Centre the window on what it holds (a partly seen board sits anywhere).
+                    at = Some(0.5 * (vals[i] + vals[j]) - 0.5 * len);
+                }
+            }
+            at
+        };
+        let (mut u0, mut v0) = (f64::MIN, f64::MIN);
+        let (mut vlo, mut vhi) = (f64::MIN, f64::MAX);
+        for _ in 0..2 {
+            sorted.clear();
+            sorted.extend(
+                uv.iter()
+                    .map(to_uv)
+                    .filter(|(_, v)| *v >= vlo && *v <= vhi)
+                    .map(|(u, _)| u),
+            );
+            let Some(a) = best_window(&mut sorted, len_u) else {
+                break;
+            };
+            u0 = a;
+            sorted.clear();
+            sorted.extend(
+                uv.iter()
+                    .map(to_uv)
+                    .filter(|(u, _)| *u >= u0 && *u <= u0 + len_u)
+                    .map(|(_, v)| v),
+            );
+            let Some(b) = best_window(&mut sorted, len_v) else {
+                break;
+            };
+            v0 = b;
+            (vlo, vhi) = (v0, v0 + len_v);
+        }
+        self.rect_sorted = sorted;
+        if u0 == f64::MIN || v0 == f64::MIN {
+            self.rect_uv = uv;
+            return;
+        }
+        let (u1, v1) = (u0 + len_u, v0 + len_v);
+        // What lies outside, and where it crosses the outline: per side, the length of outline
+        // with outside returns within a band beyond it.
+        let band = 2.0 * cell + slack;
+        let bins_u = (len_u / cell).ceil() as usize + 1;
+        let bins_v = (len_v / cell).ceil() as usize + 1;
+        // Sides: u < u0, u > u1 (bins along v), v < v0, v > v1 (bins along u).
+        let mut touched = [
+            vec![false; bins_v],
+            vec![false; bins_v],
+            vec![false; bins_u],
+            vec![false; bins_u],
+        ];
+        // And where each side shows the board (inside returns within the band of it): a limb
+        // crosses part of a side, a larger surface all of what is seen of it.
+        let mut shown = touched.clone();
+        let (mut inside, mut outside) = (0usize, 0usize);
+        for q in &uv {
+            let (u, v) = to_uv(q);
+            let du = (u0 - u).max(u - u1).max(0.0);
+            let dv = (v0 - v).max(v - v1).max(0.0);
+            if du == 0.0 && dv == 0.0 {
+                inside += 1;
+                let bu = (((u - u0) / cell).max(0.0) as usize).min(bins_u - 1);
+                let bv = (((v - v0) / cell).max(0.0) as usize).min(bins_v - 1);
+                if u - u0 <= band {
+                    shown[0][bv] = true;
+                }
+                if u1 - u <= band {
+                    shown[1][bv] = true;
+                }
+                if v - v0 <= band {
+                    shown[2][bu] = true;
+                }
+                if v1 - v <= band {
+                    shown[3][bu] = true;
+                }
+                continue;
+            }
+            outside += 1;
+            if du > band || dv > band {
+                continue;
+            }
+            let (side, along, bins) = if du >= dv {
+                (usize::from(u > u1), v - v0, bins_v)
+            } else {
+                (2 + usize::from(v > v1), u - u0, bins_u)
+            };
+            let b = ((along / cell).max(0.0) as usize).min(bins - 1);
+            touched[side][b] = true;
+        }
+        let (mut crossing, mut crossing_fraction) = (0.0f64, 0.0f64);
+        for (t, sh) in touched.iter().zip(&shown) {
+            let hit = t.iter().filter(|&&x| x).count();
+            let seen = t.iter().zip(sh).filter(|(a, b)| **a || **b).count();
+            crossing = crossing.max(hit as f64 * cell);
+            crossing_fraction = crossing_fraction.max(hit as f64 / seen.max(1) as f64);
+        }
+        tracing::debug!(
+            inside,
+            outside,
+            crossing,
+            crossing_fraction,
+            ?ext,
+            "board rectangle in an oversized region"
+        );
+        if outside < MIN_CUT_RETURNS.max(inside / MIN_CUT_SHARE)
+            || outside > inside
+            || crossing > MAX_LIMB_CROSSING_M
+            || crossing_fraction > MAX_LIMB_CROSSING_FRACTION
+        {
+            self.rect_uv = uv;
+            return;
+        }
+        let mut k = 0;
+        let visit = &mut self.visit;
+        self.first_px.retain(|&p| {
+            let (u, v) = to_uv(&uv[k]);
+            k += 1;
+            let keep = u >= u0 && u <= u1 && v >= v0 && v <= v1;
+            if !keep {
+                visit[p as usize] = cut;
+            }
+            keep
+        });
+        self.rect_uv = uv;
+    }
+
     /// Most beams (rows) within an elevation span of `span_rad`, from the measured row gaps.
     fn rows_within(&self, span_rad: f64) -> usize {
         let mut best = 1;
@@ -707,7 +1016,8 @@ impl Extractor {
         region: &Region,
         prior: Option<&BoardPrior>,
     ) -> Result<BoardDetection, Reject> {
-        let cfg = &self.config;
+        // A copy (a few numbers): the evaluation also changes the extractor's scratch buffers.
+        let cfg = &self.config.clone();
         let (w, h) = (scan.width, scan.height);
         let [long, short] = self.sides_m;
         let (axes0, ev) = region.moments.principal_axes().ok_or(Reject::Degenerate)?;
@@ -803,16 +1113,18 @@ impl Extractor {
         // label: board returns that another region took (a patch straddling the board's edge
         // and a forearm) come back, and nothing off the plane is followed.
         let n_px = w * h;
-        if self.visit.len() != n_px || self.visit_stamp > u32::MAX - 4 {
+        if self.visit.len() != n_px || self.visit_stamp > u32::MAX - 6 {
             self.visit.clear();
             self.visit.resize(n_px, 0);
             self.excl.clear();
             self.excl.resize(n_px, 0);
             self.visit_stamp = 0;
         }
-        self.visit_stamp += 2;
+        self.visit_stamp += 3;
         let member = self.visit_stamp;
         let tested = member + 1;
+        // Returns in the board's plane beyond the board's rectangle (a forearm lying in it).
+        let cut = member + 2;
         self.first_px.clear();
         for (k, &p) in self.order[region.start..region.end].iter().enumerate() {
             if self.keep.get(k).copied().unwrap_or(false) {
@@ -857,6 +1169,12 @@ impl Extractor {
                 self.first_px.push(q as u32);
             }
         }
+
+        // A forearm or the hand lying in the board's plane joins it: the region outgrows the
+        // board. Fit the board's rectangle inside it (the board's size is known) and cut what
+        // lies beyond, if that is an appendage (it crosses the rectangle's outline over no more
+        // than a limb's width per side); a larger surface crosses it all along and stays whole.
+        self.cut_to_board_rectangle(scan, &first.plane, cut);
 
         // Hands hold the board from the front: their rims come within the residual gate but are
         // not the board and pull its normal. Leave out every return within
@@ -1168,6 +1486,10 @@ impl Extractor {
                     (r >= 0 && (r as usize) < h).then(|| r as usize * w + c as usize)
                 };
                 let Some(q) = at(1) else { continue };
+                // Across the cut to a limb in the plane: neither a step nor the board going on.
+                if self.visit[q] == cut {
+                    continue;
+                }
                 if self.visit[q] == member {
                     // A forearm or hand the blob test took out: another surface, the board's
                     // rim, however close in range.

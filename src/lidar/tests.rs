@@ -341,19 +341,34 @@ fn finds_the_held_board_with_128_beams() {
 /// holds it only near the sensor's height: the sensor is put at the height of the board's centre
 /// (drawn in 0.9–1.5 m) so that most scans are eligible.
 #[test]
-#[ignore = "target not yet met: 53 of 55 eligible found (96 %; >= 30 returns 89 of 100); the two \
-            misses: a board tilted ~60° whose far edge meets the torso and forearm in its plane \
-            (seed 76: their blob borders make it NotInFront) and one whose arm in its plane \
-            takes it to 45 rows and fill 0.45 (seed 41)"]
 fn finds_the_held_board_with_64_beams() {
     let scene = SceneSpec {
         sensor_height_m: (1.2, 1.2),
         ..near((0.6, 1.0), HOLD)
     };
     let t = run(&os1_64(), &scene, 0.01, 0..100, 2);
-    report("OS1-64 at 0.5-1 m", &t);
+    report("OS1-64 at 0.6-1 m", &t);
     assert_found_rate(&t);
     assert_eq!(t.false_boards, 0);
+}
+
+/// The same over more seeds (`SEEDS`, default 400; run with `--ignored --nocapture`): the found
+/// rate at ≥ 98 % and false boards at ≤ 0.5 % of the scans.
+#[test]
+#[ignore]
+fn finds_the_held_board_with_64_beams_long() {
+    let scene = SceneSpec {
+        sensor_height_m: (1.2, 1.2),
+        ..near((0.6, 1.0), HOLD)
+    };
+    let seeds = std::env::var("SEEDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(400);
+    let t = run(&os1_64(), &scene, 0.01, 0..seeds, 2);
+    report("OS1-64 at 0.6-1 m", &t);
+    assert_found_rate(&t);
+    assert!(t.false_boards as f64 <= 0.005 * t.scans as f64, "{t:?}");
 }
 
 /// Over the default scenes (board at 1–4 m) no scan puts ≥ 30 of the 32 beams on the board
