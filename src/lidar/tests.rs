@@ -501,6 +501,96 @@ fn tracker_follows_a_held_board() {
     assert!(from_prior >= found - 4, "{from_prior} of {found}");
 }
 
+/// A box face of the board's size, standing free in front of the sensor, is a board to one scan
+/// (the per-scan extractor takes it); across scans it is what never moves, and after
+/// `STATIC_AFTER_S` the tracker no longer takes it. A held board that moves between holds (every
+/// 3 s) is found by the tracker whenever the per-scan extractor finds it. Scans 1 s apart.
+#[test]
+fn tracker_drops_a_plate_that_never_moves() {
+    use super::sim::raycast::BoxShape;
+    use super::tracker::STATIC_AFTER_S;
+    let board = sim::a3_board();
+    let b = os1_64();
+    let second = 1_000_000_000u64;
+    let (mut early, mut late, mut per_scan) = (0, 0, 0);
+    let (mut held_found, mut held_tracked) = (0, 0);
+    for seed in 0..3u64 {
+        let mut rng = SplitMix64(seed + 501);
+        let mut sc = Scene::random(
+            &SceneSpec {
+                boxes: 0,
+                ..spec(false, false, HOLD)
+            },
+            &board,
+            &mut rng,
+        );
+        // Its face towards the sensor 0.42 x 0.297 m, at 1.2-1.6 m, 0.3 m deep.
+        let x = 1.2 + 0.4 * rng.uniform();
+        sc.boxes.push(BoxShape {
+            world_from_box: nalgebra::Isometry3::new(
+                Vector3::new(x + 0.15, 0.1 * rng.normal(), 0.0),
+                Vector3::new(0.0, 0.0, 0.1 * rng.normal()),
+            ),
+            half_m: Vector3::new(0.15, 0.21, 0.1485),
+        });
+        let mut tracker = Tracker::new(Extractor::new(&board, ExtractConfig::default()));
+        let mut ex = Extractor::new(&board, ExtractConfig::default());
+        for k in 0..12u64 {
+            let sensor = SensorSpec {
+                start_ns: SensorSpec::default().start_ns + k * second,
+                ..sensor(b.width, 0.01)
+            };
+            let s = sim::render(&sc, &board, &b, &sensor, &mut rng);
+            per_scan += ex.extract(&s.scan.view(), None).unwrap().is_some() as usize;
+            let t = tracker.update(&s.scan.view()).unwrap();
+            if (k as f64) < STATIC_AFTER_S {
+                early += t.is_some() as usize;
+            } else {
+                late += t.is_some() as usize;
+            }
+        }
+        // A held board, moved to a new pose every 3 s.
+        let mut rng = SplitMix64(seed + 601);
+        let sc0 = Scene::random(&near((1.0, 1.6), HOLD), &board, &mut rng);
+        let mut tracker = Tracker::new(Extractor::new(&board, ExtractConfig::default()));
+        for k in 0..12u64 {
+            let mut sc = sc0.clone();
+            let shift = Vector3::new(0.0, 0.06 * (k / 3) as f64, 0.03 * (k / 3) as f64);
+            sc.board_in_sensor = sc0
+                .board_in_sensor
+                .map(|p| nalgebra::Translation3::from(shift) * p);
+            let sensor = SensorSpec {
+                start_ns: SensorSpec::default().start_ns + k * second,
+                ..sensor(b.width, 0.01)
+            };
+            let s = sim::render(&sc, &board, &b, &sensor, &mut rng);
+            if let Some(d) = ex.extract(&s.scan.view(), None).unwrap()
+                && overlap(&d, &s).0 >= 0.8
+            {
+                held_found += 1;
+                held_tracked += tracker
+                    .update(&s.scan.view())
+                    .unwrap()
+                    .is_some_and(|t| overlap(&t.detection, &s).0 >= 0.8)
+                    as usize;
+            } else {
+                tracker.update(&s.scan.view()).unwrap();
+            }
+        }
+    }
+    eprintln!(
+        "box face: per-scan extractor took it in {per_scan} of 36 scans; tracker in {early} \
+         before {STATIC_AFTER_S} s, {late} after; held board: tracked {held_tracked} of \
+         {held_found} found per scan"
+    );
+    // The per-scan extractor cannot tell this plate from a board (else the test shows nothing).
+    assert!(per_scan >= 30, "{per_scan}");
+    assert!(early >= 20, "{early}");
+    assert_eq!(late, 0);
+    assert!(held_found >= 30, "{held_found}");
+    assert_eq!(held_tracked, held_found);
+}
+
 /// The simulator's beam model reproduces the vendor SDK's xyz for real captures: every sampled
 /// pixel of the reference files is `range · dir + offset` of the LUT at (row, measurement column).
 #[test]
@@ -761,10 +851,15 @@ fn candidate_quality_figures() {
 #[test]
 #[ignore]
 fn sweep_no_board() {
+    // SEEDS: scenes per case (default 250: 1000 board-free scans per sensor).
+    let n = std::env::var("SEEDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(250);
     for (name, b) in [("64", os1_64()), ("32", os1_32())] {
-        let t = run(&b, &spec(false, true, HOLD), 0.01, 0..200, 2000);
+        let t = run(&b, &spec(false, true, HOLD), 0.01, 0..n, 2000);
         report(&format!("OS1-{name} person alone"), &t);
-        let t = run(&b, &spec(false, false, HOLD), 0.01, 0..200, 3000);
+        let t = run(&b, &spec(false, false, HOLD), 0.01, 0..n, 3000);
         report(&format!("OS1-{name} scene alone"), &t);
     }
 }
