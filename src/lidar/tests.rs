@@ -1113,3 +1113,40 @@ fn sweep_other_sensors_and_boards() {
         report(name, &t);
     }
 }
+
+/// The `bench extract` scenes (uniform 128 × 1024, default scenes, seed 1): which scans miss
+/// the board and why (tuning aid: `--ignored --nocapture`).
+#[test]
+#[ignore]
+fn bench_scenes_misses() {
+    if std::env::var_os("EXTRACT_DEBUG").is_some() {
+        let _ = tracing_subscriber::fmt()
+            .with_max_level(tracing::Level::DEBUG)
+            .with_test_writer()
+            .try_init();
+    }
+    let board = sim::a3_board();
+    let beams = BeamModel::uniform(128, 1024, 45.0);
+    let mut rng = SplitMix64(1);
+    let mut ex = Extractor::new(&board, ExtractConfig::default());
+    for k in 0..30 {
+        let scene = Scene::random(&SceneSpec::default(), &board, &mut rng);
+        let s = sim::render(&scene, &board, &beams, &SensorSpec::default(), &mut rng);
+        let d = ex.extract(&s.scan.view(), None).unwrap();
+        if d.is_none() {
+            eprintln!(
+                "scan {k}: missed, {} returns on {} beams",
+                s.board_returns, s.board_beams
+            );
+            for (px, r) in ex.explain(&s.scan.view()).unwrap() {
+                let on = px
+                    .iter()
+                    .filter(|&&p| s.surface[p as usize] == Surface::Board)
+                    .count();
+                if on * 5 > px.len() {
+                    eprintln!("  region {} px, {on} on the board: {r:?}", px.len());
+                }
+            }
+        }
+    }
+}
