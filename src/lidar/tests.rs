@@ -341,19 +341,34 @@ fn finds_the_held_board_with_128_beams() {
 /// holds it only near the sensor's height: the sensor is put at the height of the board's centre
 /// (drawn in 0.9–1.5 m) so that most scans are eligible.
 #[test]
-#[ignore = "target not yet met: 53 of 55 eligible found (96 %; >= 30 returns 89 of 100); the two \
-            misses: a board tilted ~60° whose far edge meets the torso and forearm in its plane \
-            (seed 76: their blob borders make it NotInFront) and one whose arm in its plane \
-            takes it to 45 rows and fill 0.45 (seed 41)"]
 fn finds_the_held_board_with_64_beams() {
     let scene = SceneSpec {
         sensor_height_m: (1.2, 1.2),
         ..near((0.6, 1.0), HOLD)
     };
     let t = run(&os1_64(), &scene, 0.01, 0..100, 2);
-    report("OS1-64 at 0.5-1 m", &t);
+    report("OS1-64 at 0.6-1 m", &t);
     assert_found_rate(&t);
     assert_eq!(t.false_boards, 0);
+}
+
+/// The same over more seeds (`SEEDS`, default 400; run with `--ignored --nocapture`): the found
+/// rate at ≥ 98 % and false boards at ≤ 0.5 % of the scans.
+#[test]
+#[ignore]
+fn finds_the_held_board_with_64_beams_long() {
+    let scene = SceneSpec {
+        sensor_height_m: (1.2, 1.2),
+        ..near((0.6, 1.0), HOLD)
+    };
+    let seeds = std::env::var("SEEDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(400);
+    let t = run(&os1_64(), &scene, 0.01, 0..seeds, 2);
+    report("OS1-64 at 0.6-1 m", &t);
+    assert_found_rate(&t);
+    assert!(t.false_boards as f64 <= 0.005 * t.scans as f64, "{t:?}");
 }
 
 /// Over the default scenes (board at 1–4 m) no scan puts ≥ 30 of the 32 beams on the board
@@ -484,6 +499,96 @@ fn tracker_follows_a_held_board() {
     }
     assert!(found >= 11, "{found}");
     assert!(from_prior >= found - 4, "{from_prior} of {found}");
+}
+
+/// A box face of the board's size, standing free in front of the sensor, is a board to one scan
+/// (the per-scan extractor takes it); across scans it is what never moves, and after
+/// `STATIC_AFTER_S` the tracker no longer takes it. A held board that moves between holds (every
+/// 3 s) is found by the tracker whenever the per-scan extractor finds it. Scans 1 s apart.
+#[test]
+fn tracker_drops_a_plate_that_never_moves() {
+    use super::sim::raycast::BoxShape;
+    use super::tracker::STATIC_AFTER_S;
+    let board = sim::a3_board();
+    let b = os1_64();
+    let second = 1_000_000_000u64;
+    let (mut early, mut late, mut per_scan) = (0, 0, 0);
+    let (mut held_found, mut held_tracked) = (0, 0);
+    for seed in 0..3u64 {
+        let mut rng = SplitMix64(seed + 501);
+        let mut sc = Scene::random(
+            &SceneSpec {
+                boxes: 0,
+                ..spec(false, false, HOLD)
+            },
+            &board,
+            &mut rng,
+        );
+        // Its face towards the sensor 0.42 x 0.297 m, at 1.2-1.6 m, 0.3 m deep.
+        let x = 1.2 + 0.4 * rng.uniform();
+        sc.boxes.push(BoxShape {
+            world_from_box: nalgebra::Isometry3::new(
+                Vector3::new(x + 0.15, 0.1 * rng.normal(), 0.0),
+                Vector3::new(0.0, 0.0, 0.1 * rng.normal()),
+            ),
+            half_m: Vector3::new(0.15, 0.21, 0.1485),
+        });
+        let mut tracker = Tracker::new(Extractor::new(&board, ExtractConfig::default()));
+        let mut ex = Extractor::new(&board, ExtractConfig::default());
+        for k in 0..12u64 {
+            let sensor = SensorSpec {
+                start_ns: SensorSpec::default().start_ns + k * second,
+                ..sensor(b.width, 0.01)
+            };
+            let s = sim::render(&sc, &board, &b, &sensor, &mut rng);
+            per_scan += ex.extract(&s.scan.view(), None).unwrap().is_some() as usize;
+            let t = tracker.update(&s.scan.view()).unwrap();
+            if (k as f64) < STATIC_AFTER_S {
+                early += t.is_some() as usize;
+            } else {
+                late += t.is_some() as usize;
+            }
+        }
+        // A held board, moved to a new pose every 3 s.
+        let mut rng = SplitMix64(seed + 601);
+        let sc0 = Scene::random(&near((1.0, 1.6), HOLD), &board, &mut rng);
+        let mut tracker = Tracker::new(Extractor::new(&board, ExtractConfig::default()));
+        for k in 0..12u64 {
+            let mut sc = sc0.clone();
+            let shift = Vector3::new(0.0, 0.06 * (k / 3) as f64, 0.03 * (k / 3) as f64);
+            sc.board_in_sensor = sc0
+                .board_in_sensor
+                .map(|p| nalgebra::Translation3::from(shift) * p);
+            let sensor = SensorSpec {
+                start_ns: SensorSpec::default().start_ns + k * second,
+                ..sensor(b.width, 0.01)
+            };
+            let s = sim::render(&sc, &board, &b, &sensor, &mut rng);
+            if let Some(d) = ex.extract(&s.scan.view(), None).unwrap()
+                && overlap(&d, &s).0 >= 0.8
+            {
+                held_found += 1;
+                held_tracked += tracker
+                    .update(&s.scan.view())
+                    .unwrap()
+                    .is_some_and(|t| overlap(&t.detection, &s).0 >= 0.8)
+                    as usize;
+            } else {
+                tracker.update(&s.scan.view()).unwrap();
+            }
+        }
+    }
+    eprintln!(
+        "box face: per-scan extractor took it in {per_scan} of 36 scans; tracker in {early} \
+         before {STATIC_AFTER_S} s, {late} after; held board: tracked {held_tracked} of \
+         {held_found} found per scan"
+    );
+    // The per-scan extractor cannot tell this plate from a board (else the test shows nothing).
+    assert!(per_scan >= 30, "{per_scan}");
+    assert!(early >= 20, "{early}");
+    assert_eq!(late, 0);
+    assert!(held_found >= 30, "{held_found}");
+    assert_eq!(held_tracked, held_found);
 }
 
 /// The simulator's beam model reproduces the vendor SDK's xyz for real captures: every sampled
@@ -746,10 +851,15 @@ fn candidate_quality_figures() {
 #[test]
 #[ignore]
 fn sweep_no_board() {
+    // SEEDS: scenes per case (default 250: 1000 board-free scans per sensor).
+    let n = std::env::var("SEEDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(250);
     for (name, b) in [("64", os1_64()), ("32", os1_32())] {
-        let t = run(&b, &spec(false, true, HOLD), 0.01, 0..200, 2000);
+        let t = run(&b, &spec(false, true, HOLD), 0.01, 0..n, 2000);
         report(&format!("OS1-{name} person alone"), &t);
-        let t = run(&b, &spec(false, false, HOLD), 0.01, 0..200, 3000);
+        let t = run(&b, &spec(false, false, HOLD), 0.01, 0..n, 3000);
         report(&format!("OS1-{name} scene alone"), &t);
     }
 }
@@ -1001,5 +1111,42 @@ fn sweep_other_sensors_and_boards() {
     for (name, case) in cases.iter().filter(|(n, _)| n.contains(only.as_str())) {
         let t = run_case(case);
         report(name, &t);
+    }
+}
+
+/// The `bench extract` scenes (uniform 128 × 1024, default scenes, seed 1): which scans miss
+/// the board and why (tuning aid: `--ignored --nocapture`).
+#[test]
+#[ignore]
+fn bench_scenes_misses() {
+    if std::env::var_os("EXTRACT_DEBUG").is_some() {
+        let _ = tracing_subscriber::fmt()
+            .with_max_level(tracing::Level::DEBUG)
+            .with_test_writer()
+            .try_init();
+    }
+    let board = sim::a3_board();
+    let beams = BeamModel::uniform(128, 1024, 45.0);
+    let mut rng = SplitMix64(1);
+    let mut ex = Extractor::new(&board, ExtractConfig::default());
+    for k in 0..30 {
+        let scene = Scene::random(&SceneSpec::default(), &board, &mut rng);
+        let s = sim::render(&scene, &board, &beams, &SensorSpec::default(), &mut rng);
+        let d = ex.extract(&s.scan.view(), None).unwrap();
+        if d.is_none() {
+            eprintln!(
+                "scan {k}: missed, {} returns on {} beams",
+                s.board_returns, s.board_beams
+            );
+            for (px, r) in ex.explain(&s.scan.view()).unwrap() {
+                let on = px
+                    .iter()
+                    .filter(|&&p| s.surface[p as usize] == Surface::Board)
+                    .count();
+                if on * 5 > px.len() {
+                    eprintln!("  region {} px, {on} on the board: {r:?}", px.len());
+                }
+            }
+        }
     }
 }
