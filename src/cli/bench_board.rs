@@ -29,6 +29,14 @@ pub struct Args {
     /// Only the images whose name contains this text.
     #[arg(long)]
     pub only: Option<String>,
+    /// Instead: detect the board (`--board`, default the shipped A3) in every frame of this frame
+    /// directory (a recording's `camera/`), in order, and print the thread CPU per frame split by
+    /// outcome (found on the working level / found by the full-resolution retry / not found).
+    #[arg(long)]
+    pub frames: Option<PathBuf>,
+    /// The board of `--frames` (a board.toml).
+    #[arg(long)]
+    pub board: Option<PathBuf>,
 }
 
 /// The checkerboard folder of the shared data.
@@ -109,6 +117,9 @@ json.dump(out, sys.stdout)
 
 /// Runs the benchmark.
 pub fn run(args: &Args) -> anyhow::Result<()> {
+    if let Some(dir) = &args.frames {
+        return run_frames(dir, args.board.as_deref());
+    }
     let data = args.data.clone().unwrap_or_else(shared_checkerboards);
     let mut cases = shared_cases(&data)?;
     cases.extend(render_cases()?);
@@ -297,6 +308,7 @@ fn median_stages(runs: &[StageTimes]) -> StageTimes {
         label_s: med(|s| s.label_s),
         candidates: runs.first().map_or(0, |s| s.candidates),
         grids_tried: runs.first().map_or(0, |s| s.grids_tried),
+        levels: runs.first().map_or(0, |s| s.levels),
     }
 }
 
@@ -594,4 +606,97 @@ fn run_opencv(
         }
     }
     Ok(out)
+}
+
+/// `--frames`: the detector over a frame directory, thread CPU per frame by outcome.
+fn run_frames(dir: &Path, board: Option<&Path>) -> anyhow::Result<()> {
+    let board = match board {
+        Some(p) => Board::from_toml_str(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+            &p.display().to_string(),
+        )
+        .with_context(|| format!("reading {}", p.display()))?,
+        None => Board::from_toml_str(
+            include_str!("../../config/boards/a3_9x6_40mm.toml"),
+            "config/boards/a3_9x6_40mm.toml",
+        )
+        .context("reading the default board")?,
+    };
+    let mut source = ::camera::replay::ReplaySource::open(dir, Default::default())
+        .map_err(|e| anyhow::anyhow!("{e}"))
+        .with_context(|| format!("opening {}", dir.display()))?;
+    let cfg = DetectorConfig::default();
+    // Outcome → (frames, CPU s, stage times summed).
+    let mut rows: std::collections::BTreeMap<&'static str, (usize, f64, StageTimes)> =
+        std::collections::BTreeMap::new();
+    let mut frames = 0usize;
+    while let Some(f) = source
+        .next_frame_ref()
+        .map_err(|e| anyhow::anyhow!("{e}"))?
+    {
+        let view = detect::GreyView::new(
+            f.width as usize,
+            f.height as usize,
+            f.width as usize,
+            f.grey,
+        )?;
+        let cpu0 = crate::daemon::bench::thread_cpu_ns();
+        let (d, st) = detect::detect_timed(&view, &board, &cfg)?;
+        let cpu = match (cpu0, crate::daemon::bench::thread_cpu_ns()) {
+            (Some(a), Some(b)) => b.saturating_sub(a) as f64 * 1e-9,
+            _ => {
+                st.level_s + st.response_s + st.candidates_s + st.grid_s + st.refine_s + st.label_s
+            }
+        };
+        let outcome = match (d.is_some(), st.levels) {
+            (true, 1) => "found on the working level",
+            (true, _) => "found by the full-resolution retry",
+            (false, 1) => "not found, no retry",
+            (false, _) => "not found after the retry",
+        };
+        let e = rows.entry(outcome).or_default();
+        e.0 += 1;
+        e.1 += cpu;
+        let s = &mut e.2;
+        s.level_s += st.level_s;
+        s.response_s += st.response_s;
+        s.candidates_s += st.candidates_s;
+        s.grid_s += st.grid_s;
+        s.refine_s += st.refine_s;
+        s.label_s += st.label_s;
+        frames += 1;
+    }
+    let total: f64 = rows.values().map(|r| r.1).sum();
+    let mut stdout = std::io::stdout().lock();
+    writeln!(
+        stdout,
+        "{} frames of {}: detector thread CPU {:.3} s, {:.2} ms a frame",
+        frames,
+        dir.display(),
+        total,
+        total * 1e3 / frames.max(1) as f64
+    )?;
+    writeln!(
+        stdout,
+        "{:<36} {:>6} {:>8} {:>7} | wall ms a frame: {:>6} {:>6} {:>6} {:>6} {:>6} {:>6}",
+        "outcome", "frames", "cpu ms", "share", "level", "resp", "cand", "grid", "refine", "label"
+    )?;
+    for (name, (n, cpu, s)) in &rows {
+        let per = |v: f64| v * 1e3 / (*n).max(1) as f64;
+        writeln!(
+            stdout,
+            "{:<36} {:>6} {:>8.2} {:>6.1}% | {:>21.2} {:>6.2} {:>6.2} {:>6.2} {:>6.2} {:>6.2}",
+            name,
+            n,
+            per(*cpu),
+            100.0 * cpu / total.max(1e-12),
+            per(s.level_s),
+            per(s.response_s),
+            per(s.candidates_s),
+            per(s.grid_s),
+            per(s.refine_s),
+            per(s.label_s)
+        )?;
+    }
+    Ok(())
 }

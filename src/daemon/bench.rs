@@ -368,7 +368,7 @@ pub struct DecodeCost {
 }
 
 /// Thread CPU time, ns (`/proc/thread-self/schedstat`); `None` where unavailable.
-fn thread_cpu_ns() -> Option<u64> {
+pub fn thread_cpu_ns() -> Option<u64> {
     let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
     s.split_whitespace().next()?.parse().ok()
 }

@@ -4,7 +4,6 @@
 
 use super::{DaemonError, PEER_WAIT_TIMEOUT, Pace, wait_for};
 use crate::ipc::{CameraFrameHeader, FLAG_END_OF_STREAM, Ipc, IpcConfig, IpcError, Role};
-use ::camera::source::{FrameSource, NextFrame};
 use std::path::Path;
 use std::time::Duration;
 
@@ -42,9 +41,10 @@ pub fn run_replay(
     }
     let mut summary = DriverSummary::default();
     while ipc.keep_running() {
-        let frame = match source.next_frame(Duration::ZERO) {
-            Ok(NextFrame::Frame(f)) => f,
-            Ok(_) => break,
+        // Borrowed from the source's reused buffers: one copy, into the loaned sample.
+        let frame = match source.next_frame_ref() {
+            Ok(Some(f)) => f,
+            Ok(None) => break,
             Err(e) => {
                 tracing::warn!(error = %e, "skipping camera frame");
                 summary.skipped += 1;
@@ -52,7 +52,16 @@ pub fn run_replay(
             }
         };
         pace.wait_until_due(frame.t_ns, &ipc);
-        publish_frame(&mut publisher, &frame)?;
+        publish_grey(
+            &mut publisher,
+            FrameMeta {
+                t_ns: frame.t_ns,
+                sequence: frame.sequence,
+                width: frame.width,
+                height: frame.height,
+            },
+            frame.grey,
+        )?;
         summary.published += 1;
     }
     if !ipc.keep_running() {
@@ -103,30 +112,61 @@ pub fn publish_frame(
     publisher: &mut crate::ipc::CameraPublisher,
     frame: &::camera::Frame,
 ) -> Result<(), DaemonError> {
+    publish_grey(
+        publisher,
+        FrameMeta {
+            t_ns: frame.t_ns,
+            sequence: frame.sequence,
+            width: frame.width,
+            height: frame.height,
+        },
+        &frame.grey,
+    )
+}
+
+/// What the header of a published frame says about it.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameMeta {
+    /// Capture time, ns.
+    pub t_ns: u64,
+    /// Sequence number.
+    pub sequence: u64,
+    /// Width, pixels.
+    pub width: u32,
+    /// Height, pixels.
+    pub height: u32,
+}
+
+/// Publishes a grey plane (`width` bytes a row, tightly packed).
+pub fn publish_grey(
+    publisher: &mut crate::ipc::CameraPublisher,
+    meta: FrameMeta,
+    grey_in: &[u8],
+) -> Result<(), DaemonError> {
     let header = CameraFrameHeader {
-        capture_time_ns: frame.t_ns,
-        sequence: frame.sequence,
-        width: frame.width,
-        height: frame.height,
-        grey_stride: frame.width,
+        capture_time_ns: meta.t_ns,
+        sequence: meta.sequence,
+        width: meta.width,
+        height: meta.height,
+        grey_stride: meta.width,
         ..CameraFrameHeader::default()
     };
-    publisher.publish_with(frame.grey.len(), |h, bytes| {
+    publisher.publish_with(grey_in.len(), |h, bytes| {
         *h = header;
         let (grey, _) = h.split_mut(bytes)?;
-        if grey.len() != frame.grey.len() {
+        if grey.len() != grey_in.len() {
             return Err(IpcError::Malformed {
                 service: "planecal/CameraFrame",
                 detail: format!(
                     "frame {} has {} grey bytes for {}×{}",
-                    frame.t_ns,
-                    frame.grey.len(),
-                    frame.width,
-                    frame.height
+                    meta.t_ns,
+                    grey_in.len(),
+                    meta.width,
+                    meta.height
                 ),
             });
         }
-        grey.copy_from_slice(&frame.grey);
+        grey.copy_from_slice(grey_in);
         Ok::<(), IpcError>(())
     })?;
     Ok(())

@@ -121,8 +121,19 @@ impl Cursor<'_> {
     }
 }
 
-/// Parses a binary PGM.
-pub fn parse_pgm(data: &[u8]) -> Result<Pgm, PgmError> {
+/// An 8-bit PGM's samples borrowed from the file's bytes (maxval 255: no scaling to do).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PgmRef<'a> {
+    /// Width in pixels.
+    pub width: u32,
+    /// Height in pixels.
+    pub height: u32,
+    /// Grey, row-major, `width * height` bytes.
+    pub grey: &'a [u8],
+}
+
+/// The header of a PGM and its raw samples (1 or 2 bytes each, as maxval says).
+fn split_pgm(data: &[u8]) -> Result<(u32, u32, u16, &[u8]), PgmError> {
     let magic = data.get(..2).unwrap_or(data);
     if magic != b"P5" {
         return Err(PgmError::BadMagic(
@@ -175,6 +186,25 @@ pub fn parse_pgm(data: &[u8]) -> Result<Pgm, PgmError> {
         len: body.len(),
         expected,
     })?;
+    Ok((width as u32, height as u32, maxval, samples))
+}
+
+/// The samples of an 8-bit PGM with maxval 255 borrowed from `data` (a replay reads a frame file
+/// into a buffer it reuses and copies the samples once, into shared memory); `Ok(None)` for
+/// any other maxval, which [`parse_pgm`] scales.
+pub fn borrow_pgm(data: &[u8]) -> Result<Option<PgmRef<'_>>, PgmError> {
+    let (width, height, maxval, samples) = split_pgm(data)?;
+    Ok((maxval == 255).then_some(PgmRef {
+        width,
+        height,
+        grey: samples,
+    }))
+}
+
+/// Parses a binary PGM.
+pub fn parse_pgm(data: &[u8]) -> Result<Pgm, PgmError> {
+    let (width, height, maxval, samples) = split_pgm(data)?;
+    let bytes_per = if maxval < 256 { 1 } else { 2 };
     let m = u32::from(maxval);
     let scale = |value: u16, index: usize| -> Result<u8, PgmError> {
         if value > maxval {
@@ -206,8 +236,8 @@ pub fn parse_pgm(data: &[u8]) -> Result<Pgm, PgmError> {
             .collect::<Result<_, _>>()?
     };
     Ok(Pgm {
-        width: width as u32,
-        height: height as u32,
+        width,
+        height,
         maxval,
         grey,
     })

@@ -10,8 +10,10 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use crate::frame::{Frame, PixelFormat, TimestampOrigin};
+use crate::pgm::borrow_pgm;
 use crate::source::{FrameOptions, FrameSource, NextFrame, SourceCounters, SourceError};
-use crate::still::{StillFormat, decode_still};
+use crate::still::{StillError, StillFormat, decode_still};
+use std::io::Read;
 
 /// The frame directory's name inside a recording.
 pub const CAMERA_DIR: &str = "camera";
@@ -107,6 +109,25 @@ pub struct ReplaySource {
     next: usize,
     options: FrameOptions,
     counters: SourceCounters,
+    /// The last frame file's bytes, reused from frame to frame (see [`ReplaySource::next_frame_ref`]).
+    file_buf: Vec<u8>,
+    /// The last decoded frame's grey plane, when it could not be borrowed from `file_buf`.
+    decoded: Vec<u8>,
+}
+
+/// A frame whose grey plane is borrowed from the source's buffers, valid until the next call.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameRef<'a> {
+    /// Capture time (ns since the unix epoch).
+    pub t_ns: u64,
+    /// Index of the frame in the directory.
+    pub sequence: u64,
+    /// Width in pixels.
+    pub width: u32,
+    /// Height in pixels.
+    pub height: u32,
+    /// 8-bit grey, row-major, tightly packed.
+    pub grey: &'a [u8],
 }
 
 impl ReplaySource {
@@ -132,6 +153,8 @@ impl ReplaySource {
             next: 0,
             options,
             counters,
+            file_buf: Vec::new(),
+            decoded: Vec::new(),
         })
     }
 
@@ -143,6 +166,62 @@ impl ReplaySource {
     /// The frame files still to come and already delivered, in time order.
     pub fn frame_files(&self) -> &[FrameFile] {
         &self.frames
+    }
+
+    /// The next frame's grey plane without allocating per frame: the file is read into a buffer
+    /// kept from the last frame, and an 8-bit PGM's samples are handed out from it as they are
+    /// (a 1280×800 frame at 30 fps otherwise costs two fresh megabyte buffers a frame, whose page
+    /// faults were most of the camera driver's CPU). Other formats are decoded as by
+    /// [`FrameSource::next_frame`]; no colour plane is kept. `Ok(None)` at the end; an error
+    /// names the file, and the next call continues with the next one.
+    pub fn next_frame_ref(&mut self) -> Result<Option<FrameRef<'_>>, SourceError> {
+        let Some(file) = self.frames.get(self.next) else {
+            return Ok(None);
+        };
+        let sequence = self.next as u64;
+        self.next += 1;
+        let fail = |counters: &mut SourceCounters, source: StillError| {
+            counters.decode_errors += 1;
+            SourceError::File {
+                path: file.path.clone(),
+                source,
+            }
+        };
+        self.file_buf.clear();
+        if let Err(e) =
+            std::fs::File::open(&file.path).and_then(|mut f| f.read_to_end(&mut self.file_buf))
+        {
+            return Err(fail(&mut self.counters, StillError::from(e)));
+        }
+        let decoded = &mut self.decoded;
+        let mut decode = |data: &[u8]| -> Result<(u32, u32), StillError> {
+            let img = decode_still(file.format, data, false)?;
+            *decoded = img.grey;
+            Ok((img.width, img.height))
+        };
+        let (width, height, grey) = match file.format {
+            StillFormat::Pgm => match borrow_pgm(&self.file_buf) {
+                Ok(Some(p)) => (p.width, p.height, p.grey),
+                // A maxval other than 255: scaled by the full parser.
+                Ok(None) => match decode(&self.file_buf) {
+                    Ok((w, h)) => (w, h, self.decoded.as_slice()),
+                    Err(e) => return Err(fail(&mut self.counters, e)),
+                },
+                Err(e) => return Err(fail(&mut self.counters, StillError::from(e))),
+            },
+            StillFormat::Jpeg | StillFormat::Png => match decode(&self.file_buf) {
+                Ok((w, h)) => (w, h, self.decoded.as_slice()),
+                Err(e) => return Err(fail(&mut self.counters, e)),
+            },
+        };
+        self.counters.frames += 1;
+        Ok(Some(FrameRef {
+            t_ns: file.t_ns,
+            sequence,
+            width,
+            height,
+            grey,
+        }))
     }
 }
 

@@ -346,3 +346,64 @@ fn next_frame_into_caller_buffers_matches_next_frame() {
         );
     }
 }
+
+#[test]
+fn next_frame_ref_gives_what_next_frame_gives() {
+    // The camera driver's path (the file read into a reused buffer, an 8-bit PGM's samples
+    // borrowed from it) against the owned path, over 8-bit and 16-bit PGM, PNG, real JPEGs and
+    // corrupt files between them; frames of different sizes in one directory.
+    let data = shared_data().join("checkerboards");
+    let dir = tempfile::tempdir().unwrap();
+    let mut synth = generator_source(12, 8, 3, false);
+    let mut t = 100u64;
+    while let NextFrame::Frame(f) = synth.next_frame(Duration::ZERO).unwrap() {
+        std::fs::write(
+            dir.path().join(format!("{t}.pgm")),
+            camera::pgm::write_pgm(f.width, f.height, &f.grey),
+        )
+        .unwrap();
+        write_png_grey(
+            &dir.path().join(format!("{}.png", t + 1)),
+            f.width,
+            f.height,
+            &f.grey,
+        );
+        // 16-bit samples (maxval 1000), which are scaled, not borrowed.
+        let mut p16 = format!("P5\n{} {}\n1000\n", f.width, f.height).into_bytes();
+        for &v in &f.grey {
+            p16.extend_from_slice(&(u16::from(v) * 3).to_be_bytes());
+        }
+        std::fs::write(dir.path().join(format!("{}.pgm", t + 2)), p16).unwrap();
+        t += 10;
+    }
+    std::fs::copy(data.join("opencv/left01.jpg"), dir.path().join("500.jpg")).unwrap();
+    std::fs::write(dir.path().join("510.pgm"), b"P5\n2 2\n255\n\x01").unwrap();
+    std::fs::write(dir.path().join("520.png"), b"").unwrap();
+    std::fs::write(
+        dir.path().join("530.pgm"),
+        camera::pgm::write_pgm(3, 2, &[9, 8, 7, 6, 5, 4]),
+    )
+    .unwrap();
+    let mut owned = ReplaySource::open(dir.path(), FrameOptions::default()).unwrap();
+    let mut borrowed = ReplaySource::open(dir.path(), FrameOptions::default()).unwrap();
+    let mut compared = 0;
+    loop {
+        let a = owned.next_frame(Duration::ZERO);
+        let b = borrowed.next_frame_ref();
+        match (a, b) {
+            (Ok(NextFrame::Frame(a)), Ok(Some(b))) => {
+                assert_eq!(
+                    (a.t_ns, a.sequence, a.width, a.height),
+                    (b.t_ns, b.sequence, b.width, b.height)
+                );
+                assert_eq!(a.grey.as_slice(), b.grey, "frame {}", a.t_ns);
+                compared += 1;
+            }
+            (Ok(NextFrame::EndOfStream), Ok(None)) => break,
+            (Err(a), Err(b)) => assert_eq!(a.to_string(), b.to_string()),
+            (a, b) => panic!("owned {a:?}, borrowed {:?}", b.map(|f| f.map(|f| f.t_ns))),
+        }
+    }
+    assert_eq!(compared, 3 * 3 + 2);
+    assert_eq!(owned.counters(), borrowed.counters());
+}

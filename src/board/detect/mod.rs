@@ -235,6 +235,8 @@ pub struct StageTimes {
     pub candidates: usize,
     /// Grids refined and labelled (the first accepted one ends the search).
     pub grids_tried: usize,
+    /// Working levels searched: 2 when the full-resolution retry ran.
+    pub levels: usize,
 }
 
 /// Finds `board` in `image`. `Ok(None)`: no board, or no board whose labelling could be made sure of.
@@ -288,6 +290,7 @@ pub fn detect_explained(
     let mut max_side = config.max_working_side_px;
     loop {
         let level = response::WorkingLevel::new(image, max_side);
+        times.levels += 1;
         lap(&mut times.level_s);
         let resp = response::chess_response(&level);
         lap(&mut times.response_s);
