@@ -63,6 +63,23 @@ impl WorkingLevel {
     /// Downsamples by box averaging until the larger side is at most `max_side`, then smooths with
     /// a [1 2 1]/4 kernel along rows and columns (noise before the ring comparisons).
     pub fn new(image: &GreyView<'_>, max_side: usize) -> Self {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            return unsafe { Self::new_avx2(image, max_side) };
+        }
+        Self::new_generic(image, max_side)
+    }
+
+    /// [`WorkingLevel::new`] compiled for AVX2 (the same integer arithmetic).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn new_avx2(image: &GreyView<'_>, max_side: usize) -> Self {
+        Self::new_generic(image, max_side)
+    }
+
+    #[inline(always)]
+    fn new_generic(image: &GreyView<'_>, max_side: usize) -> Self {
         let mut scale = 1;
         while image.width().max(image.height()) / scale > max_side && scale < 4 {
             scale *= 2;
@@ -135,6 +152,23 @@ impl WorkingLevel {
 /// In 16-bit integers (a column sum is at most 4·255, a full sum at most 16·255), so that the
 /// loops vectorise eight pixels wide.
 fn smooth_121<'a>(w: usize, h: usize, row: impl Fn(usize) -> &'a [u8]) -> Vec<u8> {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        return unsafe { smooth_121_avx2(w, h, row) };
+    }
+    smooth_121_generic(w, h, row)
+}
+
+/// [`smooth_121`] compiled for AVX2 (the same integer arithmetic).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn smooth_121_avx2<'a>(w: usize, h: usize, row: impl Fn(usize) -> &'a [u8]) -> Vec<u8> {
+    smooth_121_generic(w, h, row)
+}
+
+#[inline(always)]
+fn smooth_121_generic<'a>(w: usize, h: usize, row: impl Fn(usize) -> &'a [u8]) -> Vec<u8> {
     let mut out = vec![0u8; w * h];
     let mut col = vec![0u16; w];
     for (y, o) in out.chunks_exact_mut(w).enumerate() {
@@ -187,6 +221,25 @@ pub(crate) struct Candidate {
 /// Computed a row at a time on 21 shifted row slices (the ring and the 5-pixel centre), in blocks
 /// of `LANES` pixels that vectorise; the last block of a row overlaps the one before it.
 pub(crate) fn chess_response(level: &WorkingLevel) -> Vec<i16> {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        return unsafe { chess_response_avx2(level) };
+    }
+    chess_response_generic(level)
+}
+
+/// [`chess_response`] compiled for AVX2: the same integer arithmetic (so the same response to the
+/// bit), sixteen 16-bit lanes in one register instead of two SSE2 registers. The full-resolution
+/// level of a 1280×800 frame is a million pixels; the response is most of its search time.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn chess_response_avx2(level: &WorkingLevel) -> Vec<i16> {
+    chess_response_generic(level)
+}
+
+#[inline(always)]
+fn chess_response_generic(level: &WorkingLevel) -> Vec<i16> {
     let (w, h) = (level.width, level.height);
     let mut out = vec![0i16; w * h];
     let m = (RING_RADIUS + 1) as usize;
@@ -232,6 +285,9 @@ pub(crate) fn chess_response(level: &WorkingLevel) -> Vec<i16> {
     }
     out
 }
+
+/// Pixels per block of the candidates' threshold scan.
+const SCAN_BLOCK: usize = 32;
 
 /// Pixels per block of [`response_block`]: sixteen 16-bit lanes, two SSE2 registers.
 const LANES: usize = 16;
@@ -299,12 +355,7 @@ pub(crate) fn candidates(level: &WorkingLevel, resp: &[i16], min_contrast: f64) 
         let row = resp
             .get(y as usize * w as usize..(y as usize + 1) * w as usize)
             .unwrap_or(&[]);
-        let above = row
-            .iter()
-            .enumerate()
-            .take(row.len().saturating_sub(m))
-            .skip(m)
-            .filter(|&(_, &r)| r > threshold);
+        let above = above_threshold(row, m, threshold);
         for (x, &r) in above {
             let x = x as isize;
             let mut is_max = true;
@@ -345,6 +396,30 @@ pub(crate) fn candidates(level: &WorkingLevel, resp: &[i16], min_contrast: f64) 
             })
         })
         .collect()
+}
+
+/// The pixels of `row` more than `margin` from either end whose value exceeds `threshold`, with
+/// their columns, in order. Blocks whose maximum is at or below the threshold are skipped whole: a
+/// maximum vectorises, a per-pixel filter does not.
+fn above_threshold(
+    row: &[i16],
+    margin: usize,
+    threshold: i16,
+) -> impl Iterator<Item = (usize, &i16)> {
+    let inner = row
+        .get(margin..row.len().saturating_sub(margin))
+        .unwrap_or(&[]);
+    inner
+        .chunks(SCAN_BLOCK)
+        .enumerate()
+        .filter(move |(_, block)| block.iter().fold(i16::MIN, |a, &b| a.max(b)) > threshold)
+        .flat_map(move |(k, block)| {
+            block
+                .iter()
+                .enumerate()
+                .map(move |(i, r)| (margin + k * SCAN_BLOCK + i, r))
+        })
+        .filter(move |&(_, &r)| r > threshold)
 }
 
 fn parabola_offset(a: f32, b: f32, c: f32) -> f32 {
@@ -516,4 +591,87 @@ fn chord_intersection(crossings: &[f32; 4], x: f32, y: f32) -> Option<(f32, f32)
 pub(crate) fn angle_diff_mod_pi(a: f32, b: f32) -> f32 {
     let d = (a - b).rem_euclid(std::f32::consts::PI);
     d.min(std::f32::consts::PI - d)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::solve::synth::SynthRng;
+
+    /// A test image: a checkerboard of `square` px (some seeds without), noise, a gradient.
+    fn image(seed: u64, w: usize, h: usize) -> Vec<u8> {
+        let mut rng = SynthRng::new(seed);
+        let square = 4 + (seed % 13) as usize;
+        let board = !seed.is_multiple_of(4);
+        (0..w * h)
+            .map(|i| {
+                let (x, y) = (i % w, i / w);
+                let base = if board && ((x / square) + (y / square)).is_multiple_of(2) {
+                    200.0
+                } else {
+                    40.0
+                };
+                (base + rng.range(-30.0, 30.0) + (x as f64) * 0.05).clamp(0.0, 255.0) as u8
+            })
+            .collect()
+    }
+
+    /// The AVX2 builds of the level and the response give the portable build's bytes exactly,
+    /// over many sizes (odd widths, the 16-pixel minimum, strides wider than the
+    /// image) and all three downsampling factors.
+    #[test]
+    fn avx2_level_and_response_equal_the_portable_ones() {
+        for seed in 0..60u64 {
+            let w = 16 + (seed as usize * 37) % 300;
+            let h = 16 + (seed as usize * 53) % 200;
+            let stride = w + (seed as usize % 3) * 7;
+            let mut data = image(seed, stride, h);
+            data.truncate(stride * h);
+            let view = GreyView::new(w, h, stride, &data).unwrap();
+            for max_side in [usize::MAX, w.max(h) / 2, w.max(h) / 4] {
+                let generic = WorkingLevel::new_generic(&view, max_side);
+                let dispatched = WorkingLevel::new(&view, max_side);
+                assert_eq!(
+                    generic.data, dispatched.data,
+                    "seed {seed} level {max_side}"
+                );
+                assert_eq!(
+                    chess_response_generic(&generic),
+                    chess_response(&dispatched),
+                    "seed {seed} response {max_side}"
+                );
+            }
+        }
+    }
+
+    /// The block-skipping threshold scan visits exactly the pixels a per-pixel filter does.
+    #[test]
+    fn threshold_scan_equals_the_per_pixel_filter() {
+        let mut rng = SynthRng::new(5);
+        for len in 0..200usize {
+            let row: Vec<i16> = (0..len)
+                .map(|_| {
+                    if rng.uniform() < 0.05 {
+                        rng.range(0.0, 3000.0) as i16
+                    } else {
+                        rng.range(-500.0, 200.0) as i16
+                    }
+                })
+                .collect();
+            for margin in [0, 3, 40] {
+                let want: Vec<(usize, i16)> = row
+                    .iter()
+                    .enumerate()
+                    .take(row.len().saturating_sub(margin))
+                    .skip(margin)
+                    .filter(|&(_, &r)| r > 100)
+                    .map(|(x, &r)| (x, r))
+                    .collect();
+                let got: Vec<(usize, i16)> = above_threshold(&row, margin, 100)
+                    .map(|(x, &r)| (x, r))
+                    .collect();
+                assert_eq!(got, want, "len {len} margin {margin}");
+            }
+        }
+    }
 }
