@@ -1,9 +1,11 @@
-//! The detector on far boards held by both hands, as `planecal simulate` draws them: 1280×800,
-//! f = 960 px with the simulator's mild barrel distortion, the board 1–4 m away (squares 7–40 px),
-//! the simulator's hand model gripping the outline's left and right edges with the fingers across
-//! the outer squares, its light, noise, defocus and clutter. Truth: the renderer's exact corner
+//! The detector on far boards held by both hands, as `planecal simulate` draws them, through each
+//! of the simulator's lenses: 1280×800 pinhole (f = 960 px, mild barrel distortion; squares 7–40 px
+//! at 1–4 m), 1280×800 fisheye (f = 422 px, 130°; squares 3.5–17 px, the board anywhere in the
+//! wide view, where the lens bends the grid most) and 640×480 pinhole (f = 480 px; squares 3.5–19
+//! px). The simulator's hand model grips the outline's left and right edges with the fingers across
+//! the outer squares; its light, noise, defocus and clutter. Truth: the renderer's exact corner
 //! projections. Every reported corner must sit on the truth of the index it was given (a wrong
-//! index is a whole square, ≥ 6.7 px, off), and most boards must be found.
+//! index is a whole square off), and most boards must be found.
 //!
 //! `PLANECAL_FAR_HANDS_SEEDS=n` sets the number of seeds per board (default 16, sized for CI); the
 //! found rates in the branch report come from 200.
@@ -14,6 +16,7 @@ use planecal::board::Board;
 use planecal::board::detect::{DetectorConfig, detect_explained};
 use planecal::camera::{CameraModel, Projection};
 use planecal::sim::Rng;
+use planecal::sim::recording::{LensKind, Settings};
 use planecal::sim::render::{Appearance, Scene, hand, render};
 
 /// The shipped A3 board, `config/boards/a3_9x6_40mm.toml`.
@@ -34,14 +37,59 @@ fn a4() -> Board {
     .unwrap()
 }
 
-/// The simulator's default lens (`planecal simulate` at 1280×800, pinhole).
-fn lens() -> CameraModel {
-    planecal::sim::recording::camera_model(&planecal::sim::recording::Settings::default()).unwrap()
+/// The simulator's lens (`planecal simulate`) for `lens` at `size`.
+fn sim_lens(lens: LensKind, size: [u32; 2]) -> CameraModel {
+    planecal::sim::recording::camera_model(&Settings {
+        lens,
+        size,
+        ..Settings::default()
+    })
+    .unwrap()
 }
 
+/// One lens and image size, and where boards are held in its view.
+struct Case {
+    name: &'static str,
+    lens: CameraModel,
+    /// Largest |x| / z and |y| / z of the board's centre.
+    spread: [f64; 2],
+}
+
+/// The default camera: 1280×800 pinhole.
+fn pinhole() -> Case {
+    Case {
+        name: "pinhole 1280x800",
+        lens: sim_lens(LensKind::Pinhole, [1280, 800]),
+        spread: [0.3, 0.2],
+    }
+}
+
+/// The 130° fisheye at 1280×800, boards out to 35° off axis (where the simulator's scenes put
+/// them) and so near the image's side edges at close range.
+fn fisheye() -> Case {
+    Case {
+        name: "fisheye 1280x800",
+        lens: sim_lens(LensKind::Fisheye, [1280, 800]),
+        spread: [0.7, 0.35],
+    }
+}
+
+/// The pinhole lens on a 640×480 sensor.
+fn vga() -> Case {
+    Case {
+        name: "pinhole 640x480",
+        lens: sim_lens(LensKind::Pinhole, [640, 480]),
+        spread: [0.3, 0.2],
+    }
+}
+
+/// Smallest square the detector is asked to find, pixels at the image centre (the small rings'
+/// limit, `board::detect` docs): boards are held no farther than this allows, at most 4 m.
+const MIN_SQUARE_PX: f64 = 3.5;
+
 /// A held board: facing the camera within `tilt`, turned in its plane by up to ±0.5 rad, its
-/// centre at `z` metres and inside the central part of the view.
-fn held_pose(rng: &mut Rng, board: &Board, z: f64) -> Isometry3<f64> {
+/// centre at `z` metres, at most `spread` · z off the optical axis.
+fn held_pose(rng: &mut Rng, board: &Board, z: f64, spread: [f64; 2]) -> Isometry3<f64> {
     let [x0, y0, x1, y1] = board.outline();
     let centre = Vector3::new(0.5 * (x0 + x1), 0.5 * (y0 + y1), 0.0);
     let tilt = 0.5;
@@ -50,7 +98,11 @@ fn held_pose(rng: &mut Rng, board: &Board, z: f64) -> Isometry3<f64> {
         rng.range(-tilt, tilt),
         rng.range(-0.5, 0.5),
     ));
-    let target = Vector3::new(rng.range(-0.3, 0.3) * z, rng.range(-0.2, 0.2) * z, z);
+    let target = Vector3::new(
+        rng.range(-spread[0], spread[0]) * z,
+        rng.range(-spread[1], spread[1]) * z,
+        z,
+    );
     Isometry3::from_parts(Translation3::from(target - rot * centre), rot)
 }
 
@@ -92,8 +144,16 @@ struct Sweep {
     missed: Vec<(f64, String)>,
 }
 
-fn sweep(board: &Board, seeds: std::ops::Range<u64>, config: &DetectorConfig) -> Sweep {
-    let lens = lens();
+fn sweep(
+    case: &Case,
+    board: &Board,
+    seeds: std::ops::Range<u64>,
+    config: &DetectorConfig,
+) -> Sweep {
+    let lens = &case.lens;
+    let size = [lens.width, lens.height];
+    let f = lens.camera_matrix()[0][0];
+    let z_max = (f * board.square_m / MIN_SQUARE_PX).min(4.0);
     let mut s = Sweep {
         found: 0,
         total: 0,
@@ -104,8 +164,8 @@ fn sweep(board: &Board, seeds: std::ops::Range<u64>, config: &DetectorConfig) ->
     };
     for seed in seeds {
         let mut rng = Rng::new(seed ^ 0xfa4_0000);
-        let z = rng.range(1.0, 4.0);
-        let pose = held_pose(&mut rng, board, z);
+        let z = rng.range(1.0, z_max);
+        let pose = held_pose(&mut rng, board, z, case.spread);
         let mut look = Appearance {
             black_level: 25.0 + 15.0 * rng.uniform(),
             white_level: 190.0 + 40.0 * rng.uniform(),
@@ -118,12 +178,12 @@ fn sweep(board: &Board, seeds: std::ops::Range<u64>, config: &DetectorConfig) ->
             seed,
             ..Appearance::default()
         }
-        .with_random_clutter([1280, 800], 12, 10.0, seed);
-        look.occluders = hands(board, &pose, &lens, &mut rng);
+        .with_random_clutter(size, 12, 10.0, seed);
+        look.occluders = hands(board, &pose, lens, &mut rng);
         let scene = Scene {
             board,
             camera_from_board: pose,
-            lens: &lens,
+            lens,
         };
         let r = render(&scene, &look).unwrap();
         // Only boards with enough visible corners to be found at all count.
@@ -134,7 +194,8 @@ fn sweep(board: &Board, seeds: std::ops::Range<u64>, config: &DetectorConfig) ->
         s.total += 1;
         let out = detect_explained(&r.image.view().unwrap(), board, config).unwrap();
         let Some(d) = out.detection else {
-            s.missed.push((z, out.refusals.join("; ")));
+            s.missed
+                .push((z, format!("seed {seed}: {}", out.refusals.join("; "))));
             continue;
         };
         s.found += 1;
@@ -174,27 +235,39 @@ fn seeds() -> u64 {
         .unwrap_or(16)
 }
 
-fn check(name: &str, board: &Board) {
-    // The detector before the full-resolution retry, on the same renders, for the report.
-    let before = DetectorConfig {
-        full_resolution_retry: false,
-        ..DetectorConfig::default()
-    };
-    let b = sweep(board, 0..seeds(), &before);
-    eprintln!(
-        "{name} without the full-resolution retry: found {}/{}, {} corners all on their truth",
-        b.found, b.total, b.corners
-    );
-    let s = sweep(board, 0..seeds(), &DetectorConfig::default());
+/// `report_before`: also sweep the detector without the full-resolution retry, for the report (it
+/// doubles the test's time, so only for the default camera).
+///
+/// `min_found`: the fraction of boards that must be found. 0.9 wherever the squares are 7 px and
+/// up at 4 m (A3 and A4 on the default camera) or the board is A3; the A4 board on the fisheye and
+/// on 640×480 has squares of 3.5–5 px beyond 2.5 m, where the simulator's hands (sized to 5 cm of
+/// board) cover the rows' end corners or lie within the 5-px refinement window of them: those are
+/// dropped (a biased corner is worse than a missing one), and a grid without the board's end
+/// columns has two placements. Measured at 60 seeds: fisheye A4 44/60, 640×480 A4 49/60 (the
+/// detector before the small rings: see the branch report); asserted at 0.7.
+fn check(case: &Case, board_name: &str, board: &Board, report_before: bool, min_found: f64) {
+    let name = format!("{} {board_name}", case.name);
+    if report_before {
+        let before = DetectorConfig {
+            full_resolution_retry: false,
+            ..DetectorConfig::default()
+        };
+        let b = sweep(case, board, 0..seeds(), &before);
+        eprintln!(
+            "{name} without the full-resolution retry: found {}/{}, {} corners all on their truth",
+            b.found, b.total, b.corners
+        );
+    }
+    let s = sweep(case, board, 0..seeds(), &DetectorConfig::default());
     let rms = (s.sq_err / s.corners.max(1) as f64).sqrt();
     eprintln!(
-        "{name}: found {}/{} held boards at 1-4 m, {} corners all on their truth, RMS {rms:.3} px, \
+        "{name}: found {}/{} held boards, {} corners all on their truth, RMS {rms:.3} px, \
          max {:.3} px; missed: {:?}",
         s.found, s.total, s.corners, s.max_err_px, s.missed
     );
     assert!(s.total > 0);
     assert!(
-        s.found * 10 >= s.total * 9,
+        s.found as f64 >= min_found * s.total as f64,
         "{name}: found only {}/{} held boards",
         s.found,
         s.total
@@ -203,10 +276,30 @@ fn check(name: &str, board: &Board) {
 
 #[test]
 fn far_held_a3_boards_found_and_never_mislabelled() {
-    check("A3", &a3());
+    check(&pinhole(), "A3", &a3(), true, 0.9);
 }
 
 #[test]
 fn far_held_a4_boards_found_and_never_mislabelled() {
-    check("A4", &a4());
+    check(&pinhole(), "A4", &a4(), true, 0.9);
+}
+
+#[test]
+fn fisheye_held_a3_boards_found_and_never_mislabelled() {
+    check(&fisheye(), "A3", &a3(), false, 0.9);
+}
+
+#[test]
+fn fisheye_held_a4_boards_found_and_never_mislabelled() {
+    check(&fisheye(), "A4", &a4(), false, 0.7);
+}
+
+#[test]
+fn vga_held_a3_boards_found_and_never_mislabelled() {
+    check(&vga(), "A3", &a3(), false, 0.9);
+}
+
+#[test]
+fn vga_held_a4_boards_found_and_never_mislabelled() {
+    check(&vga(), "A4", &a4(), false, 0.7);
 }

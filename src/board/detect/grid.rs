@@ -4,8 +4,8 @@
 use super::response::{Candidate, angle_diff_mod_pi};
 use std::collections::{BTreeMap, VecDeque};
 
-/// Shortest and longest distance between neighbouring corners, working-level pixels.
-const MIN_STEP_PX: f32 = 5.0;
+/// Longest distance between neighbouring corners, working-level pixels (the shortest depends on
+/// the rings the candidates were found with: `Rings::min_step_px`).
 const MAX_STEP_PX: f32 = 400.0;
 /// Largest angle between the direction to a neighbour and an edge line of the corner, radians.
 const MAX_NEIGHBOUR_ANGLE_RAD: f32 = 0.4;
@@ -117,9 +117,11 @@ fn along_axis(c: &Candidate, dx: f32, dy: f32) -> bool {
 }
 
 /// Grows grids from up to `max_seeds` seeds (strongest candidates first); returns those with at least
-/// `min_corners`, largest first. Stops early once a grid of `stop_at` corners is found.
+/// `min_corners`, largest first, with neighbours at least `min_step_px` apart. Stops early once a
+/// grid of `stop_at` corners is found.
 pub(crate) fn grow_grids(
     cands: &[Candidate],
+    min_step_px: f32,
     max_seeds: usize,
     min_corners: usize,
     stop_at: usize,
@@ -136,10 +138,10 @@ pub(crate) fn grow_grids(
             continue;
         }
         tried += 1;
-        let Some(quad) = seed_quad(cands, &index, seed) else {
+        let Some(quad) = seed_quad(cands, &index, seed, min_step_px) else {
             continue;
         };
-        let grid = grow(cands, &index, quad);
+        let grid = grow(cands, &index, quad, min_step_px);
         if grid.len() >= min_corners {
             for &(_, k) in &grid {
                 if let Some(c) = consumed.get_mut(k) {
@@ -172,7 +174,7 @@ pub(crate) fn grow_grids(
 
 /// A seed: the candidate, its nearest neighbours along one direction of each edge line, and the
 /// diagonal corner that closes the quad: indices for grid cells (0,0), (1,0), (0,1), (1,1).
-fn seed_quad(c: &[Candidate], index: &Index, seed: usize) -> Option<[usize; 4]> {
+fn seed_quad(c: &[Candidate], index: &Index, seed: usize, min_step_px: f32) -> Option<[usize; 4]> {
     let s = c.get(seed)?;
     let neighbour = |axis: f32, sign: f32| -> Option<usize> {
         let (ux, uy) = (sign * axis.cos(), sign * axis.sin());
@@ -183,7 +185,7 @@ fn seed_quad(c: &[Candidate], index: &Index, seed: usize) -> Option<[usize; 4]> 
             }
             let (dx, dy) = (q.x - s.x, q.y - s.y);
             let len = (dx * dx + dy * dy).sqrt();
-            if !(MIN_STEP_PX..=MAX_STEP_PX).contains(&len) {
+            if !(min_step_px..=MAX_STEP_PX).contains(&len) {
                 continue;
             }
             let cos = (dx * ux + dy * uy) / len;
@@ -218,7 +220,12 @@ fn seed_quad(c: &[Candidate], index: &Index, seed: usize) -> Option<[usize; 4]> 
 }
 
 /// Grows one grid from a seed quad; returns (cell, candidate) pairs.
-fn grow(c: &[Candidate], index: &Index, quad: [usize; 4]) -> Vec<((i32, i32), usize)> {
+fn grow(
+    c: &[Candidate],
+    index: &Index,
+    quad: [usize; 4],
+    min_step_px: f32,
+) -> Vec<((i32, i32), usize)> {
     let mut cell_of: BTreeMap<(i32, i32), usize> = BTreeMap::new();
     let mut used: BTreeMap<usize, (i32, i32)> = BTreeMap::new();
     for (k, cell) in quad.iter().zip([(0, 0), (1, 0), (0, 1), (1, 1)]) {
@@ -274,7 +281,7 @@ fn grow(c: &[Candidate], index: &Index, quad: [usize; 4]) -> Vec<((i32, i32), us
         let py = preds.iter().map(|p| p.0.1).sum::<f32>() / n;
         let step = preds.iter().map(|p| p.1).fold(f32::INFINITY, f32::min);
         let from = preds.first().map_or((px, py), |p| p.2);
-        if step < MIN_STEP_PX {
+        if step < min_step_px {
             continue;
         }
         let found = index.nearest(c, px, py, PREDICTION_TOLERANCE_FRAC * step, |k| {

@@ -5,9 +5,12 @@
 //! 1. `response`: on a working level (the image, or a 2×/4× box-downsampled copy for large images),
 //!    the ChESS X-corner response (Bennett & Lasenby 2014) on a 16-sample ring, non-maximum
 //!    suppression, and for each candidate the two edge directions through it (sign changes of the
-//!    intensity on a ring). When a downsampled level yields no board, the whole search runs again
-//!    at full resolution ([`DetectorConfig::full_resolution_retry`]): a board 2–4 m away at
-//!    1280×800 has squares of 7–16 px, too small for the radius-5 ring on a 2× level.
+//!    intensity on a ring). When the working level yields no board, the whole search runs again
+//!    at full resolution with smaller rings (radius 3, orientation ring 2.5;
+//!    [`DetectorConfig::full_resolution_retry`]): a board 2–4 m away at 1280×800 has squares of
+//!    7–16 px, too small for the radius-5 ring on a 2× level, and behind the simulator's 130°
+//!    fisheye (f = 422 px) or on a 640×480 sensor squares of 3.5–7 px, too small for a radius-5
+//!    ring at any level (the ring reaches the next corners and crosses eight edges, not four).
 //! 2. `grid`: grid growing from seeds — a seed is a candidate with neighbours along both of its edge
 //!    directions and the diagonal; the grid grows cell by cell, each new corner predicted by
 //!    quadratic/linear extrapolation along rows and columns and by the parallelogram rule, so the
@@ -169,8 +172,9 @@ pub struct DetectorConfig {
     pub min_corners: usize,
     /// Most seeds tried before giving up (strongest responses first).
     pub max_seeds: usize,
-    /// When the downsampled working level finds no board, search again at full resolution: a far
-    /// board's squares (under ~14 px) are too small for the ChESS ring at a 2× level.
+    /// When the working level finds no board, search again at full resolution with the small
+    /// rings: a far board's squares (under ~14 px) are too small for the ChESS ring at a 2× level,
+    /// and under 7 px for the standard ring at any level.
     pub full_resolution_retry: bool,
 }
 
@@ -282,24 +286,31 @@ pub fn detect_explained(
         clock = now;
     };
     let mut full: Option<refine::FloatImage<'_>> = None;
-    // The configured working level first; when it finds nothing and is downsampled, the full
-    // resolution: a far board's squares (under 14 px) are under the ChESS ring's 7 px at a 2×
-    // level and give no candidates there.
-    let mut max_side = config.max_working_side_px;
+    // The configured working level with the standard rings first; when it finds nothing, the full
+    // resolution with the small rings: a far board's squares (3.5–14 px at 1280×800, under 7 px
+    // behind a fisheye or on a 640×480 sensor) give no candidates on a 2× level nor, under 7 px, in
+    // the radius-5 ring (`response::Rings`). Squares of 7 px and up are found by the small rings
+    // too, so the full-resolution pass needs only them (one pass, not two, on an empty frame).
+    let mut level = response::WorkingLevel::new(image, config.max_working_side_px);
+    lap(&mut times.level_s);
+    let mut rings = response::STANDARD_RINGS;
     loop {
-        let level = response::WorkingLevel::new(image, max_side);
-        lap(&mut times.level_s);
-        let resp = response::chess_response(&level);
+        let resp = response::chess_response(&level, &rings);
         lap(&mut times.response_s);
-        let candidates = response::candidates(&level, &resp, config.min_contrast);
+        let candidates = response::candidates(&level, &resp, config.min_contrast, &rings);
         lap(&mut times.candidates_s);
         times.candidates += candidates.len();
         tracing::debug!(
             candidates = candidates.len(),
             scale = level.scale,
+            small_rings = rings == response::SMALL_RINGS,
             "checkerboard candidates"
         );
-        let at = format!("at scale {}", level.scale);
+        let at = if rings == response::SMALL_RINGS {
+            format!("at scale {}, small rings", level.scale)
+        } else {
+            format!("at scale {}", level.scale)
+        };
         if candidates.len() < config.min_corners {
             refusals.push(format!(
                 "{at}: {} X-corner candidates, fewer than {}",
@@ -310,6 +321,7 @@ pub fn detect_explained(
             let full = full.get_or_insert_with(|| refine::FloatImage::from_view(image));
             let grids = grid::grow_grids(
                 &candidates,
+                rings.min_step_px,
                 config.max_seeds,
                 config.min_corners,
                 board.corner_count(),
@@ -351,10 +363,14 @@ pub fn detect_explained(
                 }
             }
         }
-        if level.scale == 1 || !config.full_resolution_retry {
+        if !config.full_resolution_retry || rings == response::SMALL_RINGS {
             break;
         }
-        max_side = usize::MAX;
+        if level.scale != 1 {
+            level = response::WorkingLevel::new(image, usize::MAX);
+            lap(&mut times.level_s);
+        }
+        rings = response::SMALL_RINGS;
     }
     Ok(DetectOutcome {
         detection: None,

@@ -3,43 +3,93 @@
 
 use super::GreyView;
 
-/// Ring radius of the ChESS response, working-level pixels (the published detector's choice: squares
-/// of 7 px and up at the working level).
-const RING_RADIUS: isize = 5;
-/// The 16-sample ChESS ring of radius 5, in angular order.
-const RING: [(isize, isize); 16] = [
-    (5, 0),
-    (5, 2),
-    (4, 4),
-    (2, 5),
-    (0, 5),
-    (-2, 5),
-    (-4, 4),
-    (-5, 2),
-    (-5, 0),
-    (-5, -2),
-    (-4, -4),
-    (-2, -5),
-    (0, -5),
-    (2, -5),
-    (4, -4),
-    (5, -2),
-];
-/// Non-maximum suppression radius, working-level pixels.
-const NMS_RADIUS: isize = 3;
+/// The rings a candidate search looks through: the ChESS sampling ring, the non-maximum
+/// suppression window and the orientation ring (where the edge lines are read off).
+///
+/// The standard rings are the published detector's (radius 5: squares of 7 px and up at the
+/// working level). Squares of 3.5–7 px — a far board at full resolution, behind a fisheye's short
+/// focal length or on a 640×480 sensor — put the board's next corners inside a radius-5 ring: the
+/// ring then crosses eight edges, not four, and gives no response. The small rings (radius 3, the
+/// 16-pixel Bresenham circle; orientation radius 2.5) stay inside the four squares around a corner
+/// down to squares of about 3.5 px.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Rings {
+    /// The 16-sample ChESS ring in angular order (sample n + 8 opposite sample n).
+    ring: &'static [(isize, isize); 16],
+    /// Largest |dx|, |dy| of `ring`, pixels.
+    ring_radius: isize,
+    /// Non-maximum suppression radius, pixels: under the smallest corner spacing in x or y (a
+    /// grid turned by 45° has neighbours √½ of a square apart in each coordinate).
+    nms_radius: isize,
+    /// Radius of the orientation ring, pixels.
+    orientation_radius: f32,
+    /// Shortest distance between neighbouring grid corners these rings can resolve, pixels.
+    pub min_step_px: f32,
+}
+
+/// The published detector's rings, for squares of 7 px and up.
+pub(crate) const STANDARD_RINGS: Rings = Rings {
+    ring: &[
+        (5, 0),
+        (5, 2),
+        (4, 4),
+        (2, 5),
+        (0, 5),
+        (-2, 5),
+        (-4, 4),
+        (-5, 2),
+        (-5, 0),
+        (-5, -2),
+        (-4, -4),
+        (-2, -5),
+        (0, -5),
+        (2, -5),
+        (4, -4),
+        (5, -2),
+    ],
+    ring_radius: 5,
+    nms_radius: 3,
+    orientation_radius: 5.0,
+    min_step_px: 5.0,
+};
+
+/// Small rings for squares of 3.5–7 px (see [`Rings`]).
+pub(crate) const SMALL_RINGS: Rings = Rings {
+    ring: &[
+        (3, 0),
+        (3, 1),
+        (2, 2),
+        (1, 3),
+        (0, 3),
+        (-1, 3),
+        (-2, 2),
+        (-3, 1),
+        (-3, 0),
+        (-3, -1),
+        (-2, -2),
+        (-1, -3),
+        (0, -3),
+        (1, -3),
+        (2, -2),
+        (3, -1),
+    ],
+    ring_radius: 3,
+    nms_radius: 2,
+    orientation_radius: 2.5,
+    min_step_px: 3.0,
+};
+
 /// Most candidates kept (strongest first): more than any board has corners, few enough to stay fast
 /// on cluttered images.
 const MAX_CANDIDATES: usize = 4000;
 /// Samples on the orientation ring.
 const ORIENTATION_SAMPLES: usize = 48;
-/// Radius of the orientation ring, working-level pixels.
-const ORIENTATION_RADIUS: f32 = 5.0;
 /// Largest deviation from straightness of the two halves of one edge line through a corner, radians:
 /// perspective keeps lines straight, distortion bends them only slightly over a few pixels.
 const MAX_EDGE_KINK_RAD: f32 = 0.45;
-/// Farthest a candidate is moved from its ChESS peak to the meeting point of its edge lines,
-/// working-level pixels (half the ring radius: the ring must still surround the junction).
-const MAX_RECENTRE_PX: f32 = 2.5;
+/// Farthest a candidate is moved from its ChESS peak to the meeting point of its edge lines, as a
+/// fraction of the orientation ring's radius (half: the ring must still surround the junction).
+const MAX_RECENTRE_FRAC: f32 = 0.5;
 /// Straightness required of a recentred candidate's edge lines, radians: seen from the junction a
 /// straight line's two halves are opposite up to noise (a few hundredths of a radian).
 const MAX_RECENTRED_KINK_RAD: f32 = 0.1;
@@ -180,16 +230,16 @@ pub(crate) struct Candidate {
     pub axes: [f32; 2],
 }
 
-/// Five times the ChESS response at every pixel at least `RING_RADIUS + 1` from the border (0
+/// Five times the ChESS response on `rings.ring` at every pixel at least its radius + 1 from the border (0
 /// elsewhere): 5·R with R = Σₙ |(Iₙ + Iₙ₊₈) − (Iₙ₊₄ + Iₙ₊₁₂)| − Σₙ |Iₙ − Iₙ₊₈| − 16·|ring mean − local
 /// mean|, exact in 16-bit integers (see [`response_block`]).
 ///
 /// Computed a row at a time on 21 shifted row slices (the ring and the 5-pixel centre), in blocks
 /// of `LANES` pixels that vectorise; the last block of a row overlaps the one before it.
-pub(crate) fn chess_response(level: &WorkingLevel) -> Vec<i16> {
+pub(crate) fn chess_response(level: &WorkingLevel, rings: &Rings) -> Vec<i16> {
     let (w, h) = (level.width, level.height);
     let mut out = vec![0i16; w * h];
-    let m = (RING_RADIUS + 1) as usize;
+    let m = (rings.ring_radius + 1) as usize;
     if w <= 2 * m || h <= 2 * m {
         return out;
     }
@@ -198,13 +248,13 @@ pub(crate) fn chess_response(level: &WorkingLevel) -> Vec<i16> {
     const CENTRE: [(isize, isize); 5] = [(0, 0), (-1, 0), (1, 0), (0, -1), (0, 1)];
     for (y, out_row) in out.chunks_exact_mut(w).enumerate().take(h - m).skip(m) {
         // Row slices starting at column m + dx of row y + dy, each `n` long: inside the image
-        // because |dx|, |dy| ≤ RING_RADIUS < m.
+        // because |dx|, |dy| ≤ the ring radius < m.
         let slice = |(dx, dy): (isize, isize)| -> &[u8] {
             let start = ((y as isize + dy) * w as isize + m as isize + dx) as usize;
             d.get(start..start + n).unwrap_or(&[])
         };
         let mut rows: [&[u8]; 21] = [&[]; 21];
-        for (r, &off) in rows.iter_mut().zip(RING.iter().chain(&CENTRE)) {
+        for (r, &off) in rows.iter_mut().zip(rings.ring.iter().chain(&CENTRE)) {
             *r = slice(off);
         }
         let Some(o) = out_row.get_mut(m..m + n) else {
@@ -281,7 +331,13 @@ fn response_block<const L: usize>(s: &[&[u8]; 21], x: usize) -> Option<[i16; L]>
 /// Candidates: local maxima of the ChESS response above the threshold implied by `min_contrast`,
 /// strongest first, with their edge directions. A candidate whose ring does not cross its mean
 /// exactly four times, in two nearly straight lines, is not an X-junction and is dropped.
-pub(crate) fn candidates(level: &WorkingLevel, resp: &[i16], min_contrast: f64) -> Vec<Candidate> {
+pub(crate) fn candidates(
+    level: &WorkingLevel,
+    resp: &[i16],
+    min_contrast: f64,
+    rings: &Rings,
+) -> Vec<Candidate> {
+    let nms = rings.nms_radius;
     let (w, h) = (level.width as isize, level.height as isize);
     // An ideal X-junction of contrast C gives R = 8C; blur and the ring's discretisation take up
     // to half of that. `resp` holds 5·R.
@@ -293,8 +349,8 @@ pub(crate) fn candidates(level: &WorkingLevel, resp: &[i16], min_contrast: f64) 
         resp.get((y * w + x) as usize).copied().unwrap_or(0)
     };
     let mut peaks = Vec::new();
-    let m = NMS_RADIUS as usize;
-    for y in NMS_RADIUS..h - NMS_RADIUS {
+    let m = nms as usize;
+    for y in nms..h - nms {
         // Most pixels are below the threshold: scan the row slice for those above it.
         let row = resp
             .get(y as usize * w as usize..(y as usize + 1) * w as usize)
@@ -308,8 +364,8 @@ pub(crate) fn candidates(level: &WorkingLevel, resp: &[i16], min_contrast: f64) 
         for (x, &r) in above {
             let x = x as isize;
             let mut is_max = true;
-            'nms: for dy in -NMS_RADIUS..=NMS_RADIUS {
-                for dx in -NMS_RADIUS..=NMS_RADIUS {
+            'nms: for dy in -nms..=nms {
+                for dx in -nms..=nms {
                     if dx == 0 && dy == 0 {
                         continue;
                     }
@@ -337,7 +393,7 @@ pub(crate) fn candidates(level: &WorkingLevel, resp: &[i16], min_contrast: f64) 
     peaks
         .into_iter()
         .filter_map(|(x, y, response)| {
-            edge_axes(level, x, y).map(|(axes, (x, y))| Candidate {
+            edge_axes(level, x, y, rings.orientation_radius).map(|(axes, (x, y))| Candidate {
                 x,
                 y,
                 response,
@@ -365,16 +421,16 @@ fn parabola_offset(a: f32, b: f32, c: f32) -> f32 {
 /// crosses the ring at two points that are no longer opposite, and the line looks kinked. The two
 /// chords through the crossings still meet at the junction, so a ring that fails the straightness
 /// test is looked at once more from the chords' intersection.
-fn edge_axes(level: &WorkingLevel, x: f32, y: f32) -> Option<([f32; 2], (f32, f32))> {
-    let ring = ring_crossings(level, x, y)?;
+fn edge_axes(level: &WorkingLevel, x: f32, y: f32, radius: f32) -> Option<([f32; 2], (f32, f32))> {
+    let ring = ring_crossings(level, x, y, radius)?;
     if let Some(axes) = straight_axes(&ring.crossings) {
         return Some((axes, (x, y)));
     }
-    let (cx, cy) = chord_intersection(&ring.crossings, x, y)?;
-    if (cx - x).hypot(cy - y) > MAX_RECENTRE_PX {
+    let (cx, cy) = chord_intersection(&ring.crossings, x, y, radius)?;
+    if (cx - x).hypot(cy - y) > MAX_RECENTRE_FRAC * radius {
         return None;
     }
-    let again = ring_crossings(level, cx, cy)?;
+    let again = ring_crossings(level, cx, cy, radius)?;
     // Seen from the junction itself the ring must be a clean X: nearly opposite crossings and
     // opposite sectors of equal brightness. Junctions of the board's edge with a cluttered
     // background (a light margin between a dark square and a dark object) fail this.
@@ -396,8 +452,7 @@ struct RingCrossings {
     sector_means: [f32; 4],
 }
 
-/// The orientation ring's sample offsets (radius `ORIENTATION_RADIUS`, `ORIENTATION_SAMPLES`
-/// angles from 0), computed once.
+/// The unit orientation ring's sample offsets (`ORIENTATION_SAMPLES` angles from 0), computed once.
 fn ring_offsets() -> &'static [(f32, f32)] {
     static OFFSETS: std::sync::OnceLock<Vec<(f32, f32)>> = std::sync::OnceLock::new();
     OFFSETS.get_or_init(|| {
@@ -405,7 +460,7 @@ fn ring_offsets() -> &'static [(f32, f32)] {
         (0..ORIENTATION_SAMPLES)
             .map(|k| {
                 let (s, c) = (k as f32 * step).sin_cos();
-                (ORIENTATION_RADIUS * c, ORIENTATION_RADIUS * s)
+                (c, s)
             })
             .collect()
     })
@@ -413,12 +468,12 @@ fn ring_offsets() -> &'static [(f32, f32)] {
 
 /// Angles of the four crossings of the smoothed ring around (x, y) through its mean, ascending in
 /// [0, 2π), and the sectors' mean intensities; `None` unless there are exactly four.
-fn ring_crossings(level: &WorkingLevel, x: f32, y: f32) -> Option<RingCrossings> {
+fn ring_crossings(level: &WorkingLevel, x: f32, y: f32, radius: f32) -> Option<RingCrossings> {
     let n = ORIENTATION_SAMPLES;
     let step = std::f32::consts::TAU / n as f32;
     let raw: Vec<f32> = ring_offsets()
         .iter()
-        .map(|&(dx, dy)| level.bilinear(x + dx, y + dy))
+        .map(|&(dx, dy)| level.bilinear(x + radius * dx, y + radius * dy))
         .collect();
     // Circular [1 2 1] smoothing against noise.
     let ring: Vec<f32> = (0..n)
@@ -494,18 +549,13 @@ fn straight_axes(crossings: &[f32; 4]) -> Option<[f32; 2]> {
 
 /// Where the chord through crossings 0 and 2 meets the chord through crossings 1 and 3 (points on
 /// the ring around (x, y)).
-fn chord_intersection(crossings: &[f32; 4], x: f32, y: f32) -> Option<(f32, f32)> {
-    let pt = |a: f32| {
-        (
-            x + ORIENTATION_RADIUS * a.cos(),
-            y + ORIENTATION_RADIUS * a.sin(),
-        )
-    };
+fn chord_intersection(crossings: &[f32; 4], x: f32, y: f32, radius: f32) -> Option<(f32, f32)> {
+    let pt = |a: f32| (x + radius * a.cos(), y + radius * a.sin());
     let [c0, c1, c2, c3] = *crossings;
     let (p0, p2, p1, p3) = (pt(c0), pt(c2), pt(c1), pt(c3));
     let (d1, d2) = ((p2.0 - p0.0, p2.1 - p0.1), (p3.0 - p1.0, p3.1 - p1.1));
     let den = d1.0 * d2.1 - d1.1 * d2.0;
-    if den.abs() < 1e-3 * ORIENTATION_RADIUS * ORIENTATION_RADIUS {
+    if den.abs() < 1e-3 * radius * radius {
         return None;
     }
     let t = ((p1.0 - p0.0) * d2.1 - (p1.1 - p0.1) * d2.0) / den;
