@@ -363,7 +363,11 @@ pub fn detect_explained(
                 }
             }
         }
-        if !config.full_resolution_retry || rings == response::SMALL_RINGS {
+        // At full resolution a grid grown with the standard rings means the squares are big
+        // enough for them: the small rings would grow the same grid (and on a cluttered
+        // 640×480 photo try a dozen more, 4× the time of the first pass).
+        let grown_at_full = level.scale == 1 && times.grids_tried > 0;
+        if !config.full_resolution_retry || rings == response::SMALL_RINGS || grown_at_full {
             break;
         }
         if level.scale != 1 {
