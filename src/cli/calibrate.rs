@@ -39,6 +39,10 @@ pub struct Args {
     /// Replace an existing result even if the new one has a larger uncertainty.
     #[arg(long)]
     pub force: bool,
+    /// Also write every observation the hold tracker made (accepted or not), as a JSON array, to
+    /// this file: to compare them with a simulator's truth or re-solve them another way.
+    #[arg(long)]
+    pub observations: Option<PathBuf>,
 }
 
 /// Runs the subcommand and maps the outcome to the exit code.
@@ -66,6 +70,10 @@ pub fn run(args: &Args) -> anyhow::Result<bool> {
     };
     let report = calibrate(&args.recording, &options)
         .with_context(|| format!("calibrating from {}", args.recording.display()))?;
+    if let Some(path) = &args.observations {
+        let json = serde_json::to_vec(&report.observations).context("serialising observations")?;
+        std::fs::write(path, json).with_context(|| format!("writing {}", path.display()))?;
+    }
     let mut out = std::io::stdout().lock();
     write!(out, "{}", summary(&report)).context("writing to stdout")?;
     let Some(ex) = &report.extrinsic else {

@@ -172,19 +172,28 @@ pub struct MlSolution {
 /// hold's few frames would give a variance good to ±70 %): each sensor's within-hold scatter minus
 /// its per-sample measurement noise, weighted by the scatter's degrees of freedom.
 ///
-/// What enters the disagreement of hold `i`: the camera's averaged corners place the board at the
-/// mean of its frames' poses, which keeps `τ_c²/N_i` of the tremor (`N_i` frames); the LiDAR's
-/// plane of `K_i` scans keeps `τ_l²/K_i`; the two sensors sample at different instants (a 6–12 Hz
-/// tremor is aliased, not averaged, by 10 Hz scans and by a camera frame rate), so the two are
-/// independent and the LiDAR sees the board off the camera's pose by `τ_c²/N_i + τ_l²/K_i` in the
-/// directions a plane shows, `τ_c = τ_l = τ` the board's own. A tremor correlated across a whole hold (a slow drift both sensors
-/// follow) cancels in the difference and is overstated here; what the sensors disagree by beyond
-/// it is the REML estimate of [`HoldDisagreement`].
+/// What enters the disagreement of hold `i`: the camera places the board at the mean of its
+/// frames' poses, the LiDAR at the plane of its scans, and the two sample at different instants,
+/// so the LiDAR sees the board off the camera's pose by what each mean keeps of the tremor, in
+/// the directions a plane shows. A hand's tremor is narrowband (4–12 Hz) and both sensors sample
+/// it below its Nyquist rate (10–20 Hz scans; the few frames a hold keeps): the samples are
+/// aliased, not averaged, and the alias frequency is the same in every hold of a recording (one
+/// hand, one frame rate). Averaged over alias frequencies a mean of `N` samples keeps `τ²/N`;
+/// at one alias frequency near zero (a 9 Hz tremor under 10 Hz scans and 5 fps frames: 1 Hz)
+/// the `N` samples of a sub-second hold follow one slow swing and the mean keeps nearly all of
+/// `τ²`, in every hold alike. Measured on `planecal simulate --beams 32 --seed 3` (eight holds):
+/// the camera–LiDAR offset disagreement at the true extrinsic was 1.0 mm RMS where `τ²/N + τ²/K`
+/// allowed 0.5 mm, and the recording's NEES was 45. Nothing in a hold's few samples tells the
+/// alias frequency, so each sensor's mean is taken to keep the per-sample `τ²` (the bound: a
+/// mean's variance never exceeds its samples'): `2τ²` per hold, `τ_c = τ_l = τ` the board's own.
+/// A tremor correlated across a whole hold (a slow drift both sensors follow) cancels in the
+/// difference and is overstated here; what the sensors disagree by beyond it is the REML
+/// estimate of [`HoldDisagreement`].
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct MeasuredTremor {
     /// The board's tilt variance per sample (frame or scan) beyond the sensors' noise, rad²: the
-    /// two sensors' estimates combined by their precision (they see the same hand), zero unless
-    /// significant.
+    /// two sensors' estimates combined by their precision (they see the same hand), clamped at
+    /// zero.
     pub tilt_variance_rad2: f64,
     /// The board's offset variance per sample beyond the sensors' noise, m², combined likewise.
     pub offset_variance_m2: f64,
@@ -198,9 +207,6 @@ pub struct MeasuredTremor {
     pub lidar_offset_variance_m2: f64,
 }
 
-/// Standard errors the measured tremor must exceed to count (see [`MeasuredTremor::pooled`]).
-const TREMOR_SIGNIFICANCE: f64 = 2.0;
-
 /// One sensor's pooled excess variance and its standard error.
 #[derive(Debug, Clone, Copy)]
 struct Excess {
@@ -209,8 +215,8 @@ struct Excess {
 }
 
 impl Excess {
-    /// Precision-weighted combination of two estimates of the same variance, zero unless
-    /// significant at [`TREMOR_SIGNIFICANCE`].
+    /// Precision-weighted combination of two estimates of the same variance, clamped at zero
+    /// (the moment estimator of a variance component).
     fn combine(estimates: &[Excess]) -> f64 {
         let (mut num, mut den) = (0.0, 0.0);
         for e in estimates.iter().filter(|e| e.se > 0.0 && e.se.is_finite()) {
@@ -221,8 +227,7 @@ impl Excess {
         if den <= 0.0 {
             return 0.0;
         }
-        let (v, se) = (num / den, den.sqrt().recip());
-        if v > TREMOR_SIGNIFICANCE * se { v } else { 0.0 }
+        (num / den).max(0.0)
     }
 }
 
@@ -232,9 +237,12 @@ impl MeasuredTremor {
     /// difference of the scatter and the noise; a sample variance of `dof` degrees of freedom
     /// is good to √(2/dof) of itself, so the sensors' estimates are combined by that precision
     /// (at 5 fps a camera frame's PnP noise hides a millimetre of tremor that a LiDAR scan's
-    /// plane offset shows; a scan's tilt noise is ten times a steady hand's tremor), and a
-    /// combination within [`TREMOR_SIGNIFICANCE`] standard errors of zero says nothing: zero,
-    /// and the residual-based estimate has what there is.
+    /// plane offset shows; a scan's tilt noise is ten times a steady hand's tremor), and the
+    /// combination is clamped at zero. It is not zeroed when insignificant: on
+    /// `planecal simulate --beams 32 --seed 3` (1 mm of tremor, eight holds) the combination was
+    /// 0.31 mm² at 1.6 standard errors, a two-σ test threw it away, and the covariance counted
+    /// no tremor at all (NEES 45). A still board's estimate is a positive half-normal of its
+    /// standard error on average: a little pessimistic, never overconfident.
     pub fn pooled(observations: &[Observation]) -> MeasuredTremor {
         let pool = |pick: fn(&Observation) -> &super::WithinHoldScatter| {
             let (mut tilt, mut offset, mut dof) = (0.0, 0.0, 0.0);
@@ -275,17 +283,14 @@ impl MeasuredTremor {
     }
 
     /// The disagreement variance the tremor leaves in one hold, board frame `[φ_x, φ_y, w_z]`:
-    /// `τ²/N + τ²/K` for `N` frames and `K` scans (a sensor whose scatter the observation did
-    /// not measure contributes nothing).
+    /// `τ²` per sensor whose scatter the observation measured (an aliased tremor is not averaged
+    /// by a hold's few samples, see the type's docs), nothing for a sensor it did not.
     pub fn hold_variances(&self, observation: &Observation) -> Vector3<f64> {
         let (tilt, offset) = (self.tilt_variance_rad2, self.offset_variance_m2);
         [&observation.camera_scatter, &observation.lidar_scatter]
             .iter()
             .filter(|s| s.is_measured())
-            .map(|s| {
-                let n = f64::from(s.samples);
-                Vector3::new(tilt / n, tilt / n, offset / n)
-            })
+            .map(|_| Vector3::new(tilt, tilt, offset))
             .sum()
     }
 }
