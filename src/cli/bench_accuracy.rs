@@ -84,7 +84,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             let ml = summarise(&trials, |t| &t.ml);
             let base = summarise(&trials, |t| &t.baseline);
             println!(
-                "ML median solve {:.2} ms = {:.2}× the plane-to-plane baseline ({:.2} ms)",
+                "ML median solve {:.2} ms CPU = {:.2}× the plane-to-plane baseline ({:.2} ms)",
                 ml.median_seconds * 1e3,
                 ml.median_seconds / base.median_seconds.max(1e-12),
                 base.median_seconds * 1e3

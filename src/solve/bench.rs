@@ -6,7 +6,6 @@ use crate::camera::Projection;
 use crate::geometry::left_delta;
 use nalgebra::{Matrix6, Vector6};
 use std::fmt::Write as _;
-use std::time::Instant;
 
 use super::SolveError;
 use super::baseline::{BaselineConfig, solve_plane_to_plane};
@@ -33,7 +32,8 @@ pub struct ModeResult {
     pub error: Vector6<f64>,
     /// The covariance the estimator reported.
     pub covariance: Matrix6<f64>,
-    /// Wall time of the solve, seconds (excluding the closed-form start).
+    /// CPU time of the solve on the calling thread, seconds (excluding the closed-form start):
+    /// on a shared machine wall time measures the neighbours.
     pub seconds: f64,
 }
 
@@ -50,6 +50,19 @@ pub struct Trial {
     pub baseline: ModeResult,
     /// Observations in the scene.
     pub observations: usize,
+}
+
+/// CPU time of the calling thread, seconds.
+fn thread_cpu_s() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec and CLOCK_THREAD_CPUTIME_ID exists on Linux.
+    unsafe {
+        libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts);
+    }
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
 }
 
 /// Simulates one seed and runs both modes from the closed-form start.
@@ -71,7 +84,7 @@ pub fn run_trial(
         cfg.sigma_range_m,
     )?;
     let start = closed_form(&scene.observations)?;
-    let t0 = Instant::now();
+    let t0 = thread_cpu_s();
     let ml = solve_ml(
         camera,
         &cfg.board,
@@ -79,10 +92,10 @@ pub fn run_trial(
         &start,
         &MlConfig::default(),
     )?;
-    let ml_s = t0.elapsed().as_secs_f64();
-    let t1 = Instant::now();
+    let ml_s = thread_cpu_s() - t0;
+    let t1 = thread_cpu_s();
     let base = solve_plane_to_plane(&scene.observations, &start, &BaselineConfig::default())?;
-    let base_s = t1.elapsed().as_secs_f64();
+    let base_s = thread_cpu_s() - t1;
     Ok(Trial {
         bound: bound.covariance,
         closed_form_error: left_delta(&truth, &start),
@@ -115,7 +128,7 @@ pub struct ModeSummary {
     pub translation_ratio_to_bound: f64,
     /// Mean NEES eᵀ Σ⁻¹ e / 6 with the reported covariance (1 when it is right).
     pub mean_nees_per_dof: f64,
-    /// Median solve time, seconds.
+    /// Median solve CPU time, seconds.
     pub median_seconds: f64,
 }
 
@@ -172,7 +185,7 @@ pub fn accuracy_table(trials: &[Trial]) -> String {
         "rot/crb",
         "tr/crb",
         "NEES",
-        "time ms"
+        "CPU ms"
     );
     for (name, sm) in [
         ("ml (default)", summarise(trials, |t| &t.ml)),
@@ -232,7 +245,7 @@ pub fn accuracy_report(camera: &dyn Projection, seeds: u64) -> Result<String, Tr
         let base = summarise(&trials, |t| &t.baseline);
         let _ = writeln!(
             out,
-            "ML median solve {:.2} ms = {:.2}× the plane-to-plane baseline{}\n",
+            "ML median solve {:.2} ms CPU = {:.2}× the plane-to-plane baseline{}\n",
             ml.median_seconds * 1e3,
             ml.median_seconds / base.median_seconds.max(1e-12),
             if poses == 30 {

@@ -488,6 +488,9 @@ fn accumulate(
         }
         let s_r = obs.sigma_range_m * wt.lid_factor;
         let mut outliers = 0usize;
+        let mut gauss = SymmetricSum::default();
+        let mut down_weighted = SymmetricSum::default();
+        let mut gl_gauss = Vector6::zeros();
         let model = RangeModel::new(camera_from_lidar, pose);
         for p in &obs.lidar_points {
             let Some(res) = model.residual(p) else {
@@ -508,12 +511,14 @@ fn accumulate(
             }
             let w = wt.loss.weight(rn);
             let jn = res.d_extrinsic.transpose() / s_r;
-            *l += jn * jn.transpose() * w;
-            *gl += jn * (rn * w);
-            if let (Some(lg), Some(glg)) = (blocks.l_gauss.get_mut(i), blocks.gl_gauss.get_mut(i)) {
-                *lg += jn * jn.transpose();
-                *glg += jn * rn;
+            // One outer product per return for the Gaussian block; the robust block is it less
+            // the down-weighted returns' share (Huber leaves most returns at weight one).
+            gauss.add(&jn, 1.0);
+            if w < 1.0 {
+                down_weighted.add(&jn, 1.0 - w);
             }
+            *gl += jn * (rn * w);
+            gl_gauss += jn * rn;
             blocks.cost += wt.loss.rho(rn);
             if rn.abs() <= NOISE_INLIER_SIGMAS {
                 st.lid3_sq += (res.residual_m / obs.sigma_range_m).powi(2);
@@ -522,6 +527,12 @@ fn accumulate(
             st.lid_sq += (res.residual_m / obs.sigma_range_m).powi(2);
             st.lid_m_sq += res.residual_m.powi(2);
             st.lid_n += 1;
+        }
+        let l_gauss = gauss.matrix();
+        *l += l_gauss - down_weighted.matrix();
+        if let (Some(lg), Some(glg)) = (blocks.l_gauss.get_mut(i), blocks.gl_gauss.get_mut(i)) {
+            *lg += l_gauss;
+            *glg += gl_gauss;
         }
         if let Some(o) = st.outliers.get_mut(i) {
             *o = outliers;
@@ -545,6 +556,51 @@ fn accumulate(
         *out = blocks.stats.clone();
     }
     Ok(blocks)
+}
+
+/// A sum of weighted outer products `Σ w v vᵀ` of 6-vectors, kept as its upper triangle (21
+/// entries instead of 36, no temporary matrices): the range blocks' accumulation is the ML
+/// adjustment's inner loop over every return.
+#[derive(Debug, Clone, Copy)]
+struct SymmetricSum([f64; 21]);
+
+impl Default for SymmetricSum {
+    fn default() -> Self {
+        SymmetricSum([0.0; 21])
+    }
+}
+
+impl SymmetricSum {
+    /// Adds `w v vᵀ`.
+    // The indices run over the fixed 6 × 6 upper triangle: k < 21, i, j < 6.
+    #[allow(clippy::indexing_slicing)]
+    #[inline]
+    fn add(&mut self, v: &Vector6<f64>, w: f64) {
+        let mut k = 0;
+        for i in 0..6 {
+            let wi = w * v[i];
+            for j in i..6 {
+                self.0[k] += wi * v[j];
+                k += 1;
+            }
+        }
+    }
+
+    /// The full symmetric matrix.
+    // The same fixed index ranges as `add`.
+    #[allow(clippy::indexing_slicing)]
+    fn matrix(&self) -> Matrix6<f64> {
+        let mut m = Matrix6::zeros();
+        let mut k = 0;
+        for i in 0..6 {
+            for j in i..6 {
+                m[(i, j)] = self.0[k];
+                m[(j, i)] = self.0[k];
+                k += 1;
+            }
+        }
+        m
+    }
 }
 
 /// The centre of the board's outline, board frame: the point the disagreement's tilts turn about

@@ -79,19 +79,27 @@ pub struct RangeModel {
     translation: Vector3<f64>,
     normal: Vector3<f64>,
     d: f64,
-    board_from_camera: Isometry3<f64>,
+    // `board_from_camera` as a matrix and a translation: a quaternion rotation per return costs
+    // twice the multiplications, in the loop the ML adjustment spends most of its time in.
+    board_from_camera_rotation: Matrix3<f64>,
+    board_from_camera_translation: Vector3<f64>,
 }
 
 impl RangeModel {
     /// The model for one extrinsic and one board pose.
     pub fn new(camera_from_lidar: &Isometry3<f64>, camera_from_board: &Isometry3<f64>) -> Self {
         let normal: Vector3<f64> = camera_from_board.rotation * Vector3::z();
+        let board_from_camera = camera_from_board.inverse();
         RangeModel {
             rotation: camera_from_lidar.rotation.to_rotation_matrix().into_inner(),
             translation: camera_from_lidar.translation.vector,
             normal,
             d: normal.dot(&camera_from_board.translation.vector),
-            board_from_camera: camera_from_board.inverse(),
+            board_from_camera_rotation: board_from_camera
+                .rotation
+                .to_rotation_matrix()
+                .into_inner(),
+            board_from_camera_translation: board_from_camera.translation.vector,
         }
     }
 
@@ -114,7 +122,9 @@ impl RangeModel {
         Some(RangeResidual {
             residual_m: point.range_m - rho_pred,
             d_extrinsic: RowVector6::new(rot.x, rot.y, rot.z, tr.x, tr.y, tr.z),
-            hit_in_board: self.board_from_camera * Point3::from(q),
+            hit_in_board: Point3::from(
+                self.board_from_camera_rotation * q + self.board_from_camera_translation,
+            ),
             incidence_cos: c.abs(),
         })
     }
