@@ -25,6 +25,7 @@ use std::sync::OnceLock;
 
 const META_64: &str = include_str!("../config/ouster/os1-64_v2.1.2_1024x10.json");
 const META_128: &str = include_str!("../config/ouster/os1-128_v2.4.0_1024x10.json");
+const META_32: &str = include_str!("../config/ouster/os1-32_v2.1.1_1024x10.json");
 
 /// χ²₆ at 99.9 %: the NEES bound of one run.
 const NEES_6DOF_999: f64 = 22.46;
@@ -282,18 +283,71 @@ fn board_at_the_wrong_scale_is_refused_with_the_scale_reason() {
 /// a 128-beam sensor on seed 11's poses (solved above from 5 fps and 64 beams). It
 /// still solves within its covariance. (The simulator's fisheye cannot place the partly visible
 /// fourth hold: `NoVisiblePose { hold: 3 }`, so the lens stays pinhole here.)
+/// The largest "σ N× target" a refusal names (the weak axes of the coverage rule).
+fn worst_named_ratio(stdout: &str) -> Option<f64> {
+    stdout
+        .split("(σ ")
+        .skip(1)
+        .filter_map(|rest| rest.split_once("× target").map(|(n, _)| n.trim()))
+        .filter_map(|n| n.parse::<f64>().ok())
+        .reduce(f64::max)
+}
+
+/// Another cadence than ours (3 fps, 1.2 s of scans per hold), as an independent simulator might
+/// write: over three recordings of 15 holds at least two solve within their covariance, and a
+/// recording that does not is refused by the coverage rule naming its weak axes (that pose set's
+/// honest verdict), never for another reason.
 #[test]
 fn an_independent_looking_recording_still_solves() {
+    let mut solved = 0;
+    for seed in [11u64, 12, 13] {
+        let tmp = tempfile::tempdir().unwrap();
+        let s = Settings {
+            fps: 3.0,
+            lidar_window_s: Some(1.2),
+            // 15 holds rather than 12: at 640×400 twelve of the simulator's poses leave a
+            // translation axis near its 3 mm target (refused at 1.1–1.2× on two of these seeds).
+            holds: 15,
+            ..settings(seed)
+        };
+        let truth = simulate_into(tmp.path(), &s, META_128);
+        let (code, out, err) = calibrate_bin(tmp.path(), "ml");
+        let what = format!("seed {seed}, 3 fps, 1.2 s of scans");
+        eprintln!("{what}:\n{out}");
+        if code == 0 {
+            let nees = assert_within_covariance(&what, &truth, tmp.path());
+            eprintln!("NEES {nees:.2}");
+            solved += 1;
+            continue;
+        }
+        assert!(
+            out.contains("coverage not reached"),
+            "{what}: refused for another reason than coverage (exit {code}):\n{out}\nstderr:\n{err}"
+        );
+        let ratio = worst_named_ratio(&out);
+        assert!(
+            ratio.is_some_and(f64::is_finite),
+            "{what}: refused without naming a weak axis's σ:\n{out}"
+        );
+    }
+    assert!(solved >= 2, "only {solved} of 3 recordings solved");
+}
+
+/// The README's main command's recording (`planecal demo`: 32 beams, 640×400, 13 holds, seed 11)
+/// solves within its covariance. Its scans' planes scatter within some holds by more than their
+/// fit noise; the observation's plane covariance carries that share, and the adjustment, which
+/// weighs the returns themselves, once dropped it and reported σ below what those planes allow
+/// even with an exact camera (NEES 43, the rotation about camera x at 4σ).
+#[test]
+fn the_demo_recording_solves_within_the_reported_covariance() {
     let tmp = tempfile::tempdir().unwrap();
-    let s = Settings {
-        fps: 3.0,
-        lidar_window_s: Some(1.2),
-        ..settings(11)
-    };
-    let truth = simulate_into(tmp.path(), &s, META_128);
+    let truth = simulate_into(
+        tmp.path(),
+        &planecal::cli::demo::demo_settings(11, 13),
+        META_32,
+    );
     let (code, out, err) = calibrate_bin(tmp.path(), "ml");
     assert_eq!(code, 0, "stdout:\n{out}\nstderr:\n{err}");
-    eprintln!("3 fps, 1.2 s of scans:\n{out}");
-    let nees = assert_within_covariance("3 fps, 1.2 s of scans", &truth, tmp.path());
+    let nees = assert_within_covariance("the demo's recording", &truth, tmp.path());
     eprintln!("NEES {nees:.2}");
 }

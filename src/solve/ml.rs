@@ -284,13 +284,32 @@ impl MeasuredTremor {
 
     /// The disagreement variance the tremor leaves in one hold, board frame `[φ_x, φ_y, w_z]`:
     /// `τ²` per sensor whose scatter the observation measured (an aliased tremor is not averaged
-    /// by a hold's few samples, see the type's docs), nothing for a sensor it did not.
+    /// by a hold's few samples, see the type's docs), nothing for a sensor it did not; plus each
+    /// sensor's own excess in this hold.
+    ///
+    /// The pooled `τ²` is the hand's, the two sensors' estimates combined, and the camera's
+    /// precise tilts pull the tilt estimate to its own (a rigid board held by one hand tilts the
+    /// same for both). What one sensor's samples scatter by beyond their noise *and* beyond that
+    /// common tremor is that sensor's own error (a scan's plane moving with the returns it keeps
+    /// at the board's rim, under the fingers), independent from sample to sample: the hold's
+    /// mean keeps `1/K` of it, the share the observation's plane covariance already carries
+    /// (`hold.rs`). Without it the adjustment, which weighs the returns themselves, dropped that
+    /// share: on `planecal demo`'s recording (32 beams, 13 holds) the LiDAR planes were
+    /// consistent with their covariance (tilt χ² 27 on 26) while the solve reported σ below what
+    /// those planes allow even with an exact camera, and its NEES was 43.
     pub fn hold_variances(&self, observation: &Observation) -> Vector3<f64> {
         let (tilt, offset) = (self.tilt_variance_rad2, self.offset_variance_m2);
         [&observation.camera_scatter, &observation.lidar_scatter]
             .iter()
             .filter(|s| s.is_measured())
-            .map(|_| Vector3::new(tilt, tilt, offset))
+            .map(|s| {
+                let k = f64::from(s.samples);
+                let own_tilt =
+                    (s.tilt_variance_rad2 - s.noise_tilt_variance_rad2 - tilt).max(0.0) / k;
+                let own_offset =
+                    (s.offset_variance_m2 - s.noise_offset_variance_m2 - offset).max(0.0) / k;
+                Vector3::new(tilt + own_tilt, tilt + own_tilt, offset + own_offset)
+            })
             .sum()
     }
 }
