@@ -29,6 +29,7 @@ pub mod board;
 pub mod camera;
 pub mod cli;
 pub mod config;
+pub mod cpu_time;
 pub mod daemon;
 pub mod geometry;
 pub mod ipc;

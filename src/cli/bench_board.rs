@@ -640,9 +640,9 @@ fn run_frames(dir: &Path, board: Option<&Path>) -> anyhow::Result<()> {
             f.width as usize,
             f.grey,
         )?;
-        let cpu0 = thread_cpu_ns();
+        let cpu0 = crate::cpu_time::thread_cpu_ns();
         let (d, st) = detect::detect_timed(&view, &board, &cfg)?;
-        let cpu = match (cpu0, thread_cpu_ns()) {
+        let cpu = match (cpu0, crate::cpu_time::thread_cpu_ns()) {
             (Some(a), Some(b)) => b.saturating_sub(a) as f64 * 1e-9,
             _ => {
                 st.level_s + st.response_s + st.candidates_s + st.grid_s + st.refine_s + st.label_s
@@ -699,19 +699,4 @@ fn run_frames(dir: &Path, board: Option<&Path>) -> anyhow::Result<()> {
         )?;
     }
     Ok(())
-}
-
-/// This thread's CPU time, ns (`CLOCK_THREAD_CPUTIME_ID`: exact, where `/proc`'s schedstat is
-/// only brought up to date at scheduler events).
-fn thread_cpu_ns() -> Option<u64> {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid, writable timespec for the call's duration.
-    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
-    (rc == 0).then(|| {
-        u64::try_from(ts.tv_sec).unwrap_or(0) * 1_000_000_000
-            + u64::try_from(ts.tv_nsec).unwrap_or(0)
-    })
 }

@@ -46,11 +46,11 @@ pub fn bench_extract(beams: &BeamModel, scans: usize, seed: u64) -> ExtractBench
         let view = s.scan.view();
         // Warm the buffers (the first call sizes them).
         let _ = ex.extract(&view, None);
-        let c0 = thread_cpu_ms();
+        let c0 = crate::cpu_time::thread_cpu_s() * 1e3;
         let t0 = Instant::now();
         let r = ex.extract(&view, None);
         times.push(t0.elapsed().as_secs_f64() * 1e3);
-        cpu.push(thread_cpu_ms() - c0);
+        cpu.push(crate::cpu_time::thread_cpu_s() * 1e3 - c0);
         if matches!(r, Ok(Some(_))) {
             found += 1;
         }
@@ -85,17 +85,4 @@ fn reference_pass(range: &[f32], width: usize) -> f32 {
         acc += (a - b).abs();
     }
     acc
-}
-
-/// CPU time of the calling thread, ms.
-fn thread_cpu_ms() -> f64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid, writable timespec and CLOCK_THREAD_CPUTIME_ID exists on Linux.
-    unsafe {
-        libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts);
-    }
-    ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 * 1e-6
 }

@@ -52,19 +52,6 @@ pub struct Trial {
     pub observations: usize,
 }
 
-/// CPU time of the calling thread, seconds.
-fn thread_cpu_s() -> f64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid, writable timespec and CLOCK_THREAD_CPUTIME_ID exists on Linux.
-    unsafe {
-        libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts);
-    }
-    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
-}
-
 /// Simulates one seed and runs both modes from the closed-form start.
 pub fn run_trial(
     cfg: &SceneConfig,
@@ -84,7 +71,7 @@ pub fn run_trial(
         cfg.sigma_range_m,
     )?;
     let start = closed_form(&scene.observations)?;
-    let t0 = thread_cpu_s();
+    let t0 = crate::cpu_time::thread_cpu_s();
     let ml = solve_ml(
         camera,
         &cfg.board,
@@ -92,10 +79,10 @@ pub fn run_trial(
         &start,
         &MlConfig::default(),
     )?;
-    let ml_s = thread_cpu_s() - t0;
-    let t1 = thread_cpu_s();
+    let ml_s = crate::cpu_time::thread_cpu_s() - t0;
+    let t1 = crate::cpu_time::thread_cpu_s();
     let base = solve_plane_to_plane(&scene.observations, &start, &BaselineConfig::default())?;
-    let base_s = thread_cpu_s() - t1;
+    let base_s = crate::cpu_time::thread_cpu_s() - t1;
     Ok(Trial {
         bound: bound.covariance,
         closed_form_error: left_delta(&truth, &start),
