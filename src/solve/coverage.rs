@@ -637,6 +637,25 @@ fn reprojection_rms_px(camera: &dyn Projection, board: &Board, o: &Observation) 
         .map_or(f64::INFINITY, |m| (m / MEDIAN_CHI2_2DOF).sqrt())
 }
 
+/// The corner and range information blocks of one observation at its own board pose and nominal
+/// noise.
+fn own_blocks(
+    camera: &dyn Projection,
+    board: &Board,
+    o: &Observation,
+    camera_from_lidar: &Isometry3<f64>,
+) -> Result<(Matrix6<f64>, Matrix6<f64>), super::SolveError> {
+    observation_blocks(
+        camera,
+        board,
+        o,
+        camera_from_lidar,
+        &o.camera_from_board,
+        o.sigma_px,
+        o.sigma_range_m,
+    )
+}
+
 /// The Schur-complemented information of one observation about the extrinsic, at the
 /// observation's own board pose and the given extrinsic, with its nominal noise.
 pub fn observation_information(
@@ -645,15 +664,7 @@ pub fn observation_information(
     o: &Observation,
     camera_from_lidar: &Isometry3<f64>,
 ) -> Result<Matrix6<f64>, super::SolveError> {
-    let (c, l) = observation_blocks(
-        camera,
-        board,
-        o,
-        camera_from_lidar,
-        &o.camera_from_board,
-        o.sigma_px,
-        o.sigma_range_m,
-    )?;
+    let (c, l) = own_blocks(camera, board, o, camera_from_lidar)?;
     Ok(schur_information(&[c], &[l]))
 }
 
@@ -667,15 +678,7 @@ pub fn observation_information_with_disagreement(
     camera_from_lidar: &Isometry3<f64>,
     variances: &nalgebra::Vector3<f64>,
 ) -> Result<Matrix6<f64>, super::SolveError> {
-    let (c, l) = observation_blocks(
-        camera,
-        board,
-        o,
-        camera_from_lidar,
-        &o.camera_from_board,
-        o.sigma_px,
-        o.sigma_range_m,
-    )?;
+    let (c, l) = own_blocks(camera, board, o, camera_from_lidar)?;
     Ok(marginal_information(
         board,
         &o.camera_from_board,
