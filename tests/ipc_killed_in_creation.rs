@@ -194,6 +194,34 @@ impl Fixture {
         n
     }
 
+    /// The instance's node-id counter segment in shared memory (iceoryx2 0.10:
+    /// `<prefix><type hash>_node.<version>.global_mgmt`), if one exists.
+    fn node_counter(&self) -> Option<PathBuf> {
+        let prefix = format!("planecal_{}_", self.instance);
+        std::fs::read_dir("/dev/shm").ok()?.flatten().find_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            (name.starts_with(&prefix) && name.ends_with(".global_mgmt")).then(|| e.path())
+        })
+    }
+
+    /// Sets the node-id counter segment to `age` old if it is still "being created" (0200, as a
+    /// kill in its creation leaves it); returns how many (0 or 1).
+    fn age_half_created_node_counter(&self, age: Duration) -> u64 {
+        let Some(path) = self.node_counter() else {
+            return 0;
+        };
+        if std::fs::metadata(&path).unwrap().permissions().mode() & 0o777 != 0o200 {
+            return 0;
+        }
+        std::fs::File::options()
+            .write(true)
+            .open(&path)
+            .unwrap()
+            .set_modified(SystemTime::now() - age)
+            .unwrap();
+        1
+    }
+
     fn wait_ready(&self, child: &mut ChildGuard) {
         let start = Instant::now();
         while std::fs::read_to_string(self.out())
@@ -268,6 +296,62 @@ fn open_and_use(config: &IpcConfig, seq: u64) -> Result<planecal::ipc::CleanupRe
     assert_eq!(got.header().sequence, seq);
     assert_eq!(got.bytes(), &[7u8; 16]);
     Ok(report)
+}
+
+#[test]
+fn node_counter_left_half_created_by_a_killed_first_node_is_removed_at_next_start() {
+    let fx = Fixture::new("ctr");
+    // The instance's first node creates the node-id counter: its real name and bytes.
+    open_and_use(&fx.config(), 1).unwrap();
+    let path = fx
+        .node_counter()
+        .expect("the first node created the node counter");
+    let finished = std::fs::read(&path).unwrap();
+    assert!(!finished.is_empty());
+    let plant = |content: &[u8], age: Duration| {
+        std::fs::remove_file(&path).unwrap();
+        std::fs::write(&path, content).unwrap();
+        std::fs::File::options()
+            .write(true)
+            .open(&path)
+            .unwrap()
+            .set_modified(SystemTime::now() - age)
+            .unwrap();
+        // iceoryx2-cal's "being initialised" mode: write-only.
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o200)).unwrap();
+    };
+    let mode = || std::fs::metadata(&path).unwrap().permissions().mode() & 0o777;
+
+    // What a first node SIGKILLed between the exclusive create and the chmod leaves: empty (iceoryx2
+    // alone then waits forever) or sized (it fails after its creation timeout). The next start
+    // waits until it is old enough to count as abandoned, removes it and works.
+    let wait = Duration::from_millis(700);
+    for content in [&[][..], &finished[..]] {
+        plant(content, STALE_CREATION_AGE - wait);
+        let start = Instant::now();
+        let r = open_and_use(&fx.config(), 2)
+            .unwrap_or_else(|e| panic!("{} bytes: {e}", content.len()));
+        assert!(start.elapsed() >= wait / 2, "{:?}", start.elapsed());
+        assert_eq!((r.half_created_removed, r.failed), (1, 0), "{r:?}");
+        // A fresh, finished counter was created by that start.
+        assert_ne!(mode(), 0o200);
+        assert!(fx.static_configs().is_empty(), "left after a clean exit");
+    }
+
+    // A live creator finishing it while the start waits: left alone, and used.
+    plant(&[], Duration::ZERO);
+    let creator = {
+        let (path, finished) = (path.clone(), finished.clone());
+        std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(300));
+            std::fs::write(&path, &finished).unwrap();
+            std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600)).unwrap();
+        })
+    };
+    let r = open_and_use(&fx.config(), 3).unwrap();
+    creator.join().unwrap();
+    assert_eq!((r.half_created_removed, r.failed), (0, 0), "{r:?}");
+    assert_eq!(mode(), 0o600);
 }
 
 #[test]
@@ -696,7 +780,8 @@ fn child_killed_at_varied_moments_of_creation_or_drop_does_not_block_the_next_st
                 // Age what it left rather than sleep STALE_CREATION_AGE (keeps the test short);
                 // the threshold itself is checked in the tests above. No process of the instance
                 // is alive, and that failed start removed all but what it could not.
-                let aged = fx.age_static_configs(STALE_CREATION_AGE * 2);
+                let aged = fx.age_static_configs(STALE_CREATION_AGE * 2)
+                    + fx.age_half_created_node_counter(STALE_CREATION_AGE * 2);
                 let before = listing(fx.root.path());
                 let r = open_and_use(&fx.config(), i)
                     .unwrap_or_else(|e| panic!("{e}; {aged} aged; before:\n{before}"));

@@ -377,8 +377,8 @@ pub struct CleanupReport {
     /// Dead nodes that could not be removed (permissions, unreadable details); their resources stay.
     pub failed: u64,
     /// Resources a killed process left half-created that were removed: service static configs
-    /// still "being created" for longer than [`STALE_CREATION_AGE`], and a dead node's unfinished
-    /// service and port tags.
+    /// and the instance's node-id counter segment still "being created" for longer than
+    /// [`STALE_CREATION_AGE`], and a dead node's unfinished service and port tags.
     pub half_created_removed: u64,
     /// Services still being created but not yet old enough to count as abandoned: left alone, since
     /// a live process may be creating them. A caller that needs them gone retries later.
@@ -437,6 +437,10 @@ impl Ipc {
             cleanup.half_created_removed += half.removed;
             cleanup.half_created_pending = half.pending;
             cleanup.failed += half.failed;
+            // Waits for one still being created (bounded): node creation below needs it.
+            let counter = stale::remove_half_created_node_counter(&ice);
+            cleanup.half_created_removed += counter.removed;
+            cleanup.failed += counter.failed;
             let orphaned = stale::remove_orphaned_services(&config.root_dir, &ice);
             cleanup.orphaned_removed = orphaned.removed;
             cleanup.orphaned_pending = orphaned.pending;
