@@ -969,3 +969,60 @@ fn child_drop_killed_at(config: &IpcConfig, out: &Path) -> Result<(), String> {
     drop(ipc);
     Err(format!("dropped everything without reaching {at:?}"))
 }
+
+#[test]
+fn dynamic_config_left_half_created_by_a_killed_creator_does_not_hang_the_next_start() {
+    let fx = Fixture::new("dyn");
+    for sized in [false, true] {
+        // A real child creates its services and is SIGKILLed; one of its dynamic configs is then
+        // put back as a creator killed between the exclusive create and the chmod leaves it:
+        // write-only, empty (before the ftruncate: iceoryx2 alone then waits forever, in the dead
+        // node's cleanup) or sized.
+        let mut child = fx.spawn("create_then_hang");
+        fx.wait_ready(&mut child);
+        child.kill9();
+        let name = fx.dynamic_configs().into_iter().next().unwrap();
+        let path = Path::new("/dev/shm").join(&name);
+        let bytes = if sized {
+            std::fs::read(&path).unwrap()
+        } else {
+            vec![]
+        };
+        std::fs::remove_file(&path).unwrap();
+        std::fs::write(&path, &bytes).unwrap();
+        let wait = Duration::from_millis(500);
+        std::fs::File::options()
+            .write(true)
+            .open(&path)
+            .unwrap()
+            .set_modified(SystemTime::now() - STALE_CREATION_AGE + wait)
+            .unwrap();
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o200)).unwrap();
+
+        // The next start waits until it counts as abandoned, removes it, and iceoryx2 cleans the
+        // dead node with everything else it had. Run on a thread: a hang fails the test.
+        let (tx, rx) = std::sync::mpsc::channel();
+        let config = fx.config();
+        let start = Instant::now();
+        std::thread::spawn(move || {
+            let _ = tx.send(open_and_use(&config, 1).map_err(|e| e.to_string()));
+        });
+        let r = rx
+            .recv_timeout(STALE_CREATION_AGE * 3)
+            .unwrap_or_else(|_| panic!("sized {sized}: the start hangs"))
+            .unwrap_or_else(|e| panic!("sized {sized}: {e}"));
+        assert!(start.elapsed() >= wait / 2, "{:?}", start.elapsed());
+        assert_eq!(
+            (r.removed, r.failed, r.half_created_removed),
+            (1, 0, 1),
+            "sized {sized}: {r:?}"
+        );
+        assert!(!path.exists(), "sized {sized}");
+        // Nothing of the killed child is left after that start's clean exit.
+        assert!(
+            fx.static_configs().is_empty() && fx.dynamic_configs().is_empty(),
+            "sized {sized}: {}",
+            listing(fx.root.path())
+        );
+    }
+}

@@ -376,9 +376,9 @@ pub struct CleanupReport {
     pub removed: u64,
     /// Dead nodes that could not be removed (permissions, unreadable details); their resources stay.
     pub failed: u64,
-    /// Resources a killed process left half-created that were removed: service static configs
-    /// and the instance's node-id counter segment still "being created" for longer than
-    /// [`STALE_CREATION_AGE`], and a dead node's unfinished service and port tags.
+    /// Resources a killed process left half-created that were removed: service static configs and
+    /// shared-memory segments (the node-id counter, dynamic configs) still "being created" for
+    /// longer than [`STALE_CREATION_AGE`], and a dead node's unfinished service and port tags.
     pub half_created_removed: u64,
     /// Services still being created but not yet old enough to count as abandoned: left alone, since
     /// a live process may be creating them. A caller that needs them gone retries later.
@@ -423,7 +423,13 @@ impl Ipc {
             path: config.root_dir.clone(),
             detail: e.to_string(),
         })?;
+        // First the shared-memory segments a killed process left half-created: iceoryx2's
+        // dead-node cleanup and node creation would wait on them, on an empty one forever.
+        let segments = stale::remove_half_created_segments(&config.root_dir, &ice);
         let mut cleanup = remove_dead_nodes(&config.root_dir, &ice);
+        cleanup.half_created_removed += segments.removed;
+        cleanup.half_created_pending += segments.pending;
+        cleanup.failed += segments.failed;
         // After the dead-node cleanup (which handles every service a dead node still has a tag
         // of): what iceoryx2 cannot remove itself, a static config left "being created" by a
         // killed process, and a service left without users by a process killed while dropping it.
@@ -435,12 +441,8 @@ impl Ipc {
                 std::time::SystemTime::now(),
             );
             cleanup.half_created_removed += half.removed;
-            cleanup.half_created_pending = half.pending;
+            cleanup.half_created_pending += half.pending;
             cleanup.failed += half.failed;
-            // Waits for one still being created (bounded): node creation below needs it.
-            let counter = stale::remove_half_created_node_counter(&ice);
-            cleanup.half_created_removed += counter.removed;
-            cleanup.failed += counter.failed;
             let orphaned = stale::remove_orphaned_services(&config.root_dir, &ice);
             cleanup.orphaned_removed = orphaned.removed;
             cleanup.orphaned_pending = orphaned.pending;

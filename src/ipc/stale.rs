@@ -1,4 +1,4 @@
-//! Removal of services (and the node-id counter, see [`remove_half_created_node_counter`]) a
+//! Removal of services (and shared-memory segments, see [`remove_half_created_segments`]) a
 //! killed process left half-created.
 //!
 //! iceoryx2 0.10 creates a service's static config `<root>/services/<prefix><hash>.service` with
@@ -174,110 +174,120 @@ pub(crate) fn remove_half_created_services(
     found
 }
 
-/// Mode iceoryx2-cal 0.10 gives a shared-memory dynamic storage while it is being initialised
-/// (owner write only; owner read is added once it is initialised).
+/// Mode iceoryx2-cal 0.10 gives a shared-memory segment while it is being initialised (owner write
+/// only; owner read is added once it is initialised). No finished segment has it.
 const SHM_IN_CREATION_MODE: u32 = 0o200;
 
-/// Name of iceoryx2's node-counter segment after the prefix and its 40-digit type hash (iceoryx2
-/// 0.10: `GlobalManagementSegment`, named `node` with the package version before the suffix).
-const NODE_COUNTER_STEM: &str = "_node.";
+/// How often a start looks again at a segment still being created.
+const SEGMENT_POLL: Duration = Duration::from_millis(20);
 
-/// Removes this instance's node-counter segment when a killed process left it half-created.
+/// Removes this instance's shared-memory segments a killed process left half-created.
 ///
-/// iceoryx2 0.10 draws every node id from a counter in a persistent shared-memory segment
-/// `<prefix><type hash>_node.<version><global_mgmt_suffix>` in [`SHM_DIR`], created by the first
-/// node of an instance. It is created write-only ([`SHM_IN_CREATION_MODE`]) and empty, then sized,
-/// initialised and only then made readable. A process SIGKILLed in that window (its first
-/// microseconds as the instance's first node) leaves a segment that stays unreadable, and every
-/// later node creation fails on it until the next reboot empties `/dev/shm`: a sized one makes it
-/// wait `creation_timeout` and fail with `UnableToGenerateUniqueNodeId`; an empty one makes it
-/// wait forever (iceoryx2-cal 0.10 retries a zero-size mapping without checking its timeout).
-/// iceoryx2's dead-node cleanup cannot help: no node was created.
+/// iceoryx2 0.10 creates each shared-memory segment of an instance — the node-id counter
+/// (`<prefix><type hash>_node.<version>.global_mgmt`, by the instance's first node), a service's
+/// dynamic config, a connection's or a publisher's management segment — write-only
+/// ([`SHM_IN_CREATION_MODE`]) and empty, then sizes and initialises it and only then makes it
+/// readable. A process SIGKILLed in that window leaves a segment that stays unreadable, and every
+/// later opener waits on it: a sized one for `creation_timeout` (a node then fails with
+/// `UnableToGenerateUniqueNodeId`), an empty one forever (iceoryx2-cal 0.10 retries a zero-size
+/// mapping without checking its timeout). iceoryx2's own dead-node cleanup is such an opener: it
+/// opens a dead node's dynamic configs to deregister it, so it hangs on an empty one, and it never
+/// runs for a counter (no node was created). Until the next reboot empties `/dev/shm`, no process
+/// of the instance could start.
 ///
-/// So a start that finds the segment unreadable waits for it, polling every
-/// [`NODE_COUNTER_POLL`]: until it is readable (a live creator finished, in microseconds) or gone,
-/// or until it was last written more than the stale-creation threshold ago, when it is removed.
-/// An unreadable segment is mapped by no one. The next node creates a fresh one; restarting the
-/// counter cannot repeat a node id, which also holds the process id and the creation time to the
-/// nanosecond. The wait is bounded by the threshold ([`STALE_CREATION_AGE`]).
-pub(crate) fn remove_half_created_node_counter(config: &Config) -> HalfCreated {
-    remove_half_created_node_counter_in(Path::new(SHM_DIR), config)
+/// So a start first waits, polling every [`SEGMENT_POLL`], until no segment of the instance is
+/// both unreadable and young (a live creator finishes in microseconds); then, under the cleanup
+/// lock and after a fresh look, removes those still unreadable and last written more than the
+/// stale-creation threshold ago. An unreadable segment is mapped by no one. What a removal leaves
+/// iceoryx2 handles, or the orphan cleanup does: a fresh node-id counter (a node id also holds the
+/// process id and the creation time to the nanosecond, so restarting the count repeats none); a
+/// service without a dynamic config (an orphan once its dead creator's tag is gone). The wait is
+/// bounded by the threshold ([`STALE_CREATION_AGE`]) and one poll.
+pub(crate) fn remove_half_created_segments(root_dir: &Path, config: &Config) -> HalfCreated {
+    remove_half_created_segments_in(Path::new(SHM_DIR), root_dir, config)
 }
 
-/// How often a start looks again at a node counter still being created.
-const NODE_COUNTER_POLL: Duration = Duration::from_millis(20);
-
-fn remove_half_created_node_counter_in(shm_dir: &Path, config: &Config) -> HalfCreated {
+fn remove_half_created_segments_in(
+    shm_dir: &Path,
+    root_dir: &Path,
+    config: &Config,
+) -> HalfCreated {
     let threshold =
         STALE_CREATION_AGE.max(config.global.creation_timeout * STALE_CREATION_TIMEOUTS);
-    let mut waited = false;
+    let deadline = Instant::now() + threshold + SEGMENT_POLL;
+    let mut logged = false;
     loop {
-        match scan_node_counter(shm_dir, config, SystemTime::now(), threshold) {
-            // Young and unreadable: a live creator may be at work; look again shortly.
-            NodeCounter::Pending(path, age) => {
-                if !waited {
-                    tracing::info!(file = %path.display(), age_s = age.as_secs_f64(), "node counter being created; waiting for it");
-                    waited = true;
-                }
-                std::thread::sleep(NODE_COUNTER_POLL);
+        let young = scan_unreadable_segments(shm_dir, config, SystemTime::now())
+            .into_iter()
+            .filter(|(_, age)| *age <= threshold)
+            .collect::<Vec<_>>();
+        let Some((path, age)) = young.first() else {
+            break;
+        };
+        if Instant::now() >= deadline {
+            // Young ones keep appearing: a live process creating many; leave them to it.
+            break;
+        }
+        if !logged {
+            tracing::info!(file = %path.display(), age_s = age.as_secs_f64(), segments = young.len(), "shared-memory segment being created; waiting for it");
+            logged = true;
+        }
+        std::thread::sleep(SEGMENT_POLL);
+    }
+    let mut found = HalfCreated::default();
+    let abandoned = |now| {
+        scan_unreadable_segments(shm_dir, config, now)
+            .into_iter()
+            .filter(|(_, age)| *age > threshold)
+            .collect::<Vec<_>>()
+    };
+    if abandoned(SystemTime::now()).is_empty() {
+        return found;
+    }
+    let Some(_lock) = CleanupLock::acquire(root_dir, config) else {
+        found.pending += 1;
+        return found;
+    };
+    for (path, age) in abandoned(SystemTime::now()) {
+        match std::fs::remove_file(&path) {
+            Ok(()) => {
+                tracing::warn!(
+                    file = %path.display(),
+                    age_s = age.as_secs_f64(),
+                    "removed a shared-memory segment a killed process left half-created"
+                );
+                found.removed += 1;
             }
-            NodeCounter::Abandoned(path, age) => {
-                return match std::fs::remove_file(&path) {
-                    Ok(()) => {
-                        tracing::warn!(
-                            file = %path.display(),
-                            age_s = age.as_secs_f64(),
-                            "removed the node counter a killed process left half-created"
-                        );
-                        HalfCreated {
-                            removed: 1,
-                            ..HalfCreated::default()
-                        }
-                    }
-                    Err(e) if e.kind() == std::io::ErrorKind::NotFound => HalfCreated::default(),
-                    Err(e) => {
-                        tracing::warn!(file = %path.display(), error = %e, "could not remove a half-created node counter");
-                        HalfCreated {
-                            failed: 1,
-                            ..HalfCreated::default()
-                        }
-                    }
-                };
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => {
+                tracing::warn!(file = %path.display(), error = %e, "could not remove a half-created shared-memory segment");
+                found.failed += 1;
             }
-            NodeCounter::Fine => return HalfCreated::default(),
         }
     }
+    found
 }
 
-/// The state of an instance's node counter.
-enum NodeCounter {
-    /// None, a finished one, or the directory unreadable (logged): nothing to do.
-    Fine,
-    /// Unreadable and last written this long ago, within the threshold.
-    Pending(PathBuf, Duration),
-    /// Unreadable and last written this long ago, beyond the threshold.
-    Abandoned(PathBuf, Duration),
-}
-
-fn scan_node_counter(
+/// This instance's unreadable (being created) segments in `shm_dir`, with how long ago each was
+/// last written (a modification time in the future, the clock stepped back, counts as zero).
+fn scan_unreadable_segments(
     shm_dir: &Path,
     config: &Config,
     now: SystemTime,
-    threshold: Duration,
-) -> NodeCounter {
+) -> Vec<(PathBuf, Duration)> {
     let entries = match std::fs::read_dir(shm_dir) {
         Ok(e) => e,
         Err(e) => {
-            tracing::warn!(dir = %shm_dir.display(), error = %e, "could not scan for a half-created node counter");
-            return NodeCounter::Fine;
+            tracing::warn!(dir = %shm_dir.display(), error = %e, "could not scan for half-created shared-memory segments");
+            return Vec::new();
         }
     };
     let prefix = config.global.prefix.to_string();
-    let suffix = config.global.node.global_mgmt_suffix.to_string();
+    let mut out = Vec::new();
     for entry in entries.flatten() {
         let name = entry.file_name();
         let Some(name) = name.to_str() else { continue };
-        if !is_own_node_counter(name, &prefix, &suffix) {
+        if !is_own_segment(name, &prefix) {
             continue;
         }
         let path = entry.path();
@@ -288,40 +298,25 @@ fn scan_node_counter(
         {
             continue;
         }
-        // A modification time in the future (clock stepped back) counts as young.
         let age = meta
             .modified()
             .ok()
             .and_then(|m| now.duration_since(m).ok())
             .unwrap_or(Duration::ZERO);
-        return if age <= threshold {
-            NodeCounter::Pending(path, age)
-        } else {
-            NodeCounter::Abandoned(path, age)
-        };
+        out.push((path, age));
     }
-    NodeCounter::Fine
+    out
 }
 
-/// Whether `name` is `<prefix><40 hex digits>_node.<major>_<minor>_<patch><suffix>`.
-fn is_own_node_counter(name: &str, prefix: &str, suffix: &str) -> bool {
-    let Some(rest) = name
-        .strip_prefix(prefix)
-        .and_then(|rest| rest.strip_suffix(suffix))
-    else {
-        return false;
-    };
-    let Some((hash, version)) = rest.split_once(NODE_COUNTER_STEM) else {
-        return false;
-    };
-    let mut parts = version.split('_');
-    is_service_hash(hash)
-        && (0..3).all(|_| {
-            parts
-                .next()
-                .is_some_and(|p| !p.is_empty() && p.bytes().all(|b| b.is_ascii_digit()))
+/// Whether `name` is a segment of this instance: `<prefix><40 hex digits>_<anything>` (iceoryx2-cal
+/// 0.10 puts the hash of the segment's type after the prefix). Another instance whose prefix
+/// extends this one's (`planecal_a_b_` against `planecal_a_`) leaves no hash after it.
+fn is_own_segment(name: &str, prefix: &str) -> bool {
+    name.strip_prefix(prefix)
+        .and_then(|rest| rest.split_at_checked(SERVICE_HASH_LEN))
+        .is_some_and(|(hash, rest)| {
+            is_service_hash(hash) && rest.starts_with('_') && rest.len() > 1
         })
-        && parts.next().is_none()
 }
 
 /// What the scan for orphaned services found.
@@ -826,28 +821,25 @@ mod tests {
     }
 
     #[test]
-    fn only_this_instances_node_counter_matches() {
+    fn only_this_instances_segments_match() {
         let h = "0123456789abcdef0123456789abcdef01234567";
-        let ok = |name: &str| is_own_node_counter(name, "planecal_a_", ".global_mgmt");
+        let ok = |name: &str| is_own_segment(name, "planecal_a_");
         assert!(ok(&format!("planecal_a_{h}_node.0_10_0.global_mgmt")));
-        assert!(ok(&format!("planecal_a_{h}_node.1_22_333.global_mgmt")));
-        // Another instance whose prefix extends this one's.
-        assert!(!ok(&format!("planecal_a_b_{h}_node.0_10_0.global_mgmt")));
-        assert!(!ok(&format!("planecal_b_{h}_node.0_10_0.global_mgmt")));
-        // Not a node counter: a dynamic config, a malformed version or hash.
-        assert!(!ok(&format!("planecal_a_{h}_42.dynamic")));
-        assert!(!ok(&format!("planecal_a_{h}_node.0_10.global_mgmt")));
-        assert!(!ok(&format!("planecal_a_{h}_node.0_10_0_1.global_mgmt")));
-        assert!(!ok(&format!("planecal_a_{h}_node.0_x_0.global_mgmt")));
-        assert!(!ok(&format!(
-            "planecal_a_{}_node.0_10_0.global_mgmt",
-            &h[1..]
-        )));
-        assert!(!ok(&format!("planecal_a_{h}_node.0_10_0.global_mgmt.x")));
+        assert!(ok(&format!("planecal_a_{h}_42.dynamic")));
+        assert!(ok(&format!("planecal_a_{h}_42__mgmt.data")));
+        // Another instance whose prefix extends this one's, or another prefix.
+        assert!(!ok(&format!("planecal_a_b_{h}_42.dynamic")));
+        assert!(!ok(&format!("planecal_b_{h}_42.dynamic")));
+        // Not a segment name: no or a short hash, nothing after it.
+        assert!(!ok(&format!("planecal_a_{}_42.dynamic", &h[1..])));
+        assert!(!ok(&format!("planecal_a_{h}42.dynamic")));
+        assert!(!ok(&format!("planecal_a_{h}_")));
+        assert!(!ok("planecal_a_"));
     }
 
-    /// Writes a node counter named as iceoryx2 0.10 names it, with `mode`, last written `age` ago.
-    fn node_counter(dir: &Path, prefix: &str, mode: u32, age: Duration) -> PathBuf {
+    /// Writes a segment named as iceoryx2 0.10 names the node counter, with `mode`, last written
+    /// `age` ago.
+    fn segment(dir: &Path, prefix: &str, mode: u32, age: Duration) -> PathBuf {
         let path = dir.join(format!(
             "{prefix}{}_node.0_10_0.global_mgmt",
             "ab".repeat(SERVICE_HASH_LEN / 2)
@@ -860,38 +852,36 @@ mod tests {
     }
 
     #[test]
-    fn only_an_old_unreadable_node_counter_of_this_instance_is_removed() {
-        let dir = tempfile::tempdir().unwrap();
+    fn only_an_old_unreadable_segment_of_this_instance_is_removed() {
+        let shm = tempfile::tempdir().unwrap();
+        let root = tempfile::tempdir().unwrap();
         let mut config = Config::default();
         use iceoryx2::prelude::SemanticString as _;
         config.global.prefix = iceoryx2::prelude::FileName::new(b"planecal_t_").unwrap();
         config.global.creation_timeout = super::super::CREATION_TIMEOUT;
         let old = STALE_CREATION_AGE * 2;
-        let scan = || scan_node_counter(dir.path(), &config, SystemTime::now(), STALE_CREATION_AGE);
+        let scan = || scan_unreadable_segments(shm.path(), &config, SystemTime::now());
+        let run = || remove_half_created_segments_in(shm.path(), root.path(), &config);
 
-        // Young and unreadable: a live creator may be initialising it.
-        let young = node_counter(dir.path(), "planecal_t_", 0o200, Duration::from_millis(10));
-        assert!(matches!(scan(), NodeCounter::Pending(p, _) if p == young));
+        // Young and unreadable: listed (a live creator may be initialising it).
+        let young = segment(shm.path(), "planecal_t_", 0o200, Duration::from_millis(10));
+        assert!(matches!(&scan()[..], [(p, a)] if *p == young && *a < STALE_CREATION_AGE));
         std::fs::remove_file(&young).unwrap();
         // Finished (readable) however old: in use, never touched.
         for mode in [0o600, 0o666] {
-            let done = node_counter(dir.path(), "planecal_t_", mode, old);
-            assert!(matches!(scan(), NodeCounter::Fine), "{mode:o}");
-            assert_eq!(
-                remove_half_created_node_counter_in(dir.path(), &config),
-                HalfCreated::default()
-            );
+            let done = segment(shm.path(), "planecal_t_", mode, old);
+            assert!(scan().is_empty(), "{mode:o}");
+            assert_eq!(run(), HalfCreated::default());
             assert!(done.exists());
             std::fs::remove_file(done).unwrap();
         }
         // Another instance's, old and unreadable: not ours.
-        let other = node_counter(dir.path(), "planecal_u_", 0o200, old);
-        assert!(matches!(scan(), NodeCounter::Fine));
+        let other = segment(shm.path(), "planecal_u_", 0o200, old);
+        assert!(scan().is_empty());
         // Ours, old and still unreadable: abandoned by a killed creator.
-        let abandoned = node_counter(dir.path(), "planecal_t_", 0o200, old);
-        assert!(matches!(scan(), NodeCounter::Abandoned(p, _) if p == abandoned));
+        let abandoned = segment(shm.path(), "planecal_t_", 0o200, old);
         assert_eq!(
-            remove_half_created_node_counter_in(dir.path(), &config),
+            run(),
             HalfCreated {
                 removed: 1,
                 pending: 0,
