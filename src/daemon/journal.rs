@@ -84,37 +84,20 @@ impl Journal {
     /// nothing); a file that cannot be written gives a journal that is off (logged).
     pub fn open(path: &Path, now_ns: u64) -> (Self, Vec<Merged>) {
         let bytes = std::fs::read(path).unwrap_or_default();
-        let from_ns = now_ns.saturating_sub(span_ns());
-        let mut restored = Vec::new();
-        let mut recent = VecDeque::new();
-        let mut torn = false;
-        let mut rest = bytes.as_slice();
-        while !rest.is_empty() {
-            let Some((payload, after)) = split_record(rest) else {
-                torn = true;
-                break;
-            };
-            rest = after;
-            let Ok(entry) = postcard::from_bytes::<Entry>(payload) else {
-                torn = true;
-                break;
-            };
-            let t = entry.time_ns();
-            if t >= from_ns && t <= now_ns.saturating_add(span_ns()) {
-                recent.push_back((t, payload.to_vec()));
-                restored.push(entry.into_merged());
-            }
-        }
-        if torn {
+        let contents = read_journal(&bytes, now_ns);
+        if contents.torn {
             tracing::warn!(path = %path.display(), "detector journal ends in a torn record (a crash mid-write); read up to it");
+        }
+        if contents.rejected > 0 {
+            tracing::warn!(path = %path.display(), rejected = contents.rejected, "detector journal entries with implausible content (non-finite numbers, mismatched lengths) skipped");
         }
         let mut j = Journal {
             path: path.to_path_buf(),
             file: None,
-            recent,
+            recent: contents.recent,
         };
         j.rewrite();
-        (j, restored)
+        (j, contents.restored)
     }
 
     /// Appends a frame's detection.
@@ -196,6 +179,124 @@ impl Journal {
     }
 }
 
+/// What a journal's bytes validly hold ([`read_journal`]).
+#[derive(Debug, Default)]
+pub struct JournalContents {
+    /// The entries of the last [`JOURNAL_SPAN`] before the reading time, in the order written.
+    pub restored: Vec<Merged>,
+    /// Whether the bytes end in a torn or corrupt record (a crash mid-append): read up to it.
+    pub torn: bool,
+    /// Checksummed entries whose content is implausible (non-finite numbers, a normal that is not
+    /// unit, lengths that disagree): skipped, since the stages never write such an entry.
+    pub rejected: usize,
+    /// The restored entries' payloads with their host times, kept when the file is rewritten.
+    recent: VecDeque<(u64, Vec<u8>)>,
+}
+
+/// Reads a journal file's bytes as of host time `now_ns`: every well-framed, checksummed and
+/// plausible entry from the last [`JOURNAL_SPAN`] (and none from further than a span in the
+/// future: a clock stepped back), up to the first torn or corrupt record. The file is the
+/// daemon's own, but it is read back as input: arbitrary bytes give what they validly hold, never
+/// a panic, and no allocation beyond [`MAX_RECORD_BYTES`] per record.
+pub fn read_journal(bytes: &[u8], now_ns: u64) -> JournalContents {
+    let from_ns = now_ns.saturating_sub(span_ns());
+    let to_ns = now_ns.saturating_add(span_ns());
+    let mut out = JournalContents::default();
+    let mut rest = bytes;
+    while !rest.is_empty() {
+        let Some((payload, after)) = split_record(rest) else {
+            out.torn = true;
+            break;
+        };
+        rest = after;
+        let Ok(entry) = postcard::from_bytes::<Entry>(payload) else {
+            out.torn = true;
+            break;
+        };
+        let t = entry.time_ns();
+        if t < from_ns || t > to_ns {
+            continue;
+        }
+        if !entry.is_plausible() {
+            out.rejected += 1;
+            continue;
+        }
+        out.recent.push_back((t, payload.to_vec()));
+        out.restored.push(entry.into_merged());
+    }
+    out
+}
+
+/// How far from 1 a unit vector's norm may be in an entry (f64 round trip is exact; this allows
+/// for a normal normalised in single steps).
+const UNIT_NORM_TOLERANCE: f64 = 1e-6;
+
+fn finite<'a>(values: impl IntoIterator<Item = &'a f64>) -> bool {
+    values.into_iter().all(|v| v.is_finite())
+}
+
+fn is_unit(v: &Vector3<f64>) -> bool {
+    finite(v.iter()) && (v.norm() - 1.0).abs() <= UNIT_NORM_TOLERANCE
+}
+
+fn is_pose(p: &Isometry3<f64>) -> bool {
+    finite(p.translation.vector.iter())
+        && finite(p.rotation.coords.iter())
+        && (p.rotation.coords.norm() - 1.0).abs() <= UNIT_NORM_TOLERANCE
+}
+
+fn is_return(p: &LidarPoint) -> bool {
+    finite(p.p_in_lidar.iter())
+        && finite(p.beam_origin_in_lidar.iter())
+        && is_unit(&p.beam_direction_in_lidar)
+        && p.range_m.is_finite()
+        && p.range_m >= 0.0
+}
+
+fn is_plane(p: &PlaneFit) -> bool {
+    is_unit(&p.normal)
+        && p.d_m.is_finite()
+        && finite(p.covariance.iter())
+        && p.rms_m.is_finite()
+        && p.rms_m >= 0.0
+}
+
+impl BoardRec {
+    fn is_plausible(&self) -> bool {
+        !self.corners.is_empty()
+            && self.residuals_px.len() == self.corners.len()
+            && self.corners.iter().all(|c| finite(c.pixel.iter()))
+            && self.residuals_px.iter().all(|r| finite(r.iter()))
+            && is_pose(&self.camera_from_board)
+            && finite(self.covariance.iter())
+            && finite(self.plane_covariance.iter())
+            && is_unit(&self.plane_normal)
+            && finite(&[
+                self.plane_d_m,
+                self.sigma_px,
+                self.sigma_px_estimated,
+                self.reprojection_rms_px,
+                self.cost_px2,
+            ])
+            && self.sigma_px > 0.0
+            && self
+                .alternative
+                .as_ref()
+                .is_none_or(|(pose, cost)| is_pose(pose) && cost.is_finite())
+    }
+}
+
+impl ScanBoardRec {
+    fn is_plausible(&self) -> bool {
+        !self.points.is_empty()
+            && self.points.iter().all(is_return)
+            && self.edge_points.iter().all(is_return)
+            && is_plane(&self.plane)
+            && self.sigma_range_m.is_finite()
+            && self.sigma_range_m > 0.0
+    }
+}
+
 fn span_ns() -> u64 {
     u64::try_from(JOURNAL_SPAN.as_nanos()).unwrap_or(u64::MAX)
 }
@@ -238,6 +339,14 @@ impl Entry {
         match self {
             Entry::Frame(f) => f.host_time_ns,
             Entry::Scan(s) => s.arrival_host_ns,
+        }
+    }
+
+    /// Whether the content is what a stage writes (see [`JournalContents::rejected`]).
+    fn is_plausible(&self) -> bool {
+        match self {
+            Entry::Frame(f) => f.board.as_ref().is_none_or(BoardRec::is_plausible),
+            Entry::Scan(s) => s.board.as_ref().is_none_or(ScanBoardRec::is_plausible),
         }
     }
 
@@ -600,5 +709,199 @@ mod tests {
         assert!(restored.is_empty());
         assert!(!j.is_on());
         j.record_frame(&frame(&mut SynthRng::new(1), 1, true));
+    }
+
+    /// Frames and scans (with and without a board) alternating, `n` of them, 0.1 s apart.
+    fn entries(rng: &mut SynthRng, t0: u64, n: u64) -> Vec<Merged> {
+        (0..n)
+            .map(|k| {
+                let t = t0 + k * 100_000_000;
+                let board = k % 4 != 3;
+                if k % 2 == 0 {
+                    Merged::Frame(frame(rng, t, board))
+                } else {
+                    Merged::Scan(scan(rng, t, board))
+                }
+            })
+            .collect()
+    }
+
+    fn entry_of(m: &Merged) -> Entry {
+        match m {
+            Merged::Frame(f) => Entry::Frame(FrameRec::from(f)),
+            Merged::Scan(s) => Entry::Scan(ScanRec::from(s)),
+        }
+    }
+
+    fn record_of(m: &Merged) -> Vec<u8> {
+        frame_record(&postcard::to_allocvec(&entry_of(m)).unwrap())
+    }
+
+    /// A checksummed entry whose content no stage writes is skipped; the others come back.
+    #[test]
+    fn implausible_entries_are_skipped_and_the_rest_kept() {
+        let mut rng = SynthRng::new(11);
+        let t0 = 1_800_000_000_000_000_000u64;
+        let good = entries(&mut rng, t0, 4);
+        type Spoil = fn(&mut Entry);
+        let spoils: [(&str, Spoil); 6] = [
+            ("NaN pixel", |e| {
+                if let Entry::Frame(FrameRec { board: Some(b), .. }) = e {
+                    b.corners[0].pixel.x = f64::NAN;
+                }
+            }),
+            ("residuals of fewer corners", |e| {
+                if let Entry::Frame(FrameRec { board: Some(b), .. }) = e {
+                    b.residuals_px.pop();
+                }
+            }),
+            ("a rotation that is not one", |e| {
+                if let Entry::Frame(FrameRec { board: Some(b), .. }) = e {
+                    b.camera_from_board.rotation = nalgebra::UnitQuaternion::new_unchecked(
+                        nalgebra::Quaternion::new(2.0, 0.0, 0.0, 0.0),
+                    );
+                }
+            }),
+            ("infinite range", |e| {
+                if let Entry::Scan(ScanRec { board: Some(b), .. }) = e {
+                    b.points[3].range_m = f64::INFINITY;
+                }
+            }),
+            ("a normal that is not unit", |e| {
+                if let Entry::Scan(ScanRec { board: Some(b), .. }) = e {
+                    b.plane.normal *= 2.0;
+                }
+            }),
+            ("no returns", |e| {
+                if let Entry::Scan(ScanRec { board: Some(b), .. }) = e {
+                    b.points.clear();
+                }
+            }),
+        ];
+        for (what, spoil) in spoils {
+            let mut bytes = Vec::new();
+            // good[0], good[1] as written; one spoiled copy of the frame or scan with a board;
+            // good[2], good[3].
+            for m in &good[..2] {
+                bytes.extend(record_of(m));
+            }
+            let mut bad = entry_of(
+                if what.contains("range") || what.contains("normal") || what.contains("returns") {
+                    &good[1]
+                } else {
+                    &good[0]
+                },
+            );
+            spoil(&mut bad);
+            bytes.extend(frame_record(&postcard::to_allocvec(&bad).unwrap()));
+            for m in &good[2..] {
+                bytes.extend(record_of(m));
+            }
+            let got = read_journal(&bytes, t0 + 1_000_000_000);
+            assert_eq!((got.rejected, got.torn), (1, false), "{what}");
+            assert_eq!(got.restored.len(), 4, "{what}");
+            for (a, b) in got.restored.iter().zip(&good) {
+                assert!(same(a, b), "{what}");
+            }
+        }
+    }
+
+    /// Arbitrary damage to a journal (flipped bytes, cuts, spliced copies; half the cases
+    /// re-checksummed so the decoding of garbage content is reached): never a panic; what comes
+    /// back is plausible; every record wholly before the first damaged byte comes back exactly;
+    /// and the hold tracker takes what comes back.
+    #[test]
+    fn damaged_journals_give_their_intact_prefix_and_only_plausible_entries() {
+        let board = crate::board::Board::from_toml_str(
+            include_str!("../../config/boards/a3_9x6_40mm.toml"),
+            "a3_9x6_40mm.toml",
+        )
+        .unwrap();
+        let t0 = 1_800_000_000_000_000_000u64;
+        let now = t0 + 3_000_000_000;
+        for seed in 0..200u64 {
+            let mut rng = SynthRng::new(seed);
+            let good = entries(&mut rng, t0, 12);
+            let records: Vec<Vec<u8>> = good.iter().map(record_of).collect();
+            let mut bytes: Vec<u8> = records.concat();
+            let first_damage;
+            let pick =
+                |rng: &mut SynthRng, n: usize| (rng.uniform() * n as f64) as usize % n.max(1);
+            match seed % 4 {
+                0 => {
+                    // Flipped bytes.
+                    let at = pick(&mut rng, bytes.len());
+                    first_damage = at;
+                    for _ in 0..1 + pick(&mut rng, 8) {
+                        let k = at + pick(&mut rng, bytes.len() - at);
+                        bytes[k] ^= 1 << pick(&mut rng, 8);
+                    }
+                }
+                1 => {
+                    // A cut (a torn tail).
+                    let at = pick(&mut rng, bytes.len());
+                    first_damage = at;
+                    bytes.truncate(at);
+                }
+                _ => {
+                    // Garbage content behind valid framing: a record's payload with bytes
+                    // changed, or a slice of another record as payload, re-checksummed.
+                    let r = pick(&mut rng, records.len());
+                    let before: usize = records[..r].iter().map(Vec::len).sum();
+                    first_damage = before;
+                    let mut payload = records[r][RECORD_HEADER_BYTES..].to_vec();
+                    if seed % 4 == 2 {
+                        for _ in 0..1 + pick(&mut rng, 6) {
+                            let k = pick(&mut rng, payload.len());
+                            payload[k] = (rng.uniform() * 256.0) as u8;
+                        }
+                    } else {
+                        let other = &records[pick(&mut rng, records.len())];
+                        let a = pick(&mut rng, other.len());
+                        payload = other[a..].to_vec();
+                    }
+                    let mut out = records[..r].concat();
+                    out.extend(frame_record(&payload));
+                    for rec in &records[r + 1..] {
+                        out.extend(rec);
+                    }
+                    bytes = out;
+                }
+            }
+            let got = read_journal(&bytes, now);
+            let intact = records
+                .iter()
+                .scan(0usize, |end, r| {
+                    *end += r.len();
+                    Some(*end)
+                })
+                .take_while(|end| *end <= first_damage)
+                .count();
+            assert!(got.restored.len() >= intact, "seed {seed}");
+            for (a, b) in got.restored.iter().zip(&good[..intact]) {
+                assert!(same(a, b), "seed {seed}");
+            }
+            for m in &got.restored {
+                assert!(entry_of(m).is_plausible(), "seed {seed}");
+            }
+            let mut tracker = crate::solve::hold::HoldTracker::new(
+                &board,
+                crate::solve::hold::HoldConfig::default(),
+            );
+            for m in got.restored {
+                match m {
+                    Merged::Frame(d) => {
+                        tracker.push_camera(d);
+                    }
+                    Merged::Scan(s) => {
+                        for p in &s.packets {
+                            tracker.observe_packet(*p);
+                        }
+                        tracker.push_scan(s.scan);
+                    }
+                }
+            }
+            tracker.finish();
+        }
     }
 }
