@@ -26,6 +26,19 @@ const DEFAULT_MARGIN_SQUARES: f64 = 0.5;
 /// Least grey-level step between an outer square and the margin for the edge to count as seen.
 const MIN_EDGE_CONTRAST: f64 = 10.0;
 
+/// Largest difference between the margin and the light square beside it, as a fraction of the
+/// square contrast, in [`end_evidence`].
+const END_MARGIN_LEVEL_FRAC: f64 = 0.25;
+/// Fewest row (or column) ends on one boundary line that [`end_evidence`] must see the edge beyond.
+const END_MIN_AGREEING: usize = 2;
+/// Least difference between the background past the board's edge and the margin, as a fraction
+/// of the square contrast, in [`end_evidence`].
+const END_BACKGROUND_MIN_FRAC: f64 = 0.25;
+/// Where [`end_evidence`] reads the background, in squares past the board's physical edge.
+const END_BACKGROUND_PROBE_SQUARES: f64 = 0.35;
+/// How far inward along a row [`end_evidence`] looks for the perpendicular step, squares.
+const END_PERP_SEARCH_SQUARES: i32 = 3;
+
 type Cell = (i32, i32);
 
 /// One of the four handedness-preserving placements of the grid on the board.
@@ -267,10 +280,18 @@ fn colour_parity(colours: &BTreeMap<Cell, f64>, min_contrast: f64) -> Result<(bo
 /// Per side of the grid (i = 0, i = w − 1, j = 0, j = h − 1): whether the board's outer edge was seen
 /// there — beyond the last corner line, one more square (alternating in colour), whose outer edge
 /// lies one step out, then the light margin.
-#[derive(Debug, Clone, Copy, Default)]
+///
+/// And per corner that ends its row or column in the grid (the grid has no corner beyond it):
+/// whether the outer edge was seen beyond it ([`end_evidence`]), where at least two such ends lie
+/// on one boundary line. A hand over the board, or hands gripping its edges, take corners out of
+/// the middle of the grid's sides, so that no side is a straight line of corners and the sides
+/// carry no evidence; the rows that reach past the hand still end at the board's edge.
+#[derive(Debug, Clone, Default)]
 struct Evidence {
     /// [i = 0, i = w − 1, j = 0, j = h − 1]
     margin_seen: [bool; 4],
+    /// (cell, outward grid step) of each corner beyond which the outer edge was seen.
+    ends_seen: Vec<(Cell, Cell)>,
 }
 
 fn edge_evidence(
@@ -293,7 +314,17 @@ fn edge_evidence(
     };
     // Probe the margin halfway across it (at most one square out).
     let margin_probe = 1.0 + 0.5 * margin_squares.clamp(0.1, 1.0);
-    let mut ev = Evidence::default();
+    let mut ev = Evidence {
+        ends_seen: end_evidence(
+            img,
+            at,
+            colours,
+            dark_even,
+            margin_probe,
+            1.0 + margin_squares.max(0.0) + END_BACKGROUND_PROBE_SQUARES,
+        ),
+        ..Evidence::default()
+    };
     // Sides: (fixed coordinate is i?, value on the side, inward direction).
     let sides = [
         (true, 0, 1),
@@ -377,6 +408,144 @@ fn edge_evidence(
     ev
 }
 
+/// Median grey level of the dark and of the light squares.
+fn square_levels(colours: &BTreeMap<Cell, f64>, dark_even: bool) -> Option<(f64, f64)> {
+    let (mut dark, mut light): (Vec<f64>, Vec<f64>) = (Vec::new(), Vec::new());
+    for (&(i, j), &v) in colours {
+        if ((i + j).rem_euclid(2) == 0) == dark_even {
+            dark.push(v);
+        } else {
+            light.push(v);
+        }
+    }
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied()
+    };
+    Some((median(dark)?, median(light)?))
+}
+
+/// The corners that end their row or column in the grid beyond which the board's outer edge is
+/// seen, each with its outward grid step.
+///
+/// Beyond a corner p that has an inward neighbour (outward step d) the test looks at both bands of
+/// squares that meet at p (either side of the row, perpendicular steps ±e): in each, the inner
+/// square (p − d/2 + e/2) and the outer one (p + d/2 + e/2) must alternate in colour, and past the
+/// outer square, halfway across the margin (p + `margin_probe`·d + e/2), the light margin must lie.
+/// Where the board goes on instead, the square past the outer one has the inner one's colour: in the
+/// band whose inner square is dark it is dark, and the test fails. A finger or the image border
+/// there also fails it (no evidence, never false evidence).
+fn end_evidence(
+    img: &FloatImage<'_>,
+    at: &BTreeMap<Cell, RefinedCorner>,
+    colours: &BTreeMap<Cell, f64>,
+    dark_even: bool,
+    margin_probe: f64,
+    background_probe: f64,
+) -> Vec<(Cell, Cell)> {
+    let Some((dark, light)) = square_levels(colours, dark_even) else {
+        return Vec::new();
+    };
+    if light - dark < 2.0 * MIN_EDGE_CONTRAST {
+        return Vec::new();
+    }
+    let mid = 0.5 * (dark + light);
+    let add = |a: Cell, b: Cell| (a.0 + b.0, a.1 + b.1);
+    let sub = |a: Cell, b: Cell| (a.0 - b.0, a.1 - b.1);
+    let mut out = Vec::new();
+    for (&cell, c) in at {
+        for dir in [(1, 0), (-1, 0), (0, 1), (0, -1)] {
+            if at.contains_key(&add(cell, dir)) {
+                continue;
+            }
+            let Some(inward) = at.get(&sub(cell, dir)) else {
+                continue;
+            };
+            let d = c.pixel - inward.pixel;
+            let q = (dir.1.abs(), dir.0.abs());
+            // The perpendicular step on side s: from the corner's own neighbour, else from the
+            // nearest corner inward along the row that has one (the squares change little over a
+            // few of them; fingers often take the neighbours of the row's end corner).
+            let perp = |s: i32| -> Option<Vector2<f64>> {
+                let qs = (s * q.0, s * q.1);
+                (0..=END_PERP_SEARCH_SQUARES).find_map(|k| {
+                    let from = (cell.0 - k * dir.0, cell.1 - k * dir.1);
+                    let a = at.get(&from)?;
+                    at.get(&add(from, qs)).map(|n| n.pixel - a.pixel)
+                })
+            };
+            let (ep, em) = match (perp(1), perp(-1)) {
+                (Some(a), Some(b)) => (a, b),
+                (Some(a), None) => (a, -a),
+                (None, Some(b)) => (-b, b),
+                (None, None) => continue,
+            };
+            let r = PATCH_FRAC * d.norm().min(ep.norm()).min(em.norm());
+            let seen = [(1, ep), (-1, em)].iter().all(|&(s, e)| {
+                let qs = (s * q.0, s * q.1);
+                let cells = [cell, sub(cell, dir), add(cell, qs), add(sub(cell, dir), qs)];
+                let ki = cells.iter().map(|k| k.0).min().unwrap_or(0);
+                let kj = cells.iter().map(|k| k.1).min().unwrap_or(0);
+                let inner_dark = ((ki + kj).rem_euclid(2) == 0) == dark_even;
+                let inner = c.pixel - 0.5 * d + 0.5 * e;
+                let outer = c.pixel + 0.5 * d + 0.5 * e;
+                let margin = c.pixel + margin_probe * d + 0.5 * e;
+                if ![inner, outer, margin]
+                    .iter()
+                    .all(|p| img.contains(p.x, p.y, r + 1.0))
+                {
+                    return false;
+                }
+                let vi = img.patch_mean(inner.x, inner.y, r);
+                let vo = img.patch_mean(outer.x, outer.y, r);
+                let vm = img.patch_mean(margin.x, margin.y, r);
+                let alternate = if inner_dark {
+                    vi < mid && vo > mid
+                } else {
+                    vi > mid && vo < mid
+                };
+                if !(alternate && (vo - vi).abs() > MIN_EDGE_CONTRAST && vm > mid) {
+                    return false;
+                }
+                // The margin is the light squares' paper: as bright as the light square of this band.
+                let v_light = vi.max(vo);
+                if (vm - v_light).abs() > END_MARGIN_LEVEL_FRAC * (v_light - vi.min(vo)) {
+                    return false;
+                }
+                // Past the margin the board ends: the background must differ from the paper there
+                // (else no evidence). A light occluder that mimics the margin beyond the outer
+                // square is wider or narrower than the margin: a palm covers the background probe
+                // too, a finger does not reach from the outer edge to the margin probe.
+                let background = c.pixel + background_probe * d + 0.5 * e;
+                if !img.contains(background.x, background.y, r + 1.0) {
+                    return false;
+                }
+                let vb = img.patch_mean(background.x, background.y, r);
+                (vb - vm).abs() > END_BACKGROUND_MIN_FRAC * (v_light - vi.min(vo))
+            });
+            if seen {
+                out.push((cell, dir));
+            }
+        }
+    }
+    // One row end can still be mimicked (2 of 1705 single ends on the hands-over-the-board
+    // renders); two ends on the same boundary line (the same grid column for ends along i, the
+    // same row for ends along j) are taken as evidence.
+    let line = |&(cell, dir): &(Cell, Cell)| {
+        if dir.0 != 0 {
+            (dir, cell.0)
+        } else {
+            (dir, cell.1)
+        }
+    };
+    let agreed: Vec<(Cell, Cell)> = out
+        .iter()
+        .filter(|a| out.iter().filter(|b| line(b) == line(a)).count() >= END_MIN_AGREEING)
+        .copied()
+        .collect();
+    agreed
+}
+
 /// Whether placement `p` agrees with the square colours and with every side where the margin was
 /// seen (such a side must be on the board's boundary).
 fn placement_consistent(
@@ -408,7 +577,11 @@ fn placement_consistent(
             return false;
         }
     }
-    true
+    // Likewise the cell beyond each row or column end where the edge was seen.
+    ev.ends_seen.iter().all(|&((i, j), (di, dj))| {
+        let (c, r) = place(p, i + di, j + dj, w, h);
+        !((0..nc).contains(&c) && (0..nr).contains(&r))
+    })
 }
 
 /// The one labelling among the consistent placements, or why there is none. Placements related by
