@@ -243,8 +243,9 @@ fn seeds() -> u64 {
 /// on 640×480 has squares of 3.5–5 px beyond 2.5 m, where the simulator's hands (sized to 5 cm of
 /// board) cover the rows' end corners or lie within the 5-px refinement window of them: those are
 /// dropped (a biased corner is worse than a missing one), and a grid without the board's end
-/// columns has two placements. Measured at 60 seeds: fisheye A4 44/60, 640×480 A4 49/60 (the
-/// detector before the small rings: see the branch report); asserted at 0.7.
+/// columns has two placements. Measured at 60 seeds: fisheye A4 44/60, 640×480 A4 49/60 (46/60
+/// while a grid grown with the standard rings at full resolution ended the search even when its
+/// labelling was not unique); asserted at 0.7.
 fn check(case: &Case, board_name: &str, board: &Board, report_before: bool, min_found: f64) {
     let name = format!("{} {board_name}", case.name);
     if report_before {

@@ -51,13 +51,41 @@ struct Placement {
     or: i32,
 }
 
+/// Why a grid was refused.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub(crate) enum Refusal {
+    /// The grid is a board, but more than one placement on the board fits what is visible: a
+    /// grid with more corners (the small rings see corners closer to an occluder) may settle it.
+    NotUnique { placements: usize },
+    /// Anything else.
+    Invalid(String),
+}
+
+impl From<String> for Refusal {
+    fn from(reason: String) -> Self {
+        Refusal::Invalid(reason)
+    }
+}
+
+impl std::fmt::Display for Refusal {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Refusal::NotUnique { placements } => write!(
+                f,
+                "labelling not unique: {placements} placements on the board fit what is visible"
+            ),
+            Refusal::Invalid(reason) => f.write_str(reason),
+        }
+    }
+}
+
 /// Validates `corners` and labels them on `board`; `Err` says why the grid was refused.
 pub(crate) fn validate_and_label(
     img: &FloatImage<'_>,
     corners: &[RefinedCorner],
     board: &Board,
     config: &DetectorConfig,
-) -> Result<Detection, String> {
+) -> Result<Detection, Refusal> {
     let total = corners.len();
     let mut at: BTreeMap<Cell, RefinedCorner> = corners.iter().map(|c| ((c.i, c.j), *c)).collect();
     drop_outliers(&mut at);
@@ -66,7 +94,8 @@ pub(crate) fn validate_and_label(
         return Err(format!(
             "{} of {total} corners left after the smoothness check",
             at.len()
-        ));
+        )
+        .into());
     }
     check_separation(&at)?;
     // Make the grid's (i, j) as right-handed in the image as the board's (c, r): the camera sees
@@ -594,7 +623,7 @@ fn choose(
     nc: i32,
     nr: i32,
     symmetric: bool,
-) -> Result<Placement, String> {
+) -> Result<Placement, Refusal> {
     let mut classes: Vec<Vec<Placement>> = Vec::new();
     for &p in consistent {
         let turned = |q: Placement| -> bool {
@@ -613,7 +642,9 @@ fn choose(
         }
     }
     match classes.as_slice() {
-        [] => Err("no placement on the board agrees with the square colours and edges".into()),
+        [] => Err(Refusal::Invalid(
+            "no placement on the board agrees with the square colours and edges".into(),
+        )),
         [one] => {
             // Convention for symmetric boards: the +r direction points down the image (v grows).
             let down = |p: Placement| -> f64 {
@@ -635,11 +666,10 @@ fn choose(
             one.iter()
                 .copied()
                 .max_by(|a, b| down(*a).total_cmp(&down(*b)))
-                .ok_or_else(|| "empty placement class".into())
+                .ok_or_else(|| Refusal::Invalid("empty placement class".into()))
         }
-        many => Err(format!(
-            "labelling not unique: {} placements on the board fit what is visible",
-            many.len()
-        )),
+        many => Err(Refusal::NotUnique {
+            placements: many.len(),
+        }),
     }
 }

@@ -297,6 +297,8 @@ pub fn detect_explained(
     times.levels += 1;
     lap(&mut times.level_s);
     let mut rings = response::STANDARD_RINGS;
+    // Whether a grid was refused only because more than one placement fits it.
+    let mut not_unique = false;
     loop {
         let resp = response::chess_response(&level, &rings);
         lap(&mut times.response_s);
@@ -360,6 +362,7 @@ pub fn detect_explained(
                         });
                     }
                     Err(reason) => {
+                        not_unique |= matches!(reason, label::Refusal::NotUnique { .. });
                         tracing::debug!(%reason, corners = refined.len(), scale = level.scale, "grid refused");
                         refusals.push(format!("{at}: grid of {} corners: {reason}", refined.len()));
                     }
@@ -368,8 +371,11 @@ pub fn detect_explained(
         }
         // At full resolution a grid grown with the standard rings means the squares are big
         // enough for them: the small rings would grow the same grid (and on a cluttered
-        // 640×480 photo try a dozen more, 4× the time of the first pass).
-        let grown_at_full = level.scale == 1 && times.grids_tried > 0;
+        // 640×480 photo try a dozen more, 4× the time of the first pass). Unless a grid was a
+        // board with more than one placement: the small rings find the corners a finger or thumb
+        // reaches within 5 px of, and those often settle it (a board held by both hands at
+        // 640×480 with squares of 5–6 px: the corners at the board's ends).
+        let grown_at_full = level.scale == 1 && times.grids_tried > 0 && !not_unique;
         if !config.full_resolution_retry || rings == response::SMALL_RINGS || grown_at_full {
             break;
         }
