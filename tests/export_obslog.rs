@@ -58,6 +58,11 @@ fn small_observation(rng: &mut SynthRng, id: u64) -> Observation {
             offset_variance_m2: 4e-6,
             noise_tilt_variance_rad2: 2e-7,
             noise_offset_variance_m2: 1e-7,
+            lag_one: Some(planecal::solve::LagOneCovariance {
+                tilt_sum_rad2: 3e-7,
+                offset_sum_m2: -1e-6,
+                sample_period_s: 0.2,
+            }),
         },
         lidar_scatter: Default::default(),
     }
@@ -262,6 +267,71 @@ fn a_flipped_bit_is_detected_at_its_record() {
     let scan = ObsLog::scan(&bytes, &flipped).unwrap();
     assert_eq!(scan.records, &records[..2]);
     assert!(matches!(scan.end, ScanEnd::TornTail { .. }));
+}
+
+/// A log file of `version` holding `payloads` as accepted records, byte by byte as the module
+/// docs lay the format out (not through the writer, so an older version can be written).
+fn raw_log(version: u32, payloads: &[Vec<u8>]) -> Vec<u8> {
+    let crc = crc::Crc::<u32>::new(&crc::CRC_32_ISCSI);
+    let mut bytes = b"PCOBSLOG".to_vec();
+    bytes.extend_from_slice(&version.to_le_bytes());
+    let header_crc = crc.checksum(&bytes);
+    bytes.extend_from_slice(&header_crc.to_le_bytes());
+    for p in payloads {
+        let mut head = (p.len() as u32).to_le_bytes().to_vec();
+        head.push(1);
+        let head_crc = crc.checksum(&head);
+        bytes.extend_from_slice(&head);
+        bytes.extend_from_slice(&head_crc.to_le_bytes());
+        bytes.extend_from_slice(p);
+        bytes.extend_from_slice(&crc.checksum(p).to_le_bytes());
+    }
+    bytes
+}
+
+/// A version-2 log (observations written before the within-hold lag-one statistic existed) is
+/// read, its observations without the statistic, and appended to; a version-1 log is refused.
+#[test]
+fn a_version_2_log_is_read_without_the_lag_one_statistic() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut rng = SynthRng::new(77);
+    let mut expected = Vec::new();
+    let mut payloads = Vec::new();
+    for id in 0..4 {
+        let mut o = small_observation(&mut rng, id);
+        let mut json = serde_json::to_value(&o).unwrap();
+        for side in ["camera_scatter", "lidar_scatter"] {
+            let removed = json[side].as_object_mut().unwrap().remove("lag_one");
+            assert!(removed.is_some(), "the version-3 JSON has the field");
+        }
+        o.camera_scatter.lag_one = None;
+        o.lidar_scatter.lag_one = None;
+        payloads.push(serde_json::to_vec(&json).unwrap());
+        expected.push(Record::Accepted(o));
+    }
+    let path = dir.path().join("v2.log");
+    std::fs::write(&path, raw_log(2, &payloads)).unwrap();
+    let (mut log, got) = ObsLog::open(&path).unwrap();
+    assert_eq!(got, expected);
+    let newer = record(&mut rng, 9);
+    log.append(&newer).unwrap();
+    drop(log);
+    let (_, got) = ObsLog::open(&path).unwrap();
+    assert_eq!(got.len(), 5);
+    assert_eq!(got.last(), Some(&newer));
+
+    let old = dir.path().join("v1.log");
+    let bytes = raw_log(1, &payloads);
+    std::fs::write(&old, &bytes).unwrap();
+    match ObsLog::open(&old) {
+        Err(ObsLogError::UnsupportedVersion { found: 1, .. }) => {}
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(
+        std::fs::read(&old).unwrap(),
+        bytes,
+        "a refused log is left untouched"
+    );
 }
 
 #[test]

@@ -35,6 +35,16 @@ pub struct Args {
     /// With `--recordings`: LiDAR beams, 64 or 128.
     #[arg(long, default_value_t = 128)]
     pub beams: u32,
+    /// With `--recordings`: the tremor's frequencies, Hz, comma-separated (`planecal simulate
+    /// --tremor-hz`).
+    #[arg(long, value_delimiter = ',', default_value = "9")]
+    pub tremor_hz: Vec<f64>,
+    /// With `--recordings`: a random-walk tremor (`planecal simulate --tremor-walk`).
+    #[arg(long, conflicts_with = "tremor_hz")]
+    pub tremor_walk: bool,
+    /// With `--recordings`: the camera's frame rate in the holds, Hz.
+    #[arg(long, default_value_t = 5.0)]
+    pub fps: f64,
 }
 
 /// First seed of the trials (the library report uses the same, so the tables agree).
@@ -53,7 +63,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             args.tremor_mm
         );
         for &tremor_mm in &args.tremor_mm {
-            run_recordings(n, args.holds.unwrap_or(12), tremor_mm, args.beams)?;
+            run_recordings(n, args.holds.unwrap_or(12), tremor_mm, args)?;
         }
         return Ok(());
     }
@@ -102,7 +112,9 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
 const NEES_6DOF_999: f64 = 22.46;
 
 /// `--recordings`: whole simulated recordings through the pipeline, against their truth.
-fn run_recordings(count: u64, holds: usize, tremor_mm: f64, beams: u32) -> anyhow::Result<()> {
+fn run_recordings(count: u64, holds: usize, tremor_mm: f64, args: &Args) -> anyhow::Result<()> {
+    let beams = args.beams;
+    let tremor_model = super::simulate::tremor_model(&args.tremor_hz, args.tremor_walk)?;
     use crate::geometry::left_delta;
     use crate::pipeline::solver::SolverStage;
     use crate::pipeline::{CalibrateOptions, SolveMode, SolverOutcome, calibrate};
@@ -119,7 +131,8 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, beams: u32) -> anyho
     };
     let root = std::env::temp_dir().join(format!("planecal-bench-rec-{}", std::process::id()));
     println!(
-        "{count} recordings, {holds} holds, 640x400 pinhole 5 fps, {beams} beams, 0.6 s of scans per hold, tremor {tremor_mm} mm (in {})",
+        "{count} recordings, {holds} holds, 640x400 pinhole {} fps, {beams} beams, 0.6 s of scans per hold, tremor {tremor_mm} mm {tremor_model:?} (in {})",
+        args.fps,
         root.display()
     );
     println!(
@@ -133,10 +146,11 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, beams: u32) -> anyho
         let settings = Settings {
             seed,
             holds,
-            fps: 5.0,
+            fps: args.fps,
             size: [640, 400],
             lidar_window_s: Some(0.6),
             tremor_m: tremor_mm * 1e-3,
+            tremor_model: tremor_model.clone(),
             ..Settings::default()
         };
         let sim = simulate(&settings, meta, "bench metadata", &board, &dir)

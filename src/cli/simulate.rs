@@ -82,6 +82,33 @@ pub struct Args {
     /// Image noise, 1σ, grey levels.
     #[arg(long, default_value_t = Settings::default().image_noise)]
     pub image_noise: f64,
+    /// Hand tremor during holds, mm (per LiDAR axis: a sinusoid's amplitude, a random walk's 1σ
+    /// after one second); 0 holds the board perfectly still.
+    #[arg(long, default_value_t = Settings::default().tremor_m * 1e3)]
+    pub tremor_mm: f64,
+    /// The tremor's frequencies, Hz, comma-separated: a sum of sinusoids of equal amplitude
+    /// (the default is the one the LiDAR scene renders itself).
+    #[arg(long, value_delimiter = ',', default_value = "9")]
+    pub tremor_hz: Vec<f64>,
+    /// A random-walk tremor (a drift) instead of sinusoids.
+    #[arg(long, conflicts_with = "tremor_hz")]
+    pub tremor_walk: bool,
+}
+
+/// The tremor model of the `--tremor-*` options.
+pub fn tremor_model(hz: &[f64], walk: bool) -> anyhow::Result<crate::sim::recording::TremorModel> {
+    use crate::sim::recording::TremorModel;
+    if walk {
+        return Ok(TremorModel::RandomWalk);
+    }
+    if hz.is_empty()
+        || hz
+            .iter()
+            .any(|f| !(f.is_finite() && *f > 0.0 && *f <= 1000.0))
+    {
+        bail!("--tremor-hz {hz:?}: expected one or more frequencies in (0, 1000] Hz");
+    }
+    Ok(TremorModel::Sines(hz.to_vec()))
 }
 
 fn default_size() -> String {
@@ -194,6 +221,16 @@ fn settings(args: &Args) -> anyhow::Result<Settings> {
         clutter: !args.no_clutter,
         range_sigma_m: args.range_sigma_m,
         image_noise: args.image_noise,
+        tremor_m: {
+            if !(args.tremor_mm.is_finite() && (0.0..=100.0).contains(&args.tremor_mm)) {
+                bail!(
+                    "--tremor-mm {}: expected a tremor in [0, 100] mm",
+                    args.tremor_mm
+                );
+            }
+            args.tremor_mm * 1e-3
+        },
+        tremor_model: tremor_model(&args.tremor_hz, args.tremor_walk)?,
         ..Settings::default()
     };
     let settings = Settings {

@@ -376,7 +376,7 @@ macro_rules! message_header {
 message_header!(
     /// Header of an `Observation` (detector → solver).
     ObservationHeader,
-    "planecal.Observation.v2",
+    "planecal.Observation.v3",
     "planecal/Observation"
 );
 message_header!(
@@ -430,7 +430,7 @@ mod tests {
             );
             assert_eq!(
                 <ObservationHeader as ZeroCopySend>::type_name(),
-                "planecal.Observation.v2"
+                "planecal.Observation.v3"
             );
             assert_eq!(
                 <StatusHeader as ZeroCopySend>::type_name(),

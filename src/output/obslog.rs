@@ -1,11 +1,13 @@
 //! The solver's append-only observation log: every accepted (and every quarantined) observation is
 //! appended and fsynced before it is acknowledged, so a killed solver restarts with all of them.
 //!
-//! # File format (version 2), all integers little-endian
+//! # File format (version 3), all integers little-endian
 //!
 //! ```text
 //! header   8 bytes  magic "PCOBSLOG"
-//!          4 bytes  version (u32) = 2 (1: observations without the within-hold scatter)
+//!          4 bytes  version (u32) = 3 (2: observations without the within-hold lag-one
+//!                   statistic, still read: it is optional in the JSON; 1: observations without
+//!                   the within-hold scatter, refused)
 //!          4 bytes  CRC-32C of the 12 bytes above
 //! record   4 bytes  payload length n (u32), at most MAX_RECORD_BYTES
 //!          1 byte   kind: 1 = accepted observation, 2 = quarantined observation
@@ -44,10 +46,16 @@ use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
 const MAGIC: &[u8; 8] = b"PCOBSLOG";
-/// The format version this code writes and reads.
+/// The format version this code writes (and reads, with [`OLDEST_READ_VERSION`]).
 /// 2: the observation gained `camera_scatter` and `lidar_scatter`; a version-1 log is refused
 /// (its observations cannot say how much the board shook within each hold).
-pub const VERSION: u32 = 2;
+/// 3: the scatter gained `lag_one` (optional: a version-2 log's observations read without it,
+/// and the solver keeps its bound for them; records appended to a version-2 log are version-3
+/// JSON under the version-2 header, which a version-2 reader reads too, unknown fields being
+/// ignored).
+pub const VERSION: u32 = 3;
+/// The oldest format version read.
+pub const OLDEST_READ_VERSION: u32 = 2;
 const FILE_HEADER_BYTES: usize = 16;
 const RECORD_HEADER_BYTES: usize = 9;
 const RECORD_CRC_BYTES: usize = 4;
@@ -115,7 +123,7 @@ pub enum ObsLogError {
     },
     /// The log was written by a different format version.
     #[error(
-        "{path}: observation log version {found}, this build reads version {VERSION} only (move the file aside: the solver then starts a new log)"
+        "{path}: observation log version {found}, this build reads versions {OLDEST_READ_VERSION}..={VERSION} only (move the file aside: the solver then starts a new log)"
     )]
     UnsupportedVersion {
         /// The file.
@@ -332,7 +340,7 @@ impl ObsLog {
                 found: header.to_vec(),
             });
         }
-        if version != VERSION {
+        if !(OLDEST_READ_VERSION..=VERSION).contains(&version) {
             return Err(ObsLogError::UnsupportedVersion {
                 path: path.to_path_buf(),
                 found: version,

@@ -126,6 +126,173 @@ pub struct Settings {
     /// Amplitude of the hand tremor during holds (a translation per axis at [`TREMOR_HZ`]
     /// Hz), m; 0 holds the board perfectly still.
     pub tremor_m: f64,
+    /// The tremor's time course (its size is [`Settings::tremor_m`]); the default is one
+    /// sinusoid at [`TREMOR_HZ`], the recording every test and the demo use.
+    pub tremor_model: TremorModel,
+}
+
+/// How the hand tremor moves the board during a hold: a translation per LiDAR axis, drawn
+/// independently per hold and axis, added to the hold's pose at every camera frame and every
+/// LiDAR column.
+#[derive(Debug, Clone, PartialEq)]
+pub enum TremorModel {
+    /// A sum of sinusoids at these frequencies, Hz, each of amplitude `tremor_m/√n` (the one
+    /// sinusoid's variance split equally) with its own random phase per hold and axis. One at
+    /// [`TREMOR_HZ`] is the default and renders exactly as before this option existed.
+    Sines(Vec<f64>),
+    /// A random walk from the hold's start (Brownian, on a 1 ms grid): its 1σ after one second
+    /// is `tremor_m`. A drift, not a tremor: the samples of a hold follow one slow path.
+    RandomWalk,
+}
+
+impl Default for TremorModel {
+    fn default() -> Self {
+        TremorModel::Sines(vec![TREMOR_HZ])
+    }
+}
+
+impl TremorModel {
+    /// Whether this is the default sinusoid (rendered by the LiDAR scene itself, per column).
+    fn is_default(&self) -> bool {
+        matches!(self, TremorModel::Sines(hz) if hz.as_slice() == [TREMOR_HZ])
+    }
+}
+
+fn tremor_is_default(t: &TremorPaths) -> bool {
+    matches!(t, TremorPaths::Default { .. })
+}
+
+/// Grid step of a random-walk tremor, s.
+const WALK_STEP_S: f64 = 1e-3;
+
+/// The tremor of every hold, drawn once: what `board_at` adds during a hold.
+#[derive(Debug, Clone)]
+enum TremorPaths {
+    /// The default sinusoid (the scene renders it itself from the phases).
+    Default { phase: Vec<[f64; 3]>, m: f64 },
+    /// Sinusoids: per hold, per frequency, the phases per axis.
+    Sines {
+        hz: Vec<f64>,
+        phase: Vec<Vec<[f64; 3]>>,
+        amplitude_m: f64,
+    },
+    /// Per hold, the walk's positions on the [`WALK_STEP_S`] grid.
+    Walk(Vec<Vec<Vector3<f64>>>),
+}
+
+impl TremorPaths {
+    fn draw(
+        settings: &Settings,
+        phase: &[[f64; 3]],
+        hold_durations_s: &[f64],
+    ) -> Result<TremorPaths, RecordingError> {
+        if settings.tremor_model.is_default() {
+            return Ok(TremorPaths::Default {
+                phase: phase.to_vec(),
+                m: settings.tremor_m,
+            });
+        }
+        // Its own generator: the default recording's draws stay as they were.
+        let mut rng = SplitMix64(settings.seed ^ 0x7e3a_0b5e);
+        match &settings.tremor_model {
+            TremorModel::Sines(hz) => {
+                if hz.is_empty() || hz.iter().any(|f| !(f.is_finite() && *f > 0.0)) {
+                    return Err(RecordingError::Setting {
+                        field: "tremor_model",
+                        expected: "one or more positive, finite frequencies in Hz",
+                    });
+                }
+                let phase = hold_durations_s
+                    .iter()
+                    .map(|_| {
+                        hz.iter()
+                            .map(|_| {
+                                [
+                                    rng.uniform() * std::f64::consts::TAU,
+                                    rng.uniform() * std::f64::consts::TAU,
+                                    rng.uniform() * std::f64::consts::TAU,
+                                ]
+                            })
+                            .collect()
+                    })
+                    .collect();
+                Ok(TremorPaths::Sines {
+                    hz: hz.clone(),
+                    phase,
+                    amplitude_m: settings.tremor_m / (hz.len() as f64).sqrt(),
+                })
+            }
+            TremorModel::RandomWalk => {
+                let step = settings.tremor_m * WALK_STEP_S.sqrt();
+                Ok(TremorPaths::Walk(
+                    hold_durations_s
+                        .iter()
+                        .map(|d| {
+                            let n = (d / WALK_STEP_S).ceil() as usize + 2;
+                            let mut x = Vector3::zeros();
+                            let mut path = Vec::with_capacity(n);
+                            for _ in 0..n {
+                                path.push(x);
+                                x += Vector3::new(rng.normal(), rng.normal(), rng.normal()) * step;
+                            }
+                            path
+                        })
+                        .collect(),
+                ))
+            }
+        }
+    }
+
+    /// The tremor's translation in hold `hold`, `dt` seconds after its start, LiDAR frame.
+    fn shift(&self, hold: usize, dt: f64) -> Vector3<f64> {
+        match self {
+            TremorPaths::Default { phase, m } => {
+                let w = std::f64::consts::TAU * TREMOR_HZ * dt;
+                let ph = phase.get(hold).copied().unwrap_or([0.0; 3]);
+                Vector3::new((w + ph[0]).sin(), (w + ph[1]).sin(), (w + ph[2]).sin()) * *m
+            }
+            TremorPaths::Sines {
+                hz,
+                phase,
+                amplitude_m,
+            } => {
+                let mut v = Vector3::zeros();
+                for (f, ph) in hz.iter().zip(phase.get(hold).into_iter().flatten()) {
+                    let w = std::f64::consts::TAU * f * dt;
+                    v += Vector3::new((w + ph[0]).sin(), (w + ph[1]).sin(), (w + ph[2]).sin());
+                }
+                v * *amplitude_m
+            }
+            TremorPaths::Walk(paths) => {
+                let Some(path) = paths.get(hold) else {
+                    return Vector3::zeros();
+                };
+                let x = (dt / WALK_STEP_S).max(0.0);
+                let i = x.floor() as usize;
+                let f = x - i as f64;
+                match (path.get(i), path.get(i + 1)) {
+                    (Some(a), Some(b)) => a * (1.0 - f) + b * f,
+                    (Some(a), None) => *a,
+                    _ => path.last().copied().unwrap_or_else(Vector3::zeros),
+                }
+            }
+        }
+    }
+
+    /// The truth file's description of the model.
+    fn describe(&self) -> &'static str {
+        match self {
+            TremorPaths::Default { .. } => {
+                "lidar_from_board(t) = Translation(tremor_m · sin(2π·tremor_hz·(t − start_ns)·1e-9 + tremor_phase_rad[i]), per LiDAR axis i) · lidar_from_board"
+            }
+            TremorPaths::Sines { .. } => {
+                "lidar_from_board(t) = Translation(Σ_f tremor_m/√n · sin(2π·f·(t − start_ns)·1e-9 + φ_f,i), per LiDAR axis i, f in tremor_hz) · lidar_from_board"
+            }
+            TremorPaths::Walk(_) => {
+                "lidar_from_board(t) = Translation(W_i(t − start_ns), a random walk per LiDAR axis i with 1σ tremor_m after 1 s) · lidar_from_board"
+            }
+        }
+    }
 }
 
 /// Default number of holds: 10 A3 poses at 1–4 m reach the 0.1° / 3 mm coverage on a 128-beam
@@ -180,6 +347,7 @@ impl Default for Settings {
             defocus_px: 0.6,
             keep_scan_truth: false,
             tremor_m: TREMOR_M,
+            tremor_model: TremorModel::default(),
         }
     }
 }
@@ -466,8 +634,7 @@ fn board_at(
     segments: &[Segment],
     holds: &[Isometry3<f64>],
     outline: [f64; 4],
-    tremor_phase: &[[f64; 3]],
-    tremor_m: f64,
+    tremor: &TremorPaths,
     t_ns: u64,
 ) -> Isometry3<f64> {
     let seg = segments
@@ -483,10 +650,7 @@ fn board_at(
         .unwrap_or_else(Isometry3::identity);
     let dt = (t_ns.saturating_sub(seg.start_ns)) as f64 * 1e-9;
     if !seg.moving {
-        let w = std::f64::consts::TAU * TREMOR_HZ * dt;
-        let ph = tremor_phase.get(seg.hold).copied().unwrap_or([0.0; 3]);
-        let shift =
-            Vector3::new((w + ph[0]).sin(), (w + ph[1]).sin(), (w + ph[2]).sin()) * tremor_m;
+        let shift = tremor.shift(seg.hold, dt);
         return Isometry3::from_parts(Translation3::from(shift), UnitQuaternion::identity()) * a;
     }
     let b = holds.get(seg.hold + 1).copied().unwrap_or(a);
@@ -729,6 +893,31 @@ pub fn simulate(
         }
     }
     let end_ns = t;
+    let hold_durations_s: Vec<f64> = segments
+        .iter()
+        .filter(|s| !s.moving)
+        .map(|s| (s.end_ns - s.start_ns) as f64 * 1e-9)
+        .collect();
+    let tremor = TremorPaths::draw(settings, &tremor_phase, &hold_durations_s)?;
+    // Another tremor than the default is not rendered by the scene (which knows one sinusoid):
+    // each scan sees the board moving at the tremor's velocity through its pose at the time
+    // the beams sweep the board's centre (a few milliseconds of columns: the linear motion is
+    // exact to well under a micrometre at 1 mm of tremor). The sweep's measurement column is
+    // the one whose middle beam points nearest the centre's azimuth.
+    let sweep_dirs: Vec<Vector3<f64>> = if tremor_is_default(&tremor) {
+        Vec::new()
+    } else {
+        let (dirs, _) = beams.lut();
+        let row = beams.height() / 2;
+        (0..beams.width)
+            .map(|c| {
+                dirs.get(row * beams.width + c)
+                    .map_or_else(Vector3::zeros, |d| {
+                        Vector3::new(f64::from(d[0]), f64::from(d[1]), 0.0)
+                    })
+            })
+            .collect()
+    };
 
     std::fs::create_dir_all(out.join("camera")).map_err(|e| RecordingError::Write {
         path: out.join("camera"),
@@ -807,16 +996,30 @@ pub fn simulate(
             continue;
         };
         let mut scene = scene0.clone();
-        let pose0 = board_at(
-            &segments,
-            &hold_poses,
-            board.outline(),
-            &tremor_phase,
-            settings.tremor_m,
-            seg_start,
-        );
+        let pose0 = board_at(&segments, &hold_poses, board.outline(), &tremor, seg_start);
+        let mut sweep_velocity = Vector3::zeros();
         if seg.moving {
             scene.board_in_sensor = Some(pose0);
+        } else if !tremor_is_default(&tremor) {
+            let [x0, y0, x1, y1] = board.outline();
+            let centre = pose0 * Point3::new(0.5 * (x0 + x1), 0.5 * (y0 + y1), 0.0);
+            let towards = Vector3::new(centre.x, centre.y, 0.0);
+            let column = sweep_dirs
+                .iter()
+                .enumerate()
+                .max_by(|a, b| a.1.dot(&towards).total_cmp(&b.1.dot(&towards)))
+                .map_or(0, |(c, _)| c);
+            let dt_s = column as f64 * col_ns * 1e-9;
+            let t_sweep = seg_start + (column as f64 * col_ns) as u64;
+            let at = |t| board_at(&segments, &hold_poses, board.outline(), &tremor, t);
+            let (p, later) = (at(t_sweep), at(t_sweep + 1_000_000));
+            sweep_velocity = (later.translation.vector - p.translation.vector) / 1e-3;
+            scene.board_in_sensor = Some(
+                Isometry3::from_parts(
+                    Translation3::from(-sweep_velocity * dt_s),
+                    UnitQuaternion::identity(),
+                ) * p,
+            );
         } else {
             // The scene adds the tremor at each column's own time: give it the hold's nominal pose
             // and the hold's tremor phase advanced to this scan's start, so that column v sees
@@ -833,7 +1036,12 @@ pub fn simulate(
             let ph = tremor_phase.get(seg.hold).copied().unwrap_or([0.0; 3]);
             scene.set_tremor_phase(ph.map(|p| p + advance));
         }
-        scene.motion = if seg.moving {
+        scene.motion = if !seg.moving && !tremor_is_default(&tremor) {
+            BoardMotion::Moving {
+                velocity_m_s: sweep_velocity,
+                omega_rad_s: Vector3::zeros(),
+            }
+        } else if seg.moving {
             let a = hold_poses.get(seg.hold).copied().unwrap_or(pose0);
             let b = hold_poses.get(seg.hold + 1).copied().unwrap_or(a);
             let (v, w) = move_velocity(
@@ -958,17 +1166,8 @@ pub fn simulate(
     let mut frames = 0usize;
     let mut cam_rng = SplitMix64(settings.seed ^ 0xca3e_7a00);
     let mut t_frame = host_start_ns + (cam_rng.uniform() * frame_ns as f64) as u64;
-    let camera_from_board_at = |t: u64| {
-        camera_from_lidar
-            * board_at(
-                &segments,
-                &hold_poses,
-                board.outline(),
-                &tremor_phase,
-                settings.tremor_m,
-                t,
-            )
-    };
+    let camera_from_board_at =
+        |t: u64| camera_from_lidar * board_at(&segments, &hold_poses, board.outline(), &tremor, t);
     while t_frame < end_ns {
         // Exposure-centre time; the frame is stamped at capture (a little jitter on the period).
         let pose = camera_from_board_at(t_frame);
@@ -1078,7 +1277,7 @@ pub fn simulate(
                 "tremor_m": settings.tremor_m,
                 "tremor_hz": TREMOR_HZ,
                 "tremor_phase_rad": tremor_phase.get(s.hold).copied().unwrap_or([0.0; 3]),
-                "tremor_model": "lidar_from_board(t) = Translation(tremor_m · sin(2π·tremor_hz·(t − start_ns)·1e-9 + tremor_phase_rad[i]), per LiDAR axis i) · lidar_from_board",
+                "tremor_model": tremor.describe(),
             })
         })
         .collect();

@@ -1001,6 +1001,7 @@ impl HoldTracker {
         let centroid = points.iter().map(|p| p.p_in_lidar).sum::<Vector3<f64>>() / count;
         let (e1, e2) = super::plane::tangent_basis(&joint.normal);
         let mut samples: Vec<Vector3<f64>> = Vec::new();
+        let mut times_ns: Vec<u64> = Vec::new();
         let mut noise = Vector3::zeros();
         for scan in &self.scans {
             let (Some((lo, hi)), Some(board)) = (self.board_span_host(scan), scan.board.as_ref())
@@ -1025,6 +1026,7 @@ impl HoldTracker {
                 plane.d_m
             };
             samples.push(Vector3::new(e1.dot(&n), e2.dot(&n), n.dot(&centroid) - d));
+            times_ns.push(lo / 2 + hi / 2);
             let cn = plane.covariance.fixed_view::<3, 3>(0, 0).into_owned();
             let g = nalgebra::Vector4::new(centroid.x, centroid.y, centroid.z, -1.0);
             noise += Vector3::new(
@@ -1033,7 +1035,7 @@ impl HoldTracker {
                 g.dot(&(plane.covariance * g)),
             );
         }
-        scatter_of(&samples, &noise)
+        scatter_of(&samples, &times_ns, &noise)
     }
 }
 
@@ -1041,9 +1043,14 @@ impl HoldTracker {
 /// returns says little about the tilt.
 const MIN_SCAN_PLANE_POINTS: usize = 20;
 
-/// The within-hold scatter of samples `[tilt_1, tilt_2, offset]` and the sum of their noise
-/// variances (same order).
-fn scatter_of(samples: &[Vector3<f64>], noise_sum: &Vector3<f64>) -> WithinHoldScatter {
+/// The within-hold scatter of samples `[tilt_1, tilt_2, offset]` taken at `times_ns` (same
+/// order; the lag-one statistic needs them in time order, and is left out when they are not or
+/// fewer than three), and the sum of their noise variances (same order).
+fn scatter_of(
+    samples: &[Vector3<f64>],
+    times_ns: &[u64],
+    noise_sum: &Vector3<f64>,
+) -> WithinHoldScatter {
     let k = samples.len();
     if k < 2 {
         return WithinHoldScatter::default();
@@ -1055,12 +1062,28 @@ fn scatter_of(samples: &[Vector3<f64>], noise_sum: &Vector3<f64>) -> WithinHoldS
         .sum::<Vector3<f64>>()
         / (k - 1) as f64;
     let noise = noise_sum / k as f64;
+    let ordered = times_ns.len() == k && times_ns.windows(2).all(|w| w.first() < w.get(1));
+    let lag_one = match (ordered, times_ns.first(), times_ns.last()) {
+        (true, Some(first), Some(last)) if k >= 3 => {
+            let lag = samples
+                .windows(2)
+                .filter_map(|w| Some((w.first()? - mean).component_mul(&(w.get(1)? - mean))))
+                .sum::<Vector3<f64>>();
+            Some(super::LagOneCovariance {
+                tilt_sum_rad2: 0.5 * (lag.x + lag.y),
+                offset_sum_m2: lag.z,
+                sample_period_s: (last - first) as f64 * 1e-9 / (k - 1) as f64,
+            })
+        }
+        _ => None,
+    };
     WithinHoldScatter {
         samples: u32::try_from(k).unwrap_or(u32::MAX),
         tilt_variance_rad2: 0.5 * (var.x + var.y),
         offset_variance_m2: var.z,
         noise_tilt_variance_rad2: 0.5 * (noise.x + noise.y),
         noise_offset_variance_m2: noise.z,
+        lag_one,
     }
 }
 
@@ -1092,7 +1115,8 @@ fn camera_scatter(
             j * left_delta(mean, &f.board.pose.camera_from_board)
         })
         .collect();
-    scatter_of(&samples, &noise)
+    let times_ns: Vec<u64> = frames.iter().map(|f| f.t_ns).collect();
+    scatter_of(&samples, &times_ns, &noise)
 }
 
 /// The corner noise of a hold's averaged corners, from the frames' own PnP residuals.

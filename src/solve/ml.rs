@@ -184,11 +184,20 @@ pub struct MlSolution {
 /// `τ²`, in every hold alike. Measured on `planecal simulate --beams 32 --seed 3` (eight holds):
 /// the camera–LiDAR offset disagreement at the true extrinsic was 1.0 mm RMS where `τ²/N + τ²/K`
 /// allowed 0.5 mm, and the recording's NEES was 45. Nothing in a hold's few samples tells the
-/// alias frequency, so each sensor's mean is taken to keep the per-sample `τ²` (the bound: a
-/// mean's variance never exceeds its samples'): `2τ²` per hold, `τ_c = τ_l = τ` the board's own.
-/// A tremor correlated across a whole hold (a slow drift both sensors follow) cancels in the
-/// difference and is overstated here; what the sensors disagree by beyond it is the REML
-/// estimate of [`HoldDisagreement`].
+/// alias frequency, but the recording's holds together do: consecutive samples of one slow
+/// swing agree beyond their noise, those of an averaged tremor do not. Each sensor's mean keeps
+/// `q·τ²` of it, `q` from the sensor's lag-one correlation fitted over the holds (the
+/// first-order model of [`super::averaging`], exact in the finite-`K` bias of a correlation
+/// about a mean of five samples): `1/K` for independent samples, up to all of `τ²` (the bound,
+/// a mean's variance never exceeds its samples') for a slow swing. Where a sensor's scatter
+/// shows no tremor beyond its noise (the camera's offsets at 5 fps, the LiDAR's tilts) its own
+/// correlation says nothing: it is mapped from the other sensor's when that one samples faster
+/// (the safe direction, see [`super::averaging`]), else the bound is kept; likewise when the
+/// observations carry no lag-one statistic (schema version 2) or no hold has three samples.
+/// The two means are taken as independent (sampled at different instants; a positive
+/// correlation between them would only shrink the disagreement). A tremor correlated across a
+/// whole hold (a slow drift both sensors follow) cancels in the difference and is overstated
+/// here; what the sensors disagree by beyond it is the REML estimate of [`HoldDisagreement`].
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct MeasuredTremor {
     /// The board's tilt variance per sample (frame or scan) beyond the sensors' noise, rad²: the
@@ -205,6 +214,83 @@ pub struct MeasuredTremor {
     pub lidar_tilt_variance_rad2: f64,
     /// LiDAR scans' offset variance per scan beyond their plane-fit noise, m².
     pub lidar_offset_variance_m2: f64,
+    /// The lag-one correlation of consecutive samples' tremor each sensor's holds show, or that
+    /// was mapped to it from the other sensor; `None` where the bound (the mean keeps all of the
+    /// per-sample variance) is kept.
+    pub lag_one: LagOneCorrelations,
+}
+
+/// Lag-one correlations of the tremor per sensor and direction ([`MeasuredTremor::lag_one`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LagOneCorrelations {
+    /// Camera frames' tilt.
+    pub camera_tilt: Option<f64>,
+    /// Camera frames' offset.
+    pub camera_offset: Option<f64>,
+    /// LiDAR scans' tilt.
+    pub lidar_tilt: Option<f64>,
+    /// LiDAR scans' offset.
+    pub lidar_offset: Option<f64>,
+}
+
+/// A sensor's tremor estimate below this many standard errors says nothing about the tremor's
+/// correlation (its lag-one sum is the noise's): the correlation is then not fitted from it.
+const MIN_TREMOR_SIGNIFICANCE: f64 = 2.0;
+
+/// One sensor's lag-one correlations (tilt, offset) fitted over the holds that carry the
+/// statistic, where its tremor estimate is significant; and its mean sample period, s.
+fn sensor_lag_one(
+    observations: &[Observation],
+    pick: fn(&Observation) -> &super::WithinHoldScatter,
+    significant: (bool, bool),
+) -> (Option<f64>, Option<f64>, Option<f64>) {
+    let scatters: Vec<(&super::WithinHoldScatter, &super::LagOneCovariance)> = observations
+        .iter()
+        .map(pick)
+        .filter(|s| s.is_measured())
+        .filter_map(|s| Some((s, s.lag_one.as_ref()?)))
+        .collect();
+    let periods: Vec<f64> = scatters
+        .iter()
+        .map(|(_, l)| l.sample_period_s)
+        .filter(|p| p.is_finite() && *p > 0.0)
+        .collect();
+    let period = (!periods.is_empty()).then(|| periods.iter().sum::<f64>() / periods.len() as f64);
+    let moments = |tilt: bool| -> Vec<super::averaging::HoldMoments> {
+        scatters
+            .iter()
+            .map(|(s, l)| {
+                let k = s.samples as usize;
+                let (var, lag, noise) = if tilt {
+                    (
+                        s.tilt_variance_rad2,
+                        l.tilt_sum_rad2,
+                        s.noise_tilt_variance_rad2,
+                    )
+                } else {
+                    (
+                        s.offset_variance_m2,
+                        l.offset_sum_m2,
+                        s.noise_offset_variance_m2,
+                    )
+                };
+                super::averaging::HoldMoments {
+                    samples: k,
+                    sum_squares: var * (k.saturating_sub(1)) as f64,
+                    lag_one_sum: lag,
+                    noise_variance: noise,
+                }
+            })
+            .collect()
+    };
+    let fit = |tilt: bool, ok: bool| {
+        if ok {
+            super::averaging::fit_lag_one(&moments(tilt))
+        } else {
+            None
+        }
+    };
+    (fit(true, significant.0), fit(false, significant.1), period)
 }
 
 /// One sensor's pooled excess variance and its standard error.
@@ -212,6 +298,12 @@ pub struct MeasuredTremor {
 struct Excess {
     value: f64,
     se: f64,
+}
+
+impl Excess {
+    fn significant(&self) -> bool {
+        self.se.is_finite() && self.value > MIN_TREMOR_SIGNIFICANCE * self.se
+    }
 }
 
 impl Excess {
@@ -272,7 +364,28 @@ impl MeasuredTremor {
         };
         let (ct, co) = pool(|o| &o.camera_scatter);
         let (lt, lo) = pool(|o| &o.lidar_scatter);
+        let (c_tilt, c_offset, c_period) = sensor_lag_one(
+            observations,
+            |o| &o.camera_scatter,
+            (ct.significant(), co.significant()),
+        );
+        let (l_tilt, l_offset, l_period) = sensor_lag_one(
+            observations,
+            |o| &o.lidar_scatter,
+            (lt.significant(), lo.significant()),
+        );
+        // A sensor whose own scatter says nothing takes the other's, mapped to its cadence.
+        let map = |own: Option<f64>, other: Option<f64>, own_p: Option<f64>, other_p| {
+            own.or_else(|| super::averaging::mapped_lag_one(other?, other_p?, own_p?))
+        };
+        let lag_one = LagOneCorrelations {
+            camera_tilt: map(c_tilt, l_tilt, c_period, l_period),
+            camera_offset: map(c_offset, l_offset, c_period, l_period),
+            lidar_tilt: map(l_tilt, c_tilt, l_period, c_period),
+            lidar_offset: map(l_offset, c_offset, l_period, c_period),
+        };
         MeasuredTremor {
+            lag_one,
             tilt_variance_rad2: Excess::combine(&[ct, lt]),
             offset_variance_m2: Excess::combine(&[co, lo]),
             camera_tilt_variance_rad2: ct.value.max(0.0),
@@ -283,9 +396,10 @@ impl MeasuredTremor {
     }
 
     /// The disagreement variance the tremor leaves in one hold, board frame `[φ_x, φ_y, w_z]`:
-    /// `τ²` per sensor whose scatter the observation measured (an aliased tremor is not averaged
-    /// by a hold's few samples, see the type's docs), nothing for a sensor it did not; plus each
-    /// sensor's own excess in this hold.
+    /// `q·τ²` per sensor whose scatter the observation measured (`q` the share a mean of its
+    /// samples keeps at the sensor's lag-one correlation, all of `τ²` where that is unknown; see
+    /// the type's docs), nothing for a sensor it did not; plus each sensor's own excess in this
+    /// hold.
     ///
     /// The pooled `τ²` is the hand's, the two sensors' estimates combined, and the camera's
     /// precise tilts pull the tilt estimate to its own (a rigid board held by one hand tilts the
@@ -299,18 +413,25 @@ impl MeasuredTremor {
     /// those planes allow even with an exact camera, and its NEES was 43.
     pub fn hold_variances(&self, observation: &Observation) -> Vector3<f64> {
         let (tilt, offset) = (self.tilt_variance_rad2, self.offset_variance_m2);
-        [&observation.camera_scatter, &observation.lidar_scatter]
-            .iter()
-            .filter(|s| s.is_measured())
-            .map(|s| {
-                let k = f64::from(s.samples);
-                let own_tilt =
-                    (s.tilt_variance_rad2 - s.noise_tilt_variance_rad2 - tilt).max(0.0) / k;
-                let own_offset =
-                    (s.offset_variance_m2 - s.noise_offset_variance_m2 - offset).max(0.0) / k;
-                Vector3::new(tilt + own_tilt, tilt + own_tilt, offset + own_offset)
-            })
-            .sum()
+        let l = &self.lag_one;
+        [
+            (&observation.camera_scatter, l.camera_tilt, l.camera_offset),
+            (&observation.lidar_scatter, l.lidar_tilt, l.lidar_offset),
+        ]
+        .iter()
+        .filter(|(s, _, _)| s.is_measured())
+        .map(|(s, phi_tilt, phi_offset)| {
+            let samples = s.samples as usize;
+            let k = f64::from(s.samples);
+            let share =
+                |phi: Option<f64>| phi.map_or(1.0, |p| super::averaging::mean_share(p, samples));
+            let own_tilt = (s.tilt_variance_rad2 - s.noise_tilt_variance_rad2 - tilt).max(0.0) / k;
+            let own_offset =
+                (s.offset_variance_m2 - s.noise_offset_variance_m2 - offset).max(0.0) / k;
+            let tilt = tilt * share(*phi_tilt) + own_tilt;
+            Vector3::new(tilt, tilt, offset * share(*phi_offset) + own_offset)
+        })
+        .sum()
     }
 }
 

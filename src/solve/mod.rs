@@ -10,6 +10,7 @@
 //! [`bound::cramer_rao_bound`] gives what the data allow; [`coverage`] decides which observations to
 //! keep, when to stop and what pose to ask for next. [`synth`] makes scenes with known truth.
 
+mod averaging;
 pub mod baseline;
 pub mod bench;
 pub mod bound;
@@ -23,7 +24,9 @@ pub mod pairing;
 pub mod plane;
 pub mod synth;
 
-pub use observation::{Corner, LidarPoint, Observation, PlaneFit, WithinHoldScatter};
+pub use observation::{
+    Corner, LagOneCovariance, LidarPoint, Observation, PlaneFit, WithinHoldScatter,
+};
 
 use nalgebra::{Matrix6, SymmetricEigen, Vector6};
 

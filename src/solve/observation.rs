@@ -87,6 +87,28 @@ pub struct WithinHoldScatter {
     pub noise_tilt_variance_rad2: f64,
     /// The per-sample measurement noise's share of `offset_variance_m2`, m².
     pub noise_offset_variance_m2: f64,
+    /// How consecutive samples of the hold co-vary: what tells how much of the tremor a mean of
+    /// the samples keeps (see [`crate::solve::ml::MeasuredTremor`]). `None` in observations
+    /// written before it was measured (schema version 2), and when fewer than three samples
+    /// were taken in time order.
+    #[serde(default)]
+    pub lag_one: Option<LagOneCovariance>,
+}
+
+/// The lag-one autocovariance of one sensor's samples within a hold, in time order, about their
+/// mean: `Σ_{i<K} (y_i − ȳ)(y_{i+1} − ȳ)` over the `K − 1` neighbouring pairs (a sum, not a
+/// mean, so that holds pool by adding), with the samples' spacing. A hand's tremor moves the
+/// board between samples by less than its full swing when the samples follow one another
+/// closely (or alias to a slow swing), and then neighbours agree beyond the noise; independent
+/// samples give `−S/K` of their sum of squares `S` (the mean's subtraction).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct LagOneCovariance {
+    /// Sum of the neighbouring products of the tilt (mean over the two in-plane axes), rad².
+    pub tilt_sum_rad2: f64,
+    /// Sum of the neighbouring products of the offset along the normal, m².
+    pub offset_sum_m2: f64,
+    /// Mean time between consecutive samples, s (the hold's span over `K − 1`).
+    pub sample_period_s: f64,
 }
 
 impl WithinHoldScatter {
@@ -118,5 +140,6 @@ impl Observation {
 impl crate::ipc::WireMessage for Observation {
     // Bump when a field is added, removed or changes type: the solver refuses other versions.
     // 2: `camera_scatter` and `lidar_scatter` added.
-    const SCHEMA_VERSION: u32 = 2;
+    // 3: `WithinHoldScatter::lag_one` added.
+    const SCHEMA_VERSION: u32 = 3;
 }
