@@ -1429,3 +1429,77 @@ fn fill_lidar_scan(
         }
     }
 }
+
+#[cfg(test)]
+mod tremor_tests {
+    use super::*;
+
+    fn settings(model: TremorModel) -> Settings {
+        Settings {
+            tremor_model: model,
+            ..Settings::default()
+        }
+    }
+
+    /// The default model is the one sinusoid the scene renders, formula for formula.
+    #[test]
+    fn the_default_is_the_scenes_sinusoid() {
+        let phase = [[0.3, 1.7, 4.0], [2.0, 0.1, 5.5]];
+        let paths =
+            TremorPaths::draw(&settings(TremorModel::default()), &phase, &[1.5, 1.5]).unwrap();
+        assert!(tremor_is_default(&paths));
+        for (hold, ph) in phase.iter().enumerate() {
+            for i in 0..50 {
+                let dt = i as f64 * 0.0317;
+                let w = std::f64::consts::TAU * TREMOR_HZ * dt;
+                let want = Vector3::new((w + ph[0]).sin(), (w + ph[1]).sin(), (w + ph[2]).sin())
+                    * TREMOR_M;
+                assert_eq!(paths.shift(hold, dt), want);
+            }
+        }
+    }
+
+    /// Several sinusoids keep one sinusoid's variance (`tremor_m²/2` per axis); a random walk's
+    /// variance grows as `tremor_m²` per second; both over many holds.
+    #[test]
+    fn other_tremors_have_the_stated_size() {
+        let holds = 400;
+        let phase = vec![[0.0; 3]; holds];
+        let durations = vec![1.2; holds];
+        let sines = TremorPaths::draw(
+            &settings(TremorModel::Sines(vec![3.7, 6.1, 11.3])),
+            &phase,
+            &durations,
+        )
+        .unwrap();
+        let walk =
+            TremorPaths::draw(&settings(TremorModel::RandomWalk), &phase, &durations).unwrap();
+        let (mut sine_sq, mut walk_sq, mut walk_start) = (0.0, 0.0, 0.0);
+        for hold in 0..holds {
+            sine_sq += sines.shift(hold, 0.77).norm_squared() / 3.0;
+            walk_sq += walk.shift(hold, 1.0).norm_squared() / 3.0;
+            walk_start += walk.shift(hold, 0.0).norm_squared();
+        }
+        let m2 = TREMOR_M * TREMOR_M;
+        let sine_var = sine_sq / holds as f64;
+        let walk_var = walk_sq / holds as f64;
+        // 1200 draws of a variance: good to ±10 % at 2.6 standard errors.
+        assert!((sine_var / (0.5 * m2) - 1.0).abs() < 0.1, "{sine_var}");
+        assert!((walk_var / m2 - 1.0).abs() < 0.12, "{walk_var}");
+        assert_eq!(walk_start, 0.0);
+    }
+
+    #[test]
+    fn bad_frequencies_are_refused() {
+        for hz in [vec![], vec![0.0], vec![f64::NAN, 9.0]] {
+            let r = TremorPaths::draw(&settings(TremorModel::Sines(hz)), &[[0.0; 3]], &[1.0]);
+            assert!(matches!(
+                r,
+                Err(RecordingError::Setting {
+                    field: "tremor_model",
+                    ..
+                })
+            ));
+        }
+    }
+}

@@ -76,11 +76,13 @@ pub(crate) struct HoldMoments {
 /// Grid of the lag-one correlation searched, lowest and highest. Beyond 0.995 the share is the
 /// bound at every `K` a hold has (≤ 30 samples): the grid need not reach one.
 const PHI_RANGE: (f64, f64) = (-0.9, 0.995);
+/// Standard errors of the pooled lag-one sum added before fitting (see `fit_lag_one`).
+const LAG_ONE_SAFETY_SE: f64 = 1.0;
 /// Grid step of the search: the share changes by less than 2 % of itself per step.
 const PHI_STEP: f64 = 0.005;
 
 /// The lag-one correlation `φ` of the tremor under the first-order model, fitted to the holds'
-/// pooled moments (module docs); `None` when no hold has three samples or the pooled scatter
+/// pooled moments (module docs) with the lag-one sum one standard error up; `None` when no hold has three samples or the pooled scatter
 /// shows no tremor beyond the noise (then `φ` says nothing).
 pub(crate) fn fit_lag_one(holds: &[HoldMoments]) -> Option<f64> {
     let holds: Vec<&HoldMoments> = holds
@@ -109,6 +111,11 @@ pub(crate) fn fit_lag_one(holds: &[HoldMoments]) -> Option<f64> {
     if s0 - n0 <= 0.0 {
         return None;
     }
+    // The fit is taken at the lag-one sum one standard error up (the safe side: a higher
+    // correlation keeps more in the mean), the standard error of a sum of `Σ(K − 1)` products
+    // of deviations of variance `S₀/Σ(K − 1)` each: few samples fall back towards the bound.
+    let pairs: f64 = holds.iter().map(|h| (h.samples - 1) as f64).sum();
+    let s1 = s1 + LAG_ONE_SAFETY_SE * s0 / pairs.sqrt();
     let steps = ((PHI_RANGE.1 - PHI_RANGE.0) / PHI_STEP).round() as usize;
     let mut best: Option<(f64, f64)> = None;
     for i in 0..=steps {

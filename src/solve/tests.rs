@@ -814,3 +814,71 @@ fn weak_directions_from_normals_name_what_the_planes_leave_free() {
     // No boards at all: every direction.
     assert_eq!(weak_directions_from_normals(&[], sep).len(), 6);
 }
+
+/// The tremor a hold's means keep: with the lag-one statistic of independent samples, 1/K of
+/// the per-sample tremor per sensor; without it (observations of schema version 2) or with the
+/// samples of one slow swing, the bound (all of it).
+#[test]
+fn the_tremor_share_follows_the_samples_correlation() {
+    let base = scene(
+        &SceneConfig {
+            poses: 40,
+            ..SceneConfig::a3_default()
+        },
+        3,
+    )
+    .observations;
+    let (k, tau, sigma) = (6usize, 1e-3, 0.3e-3);
+    let with = |phi: f64, lag: bool, seed: u64| -> Vec<super::Observation> {
+        let mut rng = SynthRng::new(seed);
+        let mut draw = || {
+            let mut y = tau * rng.normal();
+            let xs: Vec<f64> = (0..k)
+                .map(|i| {
+                    if i > 0 {
+                        y = phi * y + (1.0 - phi * phi).sqrt() * tau * rng.normal();
+                    }
+                    y + sigma * rng.normal()
+                })
+                .collect();
+            let mean = xs.iter().sum::<f64>() / k as f64;
+            let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (k - 1) as f64;
+            let lag_sum: f64 = xs.windows(2).map(|w| (w[0] - mean) * (w[1] - mean)).sum();
+            super::WithinHoldScatter {
+                samples: k as u32,
+                tilt_variance_rad2: 1e-8,
+                offset_variance_m2: var,
+                noise_tilt_variance_rad2: 1e-8,
+                noise_offset_variance_m2: sigma * sigma,
+                lag_one: lag.then_some(super::LagOneCovariance {
+                    tilt_sum_rad2: 0.0,
+                    offset_sum_m2: lag_sum,
+                    sample_period_s: 0.1,
+                }),
+            }
+        };
+        base.iter()
+            .cloned()
+            .map(|mut o| {
+                o.camera_scatter = draw();
+                o.lidar_scatter = draw();
+                o
+            })
+            .collect()
+    };
+    let offset_share = |obs: &[super::Observation]| {
+        let t = super::ml::MeasuredTremor::pooled(obs);
+        let mean = obs.iter().map(|o| t.hold_variances(o).z).sum::<f64>() / obs.len() as f64;
+        // Two sensors' means, each of the pooled per-sample tremor (plus each hold's own excess).
+        mean / (2.0 * t.offset_variance_m2)
+    };
+    for seed in 0..8 {
+        let white = offset_share(&with(0.0, true, seed));
+        let old = offset_share(&with(0.0, false, seed));
+        let slow = offset_share(&with(0.97, true, seed));
+        // The own excess adds up to ~1/K on top: what counts is the order.
+        assert!(white < 0.45, "seed {seed}: white {white}");
+        assert!(old > 0.99, "seed {seed}: without the statistic {old}");
+        assert!(slow > 0.9, "seed {seed}: slow swing {slow}");
+    }
+}

@@ -1014,3 +1014,38 @@ fn still_runs_are_judged_drifting_about_five_percent_of_the_time() {
         assert!((0.03..0.07).contains(&rate), "{frames} frames: {rate}");
     }
 }
+
+/// The lag-one statistic: the neighbouring products about the mean, in time order, with the
+/// samples' spacing; left out for fewer than three samples or samples out of time order.
+#[test]
+fn scatter_carries_the_lag_one_sum_in_time_order() {
+    let samples = [
+        Vector3::new(1.0, 3.0, 0.5),
+        Vector3::new(2.0, 1.0, -0.5),
+        Vector3::new(4.0, 2.0, 1.5),
+        Vector3::new(1.0, 2.0, 0.5),
+    ];
+    let times = [0u64, 100_000_000, 200_000_000, 300_000_000];
+    let s = super::scatter_of(&samples, &times, &Vector3::zeros());
+    let lag = s.lag_one.unwrap();
+    let mean = samples.iter().sum::<Vector3<f64>>() / 4.0;
+    let sum = |i: usize| -> f64 {
+        samples
+            .windows(2)
+            .map(|w| (w[0][i] - mean[i]) * (w[1][i] - mean[i]))
+            .sum()
+    };
+    assert!((lag.tilt_sum_rad2 - 0.5 * (sum(0) + sum(1))).abs() < 1e-12);
+    assert!((lag.offset_sum_m2 - sum(2)).abs() < 1e-12);
+    assert!((lag.sample_period_s - 0.1).abs() < 1e-12);
+    let shuffled = [0u64, 200_000_000, 100_000_000, 300_000_000];
+    assert_eq!(
+        super::scatter_of(&samples, &shuffled, &Vector3::zeros()).lag_one,
+        None
+    );
+    assert_eq!(
+        super::scatter_of(&samples[..2], &times[..2], &Vector3::zeros()).lag_one,
+        None
+    );
+    assert_eq!(s.samples, 4);
+}
