@@ -139,6 +139,9 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, args: &Args) -> anyh
         "seed   holds obs acc  verdict    ML err/σ rot x,y,z tr x,y,z              NEES   ML/plane err (target units)  disagreement offset mm, tilt mrad | measured per-sample tremor offset mm, tilt mrad: camera; lidar"
     );
     let (mut solved, mut nees_sum, mut nees_over, mut ml_sq, mut plane_sq) = (0, 0.0, 0, 0.0, 0.0);
+    // Per axis, the sum over solved seeds of (error / reported σ)²: which axes the NEES's
+    // pessimism or optimism sits in (each 1 on average when the covariance is honest).
+    let mut z_sq = [0.0_f64; 6];
     let mut calibrate_s = 0.0;
     for k in 0..count {
         let seed = FIRST_SEED + k;
@@ -203,29 +206,31 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, args: &Args) -> anyh
             tremor.lidar_offset_variance_m2.sqrt() * 1e3,
             tremor.lidar_tilt_variance_rad2.sqrt() * 1e3
         );
-        let (verdict, detail, nees) = match &report.outcome {
+        let (verdict, detail, nees, z) = match &report.outcome {
             SolverOutcome::Solved(sol) => {
                 let e = left_delta(&sim.camera_from_lidar, &sol.camera_from_lidar);
                 let nees = sol
                     .covariance
                     .try_inverse()
                     .map_or(f64::NAN, |info| e.dot(&(info * e)));
-                let z: Vec<String> = (0..6)
-                    .map(|i| {
-                        let sd = sol
-                            .covariance
-                            .get((i, i))
-                            .copied()
-                            .unwrap_or(f64::NAN)
-                            .sqrt();
-                        format!("{:+.1}", e.get(i).copied().unwrap_or(f64::NAN) / sd)
-                    })
-                    .collect();
-                ("solved", z.join(" "), nees)
+                let z: [f64; 6] = std::array::from_fn(|i| {
+                    let sd = sol
+                        .covariance
+                        .get((i, i))
+                        .copied()
+                        .unwrap_or(f64::NAN)
+                        .sqrt();
+                    e.get(i).copied().unwrap_or(f64::NAN) / sd
+                });
+                let shown: Vec<String> = z.iter().map(|v| format!("{v:+.1}")).collect();
+                ("solved", shown.join(" "), nees, z)
             }
-            SolverOutcome::Refused(_) => ("refused", String::new(), f64::NAN),
+            SolverOutcome::Refused(_) => ("refused", String::new(), f64::NAN, [f64::NAN; 6]),
         };
         if nees.is_finite() {
+            for (sum, v) in z_sq.iter_mut().zip(z) {
+                *sum += v * v;
+            }
             solved += 1;
             nees_sum += nees;
             nees_over += usize::from(nees > NEES_6DOF_999);
@@ -242,9 +247,20 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, args: &Args) -> anyh
             errs[0],
             errs[1]
         );
+        if let SolverOutcome::Refused(r) = &report.outcome {
+            println!("       refused: {}", r.reason);
+        }
         let _ = std::fs::remove_dir_all(&dir);
     }
     let _ = std::fs::remove_dir(&root);
+    let per_axis: Vec<String> = z_sq
+        .iter()
+        .map(|s| format!("{:.2}", s / solved.max(1) as f64))
+        .collect();
+    println!(
+        "mean (error/σ)² per axis, rot x,y,z tr x,y,z (1 each when honest): {}",
+        per_axis.join(" ")
+    );
     println!(
         "solved {solved}/{count}; mean NEES {:.2} (6 expected), {nees_over} above the 99.9 % point; RMS error ML {:.2} vs plane {:.2} target units (solved seeds); pipeline {:.2} s per recording",
         nees_sum / f64::from(u32::try_from(solved.max(1)).unwrap_or(u32::MAX)),
