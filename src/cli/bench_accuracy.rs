@@ -35,6 +35,16 @@ pub struct Args {
     /// With `--recordings`: LiDAR beams, 64 or 128.
     #[arg(long, default_value_t = 128)]
     pub beams: u32,
+    /// With `--recordings`: the tremor's frequencies, Hz, comma-separated (`planecal simulate
+    /// --tremor-hz`).
+    #[arg(long, value_delimiter = ',', default_value = "9")]
+    pub tremor_hz: Vec<f64>,
+    /// With `--recordings`: a random-walk tremor (`planecal simulate --tremor-walk`).
+    #[arg(long, conflicts_with = "tremor_hz")]
+    pub tremor_walk: bool,
+    /// With `--recordings`: the camera's frame rate in the holds, Hz.
+    #[arg(long, default_value_t = 5.0)]
+    pub fps: f64,
 }
 
 /// First seed of the trials (the library report uses the same, so the tables agree).
@@ -53,7 +63,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             args.tremor_mm
         );
         for &tremor_mm in &args.tremor_mm {
-            run_recordings(n, args.holds.unwrap_or(12), tremor_mm, args.beams)?;
+            run_recordings(n, args.holds.unwrap_or(12), tremor_mm, args)?;
         }
         return Ok(());
     }
@@ -102,7 +112,9 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
 const NEES_6DOF_999: f64 = 22.46;
 
 /// `--recordings`: whole simulated recordings through the pipeline, against their truth.
-fn run_recordings(count: u64, holds: usize, tremor_mm: f64, beams: u32) -> anyhow::Result<()> {
+fn run_recordings(count: u64, holds: usize, tremor_mm: f64, args: &Args) -> anyhow::Result<()> {
+    let beams = args.beams;
+    let tremor_model = super::simulate::tremor_model(&args.tremor_hz, args.tremor_walk)?;
     use crate::geometry::left_delta;
     use crate::pipeline::solver::SolverStage;
     use crate::pipeline::{CalibrateOptions, SolveMode, SolverOutcome, calibrate};
@@ -119,13 +131,17 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, beams: u32) -> anyho
     };
     let root = std::env::temp_dir().join(format!("planecal-bench-rec-{}", std::process::id()));
     println!(
-        "{count} recordings, {holds} holds, 640x400 pinhole 5 fps, {beams} beams, 0.6 s of scans per hold, tremor {tremor_mm} mm (in {})",
+        "{count} recordings, {holds} holds, 640x400 pinhole {} fps, {beams} beams, 0.6 s of scans per hold, tremor {tremor_mm} mm {tremor_model:?} (in {})",
+        args.fps,
         root.display()
     );
     println!(
         "seed   holds obs acc  verdict    ML err/σ rot x,y,z tr x,y,z              NEES   ML/plane err (target units)  disagreement offset mm, tilt mrad | measured per-sample tremor offset mm, tilt mrad: camera; lidar"
     );
     let (mut solved, mut nees_sum, mut nees_over, mut ml_sq, mut plane_sq) = (0, 0.0, 0, 0.0, 0.0);
+    // Per axis, the sum over solved seeds of (error / reported σ)²: which axes the NEES's
+    // pessimism or optimism sits in (each 1 on average when the covariance is honest).
+    let mut z_sq = [0.0_f64; 6];
     let mut calibrate_s = 0.0;
     for k in 0..count {
         let seed = FIRST_SEED + k;
@@ -133,10 +149,11 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, beams: u32) -> anyho
         let settings = Settings {
             seed,
             holds,
-            fps: 5.0,
+            fps: args.fps,
             size: [640, 400],
             lidar_window_s: Some(0.6),
             tremor_m: tremor_mm * 1e-3,
+            tremor_model: tremor_model.clone(),
             ..Settings::default()
         };
         let sim = simulate(&settings, meta, "bench metadata", &board, &dir)
@@ -189,29 +206,31 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, beams: u32) -> anyho
             tremor.lidar_offset_variance_m2.sqrt() * 1e3,
             tremor.lidar_tilt_variance_rad2.sqrt() * 1e3
         );
-        let (verdict, detail, nees) = match &report.outcome {
+        let (verdict, detail, nees, z) = match &report.outcome {
             SolverOutcome::Solved(sol) => {
                 let e = left_delta(&sim.camera_from_lidar, &sol.camera_from_lidar);
                 let nees = sol
                     .covariance
                     .try_inverse()
                     .map_or(f64::NAN, |info| e.dot(&(info * e)));
-                let z: Vec<String> = (0..6)
-                    .map(|i| {
-                        let sd = sol
-                            .covariance
-                            .get((i, i))
-                            .copied()
-                            .unwrap_or(f64::NAN)
-                            .sqrt();
-                        format!("{:+.1}", e.get(i).copied().unwrap_or(f64::NAN) / sd)
-                    })
-                    .collect();
-                ("solved", z.join(" "), nees)
+                let z: [f64; 6] = std::array::from_fn(|i| {
+                    let sd = sol
+                        .covariance
+                        .get((i, i))
+                        .copied()
+                        .unwrap_or(f64::NAN)
+                        .sqrt();
+                    e.get(i).copied().unwrap_or(f64::NAN) / sd
+                });
+                let shown: Vec<String> = z.iter().map(|v| format!("{v:+.1}")).collect();
+                ("solved", shown.join(" "), nees, z)
             }
-            SolverOutcome::Refused(_) => ("refused", String::new(), f64::NAN),
+            SolverOutcome::Refused(_) => ("refused", String::new(), f64::NAN, [f64::NAN; 6]),
         };
         if nees.is_finite() {
+            for (sum, v) in z_sq.iter_mut().zip(z) {
+                *sum += v * v;
+            }
             solved += 1;
             nees_sum += nees;
             nees_over += usize::from(nees > NEES_6DOF_999);
@@ -228,9 +247,20 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, beams: u32) -> anyho
             errs[0],
             errs[1]
         );
+        if let SolverOutcome::Refused(r) = &report.outcome {
+            println!("       refused: {}", r.reason);
+        }
         let _ = std::fs::remove_dir_all(&dir);
     }
     let _ = std::fs::remove_dir(&root);
+    let per_axis: Vec<String> = z_sq
+        .iter()
+        .map(|s| format!("{:.2}", s / solved.max(1) as f64))
+        .collect();
+    println!(
+        "mean (error/σ)² per axis, rot x,y,z tr x,y,z (1 each when honest): {}",
+        per_axis.join(" ")
+    );
     println!(
         "solved {solved}/{count}; mean NEES {:.2} (6 expected), {nees_over} above the 99.9 % point; RMS error ML {:.2} vs plane {:.2} target units (solved seeds); pipeline {:.2} s per recording",
         nees_sum / f64::from(u32::try_from(solved.max(1)).unwrap_or(u32::MAX)),
