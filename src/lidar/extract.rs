@@ -73,8 +73,18 @@ const LOCAL_MEAN_SIGMAS: f64 = 4.0;
 const BLOB_PASSES: usize = 1;
 /// Least fraction of a side seen when the board reaches the edge of the vertical field of view.
 const FOV_EDGE_MIN_VISIBLE_FRACTION: f64 = 0.3;
-/// Size fit credited to the cut side of a board at the edge of the field of view.
+/// Size fit credited to the cut side of a board at the edge of the field of view (or of the
+/// azimuth window) when its squares do not show.
 const FOV_EDGE_SIZE_CREDIT: f64 = 0.7;
+/// Hands at the rim: this many returns in front of the plane touching it are full evidence that
+/// the plate is held.
+const HAND_RETURNS_FULL: usize = 10;
+/// A hand gripping the rim lies within this distance in front of the board's face, metres
+/// (fingers and palm over the edge; another box standing in front of a box face is farther).
+const HAND_DEPTH_M: f64 = 0.1;
+/// A candidate within this many columns of a column with no return at all is cut by the azimuth
+/// window.
+const WINDOW_EDGE_PX: usize = 2;
 /// Margin on the incidence pre-check from a region's own plane, degrees.
 const QUICK_GRAZING_MARGIN_DEG: f64 = 5.0;
 /// Regions whose moments give a side this many times the board's are rejected before any fit.
@@ -224,6 +234,12 @@ pub struct Quality {
     /// Ratio of the bright to the dark reflectivity cluster (black and white squares), if the scan
     /// has reflectivity.
     pub reflectivity_contrast: Option<f64>,
+    /// Returns of something just in front of the plane (within a hand's depth) touching the
+    /// candidate's rim: the hands holding a board (nothing stands at a box face's rim).
+    pub hand_returns: usize,
+    /// Whether the outline is cut by the first or last beam or the azimuth window (its size
+    /// along that side is a lower bound).
+    pub cut: bool,
     /// Overall confidence, 0–1.
     pub confidence: f64,
 }
@@ -1321,6 +1337,14 @@ impl Extractor {
         let at_fov_edge = rows_seen.first().copied().unwrap_or(false)
             || rows_seen.last().copied().unwrap_or(false);
         self.rows_seen = rows_seen;
+        // Cut by the azimuth window (or lost columns): a return of the candidate within
+        // WINDOW_EDGE_PX columns of a column with no return at all.
+        let at_window_edge = self.first_px.iter().any(|&p| {
+            let col = p as usize % w;
+            (1..=WINDOW_EDGE_PX).any(|k| {
+                !self.col_has_return[(col + k) % w] || !self.col_has_return[(col + w - k) % w]
+            })
+        });
         let contrast = reflectivity_contrast(&refl);
         self.refl = refl;
         if ni < cfg.min_board_returns || beams_hit < MIN_BEAMS {
@@ -1506,14 +1530,15 @@ impl Extractor {
                 // (and at half a metre cover many pixels) but end within that width, where what
                 // the board stands in front of shows. The probe: that pixel's range, residual and
                 // whether its column is cast at all.
+                let gap = if dr == 0 {
+                    col_gap
+                } else {
+                    self.row_gap_rad[row]
+                };
+                let probe_k =
+                    ((GRIP_WIDTH_M / (rp * gap).max(1e-6)).ceil() as isize).clamp(2, MAX_PROBE_PX);
                 let probe = || {
-                    let gap = if dr == 0 {
-                        col_gap
-                    } else {
-                        self.row_gap_rad[row]
-                    };
-                    let k = ((GRIP_WIDTH_M / (rp * gap).max(1e-6)).ceil() as isize)
-                        .clamp(2, MAX_PROBE_PX);
+                    let k = probe_k;
                     at(k).map(|qk| {
                         (
                             scan.range_m[qk] as f64,
@@ -1612,12 +1637,6 @@ impl Extractor {
         // A board cut by the field of view is not penalised for the side it cannot show. Both
         // sides must match the board's (a product, not a mean: a plate of the board's length
         // but half its width is not a partly seen board).
-        let size_score = if at_fov_edge {
-            let (hi, lo) = (size_fit[0].max(size_fit[1]), size_fit[0].min(size_fit[1]));
-            hi * lo.max(FOV_EDGE_SIZE_CREDIT)
-        } else {
-            size_fit[0] * size_fit[1]
-        };
         // Longer than the board by more than a sample spacing and the noise's smear: the gate
         // above allows for hands and mixed pixels, the score does not credit them.
         let over = (0..2)
@@ -1646,6 +1665,42 @@ impl Extractor {
         let pattern = contrast.map_or(0.0, |c| {
             ((c - UNIFORM_CONTRAST) / (CHECKER_CONTRAST - UNIFORM_CONTRAST)).clamp(0.0, 1.0)
         });
+        // A side cut by the edge of what the sensor sees (the first or last beam, the azimuth
+        // window) is only a lower bound: a box face cut there measures the board's size as
+        // easily as a board does (every false board of the board-free sweeps was a box face
+        // cut by the bottom beam or the window). Its size is no evidence of identity, so that
+        // side scores FOV_EDGE_SIZE_CREDIT — less than a side seen whole, however long — unless
+        // the squares show in the reflectivity.
+        let vertical = Vector3::z();
+        let across_beams = vertical
+            .cross(&centroid)
+            .try_normalize(1e-9)
+            .unwrap_or(axes[0]);
+        let cut_along = |dir: &Vector3<f64>| {
+            let (a0, a1) = (axes[0].dot(dir).abs(), axes[1].dot(dir).abs());
+            [a0 >= a1, a1 > a0]
+        };
+        let (cut_v, cut_h) = (cut_along(&vertical), cut_along(&across_beams));
+        // Only what is in front of the plane: blobs off the plane inside the candidate are also
+        // where a box face's region took in a few returns of the face beyond its crease.
+        let hand_returns = self
+            .front
+            .iter()
+            .filter(|&&q| {
+                beam_residual(scan, &first.plane, q as usize).is_some_and(|e| e <= HAND_DEPTH_M)
+            })
+            .count();
+        let held = (hand_returns as f64 / HAND_RETURNS_FULL as f64).min(1.0);
+        let cut_credit = FOV_EDGE_SIZE_CREDIT + (1.0 - FOV_EDGE_SIZE_CREDIT) * pattern.max(held);
+        let size_score = (0..2)
+            .map(|k| {
+                if (at_fov_edge && cut_v[k]) || (at_window_edge && cut_h[k]) {
+                    cut_credit
+                } else {
+                    size_fit[k]
+                }
+            })
+            .product::<f64>();
         let refl_score = match contrast {
             Some(_) => UNIFORM_REFLECTIVITY_SCORE + (1.0 - UNIFORM_REFLECTIVITY_SCORE) * pattern,
             None => 1.0,
@@ -1685,6 +1740,8 @@ impl Extractor {
             free_side,
             samples_across,
             reflectivity_contrast: contrast,
+            hand_returns,
+            cut: at_fov_edge || at_window_edge,
             confidence,
         };
         Ok(BoardDetection {

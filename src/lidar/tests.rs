@@ -280,6 +280,9 @@ fn run_case(case: &Case) -> Tally {
                 "seed {seed}: false board on {c:?}: {:?} extent {:?}",
                 d.quality, d.extent_m
             );
+            if std::env::var_os("FALSE_DETAIL").is_some() {
+                false_detail(&d, &s);
+            }
         } else if purity >= 0.8 && cover >= 0.5 {
             t.found += eligible as usize;
             if eligible_returns {
@@ -292,6 +295,99 @@ fn run_case(case: &Case) -> Tally {
         }
     }
     t
+}
+
+/// Where a false board lies and what surrounds it (tuning aid, `FALSE_DETAIL=1`).
+fn false_detail(d: &BoardDetection, s: &SimScan) {
+    let w = s.scan.width;
+    let h = s.scan.height;
+    let rows: Vec<usize> = d.inliers.iter().map(|&p| p as usize / w).collect();
+    let cols: Vec<usize> = d.inliers.iter().map(|&p| p as usize % w).collect();
+    let set: std::collections::HashSet<u32> = d.inliers.iter().copied().collect();
+    // Neighbours 1..=4 px beyond the inliers' boundary: surface and range difference.
+    let mut hist = std::collections::BTreeMap::new();
+    for &p in &d.inliers {
+        let (r, c) = (p as usize / w, p as usize % w);
+        for (dr, dc) in [(0isize, -1isize), (0, 1), (-1, 0), (1, 0)] {
+            let q = |k: isize| {
+                let rr = r as isize + dr * k;
+                let cc = (c as isize + dc * k).rem_euclid(w as isize);
+                (rr >= 0 && (rr as usize) < h).then(|| rr as usize * w + cc as usize)
+            };
+            let Some(q1) = q(1) else {
+                *hist.entry("fov".to_string()).or_insert(0) += 1;
+                continue;
+            };
+            if set.contains(&(q1 as u32)) {
+                continue;
+            }
+            if s.scan.range_m[q1] > 0.0 {
+                let o = s.scan.beam_origin_m[q1];
+                let u = s.scan.beam_dir[q1];
+                let o = Vector3::new(o[0] as f64, o[1] as f64, o[2] as f64);
+                let u = Vector3::new(u[0] as f64, u[1] as f64, u[2] as f64);
+                if let Some(rp) = d.fit.plane.beam_range(&o, &u) {
+                    let e = rp - s.scan.range_m[q1] as f64;
+                    if e > 0.04 {
+                        *hist
+                            .entry(format!("front {:?} {:.0}cm", s.surface[q1], e * 100.0))
+                            .or_insert(0) += 1;
+                    }
+                }
+            }
+            let dr_m = s.scan.range_m[q1] - s.scan.range_m[p as usize];
+            let key = format!(
+                "{:?}{}",
+                s.surface[q1],
+                if s.scan.range_m[q1] == 0.0 {
+                    ""
+                } else if dr_m > 0.06 {
+                    " far"
+                } else if dr_m < -0.06 {
+                    " near"
+                } else {
+                    " same"
+                }
+            );
+            *hist.entry(key).or_insert(0) += 1;
+        }
+    }
+    if std::env::var_os("FALSE_PICTURE").is_some() {
+        let (r0, r1) = (*rows.iter().min().unwrap(), *rows.iter().max().unwrap());
+        let (c0, c1) = (*cols.iter().min().unwrap(), *cols.iter().max().unwrap());
+        for r in r0.saturating_sub(4)..(r1 + 5).min(h) {
+            let line: String = (c0.saturating_sub(8)..(c1 + 9).min(w))
+                .map(|c| {
+                    let i = r * w + c;
+                    let ch = match s.surface[i] {
+                        Surface::Nothing => '.',
+                        Surface::Board => 'b',
+                        Surface::Person => 'p',
+                        Surface::Ground => 'g',
+                        Surface::Wall => 'w',
+                        Surface::Clutter => 'c',
+                    };
+                    if set.contains(&(i as u32)) {
+                        ch.to_ascii_uppercase()
+                    } else {
+                        ch
+                    }
+                })
+                .collect();
+            eprintln!("   {line}");
+        }
+    }
+    let n = d.fit.plane.normal;
+    eprintln!(
+        "   rows {}..{} of {h}, cols {}..{}, range {:.2} m, normal z {:.2}, incidence {:.0}°, boundary {hist:?}",
+        rows.iter().min().unwrap(),
+        rows.iter().max().unwrap(),
+        cols.iter().min().unwrap(),
+        cols.iter().max().unwrap(),
+        d.centroid_m.norm(),
+        n.z,
+        n.dot(&d.centroid_m.normalize()).abs().acos().to_degrees(),
+    );
 }
 
 fn report(name: &str, t: &Tally) -> f64 {
@@ -847,21 +943,36 @@ fn candidate_quality_figures() {
     }
 }
 
-/// The false-board sweep on board-free scenes, 64 and 32 beams (run with `--ignored`).
+/// The false-board sweep on board-free scenes, 128, 64 and 32 beams (run with `--ignored
+/// --nocapture`; `SEEDS` scenes per case, default 250: 500 board-free scans per sensor;
+/// `BEAMS=64` only that sensor; `FALSE_DETAIL=1` where each false board lies).
 #[test]
 #[ignore]
 fn sweep_no_board() {
-    // SEEDS: scenes per case (default 250: 1000 board-free scans per sensor).
     let n = std::env::var("SEEDS")
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(250);
-    for (name, b) in [("64", os1_64()), ("32", os1_32())] {
+    let only = std::env::var("BEAMS").unwrap_or_default();
+    let (mut all_scans, mut all_false) = (0usize, 0usize);
+    for (name, b) in [("128", os1_128()), ("64", os1_64()), ("32", os1_32())]
+        .into_iter()
+        .filter(|(name, _)| only.is_empty() || *name == only)
+    {
         let t = run(&b, &spec(false, true, HOLD), 0.01, 0..n, 2000);
         report(&format!("OS1-{name} person alone"), &t);
+        let (mut scans, mut false_boards) = (t.scans, t.false_boards);
         let t = run(&b, &spec(false, false, HOLD), 0.01, 0..n, 3000);
         report(&format!("OS1-{name} scene alone"), &t);
+        scans += t.scans;
+        false_boards += t.false_boards;
+        eprintln!("OS1-{name}: {false_boards} false boards in {scans} board-free scans");
+        all_scans += scans;
+        all_false += false_boards;
     }
+    eprintln!("all: {all_false} false boards in {all_scans} board-free scans");
+    // The target: a false board in at most 0.5 % of the scans.
+    assert!(all_false as f64 <= 0.005 * all_scans as f64);
 }
 
 /// The 32-beam sensor of the shared data spans 28° (0.905° between beams), not 45°: 30 rows fit
