@@ -34,6 +34,8 @@ pub const MAX_INCIDENCE_DEG: f64 = 75.0;
 pub const MAX_BOARD_INCIDENCE_DEG: f64 = 70.0;
 /// [`Extractor::segment`]'s mark of a pixel tested and refused by the region in the low bits.
 const TESTED: u32 = 1 << 31;
+/// How far ahead in the growth's queue the points above and below a pixel are prefetched.
+const PREFETCH_AHEAD_PX: usize = 16;
 /// Seed lattice: every `SEED_ROW_STEP`-th row and `SEED_COL_STEP`-th column (a board covers many).
 const SEED_ROW_STEP: usize = 2;
 const SEED_COL_STEP: usize = 3;
@@ -386,6 +388,8 @@ pub struct Extractor {
     rect_uv: Vec<[f64; 2]>,
     /// Summed-area table of the rectangle fit's grid.
     rect_sat: Vec<u32>,
+    /// The rectangle search's subsample, rotated to the angle being tried.
+    rect_rot: Vec<[f64; 2]>,
     /// Sorted coordinates for the rectangle fit's one-dimensional windows.
     rect_sorted: Vec<f64>,
 }
@@ -423,6 +427,7 @@ impl Extractor {
             blob: Vec::new(),
             rect_uv: Vec::new(),
             rect_sat: Vec::new(),
+            rect_rot: Vec::new(),
             rect_sorted: Vec::new(),
         }
     }
@@ -628,8 +633,15 @@ impl Extractor {
             let mut frozen = false;
             while head < self.order.len() {
                 let p = self.order[head] as usize;
+                // The growth is bound by the loads of its neighbours' points (a region's
+                // frontier spans many rows of a range image larger than the cache): start them a
+                // few pixels of the queue ahead.
+                if let Some(&f) = self.order.get(head + PREFETCH_AHEAD_PX) {
+                    prefetch_vertical_neighbours(scan.xyz_m, f as usize, w);
+                }
                 head += 1;
-                let rp = scan.range_m[p] as f64;
+                // A member's range is valid: its effective range is its range.
+                let rp = self.eff_range[p] as f64;
                 // 32-bit division: several times faster than 64-bit, and h·w < 2³² (validated).
                 let (row, col) = ((p as u32 / w32) as usize, (p as u32 % w32) as usize);
                 let jump_h = base_jump + rp * col_gap * tan_inc;
@@ -783,28 +795,35 @@ impl Extractor {
         let stride = n.div_ceil(RECT_SEARCH_POINTS).max(1);
         let mut sat = std::mem::take(&mut self.rect_sat);
         let mut best = (0u32, theta0);
-        let search = |th: f64, sat: &mut Vec<u32>| {
+        let mut rot = std::mem::take(&mut self.rect_rot);
+        let search = |th: f64, sat: &mut Vec<u32>, rot: &mut Vec<[f64; 2]>| {
             let (c, s) = (th.cos(), th.sin());
             let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
+            // Rotated once: the bounds and the binning read the same coordinates.
+            rot.clear();
             for q in uv.iter().step_by(stride) {
                 let (u, v) = (q[0] * c + q[1] * s, -q[0] * s + q[1] * c);
                 lo = [lo[0].min(u), lo[1].min(v)];
                 hi = [hi[0].max(u), hi[1].max(v)];
+                rot.push([u, v]);
             }
             let nu = ((hi[0] - lo[0]) / cell) as usize + 1;
             let nv = ((hi[1] - lo[1]) / cell) as usize + 1;
             sat.clear();
             sat.resize((nu + 1) * (nv + 1), 0);
-            for q in uv.iter().step_by(stride) {
-                let (u, v) = (q[0] * c + q[1] * s, -q[0] * s + q[1] * c);
+            for &[u, v] in rot.iter() {
                 let iu = (((u - lo[0]) / cell) as usize).min(nu - 1);
                 let iv = (((v - lo[1]) / cell) as usize).min(nv - 1);
                 sat[(iv + 1) * (nu + 1) + iu + 1] += 1;
             }
+            // Each row's running count plus the table's row above (the same integers as the
+            // four-term recurrence, without its chain through the cell just written).
             for iv in 1..=nv {
+                let mut run = 0u32;
                 for iu in 1..=nu {
                     let k = iv * (nu + 1) + iu;
-                    sat[k] = sat[k] + sat[k - 1] + sat[k - nu - 1] - sat[k - nu - 2];
+                    run += sat[k];
+                    sat[k] = run + sat[k - nu - 1];
                 }
             }
             let wu = ((len_u / cell).round() as usize).clamp(1, nu);
@@ -821,7 +840,7 @@ impl Extractor {
         };
         for k in 0..RECT_COARSE_ANGLES {
             let th = theta0 + std::f64::consts::PI * k as f64 / RECT_COARSE_ANGLES as f64;
-            let c = search(th, &mut sat);
+            let c = search(th, &mut sat, &mut rot);
             if c > best.0 {
                 best = (c, th);
             }
@@ -829,12 +848,13 @@ impl Extractor {
         let coarse = best.1;
         for k in -RECT_FINE_STEPS..=RECT_FINE_STEPS {
             let th = coarse + (k as f64).to_radians();
-            let c = search(th, &mut sat);
+            let c = search(th, &mut sat, &mut rot);
             if c > best.0 {
                 best = (c, th);
             }
         }
         self.rect_sat = sat;
+        self.rect_rot = rot;
         // Exact placement at the best orientation: alternate one-dimensional windows (the most
         // returns within L along u among those within the v window, and back).
         let th = best.1;
@@ -1823,4 +1843,24 @@ fn reflectivity_contrast(values: &[u16]) -> Option<f64> {
         return Some(1.0);
     }
     Some((hi / nhi as f64) / (lo / nlo as f64).max(1.0))
+}
+
+/// Starts loading the points above and below pixel `i` (those its growth step will test) into the
+/// cache: a hint, with no effect on any result.
+#[inline(always)]
+fn prefetch_vertical_neighbours(xyz: &[[f32; 3]], i: usize, w: usize) {
+    #[cfg(target_arch = "x86_64")]
+    for j in [i.wrapping_sub(w), i.wrapping_add(w)] {
+        if let Some(x) = xyz.get(j) {
+            // SAFETY: a prefetch never faults and changes nothing the program can read; the
+            // pointer is to an element of the slice.
+            unsafe {
+                std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+                    x.as_ptr().cast(),
+                )
+            };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (xyz, i, w);
 }
