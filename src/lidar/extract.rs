@@ -32,8 +32,6 @@ pub const MAX_INCIDENCE_DEG: f64 = 75.0;
 /// Steepest incidence at which a candidate is taken for the board, degrees. Lower than the growth
 /// limit: near grazing, ground rings split into board-sized bands that the growth cannot join.
 pub const MAX_BOARD_INCIDENCE_DEG: f64 = 70.0;
-/// [`Extractor::segment`]'s mark of a pixel tested and refused by the region in the low bits.
-const TESTED: u32 = 1 << 31;
 /// How far ahead in the growth's queue the points above and below a pixel are prefetched.
 const PREFETCH_AHEAD_PX: usize = 16;
 /// Seed lattice: every `SEED_ROW_STEP`-th row and `SEED_COL_STEP`-th column (a board covers many).
@@ -354,9 +352,8 @@ pub struct Extractor {
     config: ExtractConfig,
     /// Board sides, long then short, metres.
     sides_m: [f64; 2],
-    /// Per pixel: the region that claimed it (1…), or [`TESTED`] with the region that last tested
-    /// and refused it, or 0 (one load per neighbour test instead of two arrays).
     label: Vec<u32>,
+    tested: Vec<u32>,
     order: Vec<u32>,
     regions: Vec<Region>,
     samples: Vec<BeamSample>,
@@ -368,8 +365,6 @@ pub struct Extractor {
     kept_samples: Vec<BeamSample>,
     col_has_return: Vec<bool>,
     seeds: Vec<u32>,
-    /// Seeds whose patch is planar but not strictly so, with its plane (the second pass).
-    loose_seeds: Vec<(u32, GrowPlane)>,
     visit: Vec<u32>,
     visit_stamp: u32,
     excl: Vec<u32>,
@@ -403,6 +398,7 @@ impl Extractor {
             config,
             sides_m: [a.max(b), a.min(b)],
             label: Vec::new(),
+            tested: Vec::new(),
             order: Vec::new(),
             regions: Vec::new(),
             samples: Vec::new(),
@@ -414,7 +410,6 @@ impl Extractor {
             kept_samples: Vec::new(),
             col_has_return: Vec::new(),
             seeds: Vec::new(),
-            loose_seeds: Vec::new(),
             visit: Vec::new(),
             visit_stamp: 0,
             excl: Vec::new(),
@@ -517,6 +512,8 @@ impl Extractor {
         let n = w * h;
         self.label.clear();
         self.label.resize(n, 0);
+        self.tested.clear();
+        self.tested.resize(n, 0);
         self.order.clear();
         self.regions.clear();
         self.row_gap_rad.clear();
@@ -587,37 +584,16 @@ impl Extractor {
             }
         }
         let seeds = std::mem::take(&mut self.seeds);
-        // A seed's patch reads only ranges, so it is judged once: seeds that are only loosely
-        // planar wait, with their plane, for the second pass.
-        let mut loose = std::mem::take(&mut self.loose_seeds);
-        loose.clear();
-        let labelled = |l: u32| l != 0 && l & TESTED == 0;
-        let mut k = 0;
-        loop {
-            let (seed, anchor, patch) = if let Some(&i) = seeds.get(k) {
-                k += 1;
-                let seed = i as usize;
-                if labelled(self.label[seed]) {
-                    continue;
-                }
-                let anchor = xyz(seed);
-                match self.seed_patch(scan, seed, anchor) {
-                    Some((patch, true)) => (seed, anchor, patch),
-                    Some((patch, false)) => {
-                        loose.push((i, patch));
-                        continue;
-                    }
-                    None => continue,
-                }
-            } else if let Some(&(i, patch)) = loose.get(k - seeds.len()) {
-                k += 1;
-                let seed = i as usize;
-                if labelled(self.label[seed]) {
-                    continue;
-                }
-                (seed, xyz(seed), patch)
-            } else {
-                break;
+        let order = [true, false]
+            .into_iter()
+            .flat_map(|strict| seeds.iter().map(move |&i| (i as usize, strict)));
+        for (seed, strict) in order {
+            if self.label[seed] != 0 || self.eff_range[seed] <= 0.0 {
+                continue;
+            }
+            let anchor = xyz(seed);
+            let Some(patch) = self.seed_patch(scan, seed, anchor, strict) else {
+                continue;
             };
             id += 1;
             let start = self.order.len();
@@ -659,11 +635,10 @@ impl Extractor {
                     (down, jump_v),
                 ];
                 for (q, jump) in nbrs {
-                    let l = self.label[q];
-                    if l != 0 && (l & TESTED == 0 || l == id | TESTED) {
+                    if self.label[q] != 0 || self.tested[q] == id {
                         continue;
                     }
-                    self.label[q] = id | TESTED;
+                    self.tested[q] = id;
                     let rq = self.eff_range[q];
                     if rq <= 0.0 || (rq as f64 - rp).abs() > jump {
                         continue;
@@ -710,7 +685,6 @@ impl Extractor {
             }
         }
         self.seeds = seeds;
-        self.loose_seeds = loose;
     }
 
     /// Cuts a candidate that outgrew the board down to the board's rectangle (see the call).
@@ -1024,7 +998,8 @@ impl Extractor {
         scan: &ScanView,
         seed: usize,
         anchor: Vector3<f64>,
-    ) -> Option<(GrowPlane, bool)> {
+        strict: bool,
+    ) -> Option<GrowPlane> {
         let w = scan.width;
         let col_gap = std::f64::consts::TAU / w as f64;
         let tan_inc = MAX_INCIDENCE_DEG.to_radians().tan();
@@ -1050,27 +1025,21 @@ impl Extractor {
             }
         }
         let full = (2 * SEED_HALF_ROWS + 1) * (2 * SEED_HALF_COLS + 1);
-        if m.n < full * 3 / 4 {
-            return None;
-        }
-        // Point-to-plane scatter of a plane seen with range noise σ is at most σ²; allow for the
-        // fit's own loss of degrees of freedom and a little curvature.
-        let max_scatter = SEED_MAX_RMS_SIGMAS * SEED_MAX_RMS_SIGMAS * sigma * sigma;
-        // Without the eigen decomposition first: the least eigenvalue is at least
-        // det / (trace / 2)² (the other two multiply to at most that), so a patch straddling an
-        // edge is usually refused from the determinant alone.
-        let c = m.covariance();
-        let half_trace = 0.5 * c.trace();
-        if c.determinant() > max_scatter * half_trace * half_trace {
+        let (need, max_rms) = if strict {
+            (full, SEED_STRICT_RMS_SIGMAS)
+        } else {
+            (full * 3 / 4, SEED_MAX_RMS_SIGMAS)
+        };
+        if m.n < need {
             return None;
         }
         let (gp, ev) = GrowPlane::from_moments(&m)?;
-        if ev[2] > max_scatter {
+        // Point-to-plane scatter of a plane seen with range noise σ is at most σ²; allow for the
+        // fit's own loss of degrees of freedom and a little curvature.
+        if ev[2] > max_rms * max_rms * sigma * sigma {
             return None;
         }
-        let strict =
-            m.n == full && ev[2] <= SEED_STRICT_RMS_SIGMAS * SEED_STRICT_RMS_SIGMAS * sigma * sigma;
-        Some((gp, strict))
+        Some(gp)
     }
 
     /// Robust fit, shape gates and confidence for one region.
