@@ -32,6 +32,8 @@ pub const MAX_INCIDENCE_DEG: f64 = 75.0;
 /// Steepest incidence at which a candidate is taken for the board, degrees. Lower than the growth
 /// limit: near grazing, ground rings split into board-sized bands that the growth cannot join.
 pub const MAX_BOARD_INCIDENCE_DEG: f64 = 70.0;
+/// How far ahead in the growth's queue the points above and below a pixel are prefetched.
+const PREFETCH_AHEAD_PX: usize = 16;
 /// Seed lattice: every `SEED_ROW_STEP`-th row and `SEED_COL_STEP`-th column (a board covers many).
 const SEED_ROW_STEP: usize = 2;
 const SEED_COL_STEP: usize = 3;
@@ -73,8 +75,18 @@ const LOCAL_MEAN_SIGMAS: f64 = 4.0;
 const BLOB_PASSES: usize = 1;
 /// Least fraction of a side seen when the board reaches the edge of the vertical field of view.
 const FOV_EDGE_MIN_VISIBLE_FRACTION: f64 = 0.3;
-/// Size fit credited to the cut side of a board at the edge of the field of view.
+/// Size fit credited to the cut side of a board at the edge of the field of view (or of the
+/// azimuth window) when its squares do not show.
 const FOV_EDGE_SIZE_CREDIT: f64 = 0.7;
+/// Hands at the rim: this many returns in front of the plane touching it are full evidence that
+/// the plate is held.
+const HAND_RETURNS_FULL: usize = 10;
+/// A hand gripping the rim lies within this distance in front of the board's face, metres
+/// (fingers and palm over the edge; another box standing in front of a box face is farther).
+const HAND_DEPTH_M: f64 = 0.1;
+/// A candidate within this many columns of a column with no return at all is cut by the azimuth
+/// window.
+const WINDOW_EDGE_PX: usize = 2;
 /// Margin on the incidence pre-check from a region's own plane, degrees.
 const QUICK_GRAZING_MARGIN_DEG: f64 = 5.0;
 /// Regions whose moments give a side this many times the board's are rejected before any fit.
@@ -224,6 +236,12 @@ pub struct Quality {
     /// Ratio of the bright to the dark reflectivity cluster (black and white squares), if the scan
     /// has reflectivity.
     pub reflectivity_contrast: Option<f64>,
+    /// Returns of something just in front of the plane (within a hand's depth) touching the
+    /// candidate's rim: the hands holding a board (nothing stands at a box face's rim).
+    pub hand_returns: usize,
+    /// Whether the outline is cut by the first or last beam or the azimuth window (its size
+    /// along that side is a lower bound).
+    pub cut: bool,
     /// Overall confidence, 0–1.
     pub confidence: f64,
 }
@@ -365,6 +383,8 @@ pub struct Extractor {
     rect_uv: Vec<[f64; 2]>,
     /// Summed-area table of the rectangle fit's grid.
     rect_sat: Vec<u32>,
+    /// The rectangle search's subsample, rotated to the angle being tried.
+    rect_rot: Vec<[f64; 2]>,
     /// Sorted coordinates for the rectangle fit's one-dimensional windows.
     rect_sorted: Vec<f64>,
 }
@@ -402,6 +422,7 @@ impl Extractor {
             blob: Vec::new(),
             rect_uv: Vec::new(),
             rect_sat: Vec::new(),
+            rect_rot: Vec::new(),
             rect_sorted: Vec::new(),
         }
     }
@@ -588,8 +609,15 @@ impl Extractor {
             let mut frozen = false;
             while head < self.order.len() {
                 let p = self.order[head] as usize;
+                // The growth is bound by the loads of its neighbours' points (a region's
+                // frontier spans many rows of a range image larger than the cache): start them a
+                // few pixels of the queue ahead.
+                if let Some(&f) = self.order.get(head + PREFETCH_AHEAD_PX) {
+                    prefetch_vertical_neighbours(scan.xyz_m, f as usize, w);
+                }
                 head += 1;
-                let rp = scan.range_m[p] as f64;
+                // A member's range is valid: its effective range is its range.
+                let rp = self.eff_range[p] as f64;
                 // 32-bit division: several times faster than 64-bit, and h·w < 2³² (validated).
                 let (row, col) = ((p as u32 / w32) as usize, (p as u32 % w32) as usize);
                 let jump_h = base_jump + rp * col_gap * tan_inc;
@@ -741,28 +769,35 @@ impl Extractor {
         let stride = n.div_ceil(RECT_SEARCH_POINTS).max(1);
         let mut sat = std::mem::take(&mut self.rect_sat);
         let mut best = (0u32, theta0);
-        let search = |th: f64, sat: &mut Vec<u32>| {
+        let mut rot = std::mem::take(&mut self.rect_rot);
+        let search = |th: f64, sat: &mut Vec<u32>, rot: &mut Vec<[f64; 2]>| {
             let (c, s) = (th.cos(), th.sin());
             let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
+            // Rotated once: the bounds and the binning read the same coordinates.
+            rot.clear();
             for q in uv.iter().step_by(stride) {
                 let (u, v) = (q[0] * c + q[1] * s, -q[0] * s + q[1] * c);
                 lo = [lo[0].min(u), lo[1].min(v)];
                 hi = [hi[0].max(u), hi[1].max(v)];
+                rot.push([u, v]);
             }
             let nu = ((hi[0] - lo[0]) / cell) as usize + 1;
             let nv = ((hi[1] - lo[1]) / cell) as usize + 1;
             sat.clear();
             sat.resize((nu + 1) * (nv + 1), 0);
-            for q in uv.iter().step_by(stride) {
-                let (u, v) = (q[0] * c + q[1] * s, -q[0] * s + q[1] * c);
+            for &[u, v] in rot.iter() {
                 let iu = (((u - lo[0]) / cell) as usize).min(nu - 1);
                 let iv = (((v - lo[1]) / cell) as usize).min(nv - 1);
                 sat[(iv + 1) * (nu + 1) + iu + 1] += 1;
             }
+            // Each row's running count plus the table's row above (the same integers as the
+            // four-term recurrence, without its chain through the cell just written).
             for iv in 1..=nv {
+                let mut run = 0u32;
                 for iu in 1..=nu {
                     let k = iv * (nu + 1) + iu;
-                    sat[k] = sat[k] + sat[k - 1] + sat[k - nu - 1] - sat[k - nu - 2];
+                    run += sat[k];
+                    sat[k] = run + sat[k - nu - 1];
                 }
             }
             let wu = ((len_u / cell).round() as usize).clamp(1, nu);
@@ -779,7 +814,7 @@ impl Extractor {
         };
         for k in 0..RECT_COARSE_ANGLES {
             let th = theta0 + std::f64::consts::PI * k as f64 / RECT_COARSE_ANGLES as f64;
-            let c = search(th, &mut sat);
+            let c = search(th, &mut sat, &mut rot);
             if c > best.0 {
                 best = (c, th);
             }
@@ -787,12 +822,13 @@ impl Extractor {
         let coarse = best.1;
         for k in -RECT_FINE_STEPS..=RECT_FINE_STEPS {
             let th = coarse + (k as f64).to_radians();
-            let c = search(th, &mut sat);
+            let c = search(th, &mut sat, &mut rot);
             if c > best.0 {
                 best = (c, th);
             }
         }
         self.rect_sat = sat;
+        self.rect_rot = rot;
         // Exact placement at the best orientation: alternate one-dimensional windows (the most
         // returns within L along u among those within the v window, and back).
         let th = best.1;
@@ -1321,6 +1357,14 @@ impl Extractor {
         let at_fov_edge = rows_seen.first().copied().unwrap_or(false)
             || rows_seen.last().copied().unwrap_or(false);
         self.rows_seen = rows_seen;
+        // Cut by the azimuth window (or lost columns): a return of the candidate within
+        // WINDOW_EDGE_PX columns of a column with no return at all.
+        let at_window_edge = self.first_px.iter().any(|&p| {
+            let col = p as usize % w;
+            (1..=WINDOW_EDGE_PX).any(|k| {
+                !self.col_has_return[(col + k) % w] || !self.col_has_return[(col + w - k) % w]
+            })
+        });
         let contrast = reflectivity_contrast(&refl);
         self.refl = refl;
         if ni < cfg.min_board_returns || beams_hit < MIN_BEAMS {
@@ -1506,14 +1550,15 @@ impl Extractor {
                 // (and at half a metre cover many pixels) but end within that width, where what
                 // the board stands in front of shows. The probe: that pixel's range, residual and
                 // whether its column is cast at all.
+                let gap = if dr == 0 {
+                    col_gap
+                } else {
+                    self.row_gap_rad[row]
+                };
+                let probe_k =
+                    ((GRIP_WIDTH_M / (rp * gap).max(1e-6)).ceil() as isize).clamp(2, MAX_PROBE_PX);
                 let probe = || {
-                    let gap = if dr == 0 {
-                        col_gap
-                    } else {
-                        self.row_gap_rad[row]
-                    };
-                    let k = ((GRIP_WIDTH_M / (rp * gap).max(1e-6)).ceil() as isize)
-                        .clamp(2, MAX_PROBE_PX);
+                    let k = probe_k;
                     at(k).map(|qk| {
                         (
                             scan.range_m[qk] as f64,
@@ -1612,12 +1657,6 @@ impl Extractor {
         // A board cut by the field of view is not penalised for the side it cannot show. Both
         // sides must match the board's (a product, not a mean: a plate of the board's length
         // but half its width is not a partly seen board).
-        let size_score = if at_fov_edge {
-            let (hi, lo) = (size_fit[0].max(size_fit[1]), size_fit[0].min(size_fit[1]));
-            hi * lo.max(FOV_EDGE_SIZE_CREDIT)
-        } else {
-            size_fit[0] * size_fit[1]
-        };
         // Longer than the board by more than a sample spacing and the noise's smear: the gate
         // above allows for hands and mixed pixels, the score does not credit them.
         let over = (0..2)
@@ -1646,6 +1685,42 @@ impl Extractor {
         let pattern = contrast.map_or(0.0, |c| {
             ((c - UNIFORM_CONTRAST) / (CHECKER_CONTRAST - UNIFORM_CONTRAST)).clamp(0.0, 1.0)
         });
+        // A side cut by the edge of what the sensor sees (the first or last beam, the azimuth
+        // window) is only a lower bound: a box face cut there measures the board's size as
+        // easily as a board does (every false board of the board-free sweeps was a box face
+        // cut by the bottom beam or the window). Its size is no evidence of identity, so that
+        // side scores FOV_EDGE_SIZE_CREDIT — less than a side seen whole, however long — unless
+        // the squares show in the reflectivity.
+        let vertical = Vector3::z();
+        let across_beams = vertical
+            .cross(&centroid)
+            .try_normalize(1e-9)
+            .unwrap_or(axes[0]);
+        let cut_along = |dir: &Vector3<f64>| {
+            let (a0, a1) = (axes[0].dot(dir).abs(), axes[1].dot(dir).abs());
+            [a0 >= a1, a1 > a0]
+        };
+        let (cut_v, cut_h) = (cut_along(&vertical), cut_along(&across_beams));
+        // Only what is in front of the plane: blobs off the plane inside the candidate are also
+        // where a box face's region took in a few returns of the face beyond its crease.
+        let hand_returns = self
+            .front
+            .iter()
+            .filter(|&&q| {
+                beam_residual(scan, &first.plane, q as usize).is_some_and(|e| e <= HAND_DEPTH_M)
+            })
+            .count();
+        let held = (hand_returns as f64 / HAND_RETURNS_FULL as f64).min(1.0);
+        let cut_credit = FOV_EDGE_SIZE_CREDIT + (1.0 - FOV_EDGE_SIZE_CREDIT) * pattern.max(held);
+        let size_score = (0..2)
+            .map(|k| {
+                if (at_fov_edge && cut_v[k]) || (at_window_edge && cut_h[k]) {
+                    cut_credit
+                } else {
+                    size_fit[k]
+                }
+            })
+            .product::<f64>();
         let refl_score = match contrast {
             Some(_) => UNIFORM_REFLECTIVITY_SCORE + (1.0 - UNIFORM_REFLECTIVITY_SCORE) * pattern,
             None => 1.0,
@@ -1685,6 +1760,8 @@ impl Extractor {
             free_side,
             samples_across,
             reflectivity_contrast: contrast,
+            hand_returns,
+            cut: at_fov_edge || at_window_edge,
             confidence,
         };
         Ok(BoardDetection {
@@ -1735,4 +1812,24 @@ fn reflectivity_contrast(values: &[u16]) -> Option<f64> {
         return Some(1.0);
     }
     Some((hi / nhi as f64) / (lo / nlo as f64).max(1.0))
+}
+
+/// Starts loading the points above and below pixel `i` (those its growth step will test) into the
+/// cache: a hint, with no effect on any result.
+#[inline(always)]
+fn prefetch_vertical_neighbours(xyz: &[[f32; 3]], i: usize, w: usize) {
+    #[cfg(target_arch = "x86_64")]
+    for j in [i.wrapping_sub(w), i.wrapping_add(w)] {
+        if let Some(x) = xyz.get(j) {
+            // SAFETY: a prefetch never faults and changes nothing the program can read; the
+            // pointer is to an element of the slice.
+            unsafe {
+                std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+                    x.as_ptr().cast(),
+                )
+            };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (xyz, i, w);
 }
