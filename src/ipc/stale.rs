@@ -105,6 +105,28 @@ pub(crate) struct HalfCreated {
     pub failed: u64,
 }
 
+impl HalfCreated {
+    /// Removes an abandoned half-created `what` (`age` since it was last written), counting it
+    /// as removed or failed; one already gone (another start removed it) counts as neither.
+    fn remove(&mut self, path: &Path, age: Duration, what: &str) {
+        match std::fs::remove_file(path) {
+            Ok(()) => {
+                tracing::warn!(
+                    file = %path.display(),
+                    age_s = age.as_secs_f64(),
+                    "removed a {what} a killed process left half-created"
+                );
+                self.removed += 1;
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => {
+                tracing::warn!(file = %path.display(), error = %e, "could not remove a half-created {what}");
+                self.failed += 1;
+            }
+        }
+    }
+}
+
 /// Removes this instance's abandoned half-created static service configs under `root_dir`.
 ///
 /// Only files named `<prefix><service hash>.service` whose remainder after the prefix is exactly
@@ -155,21 +177,7 @@ pub(crate) fn remove_half_created_services(
             found.pending += 1;
             continue;
         }
-        match std::fs::remove_file(&path) {
-            Ok(()) => {
-                tracing::warn!(
-                    file = %path.display(),
-                    age_s = age.as_secs_f64(),
-                    "removed a service static config a killed process left half-created"
-                );
-                found.removed += 1;
-            }
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-            Err(e) => {
-                tracing::warn!(file = %path.display(), error = %e, "could not remove a half-created service");
-                found.failed += 1;
-            }
-        }
+        found.remove(&path, age, "service static config");
     }
     found
 }
@@ -249,21 +257,7 @@ fn remove_half_created_segments_in(
         return found;
     };
     for (path, age) in abandoned(SystemTime::now()) {
-        match std::fs::remove_file(&path) {
-            Ok(()) => {
-                tracing::warn!(
-                    file = %path.display(),
-                    age_s = age.as_secs_f64(),
-                    "removed a shared-memory segment a killed process left half-created"
-                );
-                found.removed += 1;
-            }
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-            Err(e) => {
-                tracing::warn!(file = %path.display(), error = %e, "could not remove a half-created shared-memory segment");
-                found.failed += 1;
-            }
-        }
+        found.remove(&path, age, "shared-memory segment");
     }
     found
 }
