@@ -140,38 +140,24 @@ pub(crate) fn remove_half_created_services(
 ) -> HalfCreated {
     let mut found = HalfCreated::default();
     let dir = services_dir(root_dir, config);
-    let entries = match std::fs::read_dir(&dir) {
-        Ok(e) => e,
+    let (prefix, suffix) = static_config_affixes(config);
+    let files = match files_in_creation(
+        &dir,
+        IN_CREATION_MODE,
+        |name| is_own_static_config(name, &prefix, &suffix),
+        now,
+    ) {
+        Ok(f) => f,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return found,
         Err(e) => {
             tracing::warn!(dir = %dir.display(), error = %e, "could not scan for half-created services");
             return found;
         }
     };
-    let (prefix, suffix) = static_config_affixes(config);
     // Never below what this config's opens wait for a creator.
     let threshold =
         STALE_CREATION_AGE.max(config.global.creation_timeout * STALE_CREATION_TIMEOUTS);
-    for entry in entries.flatten() {
-        let name = entry.file_name();
-        let Some(name) = name.to_str() else { continue };
-        if !is_own_static_config(name, &prefix, &suffix) {
-            continue;
-        }
-        let path = entry.path();
-        // symlink_metadata: never follow a link out of the root.
-        let Ok(meta) = std::fs::symlink_metadata(&path) else {
-            continue;
-        };
-        if !meta.file_type().is_file() || meta.permissions().mode() & 0o777 != IN_CREATION_MODE {
-            continue;
-        }
-        // A modification time in the future (clock stepped back) counts as young.
-        let age = meta
-            .modified()
-            .ok()
-            .and_then(|m| now.duration_since(m).ok())
-            .unwrap_or(Duration::ZERO);
+    for (path, age) in files {
         if age <= threshold {
             tracing::info!(file = %path.display(), age_s = age.as_secs_f64(), "service being created; left alone");
             found.pending += 1;
@@ -269,27 +255,39 @@ fn scan_unreadable_segments(
     config: &Config,
     now: SystemTime,
 ) -> Vec<(PathBuf, Duration)> {
-    let entries = match std::fs::read_dir(shm_dir) {
-        Ok(e) => e,
-        Err(e) => {
-            tracing::warn!(dir = %shm_dir.display(), error = %e, "could not scan for half-created shared-memory segments");
-            return Vec::new();
-        }
-    };
     let prefix = config.global.prefix.to_string();
+    files_in_creation(
+        shm_dir,
+        SHM_IN_CREATION_MODE,
+        |name| is_own_segment(name, &prefix),
+        now,
+    )
+    .unwrap_or_else(|e| {
+        tracing::warn!(dir = %shm_dir.display(), error = %e, "could not scan for half-created shared-memory segments");
+        Vec::new()
+    })
+}
+
+/// The regular files (links not followed) in `dir` whose name `is_own` accepts and whose mode is
+/// `mode` (an iceoryx2 file being created), with how long ago each was last written (a
+/// modification time in the future, the clock stepped back, counts as zero: young).
+fn files_in_creation(
+    dir: &Path,
+    mode: u32,
+    is_own: impl Fn(&str) -> bool,
+    now: SystemTime,
+) -> std::io::Result<Vec<(PathBuf, Duration)>> {
     let mut out = Vec::new();
-    for entry in entries.flatten() {
+    for entry in std::fs::read_dir(dir)?.flatten() {
         let name = entry.file_name();
-        let Some(name) = name.to_str() else { continue };
-        if !is_own_segment(name, &prefix) {
+        if !name.to_str().is_some_and(&is_own) {
             continue;
         }
         let path = entry.path();
         let Ok(meta) = std::fs::symlink_metadata(&path) else {
             continue;
         };
-        if !meta.file_type().is_file() || meta.permissions().mode() & 0o777 != SHM_IN_CREATION_MODE
-        {
+        if !meta.file_type().is_file() || meta.permissions().mode() & 0o777 != mode {
             continue;
         }
         let age = meta
@@ -299,7 +297,7 @@ fn scan_unreadable_segments(
             .unwrap_or(Duration::ZERO);
         out.push((path, age));
     }
-    out
+    Ok(out)
 }
 
 /// Whether `name` is a segment of this instance: `<prefix><40 hex digits>_<anything>` (iceoryx2-cal
