@@ -9,7 +9,7 @@ use crate::output::extrinsic::read_extrinsic;
 use crate::pipeline::SolveMode;
 use crate::sim::recording::{Settings, simulate};
 use anyhow::{Context, bail};
-use std::io::Write as _;
+use std::io::Write;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -101,7 +101,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     )?;
     if outcome.exit != 0 {
         writeln!(stdout, "work directory kept: {}", work.keep().display())?;
-        bail!("no result: {}", outcome.message);
+        bail!("{}", outcome.message);
     }
     let path = out.join(crate::output::extrinsic::FILE_NAME);
     let ex = read_extrinsic(&path).with_context(|| format!("reading {}", path.display()))?;
@@ -122,9 +122,73 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         ex.sigma_translation_mm[2],
         ex.observations
     )?;
+    write_axes(&mut stdout, &e, &ex.covariance)?;
     if args.keep {
         let kept: PathBuf = work.keep();
         writeln!(stdout, "work directory kept: {}", kept.display())?;
+    } else {
+        writeln!(
+            stdout,
+            "(the recording, truth, result and overlay are removed; --keep keeps them)"
+        )?;
+    }
+    Ok(())
+}
+
+/// The error per axis beside the reported σ (the left perturbation in the camera frame, as the
+/// covariance is given), and the normalised estimation error squared over all six axes: what
+/// "the covariance is honest" means for this one run (6 expected on average; above 22.5 is
+/// beyond the χ²₆ 99.9 % point).
+fn write_axes(
+    out: &mut impl Write,
+    error: &nalgebra::Vector6<f64>,
+    covariance: &[[f64; 6]; 6],
+) -> anyhow::Result<()> {
+    let cov = nalgebra::Matrix6::from_row_iterator(covariance.iter().flatten().copied());
+    writeln!(out, "  axis (camera frame)     error       1σ   error/σ")?;
+    let names = [
+        "rotation x",
+        "rotation y",
+        "rotation z",
+        "translation x",
+        "translation y",
+        "translation z",
+    ];
+    for (k, ((name, e), var)) in names
+        .iter()
+        .zip(error.iter())
+        .zip(cov.diagonal().iter())
+        .enumerate()
+    {
+        let sigma = var.sqrt();
+        if k < 3 {
+            writeln!(
+                out,
+                "  {name:<18} {:>8.3}° {:>7.3}° {:>8.2}",
+                e.to_degrees(),
+                sigma.to_degrees(),
+                e / sigma
+            )?;
+        } else {
+            writeln!(
+                out,
+                "  {name:<18} {:>7.2} mm {:>5.2} mm {:>8.2}",
+                e * 1e3,
+                sigma * 1e3,
+                e / sigma
+            )?;
+        }
+    }
+    match cov.cholesky() {
+        Some(ch) => writeln!(
+            out,
+            "  NEES eᵀΣ⁻¹e = {:.1} (6 expected on average for an honest covariance)",
+            error.dot(&ch.solve(error))
+        )?,
+        None => writeln!(
+            out,
+            "  NEES: the reported covariance is not positive definite"
+        )?,
     }
     Ok(())
 }
