@@ -474,11 +474,12 @@ fn dump_candidates_on_the_real_captures() {
             }
             if let Some(tb) = tracker.update(&view).unwrap() {
                 eprintln!(
-                    "{pcap} frame {}: TRACKER board conf {:.2} moved {:.2} prior {}",
+                    "{pcap} frame {}: TRACKER board conf {:.2} moved {:.2} still {:.1} s arrived {}",
                     scan.frame_id,
                     tb.detection.quality.confidence,
                     tb.moved_fraction,
-                    tb.from_prior
+                    tb.still_s,
+                    tb.arrived
                 );
             }
         }

@@ -70,6 +70,10 @@ pub struct Args {
     /// No walls, boxes or image background clutter (the ground stays).
     #[arg(long)]
     pub no_clutter: bool,
+    /// A box whose face is the board's size stands in the LiDAR's view beside the board's poses
+    /// (one scan cannot tell it from the board).
+    #[arg(long)]
+    pub decoy: bool,
     /// Write every 10 Hz LiDAR scan (large: ~8 MB/s at 64 beams over the whole rotation).
     #[arg(long)]
     pub every_scan: bool,
@@ -219,6 +223,7 @@ fn settings(args: &Args) -> anyhow::Result<Settings> {
         size: parse_size(&args.size)?,
         person: !args.no_person,
         clutter: !args.no_clutter,
+        decoy: args.decoy,
         range_sigma_m: args.range_sigma_m,
         image_noise: args.image_noise,
         tremor_m: {

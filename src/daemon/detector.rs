@@ -273,6 +273,7 @@ impl DetectorCore {
                 };
                 if let Some(j) = &mut self.journal {
                     j.record_scan(&timed);
+                    j.record_plates(arrival_host_ns, self.lidar.plates());
                 }
                 self.merger.push_scan(timed);
             }
@@ -283,8 +284,10 @@ impl DetectorCore {
     }
 
     /// Live: journals every later stage output in `journal`, after queueing `restored` (the
-    /// outputs a crashed predecessor journaled, in their order) ahead of them.
+    /// outputs a crashed predecessor journaled, in their order) ahead of them; the LiDAR
+    /// tracker takes the plates the predecessor's had remembered.
     pub fn resume_from_journal(&mut self, journal: super::journal::Journal, restored: Vec<Merged>) {
+        self.lidar.restore_plates(journal.restored_plates());
         for item in restored {
             match item {
                 Merged::Frame(d) => self.merger.push_frame(d),

@@ -10,6 +10,11 @@
 //! to its merger before the live stream, so its tracker sees the hold from its start, with only
 //! the restart's gap (a tenth of a second, within the tracker's gap allowance) missing.
 //!
+//! The LiDAR stage's tracker remembers the plates it has seen (a box face that has stood still
+//! since it was first seen is not the board, `crate::lidar::tracker`): each scan's record is
+//! followed by the tracker's plates, and the restarted detector's tracker starts from the last
+//! ones, so that it does not take again for a board what its predecessor had found static.
+//!
 //! What the restarted detector then publishes again (a hold it had already published, whole or
 //! in part) the solver recognises: an identical observation is in its log and not offered twice,
 //! and a partial one of the same pose is a near duplicate, quarantined with that reason.
@@ -22,6 +27,7 @@
 
 use super::detector::{Merged, TimedScan};
 use crate::camera::pnp::{AlternativePose, BoardPose, PlaneInCamera};
+use crate::lidar::tracker::Plate;
 use crate::solve::pairing::{CameraDetection, FrameBoard, LidarBoardScan, PacketTime, ScanBoard};
 use crate::solve::{Corner, LidarPoint, PlaneFit};
 use crc::{CRC_32_ISCSI, Crc};
@@ -75,6 +81,8 @@ pub struct Journal {
     file: Option<std::fs::File>,
     /// The records in the file, with their entry's host time, oldest first.
     recent: VecDeque<(u64, Vec<u8>)>,
+    /// The LiDAR tracker's plates as last journaled before this journal was opened.
+    restored_plates: Vec<Plate>,
 }
 
 impl Journal {
@@ -95,6 +103,7 @@ impl Journal {
             path: path.to_path_buf(),
             file: None,
             recent: contents.recent,
+            restored_plates: contents.plates,
         };
         j.rewrite();
         (j, contents.restored)
@@ -108,6 +117,20 @@ impl Journal {
     /// Appends a scan's board extraction.
     pub fn record_scan(&mut self, s: &TimedScan) {
         self.append(&Entry::Scan(ScanRec::from(s)));
+    }
+
+    /// Appends the LiDAR tracker's plates after the scan that arrived at `arrival_host_ns`.
+    pub fn record_plates(&mut self, arrival_host_ns: u64, plates: &[Plate]) {
+        self.append(&Entry::Plates(PlatesRec {
+            arrival_host_ns,
+            plates: plates.iter().map(PlateRec::from).collect(),
+        }));
+    }
+
+    /// The LiDAR tracker's plates the journal held when opened (the last record of them within
+    /// the span), for the restarted detector's tracker; empty if none.
+    pub fn restored_plates(&self) -> &[Plate] {
+        &self.restored_plates
     }
 
     fn append(&mut self, entry: &Entry) {
@@ -189,6 +212,8 @@ pub struct JournalContents {
     /// Checksummed entries whose content is implausible (non-finite numbers, a normal that is not
     /// unit, lengths that disagree): skipped, since the stages never write such an entry.
     pub rejected: usize,
+    /// The LiDAR tracker's plates of the last such record within the span (empty if none).
+    pub plates: Vec<Plate>,
     /// The restored entries' payloads with their host times, kept when the file is rewritten.
     recent: VecDeque<(u64, Vec<u8>)>,
 }
@@ -222,7 +247,10 @@ pub fn read_journal(bytes: &[u8], now_ns: u64) -> JournalContents {
             continue;
         }
         out.recent.push_back((t, payload.to_vec()));
-        out.restored.push(entry.into_merged());
+        match entry {
+            Entry::Plates(p) => out.plates = p.plates.into_iter().map(Plate::from).collect(),
+            e => out.restored.extend(e.into_merged()),
+        }
     }
     out
 }
@@ -332,6 +360,8 @@ fn split_record(b: &[u8]) -> Option<(&[u8], &[u8])> {
 enum Entry {
     Frame(FrameRec),
     Scan(ScanRec),
+    // Last: the variants before it keep their tags.
+    Plates(PlatesRec),
 }
 
 impl Entry {
@@ -339,6 +369,7 @@ impl Entry {
         match self {
             Entry::Frame(f) => f.host_time_ns,
             Entry::Scan(s) => s.arrival_host_ns,
+            Entry::Plates(p) => p.arrival_host_ns,
         }
     }
 
@@ -347,13 +378,60 @@ impl Entry {
         match self {
             Entry::Frame(f) => f.board.as_ref().is_none_or(BoardRec::is_plausible),
             Entry::Scan(s) => s.board.as_ref().is_none_or(ScanBoardRec::is_plausible),
+            Entry::Plates(p) => p.plates.iter().all(|r| Plate::from(*r).is_plausible()),
         }
     }
 
-    fn into_merged(self) -> Merged {
+    /// The stage output an entry holds (`None` for the tracker's plates).
+    fn into_merged(self) -> Option<Merged> {
         match self {
-            Entry::Frame(f) => Merged::Frame(f.into()),
-            Entry::Scan(s) => Merged::Scan(s.into()),
+            Entry::Frame(f) => Some(Merged::Frame(f.into())),
+            Entry::Scan(s) => Some(Merged::Scan(s.into())),
+            Entry::Plates(_) => None,
+        }
+    }
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct PlatesRec {
+    arrival_host_ns: u64,
+    plates: Vec<PlateRec>,
+}
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+struct PlateRec {
+    normal: Vector3<f64>,
+    d_m: f64,
+    centre_m: Vector3<f64>,
+    since_ns: u64,
+    last_ns: u64,
+    arrived: bool,
+}
+
+impl From<&Plate> for PlateRec {
+    fn from(p: &Plate) -> Self {
+        PlateRec {
+            normal: p.plane.normal,
+            d_m: p.plane.d,
+            centre_m: p.centre_m,
+            since_ns: p.since_ns,
+            last_ns: p.last_ns,
+            arrived: p.arrived,
+        }
+    }
+}
+
+impl From<PlateRec> for Plate {
+    fn from(r: PlateRec) -> Self {
+        Plate {
+            plane: crate::lidar::Plane {
+                normal: r.normal,
+                d: r.d_m,
+            },
+            centre_m: r.centre_m,
+            since_ns: r.since_ns,
+            last_ns: r.last_ns,
+            arrived: r.arrived,
         }
     }
 }
@@ -700,6 +778,46 @@ mod tests {
         );
         let (_, restored) = Journal::open(&path, t0 + 10 * per_span as u64 * step);
         assert!(restored.len() <= per_span + 1, "{}", restored.len());
+    }
+
+    /// The LiDAR tracker's plates come back as last journaled (not as a stage output), and an
+    /// implausible plate record is skipped.
+    #[test]
+    fn reopened_journal_gives_back_the_last_plates() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("j");
+        let mut rng = SynthRng::new(11);
+        let t = 1_800_000_000_000_000_000u64;
+        let plate = |k: u64, arrived: bool| Plate {
+            plane: crate::lidar::Plane {
+                normal: Vector3::new(0.1 * k as f64, 0.2, 1.0).normalize(),
+                d: 1.5 + k as f64,
+            },
+            centre_m: Vector3::new(1.0, 0.1 * k as f64, -0.2),
+            since_ns: t - k * 1_000_000_000,
+            last_ns: t + k,
+            arrived,
+        };
+        let (mut j, _) = Journal::open(&path, t);
+        assert!(j.restored_plates().is_empty());
+        let s = scan(&mut rng, t, true);
+        j.record_scan(&s);
+        j.record_plates(t, &[plate(1, false)]);
+        j.record_scan(&scan(&mut rng, t + 100_000_000, true));
+        let last = [plate(2, true), plate(3, false)];
+        j.record_plates(t + 100_000_000, &last);
+        drop(j);
+        let (j, restored) = Journal::open(&path, t + 1_000_000_000);
+        assert_eq!(restored.len(), 2);
+        assert_eq!(j.restored_plates(), &last);
+        // A non-unit normal is not a plate: that record is skipped, the one before it stands.
+        let (mut j, _) = Journal::open(&path, t + 1_000_000_000);
+        let mut bad = plate(4, true);
+        bad.plane.normal *= 2.0;
+        j.record_plates(t + 200_000_000, &[bad]);
+        drop(j);
+        let (j, _) = Journal::open(&path, t + 1_000_000_000);
+        assert_eq!(j.restored_plates(), &last);
     }
 
     /// A journal whose directory is gone is off, and recording into it is harmless.

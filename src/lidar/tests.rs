@@ -571,36 +571,37 @@ fn finds_a_moving_board() {
     assert_eq!(t.false_boards, 0);
 }
 
-/// The tracker follows a board held at one pose over several scans, using the last board as its
-/// prior after the first.
+/// The tracker follows a board held at one pose over several scans: it takes the board in every
+/// scan the per-scan extractor does.
 #[test]
 fn tracker_follows_a_held_board() {
     let board = sim::a3_board();
     let b = os1_64();
-    let mut found = 0;
-    let mut from_prior = 0;
+    let (mut found, mut tracked) = (0, 0);
     for seed in 0..4u64 {
         let mut rng = SplitMix64(seed + 41);
         let sc = Scene::random(&spec(true, true, HOLD), &board, &mut rng);
         let mut tracker = Tracker::new(Extractor::new(&board, ExtractConfig::default()));
+        let mut ex = Extractor::new(&board, ExtractConfig::default());
         for _ in 0..3 {
             let s = sim::render(&sc, &board, &b, &sensor(b.width, 0.01), &mut rng);
-            if let Some(tb) = tracker.update(&s.scan.view()).unwrap() {
-                let (purity, _) = overlap(&tb.detection, &s);
-                assert!(purity > 0.8, "{purity}");
+            let d = ex.extract(&s.scan.view(), None).unwrap();
+            let t = tracker.update(&s.scan.view()).unwrap();
+            if d.is_some_and(|d| overlap(&d, &s).0 > 0.8) {
                 found += 1;
-                from_prior += tb.from_prior as usize;
+                tracked += t.is_some_and(|t| overlap(&t.detection, &s).0 > 0.8) as usize;
             }
         }
     }
     assert!(found >= 11, "{found}");
-    assert!(from_prior >= found - 4, "{from_prior} of {found}");
+    assert_eq!(tracked, found);
 }
 
 /// A box face of the board's size, standing free in front of the sensor, is a board to one scan
 /// (the per-scan extractor takes it); across scans it is what never moves, and after
 /// `STATIC_AFTER_S` the tracker no longer takes it. A held board that moves between holds (every
-/// 3 s) is found by the tracker whenever the per-scan extractor finds it. Scans 1 s apart.
+/// 3 s) is found by the tracker whenever the per-scan extractor finds it, and so is a board left
+/// on a stand for 20 s (as still as the box, but brought there). Scans 1 s apart.
 #[test]
 fn tracker_drops_a_plate_that_never_moves() {
     use super::sim::raycast::BoxShape;
@@ -674,11 +675,50 @@ fn tracker_drops_a_plate_that_never_moves() {
             }
         }
     }
+    // A board brought in and left on a stand (no one holds it) for 20 s: as still as the box,
+    // but it arrived in front of what was behind it, and is taken all along.
+    let (mut stand_found, mut stand_tracked, mut stand_late) = (0, 0, 0);
+    for seed in 0..3u64 {
+        let mut rng = SplitMix64(seed + 701);
+        let mut sc = Scene::random(&near((1.0, 1.6), HOLD), &board, &mut rng);
+        sc.person = None;
+        sc.motion = BoardMotion::Hold { tremor_m: 0.0 };
+        let mut before = sc.clone();
+        before.board_in_sensor = None;
+        let mut tracker = Tracker::new(Extractor::new(&board, ExtractConfig::default()));
+        let mut ex = Extractor::new(&board, ExtractConfig::default());
+        for k in 0..22u64 {
+            let sensor = SensorSpec {
+                start_ns: SensorSpec::default().start_ns + k * second,
+                ..sensor(b.width, 0.01)
+            };
+            let s = sim::render(
+                if k < 2 { &before } else { &sc },
+                &board,
+                &b,
+                &sensor,
+                &mut rng,
+            );
+            let t = tracker.update(&s.scan.view()).unwrap();
+            if k >= 2
+                && let Some(d) = ex.extract(&s.scan.view(), None).unwrap()
+                && overlap(&d, &s).0 >= 0.8
+            {
+                stand_found += 1;
+                let ok = t.is_some_and(|t| overlap(&t.detection, &s).0 >= 0.8);
+                stand_tracked += ok as usize;
+                stand_late += (ok && (k - 2) as f64 > STATIC_AFTER_S) as usize;
+            }
+        }
+    }
     eprintln!(
         "box face: per-scan extractor took it in {per_scan} of 36 scans; tracker in {early} \
          before {STATIC_AFTER_S} s, {late} after; held board: tracked {held_tracked} of \
-         {held_found} found per scan"
+         {held_found} found per scan; board on a stand: tracked {stand_tracked} of \
+         {stand_found} ({stand_late} after {STATIC_AFTER_S} s)"
     );
+    assert!(stand_found >= 50, "{stand_found}");
+    assert_eq!(stand_tracked, stand_found);
     // The per-scan extractor cannot tell this plate from a board (else the test shows nothing).
     assert!(per_scan >= 30, "{per_scan}");
     assert!(early >= 20, "{early}");
@@ -1260,4 +1300,211 @@ fn bench_scenes_misses() {
             }
         }
     }
+}
+
+/// Where a scan of a [`session`] lies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Phase {
+    /// Before the technician brings the board: the person stands in the room, no board.
+    Empty,
+    /// The board held still by hand.
+    Held,
+    /// The board moved between two holds.
+    Moving,
+    /// The board left on a stand (no person), still.
+    Stand,
+    /// Board and person gone.
+    Gone,
+}
+
+/// A box whose face towards the sensor is the A3 board's size (0.42 × 0.297 m), standing free on
+/// a shelf at the sensor's height, 1.4–2.2 m away and 0.75–0.95 rad to one side of straight
+/// ahead (out of the held board's way): one scan cannot tell it from the board.
+fn decoy_box(rng: &mut SplitMix64) -> super::sim::raycast::BoxShape {
+    let side = if rng.uniform() < 0.5 { -1.0 } else { 1.0 };
+    let az = side * (0.75 + 0.2 * rng.uniform());
+    let dist = 1.4 + 0.8 * rng.uniform();
+    let half_depth = 0.15;
+    let c = Vector3::new(az.cos(), az.sin(), 0.0) * (dist + half_depth);
+    super::sim::raycast::BoxShape {
+        world_from_box: nalgebra::Isometry3::new(
+            c + Vector3::new(0.0, 0.0, 0.05 * rng.normal()),
+            Vector3::new(0.0, 0.0, az + 0.1 * rng.normal()),
+        ),
+        half_m: Vector3::new(half_depth, 0.21, 0.1485),
+    }
+}
+
+/// One session at 10 Hz over a static room with a decoy box face: 2 s without the board, six
+/// holds of 1.5 s with 1 s moves between them, the board left on a stand for `stand_s`, then 5 s
+/// with neither. Calls `each` with every scan and its phase, in time order.
+fn session(
+    seed: u64,
+    beams: &BeamModel,
+    board: &crate::board::Board,
+    stand_s: f64,
+    decoy: bool,
+    mut each: impl FnMut(Phase, &SimScan),
+) {
+    use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion};
+    let mut rng = SplitMix64(seed.wrapping_mul(0x9E37_79B9) ^ 0x5E55);
+    let spec = SceneSpec {
+        board_azimuth_rad: (-0.4, 0.4),
+        ..spec(true, true, HOLD)
+    };
+    let mut base = Scene::random(&spec, board, &mut rng);
+    if decoy {
+        base.boxes.push(decoy_box(&mut rng));
+    }
+    let holds: Vec<Scene> = (0..6)
+        .map(|_| {
+            let mut s = Scene::random(&spec, board, &mut rng);
+            s.planes = base.planes.clone();
+            s.boxes = base.boxes.clone();
+            s
+        })
+        .collect();
+    let [x0, y0, x1, y1] = board.outline();
+    let centre = Point3::new(0.5 * (x0 + x1), 0.5 * (y0 + y1), 0.0);
+    let mut scenes: Vec<(Phase, Scene)> = Vec::new();
+    let mut empty = holds[0].clone();
+    empty.board_in_sensor = None;
+    for _ in 0..20 {
+        scenes.push((Phase::Empty, empty.clone()));
+    }
+    for (k, h) in holds.iter().enumerate() {
+        for _ in 0..15 {
+            scenes.push((Phase::Held, h.clone()));
+        }
+        let Some(next) = holds.get(k + 1) else { break };
+        let (a, b) = (h.board_in_sensor.unwrap(), next.board_in_sensor.unwrap());
+        let v = (b * centre) - (a * centre);
+        let w = (b.rotation * a.rotation.inverse()).scaled_axis();
+        for i in 0..10 {
+            let dt = i as f64 * 0.1;
+            let rot = UnitQuaternion::from_scaled_axis(w * dt);
+            let ca = a * centre;
+            let pose = Isometry3::from_parts(
+                Translation3::from(ca.coords - rot * ca.coords + v * dt),
+                rot,
+            ) * a;
+            let mut s = h.clone();
+            s.board_in_sensor = Some(pose);
+            s.motion = BoardMotion::Moving {
+                velocity_m_s: v,
+                omega_rad_s: w,
+            };
+            scenes.push((Phase::Moving, s));
+        }
+    }
+    let mut stand = holds[5].clone();
+    stand.person = None;
+    stand.motion = BoardMotion::Hold { tremor_m: 0.0 };
+    for _ in 0..(stand_s * 10.0).round() as usize {
+        scenes.push((Phase::Stand, stand.clone()));
+    }
+    let mut gone = stand.clone();
+    gone.board_in_sensor = None;
+    for _ in 0..50 {
+        scenes.push((Phase::Gone, gone.clone()));
+    }
+    for (k, (phase, sc)) in scenes.iter().enumerate() {
+        let sensor = SensorSpec {
+            start_ns: SensorSpec::default().start_ns + k as u64 * 100_000_000,
+            ..sensor(beams.width, 0.01)
+        };
+        let s = sim::render(sc, board, beams, &sensor, &mut rng);
+        each(*phase, &s);
+    }
+}
+
+/// Per phase: scans, eligible scans (≥ 30 returns on the board), found boards among them, and
+/// reported plates that are not the board (< 50 % of the inliers on it; any plate where there is
+/// no board).
+#[derive(Debug, Default, Clone, Copy)]
+struct PhaseTally {
+    scans: usize,
+    eligible: usize,
+    found: usize,
+    wrong: usize,
+}
+
+fn tally(t: &mut PhaseTally, d: Option<&BoardDetection>, s: &SimScan) {
+    t.scans += 1;
+    let eligible = s.board_returns >= MIN_BOARD_RETURNS;
+    t.eligible += eligible as usize;
+    if let Some(d) = d {
+        let (purity, cover) = overlap(d, s);
+        if purity < 0.5 {
+            t.wrong += 1;
+        } else if eligible && purity >= 0.8 && cover >= 0.5 {
+            t.found += 1;
+        }
+    }
+}
+
+/// The per-scan extractor against the tracker over sessions (`SEEDS`, default 10; `BEAMS` 32, 64
+/// or 128, default 64; `STAND_S`, default 30; `NO_DECOY=1` leaves the decoy box out): found
+/// boards per eligible scan and wrong plates per scan, by phase. Run with `--ignored
+/// --nocapture`.
+#[test]
+#[ignore]
+fn sweep_sessions() {
+    let env = |k: &str| std::env::var(k).ok();
+    let seeds: u64 = env("SEEDS").and_then(|s| s.parse().ok()).unwrap_or(10);
+    let stand_s: f64 = env("STAND_S").and_then(|s| s.parse().ok()).unwrap_or(30.0);
+    let decoy = env("NO_DECOY").is_none();
+    let b = match env("BEAMS").as_deref() {
+        Some("32") => os1_32(),
+        Some("128") => os1_128(),
+        _ => os1_64(),
+    };
+    let board = sim::a3_board();
+    let phases = [
+        Phase::Empty,
+        Phase::Held,
+        Phase::Moving,
+        Phase::Stand,
+        Phase::Gone,
+    ];
+    let mut per_scan = [PhaseTally::default(); 5];
+    let mut tracked = [PhaseTally::default(); 5];
+    // The stand's scans after the tracker's static time: what a board left still for long gets.
+    let mut late_stand = [PhaseTally::default(); 2];
+    for seed in 0..seeds {
+        let mut ex = Extractor::new(&board, ExtractConfig::default());
+        let mut tr = Tracker::new(Extractor::new(&board, ExtractConfig::default()));
+        let mut stand_scans = 0usize;
+        session(seed, &b, &board, stand_s, decoy, |phase, s| {
+            let i = phases.iter().position(|p| *p == phase).unwrap();
+            let d = ex.extract(&s.scan.view(), None).unwrap();
+            let t = tr.update(&s.scan.view()).unwrap();
+            tally(&mut per_scan[i], d.as_ref(), s);
+            tally(&mut tracked[i], t.as_ref().map(|t| &t.detection), s);
+            if phase == Phase::Stand {
+                stand_scans += 1;
+                if stand_scans as f64 > 10.0 * super::tracker::STATIC_AFTER_S {
+                    tally(&mut late_stand[0], d.as_ref(), s);
+                    tally(&mut late_stand[1], t.as_ref().map(|t| &t.detection), s);
+                }
+            }
+        });
+    }
+    for (i, p) in phases.iter().enumerate() {
+        let (a, t) = (per_scan[i], tracked[i]);
+        eprintln!(
+            "{p:?}: scans {} eligible {} | per scan: found {} wrong {} | tracker: found {} wrong {}",
+            a.scans, a.eligible, a.found, a.wrong, t.found, t.wrong
+        );
+    }
+    let (a, t) = (late_stand[0], late_stand[1]);
+    eprintln!(
+        "stand after {} s: eligible {} | per scan found {} wrong {} | tracker found {} wrong {}",
+        super::tracker::STATIC_AFTER_S,
+        a.eligible,
+        a.found,
+        a.wrong,
+        t.found,
+        t.wrong
+    );
 }

@@ -2,18 +2,28 @@
 //!
 //! A technician holds the board still for a moment, then moves it to the next pose; the scene
 //! around it does not move. The tracker keeps a per-pixel background range — the farthest surface
-//! seen lately, into which nearer surfaces creep only slowly — and rewards candidates that are in
-//! front of it (they arrived recently). It also uses the last board as a prior so a held board is
-//! searched for where it was.
+//! seen lately, into which nearer surfaces creep only slowly — and ranks candidates that are in
+//! front of it (they arrived recently) above those that are not.
 //!
 //! And it remembers the plates it has seen: a box face of the board's size is a rectangle too,
 //! and one scan cannot tell it from the board, but a held board moves between holds (a hold
-//! lasts seconds) while a box stays where it is. A candidate whose plane has not moved by more
-//! than the fit's noise for [`STATIC_AFTER_S`] is not taken for the board. With no history (the
-//! first scans) every candidate is judged on its own, as the extractor does.
+//! lasts seconds) while a box stays where it is. A candidate that has been the same plate (same
+//! place, same facing) for [`STATIC_AFTER_S`] is not taken for the board — unless it *arrived*:
+//! stillness alone does not tell a box from a board left on a stand or tripod between two moves,
+//! but where it is does, since the board was brought there (most of its returns were nearer than
+//! the background when the plate was first seen, or while it has stood there since), and a box
+//! face has stood there since the first scan. With no history (the first scans) every candidate
+//! is judged on its own, as the extractor does.
+//!
+//! Every scan is searched whole: the last board is no prior. Searching only around it (as this
+//! tracker did first) locked on to a box face taken before the technician brought the board:
+//! over the `sweep_sessions` sessions it found 182 of 450 held boards where the extractor alone
+//! found 416.
+//!
+//! Deterministic: the result of a scan depends only on the scans before it, in order.
 
 use super::LidarError;
-use super::extract::{BoardDetection, BoardPrior, Extractor};
+use super::extract::{BoardDetection, Extractor};
 use super::plane::Plane;
 use super::scan::ScanView;
 use nalgebra::Vector3;
@@ -26,24 +36,26 @@ const BACKGROUND_ADAPT: f32 = 0.02;
 /// Most a candidate's rank among confident candidates is raised for having moved in (factor
 /// `1 + MOVE_BONUS·moved`); its confidence is the extractor's.
 const MOVE_BONUS: f64 = 0.3;
-/// Search radius around the last board, metres.
-const PRIOR_RADIUS_M: f64 = 1.0;
-/// The last board is used as a prior for this many scans.
-const PRIOR_SCANS: usize = 5;
-/// A plate that has stayed still this long is part of the scene, not a held board, seconds
-/// (a technician holds each pose for one to a few seconds, then moves to the next).
+/// A plate that has stayed where it is this long, and was there from the first time it was
+/// seen, is part of the scene, not a held board, seconds (a technician holds each pose for one
+/// to a few seconds, then moves to the next; the hold tracker uses at most the first 4 s of a
+/// hold).
 pub const STATIC_AFTER_S: f64 = 8.0;
 /// A candidate is the same plate as a remembered one when its centroid is within this distance
 /// (segmentation moves a centroid by centimetres) and its normal within `SAME_PLATE_ANGLE_DEG`.
+/// A board moved to its next pose goes farther.
 const SAME_PLATE_RADIUS_M: f64 = 0.1;
 const SAME_PLATE_ANGLE_DEG: f64 = 5.0;
-/// A plate has moved when its plane, at the remembered centroid, is farther than this from the
-/// remembered plane, metres (hand tremor ~1 mm; the plane's own noise is added, 4σ), or turned by
-/// more than `MOVED_ANGLE_DEG` (plus 4σ).
-const MOVED_OFFSET_M: f64 = 0.003;
-const MOVED_ANGLE_DEG: f64 = 0.3;
-/// A remembered plate not seen for this long is forgotten, seconds.
-const FORGET_S: f64 = 2.0;
+/// A remembered plate not seen for this long is forgotten, seconds (someone walking in front of
+/// a box for a while must not make it new again).
+const FORGET_S: f64 = 30.0;
+/// A plate arrived (was brought in front of the background) when at least this fraction of its
+/// returns were nearer than the background by [`MOVED_IN_M`]: a board carried to its place
+/// covers what was behind it with all of its returns, a box face seen from the first scan with
+/// none.
+const ARRIVED_FRACTION: f64 = 0.5;
+/// Most plates remembered (the oldest seen goes first).
+const MAX_PLATES: usize = 64;
 
 /// A board found by the tracker.
 #[derive(Debug, Clone)]
@@ -52,19 +64,39 @@ pub struct TrackedBoard {
     pub detection: BoardDetection,
     /// Fraction of its inliers nearer than the background (moved into view recently).
     pub moved_fraction: f64,
-    /// Whether the last board's region was used as a prior.
-    pub from_prior: bool,
     /// How long the plate has been where it is (as remembered across scans), seconds.
     pub still_s: f64,
+    /// Whether the plate was brought where it is (seen in front of the background there), so
+    /// that its stillness does not make it scene.
+    pub arrived: bool,
 }
 
-/// A plate seen in earlier scans: where it was first seen still, and when.
-#[derive(Debug, Clone, Copy)]
-struct Plate {
-    plane: Plane,
-    centre_m: Vector3<f64>,
-    since_ns: u64,
-    last_ns: u64,
+/// A plate seen in earlier scans: where it was first seen, when, and whether it arrived there.
+/// The tracker's memory ([`Tracker::plates`]), which a restarted detector gets back from its
+/// journal ([`Tracker::restore_plates`]) so that a box face it had found static stays so.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Plate {
+    /// Its plane when first seen, sensor frame.
+    pub plane: Plane,
+    /// Its centroid when first seen, sensor frame, metres.
+    pub centre_m: Vector3<f64>,
+    /// When it was first seen there (a candidate's mean column time), ns.
+    pub since_ns: u64,
+    /// When it was last seen there, ns.
+    pub last_ns: u64,
+    /// Whether it was brought there (seen in front of the background).
+    pub arrived: bool,
+}
+
+impl Plate {
+    /// Whether the numbers are a plate's (finite, unit normal, not last seen before first).
+    pub fn is_plausible(&self) -> bool {
+        self.plane.normal.iter().all(|v| v.is_finite())
+            && (self.plane.normal.norm() - 1.0).abs() <= 1e-6
+            && self.plane.d.is_finite()
+            && self.centre_m.iter().all(|v| v.is_finite())
+            && self.since_ns <= self.last_ns
+    }
 }
 
 /// Board extraction over a sequence of scans of one sensor.
@@ -72,7 +104,6 @@ struct Plate {
 pub struct Tracker {
     extractor: Extractor,
     background_m: Vec<f32>,
-    last: Option<(BoardDetection, usize)>,
     plates: Vec<Plate>,
 }
 
@@ -82,67 +113,72 @@ impl Tracker {
         Tracker {
             extractor,
             background_m: Vec::new(),
-            last: None,
             plates: Vec::new(),
         }
+    }
+
+    /// The extractor's configuration.
+    pub fn config(&self) -> &super::ExtractConfig {
+        self.extractor.config()
+    }
+
+    /// The plates remembered, in the order they were first seen.
+    pub fn plates(&self) -> &[Plate] {
+        &self.plates
+    }
+
+    /// Replaces the plate memory with `plates` (a restarted detector's, from its journal); the
+    /// implausible ones and those beyond the most remembered are left out. The background is
+    /// not restored: it starts again from the next scan.
+    pub fn restore_plates(&mut self, plates: &[Plate]) {
+        self.plates = plates
+            .iter()
+            .filter(|p| p.is_plausible())
+            .take(MAX_PLATES)
+            .copied()
+            .collect();
     }
 
     /// Processes the next scan.
     pub fn update(&mut self, scan: &ScanView) -> Result<Option<TrackedBoard>, LidarError> {
         scan.validate()?;
-        let n = scan.range_m.len();
-        if self.background_m.len() != n {
+        if self.background_m.len() != scan.range_m.len() {
             self.background_m = scan.range_m.to_vec();
         }
-        let prior = self.last.as_ref().and_then(|(d, age)| {
-            (*age < PRIOR_SCANS).then_some(BoardPrior {
-                plane: d.fit.plane,
-                centre_m: d.centroid_m,
-                radius_m: PRIOR_RADIUS_M,
-                max_angle_rad: 0.6,
-            })
-        });
         let min_conf = self.extractor.config().min_confidence;
         let mut best: Option<(f64, TrackedBoard)> = None;
         let mut seen = Vec::new();
-        for (p, from_prior) in [(prior, true), (None, false)] {
-            if from_prior && p.is_none() {
+        for d in self.extractor.candidates(scan, None)? {
+            // Motion ranks boards, it does not make one: a candidate is taken on the extractor's
+            // own confidence, and among those the one that moved in wins.
+            if d.quality.confidence < min_conf {
                 continue;
             }
-            for d in self.extractor.candidates(scan, p.as_ref())? {
-                // Motion ranks boards, it does not make one: a candidate is taken on the
-                // extractor's own confidence, and among those the one that moved in wins.
-                if d.quality.confidence < min_conf {
-                    continue;
-                }
-                // What has stayed put for longer than any hold is scene, not the board.
-                let still_s = self.still_for(&d);
-                seen.push(d.clone());
-                if still_s >= STATIC_AFTER_S {
-                    continue;
-                }
-                let moved = moved_fraction(&d, scan.range_m, &self.background_m);
-                let rank = d.quality.confidence * (1.0 + MOVE_BONUS * moved);
-                if best.as_ref().is_none_or(|(r, _)| rank > *r) {
-                    best = Some((
-                        rank,
-                        TrackedBoard {
-                            detection: d,
-                            moved_fraction: moved,
-                            from_prior,
-                            still_s,
-                        },
-                    ));
-                }
+            let moved = moved_fraction(&d, scan.range_m, &self.background_m);
+            let (still_s, arrived) = self.still_for(&d, moved);
+            seen.push((d.centroid_m, d.fit.plane, d.time_ns, moved));
+            // What has stood where it is for longer than any hold, since it was first seen, is
+            // scene; what was brought there is the board on a stand.
+            if still_s >= STATIC_AFTER_S && !arrived {
+                continue;
             }
-            if best.is_some() {
-                break;
+            let rank = d.quality.confidence * (1.0 + MOVE_BONUS * moved);
+            if best.as_ref().is_none_or(|(r, _)| rank > *r) {
+                best = Some((
+                    rank,
+                    TrackedBoard {
+                        detection: d,
+                        moved_fraction: moved,
+                        still_s,
+                        arrived,
+                    },
+                ));
             }
         }
-        for d in &seen {
-            self.remember(d);
+        for (centre_m, plane, time_ns, moved) in &seen {
+            self.remember(centre_m, plane, *time_ns, *moved);
         }
-        if let Some(now) = seen.iter().map(|d| d.time_ns).max() {
+        if let Some(now) = seen.iter().map(|s| s.2).max() {
             let forget = (FORGET_S * 1e9) as u64;
             self.plates
                 .retain(|p| now.saturating_sub(p.last_ns) <= forget);
@@ -154,72 +190,66 @@ impl Tracker {
                 *bg += (r - *bg) * BACKGROUND_ADAPT;
             }
         }
-        let best = best.map(|(_, b)| b);
-        self.last = match (&best, self.last.take()) {
-            (Some(b), _) => Some((b.detection.clone(), 0)),
-            (None, Some((d, age))) => Some((d, age + 1)),
-            (None, None) => None,
-        };
-        Ok(best)
+        Ok(best.map(|(_, b)| b))
     }
 }
 
 impl Tracker {
-    /// The remembered plate `d` is, if any.
-    fn plate_of(&self, d: &BoardDetection) -> Option<usize> {
+    /// The remembered plate at `centre_m` facing along `plane`, if any.
+    fn plate_of(&self, centre_m: &Vector3<f64>, plane: &Plane) -> Option<usize> {
         let cos_same = SAME_PLATE_ANGLE_DEG.to_radians().cos();
         self.plates.iter().position(|p| {
-            (p.centre_m - d.centroid_m).norm() <= SAME_PLATE_RADIUS_M
-                && p.plane.normal.dot(&d.fit.plane.normal).abs() >= cos_same
+            (p.centre_m - centre_m).norm() <= SAME_PLATE_RADIUS_M
+                && p.plane.normal.dot(&plane.normal).abs() >= cos_same
         })
     }
 
-    /// Whether `d`'s plane is where the remembered `plate` was (within tremor and its noise).
-    fn unmoved(plate: &Plate, d: &BoardDetection) -> bool {
-        let n = d.fit.plane.normal;
-        let c = &d.fit.tangent_covariance;
-        let offset = (n.dot(&plate.centre_m) - d.fit.plane.d).abs();
-        let angle = n.dot(&plate.plane.normal).abs().min(1.0).acos();
-        let sd_offset = c[(2, 2)].max(0.0).sqrt();
-        let sd_angle = (c[(0, 0)] + c[(1, 1)]).max(0.0).sqrt();
-        offset <= MOVED_OFFSET_M + 4.0 * sd_offset
-            && angle <= MOVED_ANGLE_DEG.to_radians() + 4.0 * sd_angle
-    }
-
-    /// How long `d` has been still, seconds (0 for a plate not seen before or just moved).
-    fn still_for(&self, d: &BoardDetection) -> f64 {
-        match self.plate_of(d).and_then(|i| self.plates.get(i)) {
-            Some(p) if Self::unmoved(p, d) => d.time_ns.saturating_sub(p.since_ns) as f64 * 1e-9,
-            _ => 0.0,
+    /// How long `d` has been where it is, seconds (0 for a plate not seen before), and whether
+    /// it arrived there (`moved`: the fraction of its returns in front of the background now).
+    fn still_for(&self, d: &BoardDetection, moved: f64) -> (f64, bool) {
+        let arrived_now = moved >= ARRIVED_FRACTION;
+        match self
+            .plate_of(&d.centroid_m, &d.fit.plane)
+            .and_then(|i| self.plates.get(i))
+        {
+            Some(p) => (
+                d.time_ns.saturating_sub(p.since_ns) as f64 * 1e-9,
+                p.arrived || arrived_now,
+            ),
+            None => (0.0, arrived_now),
         }
     }
 
-    /// Updates the plate memory with a confident candidate.
-    fn remember(&mut self, d: &BoardDetection) {
-        let fresh = Plate {
-            plane: d.fit.plane,
-            centre_m: d.centroid_m,
-            since_ns: d.time_ns,
-            last_ns: d.time_ns,
-        };
-        match self.plate_of(d) {
-            Some(i) => {
-                let Some(p) = self.plates.get(i).copied() else {
-                    return;
-                };
-                let next = if Self::unmoved(&p, d) {
-                    Plate {
-                        last_ns: d.time_ns.max(p.last_ns),
-                        ..p
-                    }
-                } else {
-                    fresh
-                };
-                if let Some(slot) = self.plates.get_mut(i) {
-                    *slot = next;
-                }
+    /// Updates the plate memory with a confident candidate (`moved` as in [`Self::still_for`]).
+    fn remember(&mut self, centre_m: &Vector3<f64>, plane: &Plane, time_ns: u64, moved: f64) {
+        let arrived = moved >= ARRIVED_FRACTION;
+        match self
+            .plate_of(centre_m, plane)
+            .and_then(|i| self.plates.get_mut(i))
+        {
+            Some(p) => {
+                p.last_ns = p.last_ns.max(time_ns);
+                p.arrived |= arrived;
             }
-            None => self.plates.push(fresh),
+            None => {
+                if self.plates.len() >= MAX_PLATES
+                    && let Some(oldest) = self
+                        .plates
+                        .iter()
+                        .enumerate()
+                        .min_by_key(|(_, p)| p.last_ns)
+                        .map(|(i, _)| i)
+                {
+                    self.plates.remove(oldest);
+                }
+                self.plates.push(Plate {
+                    plane: *plane,
+                    centre_m: *centre_m,
+                    since_ns: time_ns,
+                    last_ns: time_ns,
+                    arrived,
+                });
+            }
         }
     }
 }

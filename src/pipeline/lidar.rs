@@ -2,11 +2,15 @@
 //! plane, if the extractor finds it) plus every packet's (sensor, host) time pair for the clock.
 //!
 //! The driver's staggered `LidarScan` becomes the extractor's destaggered view through the shared
-//! [`Adapter`] (`src/lidar/adapter.rs`), the same one `planecal inspect scan` uses.
+//! [`Adapter`] (`src/lidar/adapter.rs`), the same one `planecal inspect scan` uses. The board is
+//! found by the [`Tracker`] (the extractor's candidates, ranked by what moved in front of the
+//! background, and a plate that has stood where it is since it was first seen left out after
+//! [`crate::lidar::tracker::STATIC_AFTER_S`]), so a stage's result depends on the scans before
+//! it: `calibrate` and the detector give it the same scans in the same (capture) order.
 
 use crate::board::Board;
 use crate::lidar::adapter::{Adapter, AdapterError};
-use crate::lidar::{ExtractConfig, Extractor, LidarError};
+use crate::lidar::{ExtractConfig, Extractor, LidarError, Tracker};
 use crate::solve::pairing::{LidarBoardScan, PacketTime, ScanBoard};
 use crate::solve::{LidarPoint, PlaneFit};
 use nalgebra::Vector3;
@@ -24,10 +28,10 @@ pub enum LidarStageError {
 }
 
 /// Scan in, board scan and packet times out. Holds the adapter (destaggered beam table and the
-/// buffers it reuses from scan to scan) and the extractor.
+/// buffers it reuses from scan to scan) and the tracker.
 #[derive(Debug)]
 pub struct LidarStage {
-    extractor: Extractor,
+    tracker: Tracker,
     adapter: Adapter,
     sigma_range_m: f64,
     columns_per_packet: usize,
@@ -45,10 +49,20 @@ impl LidarStage {
         let lut = XyzLut::new(info);
         Ok(LidarStage {
             sigma_range_m: config.range_sigma_m,
-            extractor: Extractor::new(board, config),
+            tracker: Tracker::new(Extractor::new(board, config)),
             adapter: Adapter::new(info, &lut)?,
             columns_per_packet: columns_per_packet.max(1),
         })
+    }
+
+    /// The tracker's plate memory (for the detector's journal).
+    pub fn plates(&self) -> &[crate::lidar::tracker::Plate] {
+        self.tracker.plates()
+    }
+
+    /// Restores the tracker's plate memory (a restarted detector's, from its journal).
+    pub fn restore_plates(&mut self, plates: &[crate::lidar::tracker::Plate]) {
+        self.tracker.restore_plates(plates);
     }
 
     /// The (sensor, host) time of every packet of `scan`: the sensor time of a packet is its last
@@ -69,7 +83,8 @@ impl LidarStage {
             .collect()
     }
 
-    /// Searches `scan` for the board. `Ok(None)`: the scan has no packet with a valid column.
+    /// Searches `scan` for the board (the scans before it are the tracker's history). `Ok(None)`:
+    /// the scan has no packet with a valid column.
     pub fn process(
         &mut self,
         scan: &LidarScan,
@@ -79,8 +94,9 @@ impl LidarStage {
             return Ok(None);
         };
         let view = self.adapter.adapt(scan)?;
-        let found = self.extractor.extract(&view, None)?;
-        let board = found.map(|det| {
+        let found = self.tracker.update(&view)?;
+        let board = found.map(|tracked| {
+            let det = tracked.detection;
             let points = self.points(&det.inliers);
             let edge_points = self.points(&det.edge_pixels);
             let mut column_sensor_ns: Vec<u64> = det

@@ -104,6 +104,9 @@ pub struct Settings {
     pub person: bool,
     /// Walls and boxes (the ground is always there).
     pub clutter: bool,
+    /// A box whose face towards the LiDAR is the board's size stands free in its view beside
+    /// where the board is held, the whole recording: one scan cannot tell it from the board.
+    pub decoy: bool,
     /// LiDAR scans are written in this central window of each hold, s (plus one per move); `None`
     /// writes every scan.
     pub lidar_window_s: Option<f64>,
@@ -339,6 +342,7 @@ impl Default for Settings {
             size: DEFAULT_SIZE,
             person: true,
             clutter: true,
+            decoy: false,
             lidar_window_s: Some(DEFAULT_LIDAR_WINDOW_S),
             lidar_half_window_deg: Some(DEFAULT_LIDAR_HALF_WINDOW_DEG),
             range_sigma_m: DEFAULT_RANGE_SIGMA_M,
@@ -629,6 +633,43 @@ fn draw_camera_from_lidar(rng: &mut SplitMix64) -> Isometry3<f64> {
     lidar_from_camera.inverse()
 }
 
+/// The decoy of [`Settings::decoy`]: a box 0.3 m deep whose face towards the sensor is the
+/// board's outline, upright at 1.2–1.8 m, 0.55–0.65 rad (32–37°) to one side of straight ahead
+/// (beside the board's azimuths of ±0.45 rad, inside the default column window), its centre
+/// 1.0–1.4 m above the ground like a held board's, turned by up to ±0.2 rad. Its own generator:
+/// the other draws stay as they are without it.
+fn decoy_box(
+    board: &Board,
+    seed: u64,
+    sensor_height_m: f64,
+) -> crate::lidar::sim::raycast::BoxShape {
+    let mut rng = SplitMix64(seed ^ 0xdec0_7b0c);
+    let [x0, y0, x1, y1] = board.outline();
+    let (w, h) = ((x1 - x0).abs(), (y1 - y0).abs());
+    let side = if rng.uniform() < 0.5 { -1.0 } else { 1.0 };
+    let az = side * (0.55 + 0.1 * rng.uniform());
+    let dist = 1.2 + 0.6 * rng.uniform();
+    let half_depth = 0.15;
+    let height = 1.0 + 0.4 * rng.uniform() - sensor_height_m;
+    let c = Vector3::new(az.cos(), az.sin(), 0.0) * (dist + half_depth) + Vector3::z() * height;
+    crate::lidar::sim::raycast::BoxShape {
+        world_from_box: Isometry3::new(c, Vector3::new(0.0, 0.0, az + 0.4 * rng.uniform() - 0.2)),
+        half_m: Vector3::new(half_depth, 0.5 * w.max(h), 0.5 * w.min(h)),
+    }
+}
+
+/// The truth file's `scene` (the decoy only when there is one: the default truth stays as it
+/// was).
+fn scene_truth(settings: &Settings, sensor_height: f64) -> serde_json::Value {
+    let mut v = serde_json::json!({"person": settings.person, "clutter": settings.clutter, "degenerate": settings.degenerate, "sensor_height_m": sensor_height});
+    if settings.decoy
+        && let Some(o) = v.as_object_mut()
+    {
+        o.insert("decoy".into(), serde_json::Value::Bool(true));
+    }
+    v
+}
+
 /// The board pose at host time `t_ns` (with tremor in holds), LiDAR frame.
 fn board_at(
     segments: &[Segment],
@@ -826,6 +867,10 @@ pub fn simulate(
         })
         .cloned()
         .collect();
+    let mut boxes = boxes;
+    if settings.decoy {
+        boxes.push(decoy_box(board, settings.seed, sensor_height));
+    }
 
     let mut scenes = Vec::with_capacity(settings.holds);
     let mut hold_poses = Vec::with_capacity(settings.holds);
@@ -1336,7 +1381,7 @@ pub fn simulate(
             },
             "format": "8-bit grey PNG, named by capture time (host clock, ns)",
         },
-        "scene": {"person": settings.person, "clutter": settings.clutter, "degenerate": settings.degenerate, "sensor_height_m": sensor_height},
+        "scene": scene_truth(settings, sensor_height),
         "end_ns": end_ns,
     });
     Ok(Simulated {
