@@ -4,8 +4,8 @@
 //!   reflectivity, column times), independent of the driver crate.
 //! - [`extract`]: finding the board in one scan with no manual region (optionally a predicted one).
 //! - [`plane`]: RANSAC and the refinement on range residuals along each beam, with covariance.
-//! - [`tracker`]: across scans — the previous board as a prior and what moved against the
-//!   background.
+//! - [`tracker`]: across scans — what moved in front of the background ranks first, and a plate
+//!   standing where it was first seen is scene (a board brought onto a stand is not).
 //! - [`sim`]: a scene simulator (Ouster beam model, analytic ray casting) for tests and benchmarks.
 //! - [`bench`]: the `planecal bench extract` measurement.
 

@@ -609,7 +609,7 @@ fn tracker_drops_a_plate_that_never_moves() {
     let board = sim::a3_board();
     let b = os1_64();
     let second = 1_000_000_000u64;
-    let (mut early, mut late, mut per_scan) = (0, 0, 0);
+    let (mut early, mut early_scans, mut late, mut per_scan) = (0, 0, 0, 0);
     let (mut held_found, mut held_tracked) = (0, 0);
     for seed in 0..3u64 {
         let mut rng = SplitMix64(seed + 501);
@@ -640,9 +640,11 @@ fn tracker_drops_a_plate_that_never_moves() {
             let s = sim::render(&sc, &board, &b, &sensor, &mut rng);
             per_scan += ex.extract(&s.scan.view(), None).unwrap().is_some() as usize;
             let t = tracker.update(&s.scan.view()).unwrap();
+            // (The scan at exactly STATIC_AFTER_S is on the edge: column times jitter by µs.)
             if (k as f64) < STATIC_AFTER_S {
                 early += t.is_some() as usize;
-            } else {
+                early_scans += 1;
+            } else if (k as f64) > STATIC_AFTER_S {
                 late += t.is_some() as usize;
             }
         }
@@ -721,7 +723,7 @@ fn tracker_drops_a_plate_that_never_moves() {
     assert_eq!(stand_tracked, stand_found);
     // The per-scan extractor cannot tell this plate from a board (else the test shows nothing).
     assert!(per_scan >= 30, "{per_scan}");
-    assert!(early >= 20, "{early}");
+    assert!(early * 10 >= early_scans * 8, "{early} of {early_scans}");
     assert_eq!(late, 0);
     assert!(held_found >= 30, "{held_found}");
     assert_eq!(held_tracked, held_found);

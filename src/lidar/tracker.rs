@@ -8,7 +8,8 @@
 //! And it remembers the plates it has seen: a box face of the board's size is a rectangle too,
 //! and one scan cannot tell it from the board, but a held board moves between holds (a hold
 //! lasts seconds) while a box stays where it is. A candidate that has been the same plate (same
-//! place, same facing) for [`STATIC_AFTER_S`] is not taken for the board — unless it *arrived*:
+//! place, same facing, not displaced by more than segmentation and tremor do) for
+//! [`STATIC_AFTER_S`] is not taken for the board — unless it *arrived*:
 //! stillness alone does not tell a box from a board left on a stand or tripod between two moves,
 //! but where it is does, since the board was brought there (most of its returns were nearer than
 //! the background when the plate was first seen, or while it has stood there since), and a box
@@ -37,15 +38,22 @@ const BACKGROUND_ADAPT: f32 = 0.02;
 /// `1 + MOVE_BONUS·moved`); its confidence is the extractor's.
 const MOVE_BONUS: f64 = 0.3;
 /// A plate that has stayed where it is this long, and was there from the first time it was
-/// seen, is part of the scene, not a held board, seconds (a technician holds each pose for one
-/// to a few seconds, then moves to the next; the hold tracker uses at most the first 4 s of a
-/// hold).
-pub const STATIC_AFTER_S: f64 = 8.0;
+/// seen (it never arrived), is part of the scene, not the board, seconds. A board brought to its
+/// place arrived and is kept however long it stays; one that was there from the first scan is
+/// kept for as long as the hold tracker uses of a hold (`HoldConfig::max_hold_ns`, 4 s).
+pub const STATIC_AFTER_S: f64 = 4.0;
 /// A candidate is the same plate as a remembered one when its centroid is within this distance
 /// (segmentation moves a centroid by centimetres) and its normal within `SAME_PLATE_ANGLE_DEG`.
 /// A board moved to its next pose goes farther.
 const SAME_PLATE_RADIUS_M: f64 = 0.1;
 const SAME_PLATE_ANGLE_DEG: f64 = 5.0;
+/// The same plate was displaced (its stillness starts again) when its centroid is this far from
+/// where it was first seen, metres, or its plane this far along the normal there, metres, or
+/// turned by `DISPLACED_ANGLE_DEG`: beyond what segmentation and a hand's tremor change (a
+/// centimetre or two of centroid, millimetres of plane), as a board nudged to its next pose.
+const DISPLACED_CENTRE_M: f64 = 0.03;
+const DISPLACED_OFFSET_M: f64 = 0.01;
+const DISPLACED_ANGLE_DEG: f64 = 2.0;
 /// A remembered plate not seen for this long is forgotten, seconds (someone walking in front of
 /// a box for a while must not make it new again).
 const FORGET_S: f64 = 30.0;
@@ -204,14 +212,27 @@ impl Tracker {
         })
     }
 
-    /// How long `d` has been where it is, seconds (0 for a plate not seen before), and whether
-    /// it arrived there (`moved`: the fraction of its returns in front of the background now).
+    /// Whether the plate at `centre_m` on `plane` is `p` displaced (see [`DISPLACED_CENTRE_M`]).
+    fn displaced(p: &Plate, centre_m: &Vector3<f64>, plane: &Plane) -> bool {
+        let offset = (plane.normal.dot(&p.centre_m) - plane.d).abs();
+        let angle = plane.normal.dot(&p.plane.normal).abs().min(1.0).acos();
+        (p.centre_m - centre_m).norm() > DISPLACED_CENTRE_M
+            || offset > DISPLACED_OFFSET_M
+            || angle > DISPLACED_ANGLE_DEG.to_radians()
+    }
+
+    /// How long `d` has been where it is, seconds (0 for a plate not seen before or just
+    /// displaced), and whether it arrived there (`moved`: the fraction of its returns in front
+    /// of the background now).
     fn still_for(&self, d: &BoardDetection, moved: f64) -> (f64, bool) {
         let arrived_now = moved >= ARRIVED_FRACTION;
         match self
             .plate_of(&d.centroid_m, &d.fit.plane)
             .and_then(|i| self.plates.get(i))
         {
+            Some(p) if Self::displaced(p, &d.centroid_m, &d.fit.plane) => {
+                (0.0, p.arrived || arrived_now)
+            }
             Some(p) => (
                 d.time_ns.saturating_sub(p.since_ns) as f64 * 1e-9,
                 p.arrived || arrived_now,
@@ -228,6 +249,11 @@ impl Tracker {
             .and_then(|i| self.plates.get_mut(i))
         {
             Some(p) => {
+                if Self::displaced(p, centre_m, plane) {
+                    p.plane = *plane;
+                    p.centre_m = *centre_m;
+                    p.since_ns = time_ns;
+                }
                 p.last_ns = p.last_ns.max(time_ns);
                 p.arrived |= arrived;
             }

@@ -95,6 +95,17 @@ impl LidarStage {
         };
         let view = self.adapter.adapt(scan)?;
         let found = self.tracker.update(&view)?;
+        if let Some(t) = &found {
+            tracing::debug!(
+                frame_id = scan.frame_id,
+                centroid_m = ?t.detection.centroid_m,
+                confidence = t.detection.quality.confidence,
+                moved = t.moved_fraction,
+                still_s = t.still_s,
+                arrived = t.arrived,
+                "lidar board"
+            );
+        }
         let board = found.map(|tracked| {
             let det = tracked.detection;
             let points = self.points(&det.inliers);
