@@ -180,6 +180,27 @@ fn the_64_beam_recording_solves_within_the_reported_covariance() {
     solves_within_the_reported_covariance(1);
 }
 
+/// A box whose face towards the LiDAR is the board's size stands beside the board's poses the
+/// whole recording (`Settings::decoy`): scan by scan the extractor cannot tell it from the board,
+/// across scans the LiDAR stage's tracker can (it stood there from the first scan, the board was
+/// brought to each pose). The recording solves within its covariance. (The same seed through the
+/// CLI, `planecal simulate --decoy --seed 1 --holds 12 --size 640x400 --move-fps 5
+/// --every-hold-frame --full-rotation`: main, without the tracker, accepted 4 observations,
+/// quarantined 8 and refused; with it 11 and 1, solved, 0.013° and 1.9 mm off.)
+#[test]
+fn a_board_sized_box_face_in_view_is_not_taken_for_the_board() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = Settings {
+        decoy: true,
+        ..settings(1)
+    };
+    let truth = simulate_into(tmp.path(), &s, META_64);
+    let (code, out, err) = calibrate_bin(tmp.path(), "ml");
+    assert_eq!(code, 0, "stdout:\n{out}\nstderr:\n{err}");
+    eprintln!("box face in view:\n{out}");
+    assert_within_covariance("box face in view", &truth, tmp.path());
+}
+
 /// Over seeds, the ML adjustment's error is no larger than the plane-to-plane baseline's on the
 /// same observations (the error in units of the targets, summed over the seeds).
 #[test]

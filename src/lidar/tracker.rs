@@ -188,8 +188,10 @@ impl Tracker {
         }
         if let Some(now) = seen.iter().map(|s| s.2).max() {
             let forget = (FORGET_S * 1e9) as u64;
+            // A plate "seen" later than now is from before the sensor's clock went back (a
+            // reboot): forgotten too.
             self.plates
-                .retain(|p| now.saturating_sub(p.last_ns) <= forget);
+                .retain(|p| p.last_ns <= now && now - p.last_ns <= forget);
         }
         for (bg, &r) in self.background_m.iter_mut().zip(scan.range_m) {
             if r > *bg || *bg <= 0.0 {
@@ -233,6 +235,7 @@ impl Tracker {
             Some(p) if Self::displaced(p, &d.centroid_m, &d.fit.plane) => {
                 (0.0, p.arrived || arrived_now)
             }
+            Some(p) if d.time_ns < p.since_ns => (0.0, arrived_now),
             Some(p) => (
                 d.time_ns.saturating_sub(p.since_ns) as f64 * 1e-9,
                 p.arrived || arrived_now,
@@ -249,6 +252,17 @@ impl Tracker {
             .and_then(|i| self.plates.get_mut(i))
         {
             Some(p) => {
+                if time_ns < p.since_ns {
+                    // The clock went back: a plate seen anew.
+                    *p = Plate {
+                        plane: *plane,
+                        centre_m: *centre_m,
+                        since_ns: time_ns,
+                        last_ns: time_ns,
+                        arrived,
+                    };
+                    return;
+                }
                 if Self::displaced(p, centre_m, plane) {
                     p.plane = *plane;
                     p.centre_m = *centre_m;
