@@ -729,6 +729,74 @@ fn tracker_drops_a_plate_that_never_moves() {
     assert_eq!(held_tracked, held_found);
 }
 
+/// A restarted detector's tracker, given the plates its predecessor remembered (as the journal
+/// gives them back) and none of its background, decides as the predecessor would have on the
+/// scans after the restart: a box face found static stays left out, a board brought onto a stand
+/// stays taken (a tracker started afresh at the restart, which takes the box face again where
+/// it outranks the board, is printed for comparison). Scans 1 s apart, restart after 6 s.
+#[test]
+fn tracker_restored_from_its_plates_decides_as_before() {
+    use super::sim::raycast::BoxShape;
+    let board = sim::a3_board();
+    let b = os1_64();
+    let second = 1_000_000_000u64;
+    let (mut same, mut compared, mut fresh_took_box) = (0, 0, 0);
+    for seed in 0..3u64 {
+        let mut rng = SplitMix64(seed + 801);
+        let mut sc = Scene::random(&near((1.0, 1.6), HOLD), &board, &mut rng);
+        sc.person = None;
+        sc.motion = BoardMotion::Hold { tremor_m: 0.0 };
+        // The box face to one side, there from the first scan; the board arrives at scan 2.
+        sc.boxes.push(BoxShape {
+            world_from_box: nalgebra::Isometry3::new(
+                Vector3::new(1.5, 0.9, 0.0),
+                Vector3::new(0.0, 0.0, 0.55),
+            ),
+            half_m: Vector3::new(0.15, 0.21, 0.1485),
+        });
+        let mut before = sc.clone();
+        before.board_in_sensor = None;
+        let mut first = Tracker::new(Extractor::new(&board, ExtractConfig::default()));
+        let mut restarted: Option<Tracker> = None;
+        let mut fresh = Tracker::new(Extractor::new(&board, ExtractConfig::default()));
+        for k in 0..12u64 {
+            let sensor = SensorSpec {
+                start_ns: SensorSpec::default().start_ns + k * second,
+                ..sensor(b.width, 0.01)
+            };
+            let s = sim::render(
+                if k < 2 { &before } else { &sc },
+                &board,
+                &b,
+                &sensor,
+                &mut rng,
+            );
+            if k == 6 {
+                let mut t = Tracker::new(Extractor::new(&board, ExtractConfig::default()));
+                t.restore_plates(first.plates());
+                restarted = Some(t);
+                fresh = Tracker::new(Extractor::new(&board, ExtractConfig::default()));
+            }
+            let a = first.update(&s.scan.view()).unwrap();
+            let f = fresh.update(&s.scan.view()).unwrap();
+            if let Some(r) = restarted.as_mut() {
+                let r = r.update(&s.scan.view()).unwrap();
+                compared += 1;
+                let key = |t: &Option<super::tracker::TrackedBoard>| {
+                    t.as_ref().map(|t| (t.detection.inliers.clone(), t.arrived))
+                };
+                same += (key(&a) == key(&r)) as usize;
+                fresh_took_box += f.is_some_and(|f| overlap(&f.detection, &s).0 < 0.5) as usize;
+            }
+        }
+    }
+    eprintln!(
+        "restored tracker: same decision in {same} of {compared} scans; a fresh one took the box \
+         face in {fresh_took_box}"
+    );
+    assert_eq!(same, compared);
+}
+
 /// The simulator's beam model reproduces the vendor SDK's xyz for real captures: every sampled
 /// pixel of the reference files is `range · dir + offset` of the LUT at (row, measurement column).
 #[test]
