@@ -143,6 +143,10 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, args: &Args) -> anyh
     // pessimism or optimism sits in (each 1 on average when the covariance is honest).
     let mut z_sq = [0.0_f64; 6];
     let mut calibrate_s = 0.0;
+    // The ML adjustment of all the recording's observations, with and without the board's
+    // border returns (the same observations, no coverage selection): per mode the sum of the
+    // squared errors per axis, of the NEES, and the count solved.
+    let mut direct = [([0.0_f64; 6], 0.0_f64, 0usize); 2];
     for k in 0..count {
         let seed = FIRST_SEED + k;
         let dir = root.join(format!("seed{seed}"));
@@ -166,6 +170,39 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, args: &Args) -> anyh
             .context("reading the simulated intrinsics")?
             .model;
         let scale = report.targets.scale();
+        let mut direct_shown = Vec::new();
+        for (edges, (sq, nees_sum, n)) in [true, false].into_iter().zip(direct.iter_mut()) {
+            let config = crate::solve::ml::MlConfig {
+                board_edges: edges,
+                ..crate::solve::ml::MlConfig::default()
+            };
+            let solved =
+                crate::solve::closed_form::closed_form(&report.observations).and_then(|start| {
+                    crate::solve::ml::solve_ml(
+                        &camera,
+                        &board,
+                        &report.observations,
+                        &start,
+                        &config,
+                    )
+                });
+            match solved {
+                Ok(ml) => {
+                    let e = left_delta(&sim.camera_from_lidar, &ml.camera_from_lidar);
+                    let nees = ml
+                        .covariance
+                        .try_inverse()
+                        .map_or(f64::NAN, |info| e.dot(&(info * e)));
+                    for (s, v) in sq.iter_mut().zip(e.iter()) {
+                        *s += v * v;
+                    }
+                    *nees_sum += nees;
+                    *n += 1;
+                    direct_shown.push(format!("{nees:.1} ({} edge returns)", ml.edge_returns));
+                }
+                Err(e) => direct_shown.push(format!("failed: {e}")),
+            }
+        }
         let mut errs = [f64::NAN; 2];
         for (slot, mode) in [SolveMode::Ml, SolveMode::Plane].into_iter().enumerate() {
             let mut stage = SolverStage::new(
@@ -247,6 +284,11 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, args: &Args) -> anyh
             errs[0],
             errs[1]
         );
+        println!(
+            "       all observations: NEES with edges {}, planes only {}",
+            direct_shown.first().map_or("", String::as_str),
+            direct_shown.get(1).map_or("", String::as_str)
+        );
         if let SolverOutcome::Refused(r) = &report.outcome {
             println!("       refused: {}", r.reason);
         }
@@ -261,6 +303,19 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, args: &Args) -> anyh
         "mean (error/σ)² per axis, rot x,y,z tr x,y,z (1 each when honest): {}",
         per_axis.join(" ")
     );
+    for (name, (sq, nees_sum, n)) in ["ML with edges", "ML planes only"].iter().zip(direct) {
+        let [rx, ry, rz, tx, ty, tz] = sq.map(|s| (s / n.max(1) as f64).sqrt());
+        println!(
+            "{name} on all observations: {n}/{count} solved, RMS error rot {:.4},{:.4},{:.4} deg, tr {:.2},{:.2},{:.2} mm, mean NEES {:.2}",
+            rx.to_degrees(),
+            ry.to_degrees(),
+            rz.to_degrees(),
+            tx * 1e3,
+            ty * 1e3,
+            tz * 1e3,
+            nees_sum / n.max(1) as f64
+        );
+    }
     println!(
         "solved {solved}/{count}; mean NEES {:.2} (6 expected), {nees_over} above the 99.9 % point; RMS error ML {:.2} vs plane {:.2} target units (solved seeds); pipeline {:.2} s per recording",
         nees_sum / f64::from(u32::try_from(solved.max(1)).unwrap_or(u32::MAX)),

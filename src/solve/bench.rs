@@ -46,6 +46,10 @@ pub struct Trial {
     pub closed_form_error: Vector6<f64>,
     /// Maximum-likelihood adjustment (default).
     pub ml: ModeResult,
+    /// The bound of the planes alone (corners and ranges, no border returns).
+    pub bound_planes: Matrix6<f64>,
+    /// Maximum-likelihood adjustment on the planes alone (`MlConfig::board_edges` off).
+    pub ml_planes: ModeResult,
     /// Plane-to-plane baseline.
     pub baseline: ModeResult,
     /// Observations in the scene.
@@ -69,6 +73,17 @@ pub fn run_trial(
         &scene.camera_from_board,
         cfg.sigma_px,
         cfg.sigma_range_m,
+        MlConfig::default().board_edges,
+    )?;
+    let bound_planes = cramer_rao_bound(
+        camera,
+        &cfg.board,
+        &scene.observations,
+        &truth,
+        &scene.camera_from_board,
+        cfg.sigma_px,
+        cfg.sigma_range_m,
+        false,
     )?;
     let start = closed_form(&scene.observations)?;
     let t0 = crate::cpu_time::thread_cpu_s();
@@ -80,6 +95,18 @@ pub fn run_trial(
         &MlConfig::default(),
     )?;
     let ml_s = crate::cpu_time::thread_cpu_s() - t0;
+    let t2 = crate::cpu_time::thread_cpu_s();
+    let ml_planes = solve_ml(
+        camera,
+        &cfg.board,
+        &scene.observations,
+        &start,
+        &MlConfig {
+            board_edges: false,
+            ..MlConfig::default()
+        },
+    )?;
+    let ml_planes_s = crate::cpu_time::thread_cpu_s() - t2;
     let t1 = crate::cpu_time::thread_cpu_s();
     let base = solve_plane_to_plane(&scene.observations, &start, &BaselineConfig::default())?;
     let base_s = crate::cpu_time::thread_cpu_s() - t1;
@@ -90,6 +117,12 @@ pub fn run_trial(
             error: left_delta(&truth, &ml.camera_from_lidar),
             covariance: ml.covariance,
             seconds: ml_s,
+        },
+        bound_planes: bound_planes.covariance,
+        ml_planes: ModeResult {
+            error: left_delta(&truth, &ml_planes.camera_from_lidar),
+            covariance: ml_planes.covariance,
+            seconds: ml_planes_s,
         },
         baseline: ModeResult {
             error: left_delta(&truth, &base.camera_from_lidar),
@@ -119,8 +152,17 @@ pub struct ModeSummary {
     pub median_seconds: f64,
 }
 
-/// Summarises trials for one mode.
+/// Summarises trials for one mode, against the default's bound.
 pub fn summarise(trials: &[Trial], mode: impl Fn(&Trial) -> &ModeResult) -> ModeSummary {
+    summarise_against(trials, mode, |t| &t.bound)
+}
+
+/// Summarises trials for one mode against the given bound.
+pub fn summarise_against(
+    trials: &[Trial],
+    mode: impl Fn(&Trial) -> &ModeResult,
+    bound: impl Fn(&Trial) -> &Matrix6<f64>,
+) -> ModeSummary {
     let k = trials.len().max(1) as f64;
     let mut e2 = Vector6::zeros();
     let mut b2 = Vector6::zeros();
@@ -129,13 +171,14 @@ pub fn summarise(trials: &[Trial], mode: impl Fn(&Trial) -> &ModeResult) -> Mode
     let mut times = Vec::new();
     for t in trials {
         let m = mode(t);
+        let tb = bound(t);
         e2 += m.error.component_mul(&m.error);
-        b2 += t.bound.diagonal();
+        b2 += tb.diagonal();
         s2 += m.covariance.diagonal();
         er += m.error.fixed_rows::<3>(0).norm_squared();
         et += m.error.fixed_rows::<3>(3).norm_squared();
-        br += t.bound.fixed_view::<3, 3>(0, 0).trace();
-        bt += t.bound.fixed_view::<3, 3>(3, 3).trace();
+        br += tb.fixed_view::<3, 3>(0, 0).trace();
+        bt += tb.fixed_view::<3, 3>(3, 3).trace();
         if let Some(inv) = super::spd_inverse6(&m.covariance) {
             nees += m.error.dot(&(inv * m.error)) / 6.0;
         }
@@ -176,7 +219,14 @@ pub fn accuracy_table(trials: &[Trial]) -> String {
     );
     for (name, sm) in [
         ("ml (default)", summarise(trials, |t| &t.ml)),
-        ("plane-to-plane", summarise(trials, |t| &t.baseline)),
+        (
+            "ml planes only",
+            summarise_against(trials, |t| &t.ml_planes, |t| &t.bound_planes),
+        ),
+        (
+            "plane-to-plane",
+            summarise_against(trials, |t| &t.baseline, |t| &t.bound_planes),
+        ),
     ] {
         let deg = |v: &Vector6<f64>| {
             format!(

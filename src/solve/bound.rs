@@ -1,5 +1,8 @@
 //! The Cramér–Rao bound of the extrinsic for a recording's data: corner pixels with σ_px, ranges
-//! along each beam with σ_r, every board pose a nuisance parameter. The Fisher information of the
+//! along each beam with σ_r, and (with `board_edges`) the border returns with the step model of
+//! [`super::model`] (a quasi-likelihood: what the ML adjustment's estimate attains when the
+//! border's crossing is uniform within a step), every board pose and its outline inflation a
+//! nuisance parameter. The Fisher information of the
 //! Gaussian model is `Jᵀ Σ⁻¹ J` at the true parameters; marginalising the board poses is the Schur
 //! complement `Σ (L_i − L_i (C_i + L_i)⁻¹ L_i)` (see [`super::ml`]), and its inverse bounds the
 //! covariance of any unbiased estimator of `camera_from_lidar`.
@@ -33,7 +36,9 @@ impl Bound {
 }
 
 /// The bound for the corners and beams of `observations` (their measured values are not used),
-/// evaluated at the given true extrinsic and board poses (one per observation).
+/// evaluated at the given true extrinsic and board poses (one per observation); `board_edges`
+/// as [`super::ml::MlConfig::board_edges`].
+#[allow(clippy::too_many_arguments)]
 pub fn cramer_rao_bound(
     camera: &dyn Projection,
     board: &Board,
@@ -42,6 +47,7 @@ pub fn cramer_rao_bound(
     camera_from_board: &[Isometry3<f64>],
     sigma_px: f64,
     sigma_range_m: f64,
+    board_edges: bool,
 ) -> Result<Bound, SolveError> {
     if camera_from_board.len() != observations.len() {
         return Err(SolveError::InvalidObservation {
@@ -65,6 +71,7 @@ pub fn cramer_rao_bound(
             b,
             sigma_px,
             sigma_range_m,
+            board_edges,
         )
         .map_err(|e| match e {
             SolveError::InvalidObservation {

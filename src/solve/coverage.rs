@@ -188,6 +188,9 @@ const SET_CHECK_MIN_OBSERVATIONS: usize = 7;
 struct Kept {
     observation: Observation,
     information: Matrix6<f64>,
+    /// The same without the border returns: what the ML adjustment's degeneracy check (on the
+    /// planes alone) sees.
+    planes_information: Matrix6<f64>,
 }
 
 /// The accepted set and its predicted covariance.
@@ -280,6 +283,8 @@ impl Coverage {
                     &variances,
                 )
                 .unwrap_or_else(|_| Matrix6::zeros());
+                k.planes_information =
+                    planes_information(camera, board, &k.observation, &t, &variances);
             }
         }
         if self.explicit_estimate {
@@ -339,9 +344,13 @@ impl Coverage {
                         .ok()
                     })
                     .unwrap_or_else(Matrix6::zeros);
+                let planes_information = self.estimate.map_or_else(Matrix6::zeros, |t| {
+                    planes_information(camera, board, &observation, &t, &variances)
+                });
                 self.kept.push(Kept {
                     observation,
                     information,
+                    planes_information,
                 });
                 self.refresh(camera, board);
             }
@@ -449,7 +458,19 @@ impl Coverage {
             }
         }
         let weak = match self.estimate {
-            Some(_) => weak_directions(&self.information(), &self.config.targets),
+            // The ML adjustment refuses a set whose planes leave a direction unobservable (its
+            // first round is the planes'), however well the border returns pin it: those
+            // directions are named too.
+            Some(_) => {
+                let mut weak = weak_directions(&self.information(), &self.config.targets);
+                let planes: Matrix6<f64> = self.kept.iter().map(|k| k.planes_information).sum();
+                weak.extend(super::unobservable_directions(
+                    &planes,
+                    &self.config.targets,
+                ));
+                weak.sort_by(|a, b| b.sigma_over_target.total_cmp(&a.sigma_over_target));
+                weak
+            }
             // No estimate to linearise about (the closed form needs three non-parallel
             // planes): the board normals alone say which directions are missing.
             None => weak_directions_from_normals(
@@ -645,6 +666,23 @@ fn own_blocks(
     o: &Observation,
     camera_from_lidar: &Isometry3<f64>,
 ) -> Result<(Matrix6<f64>, Matrix6<f64>), super::SolveError> {
+    own_blocks_with(
+        camera,
+        board,
+        o,
+        camera_from_lidar,
+        MlConfig::default().board_edges,
+    )
+}
+
+/// [`own_blocks`] with or without the border returns.
+fn own_blocks_with(
+    camera: &dyn Projection,
+    board: &Board,
+    o: &Observation,
+    camera_from_lidar: &Isometry3<f64>,
+    board_edges: bool,
+) -> Result<(Matrix6<f64>, Matrix6<f64>), super::SolveError> {
     observation_blocks(
         camera,
         board,
@@ -653,6 +691,22 @@ fn own_blocks(
         &o.camera_from_board,
         o.sigma_px,
         o.sigma_range_m,
+        board_edges,
+    )
+}
+
+/// [`observation_information_with_disagreement`] of the planes alone (no border returns); zero
+/// when it cannot be formed.
+fn planes_information(
+    camera: &dyn Projection,
+    board: &Board,
+    o: &Observation,
+    camera_from_lidar: &Isometry3<f64>,
+    variances: &nalgebra::Vector3<f64>,
+) -> Matrix6<f64> {
+    own_blocks_with(camera, board, o, camera_from_lidar, false).map_or_else(
+        |_| Matrix6::zeros(),
+        |(c, l)| marginal_information(board, &o.camera_from_board, &c, &l, variances),
     )
 }
 

@@ -1,5 +1,13 @@
 //! The default estimator: maximum-likelihood joint adjustment of `camera_from_lidar` and every
-//! board pose from corner pixels (through the lens model) and LiDAR ranges along each beam.
+//! board pose from corner pixels (through the lens model), LiDAR ranges along each beam and the
+//! LiDAR returns on the board's border (where the outline is; see [`super::model`]).
+//!
+//! The border returns enter as each side's offset and direction from the second noise round on
+//! (the first, the planes' alone, brings the poses close enough to tell the sides); like the ranges they touch the board and
+//! the extrinsic with Jacobians of opposite sign, so they add to `L_i` below, with each hold's
+//! outline inflation eliminated. They tie what planes leave weak, the in-plane position and the
+//! rotation about the normal of each board: on `planecal bench accuracy --seeds 20 --holds 10`
+//! the translation error went from 2.3, 3.5, 1.1 mm to 0.5, 0.4, 0.3 mm.
 //!
 //! Cost: `Σ ρ(‖(π(B_i X_j) − u_ij) / σ_px‖) + Σ ρ((ρ_k − ρ*_k(T, B_i)) / σ_r)` (see [`super::model`]
 //! for the range likelihood), ρ the robust loss. Sparse structure: camera residuals touch only
@@ -44,7 +52,9 @@ use crate::camera::Projection;
 use crate::geometry::perturb_left;
 use nalgebra::{Isometry3, Matrix3, Matrix6, Matrix6x3, Point3, Vector3, Vector6};
 
-use super::model::{RangeModel, corner_in_board, corner_residual, inside_outline};
+use super::model::{
+    EdgeSide, RangeModel, corner_in_board, corner_residual, edge_measurements, inside_outline,
+};
 use super::{
     Observation, SolveError, Targets, refuse_if_degenerate, spd_inverse6, weak_directions,
 };
@@ -116,6 +126,9 @@ pub struct MlConfig {
     /// Model and estimate the per-hold disagreement between the sensors' board poses (see the
     /// module docs); else one pose per hold is shared exactly.
     pub model_hold_disagreement: bool,
+    /// Use the LiDAR returns on the board's border (`Observation::lidar_edge_points`, see
+    /// [`super::model`]) as evidence of where the board's outline is; else planes only.
+    pub board_edges: bool,
 }
 
 impl Default for MlConfig {
@@ -128,6 +141,7 @@ impl Default for MlConfig {
             noise_rounds: 4,
             outline_margin_m: 0.015,
             model_hold_disagreement: true,
+            board_edges: true,
         }
     }
 }
@@ -164,6 +178,11 @@ pub struct MlSolution {
     pub hold_disagreement: HoldDisagreement,
     /// The tremor measured inside the holds (the observations' within-hold scatter, pooled).
     pub measured_tremor: MeasuredTremor,
+    /// Border returns used as outline evidence (all observations).
+    pub edge_returns: usize,
+    /// RMS of the sides' offset and slope residuals in units of their σ (below 1 where the
+    /// model's σ, conservative about the border's place in the scan grid, overstates them).
+    pub edge_rms_sigmas: f64,
 }
 
 /// The hand's tremor as the data inside the holds measure it, per sample (one camera frame, one
@@ -518,6 +537,10 @@ struct Stats {
     lid3_n: usize,
     /// Degrees of freedom the range residuals spend on the integrated-out disagreement.
     disagreement_dof: f64,
+    /// Inlier border returns and the sum of their squared normalised residuals.
+    edge_n: usize,
+    edge_sq: f64,
+    edge_returns: usize,
 }
 
 /// Residuals within this many σ (of the current scale) enter the noise re-estimation.
@@ -547,6 +570,7 @@ fn accumulate(
     wt: &Weighting,
     disagreement: &HoldDisagreement,
     measured: &[Vector3<f64>],
+    edges: &[Vec<EdgeSide>],
     stats: Option<&mut Stats>,
 ) -> Result<Blocks, SolveError> {
     let m = observations.len();
@@ -668,8 +692,20 @@ fn accumulate(
             st.lid_m_sq += res.residual_m.powi(2);
             st.lid_n += 1;
         }
-        let l_gauss = gauss.matrix();
+        let mut l_gauss = gauss.matrix();
         *l += l_gauss - down_weighted.matrix();
+        if let Some(meas) = edges.get(i) {
+            let e = edge_blocks(meas, &model, wt);
+            *l += e.robust.0;
+            *gl += e.robust.1;
+            l_gauss += e.gauss.0;
+            gl_gauss += e.gauss.1;
+            blocks.cost += e.cost;
+            outliers += e.outliers;
+            st.edge_n += e.inliers;
+            st.edge_sq += e.sum_sq;
+            st.edge_returns += e.returns;
+        }
         if let (Some(lg), Some(glg)) = (blocks.l_gauss.get_mut(i), blocks.gl_gauss.get_mut(i)) {
             *lg += l_gauss;
             *glg += gl_gauss;
@@ -696,6 +732,105 @@ fn accumulate(
         *out = blocks.stats.clone();
     }
     Ok(blocks)
+}
+
+/// IRLS rounds of the per-hold outline inflation `β` (a weighted mean: two rounds settle it
+/// to far below its own uncertainty).
+const EDGE_INFLATION_ROUNDS: usize = 3;
+
+/// One board's border returns as normal-equation terms: per side its offset and slope (see
+/// [`super::model`]), with the hold's outline inflation `β` eliminated. `β` moves every side's
+/// offset outwards alike and no slope: with normalised residuals `z = (r − s β)/σ` (`s = 1` for
+/// an offset, 0 for a slope) and weights `w`, `β̂ = Σ w s r/σ² / Σ w s²/σ²` and the Schur
+/// complement of `β` takes `(Σ w s j/σ)(Σ w s j/σ)ᵀ / Σ w s²/σ²` out of the block (the part of
+/// the outline's position a larger or smaller board would explain).
+#[derive(Debug, Clone, Copy, Default)]
+struct EdgeTerms {
+    robust: (Matrix6<f64>, Vector6<f64>),
+    gauss: (Matrix6<f64>, Vector6<f64>),
+    cost: f64,
+    /// Side residuals (offsets and slopes) inside the cutoff.
+    inliers: usize,
+    /// Border returns left out (off their side's line, or their side unusable).
+    outliers: usize,
+    /// Border returns used.
+    returns: usize,
+    sum_sq: f64,
+}
+
+fn edge_blocks(sides: &[EdgeSide], model: &RangeModel, wt: &Weighting) -> EdgeTerms {
+    let mut out = EdgeTerms::default();
+    // (r/σ, J/σ, s/σ)
+    let mut res: Vec<(f64, Vector6<f64>, f64)> = Vec::with_capacity(2 * sides.len());
+    for side in sides {
+        let (so, sk) = (side.offset_variance_m2.sqrt(), side.slope_variance.sqrt());
+        match side.residuals(model) {
+            Some(r) if so > 0.0 && sk > 0.0 => {
+                res.push((r.offset_m / so, r.d_offset.transpose() / so, 1.0 / so));
+                res.push((r.slope / sk, r.d_slope.transpose() / sk, 0.0));
+                out.returns += r.used;
+                out.outliers += r.rejected;
+            }
+            _ => {
+                out.outliers += side.returns.len();
+                out.cost += 2.0 * wt.penalty;
+            }
+        }
+    }
+    // A side's offset and slope sum many returns, whose own gross errors the line fit has
+    // dropped; a side a hand biases is down-weighted by the robust loss, never cut: the σ's of
+    // a side are conservative about the border's place in the grid, and the residuals' cutoff
+    // dropped whole sides (on the default scene with a 4 mm outline inflation the reported σ
+    // of the in-plane translation doubled, 0.5 → 1.0 mm, against a 0.3 mm bound).
+    let weight = |z: f64| wt.loss.weight(z);
+    let mut beta = 0.0;
+    for _ in 0..EDGE_INFLATION_ROUNDS {
+        let (mut num, mut den) = (0.0, 0.0);
+        for (rn, _, s) in &res {
+            let w = weight(rn - beta * s);
+            num += w * s * rn;
+            den += w * s * s;
+        }
+        if den > 0.0 {
+            beta = num / den;
+        }
+    }
+    let mut robust = SymmetricSum::default();
+    let mut gauss = SymmetricSum::default();
+    let (mut g_r, mut g_g) = (Vector6::zeros(), Vector6::zeros());
+    let (mut hx_r, mut hx_g) = (Vector6::zeros(), Vector6::zeros());
+    let (mut hb_r, mut hb_g, mut gb_r, mut gb_g) = (0.0, 0.0, 0.0, 0.0);
+    for (rn, jn, s) in &res {
+        let z = rn - beta * s;
+        let w = weight(z);
+        if w <= 0.0 {
+            out.cost += wt.penalty;
+            continue;
+        }
+        robust.add(jn, w);
+        gauss.add(jn, 1.0);
+        g_r += jn * (w * z);
+        g_g += jn * z;
+        hx_r += jn * (w * s);
+        hx_g += jn * *s;
+        hb_r += w * s * s;
+        hb_g += s * s;
+        gb_r += w * s * z;
+        gb_g += s * z;
+        out.cost += wt.loss.rho(z);
+        out.inliers += 1;
+        out.sum_sq += z * z;
+    }
+    let reduce = |m: Matrix6<f64>, g: Vector6<f64>, hx: Vector6<f64>, hb: f64, gb: f64| {
+        if hb > 0.0 {
+            (m - hx * hx.transpose() / hb, g - hx * (gb / hb))
+        } else {
+            (m, g)
+        }
+    };
+    out.robust = reduce(robust.matrix(), g_r, hx_r, hb_r, gb_r);
+    out.gauss = reduce(gauss.matrix(), g_g, hx_g, hb_g, gb_g);
+    out
 }
 
 /// A sum of weighted outer products `Σ w v vᵀ` of 6-vectors, kept as its upper triangle (21
@@ -967,6 +1102,7 @@ pub fn marginal_information(
 /// One observation's information blocks (`C_i`, `L_i`) at the given poses, with all weights one
 /// and the given noise, using only which corners and beams were observed (not their values): the
 /// Fisher information of the data of this observation.
+#[allow(clippy::too_many_arguments)]
 pub fn observation_blocks(
     camera: &dyn Projection,
     board: &Board,
@@ -975,6 +1111,7 @@ pub fn observation_blocks(
     camera_from_board: &Isometry3<f64>,
     sigma_px: f64,
     sigma_range_m: f64,
+    board_edges: bool,
 ) -> Result<(Matrix6<f64>, Matrix6<f64>), SolveError> {
     let mut c = Matrix6::zeros();
     for corner in &observation.corners {
@@ -1001,6 +1138,18 @@ pub fn observation_blocks(
         {
             l += res.d_extrinsic.transpose() * res.d_extrinsic / (sigma_range_m * sigma_range_m);
         }
+    }
+    if board_edges {
+        let edges = edge_measurements(board, observation, camera_from_lidar, camera_from_board);
+        let wt = Weighting {
+            loss: RobustLoss::None,
+            cam_factor: 1.0,
+            lid_factor: 1.0,
+            cutoff: f64::INFINITY,
+            penalty: 0.0,
+            outline_margin_m: 0.0,
+        };
+        l += edge_blocks(&edges, &model, &wt).gauss.0;
     }
     Ok((c, l))
 }
@@ -1102,6 +1251,24 @@ pub fn solve_ml(
         outline_margin_m: config.outline_margin_m,
     };
     let tremor = MeasuredTremor::pooled(observations);
+    // The border returns' sides, steps and selection, fixed within a round (a fixed selection
+    // keeps the cost one function) and made anew at each later round's start. The first round
+    // and the degeneracy check are the planes' alone: the closed-form start can be off by more
+    // than the selection's slack (then the first round saw half the returns of some seeds of
+    // the default scene), and from a few holds far off it assigned returns to the wrong sides
+    // (a coverage test's fifth hold was then quarantined as a wrongly scaled board).
+    let select_edges = |t: &Isometry3<f64>, boards: &[Isometry3<f64>]| {
+        if config.board_edges {
+            observations
+                .iter()
+                .zip(boards)
+                .map(|(o, b)| edge_measurements(board, o, t, b))
+                .collect()
+        } else {
+            Vec::<Vec<EdgeSide>>::new()
+        }
+    };
+    let mut edges: Vec<Vec<EdgeSide>> = Vec::new();
     let measured: Vec<Vector3<f64>> = if config.model_hold_disagreement {
         observations
             .iter()
@@ -1123,6 +1290,7 @@ pub fn solve_ml(
         &wt,
         &disagreement,
         &measured,
+        &edges,
         None,
     )?);
     if let Some(f) = &first {
@@ -1134,8 +1302,16 @@ pub fn solve_ml(
     } else {
         1
     };
+    let rounds = if config.board_edges {
+        rounds.max(2)
+    } else {
+        rounds
+    };
     for round in 0..rounds {
         let mut lambda = 1e-4;
+        if round > 0 && config.board_edges {
+            edges = select_edges(&t, &boards);
+        }
         // The first round starts from the degeneracy check's pass (same poses, same weights).
         let mut current = match first.take() {
             Some(f) => f,
@@ -1148,6 +1324,7 @@ pub fn solve_ml(
                 &wt,
                 &disagreement,
                 &measured,
+                &edges,
                 None,
             )?,
         };
@@ -1175,6 +1352,7 @@ pub fn solve_ml(
                 &wt,
                 &disagreement,
                 &measured,
+                &edges,
                 None,
             )?;
             if trial.cost <= current.cost {
@@ -1261,6 +1439,7 @@ pub fn solve_ml(
         &wt,
         &disagreement,
         &measured,
+        &edges,
         Some(&mut stats),
     )?;
     let information = schur_information(&b.c, &b.l);
@@ -1292,5 +1471,7 @@ pub fn solve_ml(
         iterations,
         hold_disagreement: disagreement,
         measured_tremor: tremor,
+        edge_returns: stats.edge_returns,
+        edge_rms_sigmas: (stats.edge_sq / stats.edge_n.max(1) as f64).sqrt(),
     })
 }

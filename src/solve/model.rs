@@ -1,5 +1,6 @@
 //! The measurement model shared by the ML adjustment, the bound and the coverage: corner pixels
-//! through the lens model, and LiDAR ranges along each beam to the board plane.
+//! through the lens model, LiDAR ranges along each beam to the board plane, and the LiDAR returns
+//! on the board's border.
 //!
 //! # Range likelihood
 //!
@@ -18,6 +19,33 @@
 //! `∂(ρ − ρ*)/∂δT = [(q* × n)ᵀ, nᵀ] / (n·b)` and `∂/∂δB = −∂/∂δT` (a joint motion of sensor and board
 //! changes no range). The rotation of the board about the camera origin leaves `d` unchanged
 //! (`δd = n·w`), which is why no `t_B` term appears.
+//!
+//! # The board's border as LiDAR evidence
+//!
+//! A border return is the last return on the board before a neighbouring beam of the scan grid
+//! (the next column along the scan line, or the next beam up or down) misses it. The border
+//! therefore crosses between the return's hit `h` and the neighbour's: along the outward normal
+//! `m` of the side it lies in `[m·h, m·h + a]`, `a` the largest shift along `m` of one grid step
+//! (azimuth or elevation) at that range and incidence. For a border at a random place relative to
+//! the grid the crossing is uniform there: mean `m·h + a/2`, variance `a²/12`. The beam's footprint
+//! makes the board look larger than it is (a return needs only part of the footprint on the
+//! board): by an amount that depends on the range, the board's reflectivity and the sensor, and
+//! is the same along the board's whole border in one hold, so it is a per-hold nuisance `β`
+//! (the outline grown by `β` on all four sides), eliminated in closed form (the residuals'
+//! weighted mean per hold is taken out); what the footprint varies by from return to return is
+//! [`EDGE_FOOTPRINT_SIGMA_RAD`]. The residual of an edge return on side `s` (outward normal `m`,
+//! position `x_s = m·(side)`) is `r = m·h + a/2 − x_s − β`, with `σ² = a²/12 + (σ_fp ρ)²`.
+//!
+//! A Gaussian of the uniform's variance is a quasi-likelihood: the estimate it gives is
+//! unbiased with the covariance its information says (the variance is the uniform's), which is
+//! what the bound then counts for the edges. (The exact uniform likelihood is not regular; its
+//! estimate would converge faster, but it is brittle to a wrong step or a footprint.)
+//!
+//! Only the board's physical outline counts (`outline_m` in `board.toml`; without it the
+//! printed pattern's edge need not be the sheet's and no edge is used). Returns near a corner of
+//! the outline (within a step of the other side) and returns that cannot be on the border at
+//! all (farther inside than a step, a return inside the board next to a hole; or outside the
+//! sheet by more than [`EDGE_MAX_OUTSIDE_M`], a finger or a hand over the rim) are left out.
 
 use crate::camera::Projection;
 use crate::geometry::skew;
@@ -128,6 +156,405 @@ impl RangeModel {
             incidence_cos: c.abs(),
         })
     }
+}
+
+impl RangeModel {
+    /// The board-frame outward coordinate `u = m·h` of the hit of `point`'s beam on the board
+    /// plane (`h` the hit point in the board frame, `m` the unit outward normal of one side of
+    /// the outline, in the board plane), its Jacobian with respect to the left perturbation of
+    /// `camera_from_lidar` (that with respect to `camera_from_board` is its negative: the hit
+    /// depends on `board_from_lidar` only), and the predicted range. The measured range is not
+    /// used: a border return says where the beam is, not how far.
+    ///
+    /// With `q = o + ρ* b` the hit (camera frame), `dq = P (ω × q + v)` for
+    /// `P = I − b nᵀ/(n·b)` (the hit slides along the beam back onto the plane), so with
+    /// `m_c` the side normal in the camera frame and `w = Pᵀ m_c = m_c − n (b·m_c)/(n·b)`:
+    /// `∂u/∂ω = (q × w)ᵀ`, `∂u/∂v = wᵀ`.
+    pub fn outward(
+        &self,
+        point: &LidarPoint,
+        side_normal_in_board: &Vector3<f64>,
+    ) -> Option<(f64, RowVector6<f64>, f64)> {
+        let n = &self.normal;
+        let o = self.rotation * point.beam_origin_in_lidar + self.translation;
+        let b = self.rotation * point.beam_direction_in_lidar;
+        let c = n.dot(&b);
+        if c.abs() < MIN_BEAM_INCIDENCE_COS {
+            return None;
+        }
+        let rho = (self.d - n.dot(&o)) / c;
+        if rho <= 0.0 {
+            return None;
+        }
+        let q = o + b * rho;
+        let h = self.board_from_camera_rotation * q + self.board_from_camera_translation;
+        let m_c = self.board_from_camera_rotation.transpose() * side_normal_in_board;
+        let w = m_c - n * (b.dot(&m_c) / c);
+        let rot = q.cross(&w);
+        Some((
+            side_normal_in_board.dot(&h),
+            RowVector6::new(rot.x, rot.y, rot.z, w.x, w.y, w.z),
+            rho,
+        ))
+    }
+
+    /// How far the hit of `point`'s beam moves along the side normal (camera frame `m_c`) when
+    /// the beam direction turns by `db` (LiDAR frame): `ρ* w·(R db)`.
+    fn hit_shift_along(
+        &self,
+        point: &LidarPoint,
+        side_normal_in_board: &Vector3<f64>,
+        db_in_lidar: &Vector3<f64>,
+        rho: f64,
+    ) -> f64 {
+        let n = &self.normal;
+        let b = self.rotation * point.beam_direction_in_lidar;
+        let c = n.dot(&b);
+        let m_c = self.board_from_camera_rotation.transpose() * side_normal_in_board;
+        let w = m_c - n * (b.dot(&m_c) / c);
+        rho * w.dot(&(self.rotation * db_in_lidar))
+    }
+}
+
+/// What the footprint's reach varies by from one border return to the next, as an angle (the
+/// 1σ added to the step's, times the range): the mean reach is the per-hold `β`.
+pub const EDGE_FOOTPRINT_SIGMA_RAD: f64 = 1e-3;
+
+/// An edge return outside the outline by more than this is not the board's border (the hands
+/// grip the board at its edges and wrap over the rim), metres. The footprint inflation is below
+/// it for a ~3 mrad beam up to 4 m.
+pub const EDGE_MAX_OUTSIDE_M: f64 = 0.008;
+
+/// Slack beyond one step (inside) and beyond the corner test, metres: what the starting pose's
+/// error may shift a hit by.
+pub const EDGE_SELECTION_SLACK_M: f64 = 0.005;
+
+/// Fewest border returns on a side for it to count (a line through them).
+const EDGE_MIN_PER_SIDE: usize = 3;
+
+/// Small denominators `q` of the phase advance tried by [`edge_measurements`]' count of
+/// independent returns per side.
+const EDGE_MAX_STRATA: u32 = 4;
+
+/// One usable border return, with its side and the step that bounds where the border crosses.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EdgeMeasurement {
+    /// The return (its beam; the range is not used).
+    pub point: LidarPoint,
+    /// Unit outward normal of its side of the outline, board frame (±x or ±y).
+    pub side_normal_in_board: Vector3<f64>,
+    /// Position of the side along that normal, metres (`m·p` for any `p` on the side).
+    pub side_position_m: f64,
+    /// The step `a` along the normal within which the border crosses, metres.
+    pub step_m: f64,
+    /// Position along the side (board frame, along `z × m`) at selection, metres.
+    pub along_m: f64,
+}
+
+/// One side of one hold's outline as the border returns on it see it: the returns, and the
+/// variances of the two things they tell (see the module docs), the side's offset along its
+/// normal (the mean residual) and its direction (the residuals' slope along the side).
+#[derive(Debug, Clone, PartialEq)]
+pub struct EdgeSide {
+    /// The side's returns.
+    pub returns: Vec<EdgeMeasurement>,
+    /// Mean position along the side of the returns, metres.
+    pub along_mean_m: f64,
+    /// `Σ (t − t̄)²` over the returns, m².
+    pub along_spread_m2: f64,
+    /// Variance of the mean residual (the side's offset), m².
+    pub offset_variance_m2: f64,
+    /// Variance of the residuals' slope along the side (the side's direction), rad².
+    pub slope_variance: f64,
+}
+
+/// A side's offset and slope residuals and their Jacobians with respect to the extrinsic.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SideResiduals {
+    /// Mean residual (before the hold's inflation `β` is taken out), metres.
+    pub offset_m: f64,
+    /// Its Jacobian.
+    pub d_offset: RowVector6<f64>,
+    /// Slope of the residuals along the side.
+    pub slope: f64,
+    /// Its Jacobian.
+    pub d_slope: RowVector6<f64>,
+    /// Returns used (those the model could evaluate, within a step of the side's line).
+    pub used: usize,
+    /// Returns left out.
+    pub rejected: usize,
+}
+
+/// One return on a side's line: (residual, its Jacobian, position along the side about the mean,
+/// step), metres.
+type LineSample = (f64, RowVector6<f64>, f64, f64);
+
+/// A return whose residual from its side's line exceeds this many steps is not on the border
+/// (the uniform allows half a step): a finger, a hole's edge.
+const EDGE_LINE_MAX_STEPS: f64 = 0.75;
+
+impl EdgeSide {
+    /// The side's offset and slope at the given poses: a straight-line fit (unweighted, the
+    /// selection's positions along the side) to the returns' residuals, with one pass that
+    /// drops returns off that line by more than [`EDGE_LINE_MAX_STEPS`]. `None` with fewer than
+    /// two usable returns.
+    pub fn residuals(&self, model: &RangeModel) -> Option<SideResiduals> {
+        let res: Vec<LineSample> = self
+            .returns
+            .iter()
+            .filter_map(|e| {
+                let (r, j) = e.residual(model)?;
+                Some((r, j, e.along_m - self.along_mean_m, e.step_m))
+            })
+            .collect();
+        let fit = |keep: &dyn Fn(&LineSample) -> bool| {
+            let (mut n, mut st, mut stt) = (0.0, 0.0, 0.0);
+            let (mut sr, mut str_) = (0.0, 0.0);
+            let (mut sj, mut stj) = (RowVector6::zeros(), RowVector6::zeros());
+            for x in res.iter().filter(|x| keep(x)) {
+                n += 1.0;
+                st += x.2;
+                stt += x.2 * x.2;
+                sr += x.0;
+                str_ += x.2 * x.0;
+                sj += x.1;
+                stj += x.1 * x.2;
+            }
+            if n < 2.0 {
+                return None;
+            }
+            let tm = st / n;
+            let var = stt - n * tm * tm;
+            if var <= 0.0 {
+                return None;
+            }
+            let slope = (str_ - tm * sr) / var;
+            let d_slope = (stj - sj * tm) / var;
+            let offset = sr / n - slope * tm;
+            let d_offset = sj / n - d_slope * tm;
+            Some((offset, d_offset, slope, d_slope, n as usize))
+        };
+        let (c0, _, k0, _, _) = fit(&|_| true)?;
+        let on_line = |x: &LineSample| (x.0 - c0 - k0 * x.2).abs() <= EDGE_LINE_MAX_STEPS * x.3;
+        let (offset_m, d_offset, slope, d_slope, used) = fit(&on_line)?;
+        Some(SideResiduals {
+            offset_m,
+            d_offset,
+            slope,
+            d_slope,
+            used,
+            rejected: self.returns.len() - used,
+        })
+    }
+}
+
+impl EdgeMeasurement {
+    /// The residual `m·h + a/2 − x_s` (before the per-hold inflation `β` is taken out) and its
+    /// Jacobian with respect to the extrinsic (the board's is its negative).
+    pub fn residual(&self, model: &RangeModel) -> Option<(f64, RowVector6<f64>)> {
+        let (u, j, _) = model.outward(&self.point, &self.side_normal_in_board)?;
+        Some((u + 0.5 * self.step_m - self.side_position_m, j))
+    }
+}
+
+/// The angular steps of the scan grid, (azimuth, elevation) radians, from the beams of the
+/// returns: the median gap between neighbouring distinct azimuths of one beam, and between
+/// neighbouring distinct beam elevations. `None` with too few returns to tell.
+pub fn scan_steps(points: &[LidarPoint]) -> Option<(f64, f64)> {
+    const SAME_RAD: f64 = 1e-5;
+    let mut beams: Vec<(f64, f64)> = points
+        .iter()
+        .filter_map(|p| {
+            let b = p.beam_direction_in_lidar.try_normalize(f64::EPSILON)?;
+            Some((b.z.clamp(-1.0, 1.0).asin(), b.y.atan2(b.x)))
+        })
+        .filter(|(e, a)| e.is_finite() && a.is_finite())
+        .collect();
+    beams.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.total_cmp(&y.1)));
+    let mut elevation_gaps = Vec::new();
+    let mut azimuth_gaps = Vec::new();
+    let mut start = 0;
+    while start < beams.len() {
+        let e0 = beams.get(start).map_or(0.0, |b| b.0);
+        let mut end = start;
+        while beams.get(end).is_some_and(|b| b.0 - e0 < SAME_RAD) {
+            end += 1;
+        }
+        if let Some(row) = beams.get(start..end) {
+            azimuth_gaps.extend(
+                row.windows(2)
+                    .filter_map(|w| match w {
+                        [x, y] => Some(y.1 - x.1),
+                        _ => None,
+                    })
+                    .filter(|g| *g > SAME_RAD),
+            );
+        }
+        if let Some(next) = beams.get(end) {
+            elevation_gaps.push(next.0 - e0);
+        }
+        start = end;
+    }
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied()
+    };
+    Some((median(azimuth_gaps)?, median(elevation_gaps)?))
+}
+
+/// The usable border returns of one observation at the given poses (see
+/// the module docs for the model and the selection). Empty without a physical
+/// outline, without edge returns, or when the scan grid's steps cannot be told.
+pub fn edge_measurements(
+    board: &crate::board::Board,
+    observation: &super::Observation,
+    camera_from_lidar: &Isometry3<f64>,
+    camera_from_board: &Isometry3<f64>,
+) -> Vec<EdgeSide> {
+    let Some([x0, y0, x1, y1]) = board.outline_m else {
+        return Vec::new();
+    };
+    if observation.lidar_edge_points.is_empty() {
+        return Vec::new();
+    }
+    let Some((d_az, d_el)) = scan_steps(
+        &[
+            observation.lidar_points.as_slice(),
+            &observation.lidar_edge_points,
+        ]
+        .concat(),
+    ) else {
+        return Vec::new();
+    };
+    let sides = [
+        (Vector3::x(), x1),
+        (-Vector3::x(), -x0),
+        (Vector3::y(), y1),
+        (-Vector3::y(), -y0),
+    ];
+    let model = RangeModel::new(camera_from_lidar, camera_from_board);
+    // Per usable return: its side, the step along the side's normal, the other grid direction's
+    // step along the side, its position along the side, its predicted range, and the share of a
+    // step the other grid direction moves the border's place in the step by.
+    type Usable = (usize, f64, f64, f64, f64, LidarPoint, f64);
+    let mut usable: Vec<Usable> = Vec::new();
+    for p in &observation.lidar_edge_points {
+        let b = p.beam_direction_in_lidar;
+        let (se, ce) = (b.z.clamp(-1.0, 1.0), b.xy().norm());
+        let az = b.y.atan2(b.x);
+        // One grid step in azimuth (about the LiDAR's z) and in elevation, LiDAR frame.
+        let db_az = Vector3::new(-b.y, b.x, 0.0) * d_az;
+        let db_el = Vector3::new(-se * az.cos(), -se * az.sin(), ce) * d_el;
+        // (outward distance, step, other step along the side, position along the side, range,
+        // side, phase advance)
+        let mut per_side: Vec<(f64, f64, f64, f64, f64, usize, f64)> = Vec::with_capacity(4);
+        for (k, (m, x)) in sides.iter().enumerate() {
+            let Some((u, _, rho)) = model.outward(p, m) else {
+                break;
+            };
+            let tangent = Vector3::z().cross(m);
+            let Some((v, _, _)) = model.outward(p, &tangent) else {
+                break;
+            };
+            let shift = |db: &Vector3<f64>| {
+                (
+                    model.hit_shift_along(p, m, db, rho).abs(),
+                    model.hit_shift_along(p, &tangent, db, rho).abs(),
+                )
+            };
+            let ((az_m, az_t), (el_m, el_t)) = (shift(&db_az), shift(&db_el));
+            let (step, other_m, other_t) = if az_m >= el_m {
+                (az_m, el_m, el_t)
+            } else {
+                (el_m, az_m, az_t)
+            };
+            // (the other grid direction's step along the side, and the share of a step it moves
+            // the border's place in the step by)
+            per_side.push((u - x, step, other_t, v, rho, k, other_m / step.max(1e-12)));
+        }
+        if per_side.len() != sides.len() {
+            continue;
+        }
+        per_side.sort_by(|a, b| b.0.total_cmp(&a.0));
+        let (Some(&(dist, step, along_step, along, rho, k, advance)), Some(&(dist2, step2, ..))) =
+            (per_side.first(), per_side.get(1))
+        else {
+            continue;
+        };
+        if step.is_finite()
+            && step > 0.0
+            && dist <= EDGE_MAX_OUTSIDE_M
+            && dist >= -(step + EDGE_SELECTION_SLACK_M)
+            && dist2 < -(step2 + EDGE_SELECTION_SLACK_M)
+        {
+            usable.push((k, step, along_step, along, rho, *p, advance));
+        }
+    }
+    // Along one side the border's place in its step is not independent from return to return:
+    // each grid step along the side moves it by a share `r` of a step (mod 1). The residuals of
+    // a side are a sawtooth in the position along it, and what a line fitted to them is off by
+    // is what counts: a side that runs along a grid direction (`r` near 0) or diagonally across
+    // a square grid (`r` near 1) has all its returns at the same place in the step, so its
+    // offset is one uniform draw (`a²/12`) and its slope is off by up to a step over the side's
+    // length. A drift of `D` steps over the side averages the offset to at most
+    // `a²/(192 D²)` (the worst phase, f(1−f)/… at half a period left over) and leaves a slope
+    // error of about `a/(D L)` (the ramps of the sawtooth). `r` near `p/q` is `q` interleaved
+    // sequences drifting by `‖q r‖` per `q` steps; the most pessimistic of `q = 1 … 4` is kept.
+    let mut out = Vec::new();
+    for (k, (m, x)) in sides.iter().enumerate() {
+        let side: Vec<&Usable> = usable.iter().filter(|u| u.0 == k).collect();
+        if side.len() < EDGE_MIN_PER_SIDE {
+            continue;
+        }
+        let median = |f: fn(&Usable) -> f64| {
+            let mut v: Vec<f64> = side.iter().map(|u| f(u)).collect();
+            v.sort_by(f64::total_cmp);
+            v.get(v.len() / 2).copied().unwrap_or(0.0)
+        };
+        let n = side.len() as f64;
+        let along_mean = side.iter().map(|u| u.3).sum::<f64>() / n;
+        let spread: f64 = side.iter().map(|u| (u.3 - along_mean).powi(2)).sum();
+        let (lo, hi) = side
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), u| {
+                (lo.min(u.3), hi.max(u.3))
+            });
+        let length = hi - lo;
+        if !(length > 0.0 && spread > 0.0) {
+            continue;
+        }
+        let step = median(|u| u.1);
+        let steps_along = length / median(|u| u.2).max(1e-12);
+        let advance = median(|u| u.6);
+        let (mut offset_var, mut slope_var) = (0.0_f64, 0.0_f64);
+        for q in 1..=EDGE_MAX_STRATA {
+            let q = f64::from(q);
+            let drift = steps_along / q * (q * advance - (q * advance).round()).abs();
+            let d = drift.max(1.0);
+            offset_var =
+                offset_var.max(step * step / (12.0 * q * q * (16.0 * drift * drift).max(1.0)));
+            slope_var = slope_var.max((step / (length * q * d)).powi(2));
+        }
+        let rho = median(|u| u.4);
+        let footprint = (EDGE_FOOTPRINT_SIGMA_RAD * rho).powi(2);
+        out.push(EdgeSide {
+            returns: side
+                .iter()
+                .map(|u| EdgeMeasurement {
+                    point: u.5,
+                    side_normal_in_board: *m,
+                    side_position_m: *x,
+                    step_m: u.1,
+                    along_m: u.3,
+                })
+                .collect(),
+            along_mean_m: along_mean,
+            along_spread_m2: spread,
+            offset_variance_m2: offset_var + footprint / n,
+            slope_variance: slope_var + footprint / spread,
+        });
+    }
+    out
 }
 
 /// Whether a hit point (board frame) lies inside the outline grown by `margin_m`.
@@ -253,6 +680,80 @@ mod tests {
                 -r0.d_extrinsic[k]
             );
         }
+    }
+
+    #[test]
+    fn outward_jacobian_matches_finite_differences() {
+        let (t, b) = poses();
+        let target_in_lidar = t.inverse() * (b * Point3::new(0.33, 0.1, 0.0));
+        let origin = Vector3::new(0.0, 0.015, 0.0);
+        let dir = (target_in_lidar.coords - origin).normalize();
+        let point = LidarPoint {
+            p_in_lidar: origin + dir * 2.0,
+            beam_origin_in_lidar: origin,
+            beam_direction_in_lidar: dir,
+            range_m: 2.0,
+        };
+        for m in [Vector3::x(), -Vector3::y()] {
+            let (u0, j, _) = RangeModel::new(&t, &b).outward(&point, &m).unwrap();
+            assert!(
+                (u0 - m.dot(&Vector3::new(0.33, 0.1, 0.0))).abs() < 1e-9,
+                "{u0}"
+            );
+            let h = 1e-7;
+            for k in 0..6 {
+                let mut d = Vector6::zeros();
+                d[k] = h;
+                let ut = RangeModel::new(&perturb_left(&t, &d), &b)
+                    .outward(&point, &m)
+                    .unwrap()
+                    .0;
+                let ub = RangeModel::new(&t, &perturb_left(&b, &d))
+                    .outward(&point, &m)
+                    .unwrap()
+                    .0;
+                let (num_t, num_b) = ((ut - u0) / h, (ub - u0) / h);
+                assert!(
+                    (num_t - j[k]).abs() < 1e-5,
+                    "T col {k}: {num_t} vs {}",
+                    j[k]
+                );
+                assert!(
+                    (num_b + j[k]).abs() < 1e-5,
+                    "B col {k}: {num_b} vs {}",
+                    -j[k]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn scan_steps_are_the_grid_of_the_beams() {
+        let beams = crate::solve::synth::BeamModel::ouster_like_128();
+        let mut points = Vec::new();
+        // A patch of 20 × 12 beams, some missing (dropouts), each twice (two scans).
+        for col in 500..520 {
+            for &alt in beams.altitudes_rad.iter().skip(60).take(12) {
+                if (col * 7 + (alt * 1e4) as usize).is_multiple_of(11) {
+                    continue;
+                }
+                let (o, d) = beams.beam(alt, beams.azimuth(col));
+                for _ in 0..2 {
+                    points.push(LidarPoint {
+                        p_in_lidar: o + d * 2.0,
+                        beam_origin_in_lidar: o,
+                        beam_direction_in_lidar: d,
+                        range_m: 2.0,
+                    });
+                }
+            }
+        }
+        let (az, el) = scan_steps(&points).unwrap();
+        let want_az = 2.0 * std::f64::consts::PI / beams.columns as f64;
+        let want_el = 45_f64.to_radians() / 127.0;
+        assert!((az / want_az - 1.0).abs() < 1e-6, "{az} vs {want_az}");
+        assert!((el / want_el - 1.0).abs() < 1e-6, "{el} vs {want_el}");
+        assert!(scan_steps(&points[..1]).is_none());
     }
 
     #[test]

@@ -55,8 +55,9 @@ pub struct Observation {
     pub camera_from_board_covariance: Matrix6<f64>,
     /// The board's LiDAR returns (its face, edges excluded).
     pub lidar_points: Vec<LidarPoint>,
-    /// Returns on the board's edges (the last on the board along a scan line), if the extractor
-    /// found them. Not used by the estimators yet.
+    /// Returns on the board's edges (the last on the board before a neighbour on the scan grid
+    /// misses it), if the extractor found them: the ML adjustment's outline evidence
+    /// ([`crate::solve::model`]).
     pub lidar_edge_points: Vec<LidarPoint>,
     /// The plane fitted to `lidar_points`, LiDAR frame.
     pub lidar_plane: PlaneFit,

@@ -166,6 +166,9 @@ pub struct SceneConfig {
     /// (1σ `[0]`, radians) and an offset along its normal (1σ `[1]`, metres), drawn per hold
     /// (a hand-held board sampled at other instants by the two sensors). Zero: one pose.
     pub lidar_pose_jitter: [f64; 2],
+    /// How much larger than its outline the LiDAR sees the board, on every side, metres (a
+    /// beam footprint partly on the sheet still returns from it; 0: infinitely thin beams).
+    pub edge_inflation_m: f64,
 }
 
 impl SceneConfig {
@@ -188,6 +191,7 @@ impl SceneConfig {
             beams: BeamModel::ouster_like_128(),
             min_points: 30,
             lidar_pose_jitter: [0.0, 0.0],
+            edge_inflation_m: 0.0,
         }
     }
 }
@@ -310,16 +314,31 @@ fn draw_board_pose(cfg: &SceneConfig, rng: &mut SynthRng) -> Isometry3<f64> {
     Isometry3::from_parts(Translation3::from(centre - rot * centre_in_board), rot)
 }
 
-/// Ray-casts the beams onto the physical board (outline scaled by `print_scale`), noise-free ranges.
+/// A beam on the board: origin, direction, noise-free range, and whether it is a border return
+/// (a neighbour on the scan grid, the next column or the next beam up or down, misses the board,
+/// as the extractor marks its edge pixels).
+type CastBeam = (Vector3<f64>, Vector3<f64>, f64, bool);
+
+/// Ray-casts the beams onto the physical board (outline scaled by `print_scale`, grown by
+/// `edge_inflation_m`), noise-free ranges.
 fn cast_beams(
     cfg: &SceneConfig,
     camera_from_lidar: &Isometry3<f64>,
     camera_from_board: &Isometry3<f64>,
-) -> Vec<(Vector3<f64>, Vector3<f64>, f64)> {
+) -> Vec<CastBeam> {
     let lidar_from_board = camera_from_lidar.inverse() * camera_from_board;
     let n = lidar_from_board.rotation * Vector3::z();
     let d = n.dot(&lidar_from_board.translation.vector);
     let outline = cfg.board.outline().map(|v| v * cfg.print_scale);
+    let grown = {
+        let g = cfg.edge_inflation_m;
+        [
+            outline[0] - g,
+            outline[1] - g,
+            outline[2] + g,
+            outline[3] + g,
+        ]
+    };
     let corners_in_lidar = [
         (outline[0], outline[1]),
         (outline[2], outline[1]),
@@ -343,29 +362,46 @@ fn cast_beams(
         el.iter().copied().fold(f64::NEG_INFINITY, f64::max) + pad,
     );
     let board_from_lidar = lidar_from_board.inverse();
+    let cast = |col: usize, alt: f64| -> Option<(Vector3<f64>, Vector3<f64>, f64)> {
+        let a = cfg.beams.azimuth(col);
+        if a < az0 || a > az1 || alt < el0 || alt > el1 {
+            return None;
+        }
+        let (o, b) = cfg.beams.beam(alt, a);
+        let c = n.dot(&b);
+        if c.abs() < super::model::MIN_BEAM_INCIDENCE_COS {
+            return None;
+        }
+        let rho = (d - n.dot(&o)) / c;
+        if rho <= 0.0 {
+            return None;
+        }
+        let hit = board_from_lidar * Point3::from(o + b * rho);
+        super::model::inside_outline(&hit, &grown, 0.0).then_some((o, b, rho))
+    };
+    let columns = cfg.beams.columns;
+    let alts = &cfg.beams.altitudes_rad;
     let mut out = Vec::new();
-    for col in 0..cfg.beams.columns {
+    for col in 0..columns {
         let a = cfg.beams.azimuth(col);
         if a < az0 || a > az1 {
             continue;
         }
-        for &alt in &cfg.beams.altitudes_rad {
-            if alt < el0 || alt > el1 {
+        for (k, &alt) in alts.iter().enumerate() {
+            let Some((o, b, rho)) = cast(col, alt) else {
                 continue;
-            }
-            let (o, b) = cfg.beams.beam(alt, a);
-            let c = n.dot(&b);
-            if c.abs() < super::model::MIN_BEAM_INCIDENCE_COS {
-                continue;
-            }
-            let rho = (d - n.dot(&o)) / c;
-            if rho <= 0.0 {
-                continue;
-            }
-            let hit = board_from_lidar * Point3::from(o + b * rho);
-            if super::model::inside_outline(&hit, &outline, 0.0) {
-                out.push((o, b, rho));
-            }
+            };
+            // Scan-line neighbours wrap around the revolution; beyond the first and last beam
+            // there is no neighbour (the field of view cuts the board: no border seen).
+            let misses = |c: usize, kk: Option<usize>| {
+                kk.and_then(|kk| alts.get(kk))
+                    .is_some_and(|&a2| cast(c, a2).is_none())
+            };
+            let edge = misses((col + 1) % columns, Some(k))
+                || misses((col + columns - 1) % columns, Some(k))
+                || misses(col, k.checked_sub(1))
+                || misses(col, Some(k + 1));
+            out.push((o, b, rho, edge));
         }
     }
     out
@@ -451,8 +487,9 @@ pub fn simulate(
             })
             .collect();
         let mut lidar_points = Vec::with_capacity(beams.len());
+        let mut lidar_edge_points = Vec::new();
         let mut inliers = Vec::with_capacity(beams.len());
-        for (o, b, rho) in beams {
+        for (o, b, rho, edge) in beams {
             let mut range = rho + cfg.range_bias_m + rng.normal() * cfg.sigma_range_m;
             let outlier = rng.uniform() < cfg.outlier_fraction;
             if outlier {
@@ -467,6 +504,9 @@ pub fn simulate(
             lidar_points.push(p);
             if !outlier {
                 inliers.push(p);
+                if edge {
+                    lidar_edge_points.push(p);
+                }
             }
         }
         // The detector's PnP (homography, IPPE, LM through the lens model) on the nominal board:
@@ -497,7 +537,7 @@ pub fn simulate(
             camera_from_board,
             camera_from_board_covariance,
             lidar_points,
-            lidar_edge_points: Vec::new(),
+            lidar_edge_points,
             lidar_plane,
             sigma_range_m: cfg.sigma_range_m,
             // One frame and one scan per hold, the board exactly still: nothing to scatter.

@@ -80,8 +80,15 @@ fn bound_matches_the_spread_of_an_efficient_estimator_on_one_scene() {
         &base.camera_from_board,
         cfg.sigma_px,
         cfg.sigma_range_m,
+        // Re-noising keeps each border return where it is (its error is the border's place in
+        // the scan grid, fixed by the poses): planes only, whose noise is redrawn.
+        false,
     )
     .unwrap();
+    let planes_only = MlConfig {
+        board_edges: false,
+        ..MlConfig::default()
+    };
     let (mut sum_sq, mut n) = (nalgebra::Vector6::zeros(), 0.0);
     for seed in 0..SEEDS {
         // Same poses (same rng stream for poses is not reproducible with fresh noise), so re-noise
@@ -110,7 +117,7 @@ fn bound_matches_the_spread_of_an_efficient_estimator_on_one_scene() {
                 super::plane::fit_lidar_plane(&o.lidar_points, cfg.sigma_range_m).unwrap();
         }
         let start = closed_form(&obs).unwrap();
-        let ml = solve_ml(&cam, &cfg.board, &obs, &start, &MlConfig::default()).unwrap();
+        let ml = solve_ml(&cam, &cfg.board, &obs, &start, &planes_only).unwrap();
         let e = left_delta(&base.camera_from_lidar, &ml.camera_from_lidar);
         sum_sq += e.component_mul(&e);
         n += 1.0;
@@ -139,6 +146,16 @@ fn translation_part(w: &WeakDirection) -> nalgebra::Vector3<f64> {
     w.direction_scaled.fixed_rows::<3>(3).into_owned()
 }
 
+/// The scene without its border returns: the planes' own geometry, for the tests of what the
+/// planes leave weak (the border returns pin the in-plane translation and the rotation about
+/// the board normal of every hold, see `board_edges_reach_their_bound_with_an_inflated_outline`).
+fn planes_only(mut s: Scene) -> Scene {
+    for o in &mut s.observations {
+        o.lidar_edge_points.clear();
+    }
+    s
+}
+
 #[test]
 fn frontal_boards_are_refused_naming_rotation_about_the_optical_axis_and_lateral_translation() {
     let cam = PinholeCamera::default_automotive();
@@ -148,7 +165,7 @@ fn frontal_boards_are_refused_naming_rotation_about_the_optical_axis_and_lateral
         ..SceneConfig::a3_default()
     };
     for seed in 0..5 {
-        let s = scene(&cfg, 300 + seed);
+        let s = planes_only(scene(&cfg, 300 + seed));
         let Err(SolveError::Degenerate { weak }) = closed_form(&s.observations) else {
             panic!("closed form accepted frontal boards");
         };
@@ -237,7 +254,7 @@ fn one_tilt_axis_leaves_the_matching_translation_free_and_guidance_names_the_oth
             (&vertical_only, Axis::TranslationY, "horizontal axis"),
             (&horizontal_only, Axis::TranslationX, "vertical axis"),
         ] {
-            let s = scene(cfg, 400 + seed);
+            let s = planes_only(scene(cfg, 400 + seed));
             let Err(SolveError::Degenerate { weak }) = closed_form(&s.observations) else {
                 panic!("closed form accepted a single tilt axis");
             };
@@ -285,6 +302,7 @@ fn following_the_guidance_constrains_the_weak_axis() {
         let sigma_y = |extra: &Scene| {
             let mut all = s.clone();
             all.observations.extend(extra.observations.iter().cloned());
+            let all = planes_only(all);
             let (cov, _) = coverage_of(&all, Targets::default());
             cov.predicted_covariance()
                 .map_or(f64::INFINITY, |c| c[(4, 4)].sqrt())
@@ -880,5 +898,33 @@ fn the_tremor_share_follows_the_samples_correlation() {
         assert!(white < 0.45, "seed {seed}: white {white}");
         assert!(old > 0.99, "seed {seed}: without the statistic {old}");
         assert!(slow > 0.9, "seed {seed}: slow swing {slow}");
+    }
+}
+
+/// The board's border returns: with them the ML error stays at the (smaller) bound and its
+/// covariance honest, also when the LiDAR sees the board larger than its outline (a footprint
+/// inflation the adjustment estimates per hold); and they tie down what the planes leave weak,
+/// the in-plane translation.
+#[test]
+fn board_edges_reach_their_bound_with_an_inflated_outline() {
+    let cam = PinholeCamera::default_automotive();
+    let cfg = SceneConfig {
+        edge_inflation_m: 0.004,
+        ..SceneConfig::a3_default()
+    };
+    let trials: Vec<_> = (0..SEEDS)
+        .map(|s| run_trial(&cfg, &cam, 3000 + s).unwrap())
+        .collect();
+    println!("{}", accuracy_table(&trials));
+    let ml = summarise(&trials, |t| &t.ml);
+    assert!(ml.rotation_ratio_to_bound <= 1.2, "{ml:?}");
+    assert!(ml.translation_ratio_to_bound <= 1.2, "{ml:?}");
+    assert!((0.5..=2.0).contains(&ml.mean_nees_per_dof), "{ml:?}");
+    let planes = super::bench::summarise_against(&trials, |t| &t.ml_planes, |t| &t.bound_planes);
+    for axis in [3, 4] {
+        assert!(
+            ml.rms_bound[axis] < 0.9 * planes.rms_bound[axis],
+            "axis {axis}: {ml:?} {planes:?}"
+        );
     }
 }
