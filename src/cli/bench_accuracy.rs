@@ -45,6 +45,10 @@ pub struct Args {
     /// With `--recordings`: the camera's frame rate in the holds, Hz.
     #[arg(long, default_value_t = 5.0)]
     pub fps: f64,
+    /// With `--recordings`: no person holds the board (no hands over its rim, no arms behind
+    /// it), to tell what they do to the border returns.
+    #[arg(long)]
+    pub no_person: bool,
 }
 
 /// First seed of the trials (the library report uses the same, so the tables agree).
@@ -158,6 +162,7 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, args: &Args) -> anyh
             lidar_window_s: Some(0.6),
             tremor_m: tremor_mm * 1e-3,
             tremor_model: tremor_model.clone(),
+            person: !args.no_person,
             ..Settings::default()
         };
         let sim = simulate(&settings, meta, "bench metadata", &board, &dir)

@@ -46,10 +46,10 @@ pub struct Trial {
     pub closed_form_error: Vector6<f64>,
     /// Maximum-likelihood adjustment (default).
     pub ml: ModeResult,
-    /// The bound of the planes alone (corners and ranges, no border returns).
-    pub bound_planes: Matrix6<f64>,
-    /// Maximum-likelihood adjustment on the planes alone (`MlConfig::board_edges` off).
-    pub ml_planes: ModeResult,
+    /// The bound with the board's border returns (`MlConfig::board_edges`).
+    pub bound_edges: Matrix6<f64>,
+    /// Maximum-likelihood adjustment with the border returns.
+    pub ml_edges: ModeResult,
     /// Plane-to-plane baseline.
     pub baseline: ModeResult,
     /// Observations in the scene.
@@ -75,7 +75,7 @@ pub fn run_trial(
         cfg.sigma_range_m,
         MlConfig::default().board_edges,
     )?;
-    let bound_planes = cramer_rao_bound(
+    let bound_edges = cramer_rao_bound(
         camera,
         &cfg.board,
         &scene.observations,
@@ -83,7 +83,7 @@ pub fn run_trial(
         &scene.camera_from_board,
         cfg.sigma_px,
         cfg.sigma_range_m,
-        false,
+        true,
     )?;
     let start = closed_form(&scene.observations)?;
     let t0 = crate::cpu_time::thread_cpu_s();
@@ -96,17 +96,17 @@ pub fn run_trial(
     )?;
     let ml_s = crate::cpu_time::thread_cpu_s() - t0;
     let t2 = crate::cpu_time::thread_cpu_s();
-    let ml_planes = solve_ml(
+    let ml_edges = solve_ml(
         camera,
         &cfg.board,
         &scene.observations,
         &start,
         &MlConfig {
-            board_edges: false,
+            board_edges: true,
             ..MlConfig::default()
         },
     )?;
-    let ml_planes_s = crate::cpu_time::thread_cpu_s() - t2;
+    let ml_edges_s = crate::cpu_time::thread_cpu_s() - t2;
     let t1 = crate::cpu_time::thread_cpu_s();
     let base = solve_plane_to_plane(&scene.observations, &start, &BaselineConfig::default())?;
     let base_s = crate::cpu_time::thread_cpu_s() - t1;
@@ -118,11 +118,11 @@ pub fn run_trial(
             covariance: ml.covariance,
             seconds: ml_s,
         },
-        bound_planes: bound_planes.covariance,
-        ml_planes: ModeResult {
-            error: left_delta(&truth, &ml_planes.camera_from_lidar),
-            covariance: ml_planes.covariance,
-            seconds: ml_planes_s,
+        bound_edges: bound_edges.covariance,
+        ml_edges: ModeResult {
+            error: left_delta(&truth, &ml_edges.camera_from_lidar),
+            covariance: ml_edges.covariance,
+            seconds: ml_edges_s,
         },
         baseline: ModeResult {
             error: left_delta(&truth, &base.camera_from_lidar),
@@ -220,13 +220,10 @@ pub fn accuracy_table(trials: &[Trial]) -> String {
     for (name, sm) in [
         ("ml (default)", summarise(trials, |t| &t.ml)),
         (
-            "ml planes only",
-            summarise_against(trials, |t| &t.ml_planes, |t| &t.bound_planes),
+            "ml + board edges",
+            summarise_against(trials, |t| &t.ml_edges, |t| &t.bound_edges),
         ),
-        (
-            "plane-to-plane",
-            summarise_against(trials, |t| &t.baseline, |t| &t.bound_planes),
-        ),
+        ("plane-to-plane", summarise(trials, |t| &t.baseline)),
     ] {
         let deg = |v: &Vector6<f64>| {
             format!(

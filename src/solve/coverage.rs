@@ -463,11 +463,13 @@ impl Coverage {
             // directions are named too.
             Some(_) => {
                 let mut weak = weak_directions(&self.information(), &self.config.targets);
-                let planes: Matrix6<f64> = self.kept.iter().map(|k| k.planes_information).sum();
-                weak.extend(super::unobservable_directions(
-                    &planes,
-                    &self.config.targets,
-                ));
+                if MlConfig::default().board_edges {
+                    let planes: Matrix6<f64> = self.kept.iter().map(|k| k.planes_information).sum();
+                    weak.extend(super::unobservable_directions(
+                        &planes,
+                        &self.config.targets,
+                    ));
+                }
                 weak.sort_by(|a, b| b.sigma_over_target.total_cmp(&a.sigma_over_target));
                 weak
             }

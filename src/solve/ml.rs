@@ -1,13 +1,15 @@
 //! The default estimator: maximum-likelihood joint adjustment of `camera_from_lidar` and every
-//! board pose from corner pixels (through the lens model), LiDAR ranges along each beam and the
-//! LiDAR returns on the board's border (where the outline is; see [`super::model`]).
+//! board pose from corner pixels (through the lens model), LiDAR ranges along each beam and,
+//! optionally, the LiDAR returns on the board's border (where the outline is; see
+//! [`super::model`]).
 //!
-//! The border returns enter as each side's offset and direction from the second noise round on
-//! (the first, the planes' alone, brings the poses close enough to tell the sides); like the ranges they touch the board and
-//! the extrinsic with Jacobians of opposite sign, so they add to `L_i` below, with each hold's
-//! outline inflation eliminated. They tie what planes leave weak, the in-plane position and the
-//! rotation about the normal of each board: on `planecal bench accuracy --seeds 20 --holds 10`
-//! the translation error went from 2.3, 3.5, 1.1 mm to 0.5, 0.4, 0.3 mm.
+//! With [`MlConfig::board_edges`] (off by default, see there why), the border returns enter as
+//! each side's offset and direction from the second noise round on (the first, the planes'
+//! alone, brings the poses close enough to tell the sides); like the ranges they touch the board
+//! and the extrinsic with Jacobians of opposite sign, so they add to `L_i` below, with each
+//! hold's outline inflation eliminated. They tie what planes leave weak, the in-plane position and the
+//! rotation about the normal of each board: on synthetic observations (`planecal bench accuracy
+//! --seeds 20 --holds 10`) the translation error went from 2.3, 3.5, 1.1 mm to 0.5, 0.4, 0.3 mm.
 //!
 //! Cost: `Σ ρ(‖(π(B_i X_j) − u_ij) / σ_px‖) + Σ ρ((ρ_k − ρ*_k(T, B_i)) / σ_r)` (see [`super::model`]
 //! for the range likelihood), ρ the robust loss. Sparse structure: camera residuals touch only
@@ -128,6 +130,18 @@ pub struct MlConfig {
     pub model_hold_disagreement: bool,
     /// Use the LiDAR returns on the board's border (`Observation::lidar_edge_points`, see
     /// [`super::model`]) as evidence of where the board's outline is; else planes only.
+    ///
+    /// Off by default. On synthetic observations (`planecal bench accuracy --seeds 20
+    /// --holds 10`, border returns marked on the scan grid as the model assumes) they cut the
+    /// translation error from 2.3, 3.5, 1.1 mm to 0.5, 0.4, 0.3 mm at the bound with an honest
+    /// covariance (NEES 4.0). On simulated recordings through the extractor they do not help
+    /// and the covariance is not honest (`--recordings 20 --tremor-mm 1`, all observations:
+    /// 1.69, 2.00, 0.62 mm and mean NEES 214 with them, 1.05, 1.33, 0.48 mm and NEES 3.4
+    /// without). Mostly the hands: the same recordings without tremor gave NEES 157 with them,
+    /// without the person holding the board (`--no-person --tremor-mm 0`, five recordings)
+    /// 15.9 (3.7 without them), still no better than the planes (1.24, 1.72 mm against 1.05,
+    /// 0.78 mm): the extractor's border returns are not yet the model's (which of its steps,
+    /// rim gating or stagger, is not known).
     pub board_edges: bool,
 }
 
@@ -141,7 +155,9 @@ impl Default for MlConfig {
             noise_rounds: 4,
             outline_margin_m: 0.015,
             model_hold_disagreement: true,
-            board_edges: true,
+            // Off: on simulated recordings through the extractor they made the covariance
+            // dishonest (see the field's docs).
+            board_edges: false,
         }
     }
 }

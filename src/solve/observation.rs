@@ -56,8 +56,8 @@ pub struct Observation {
     /// The board's LiDAR returns (its face, edges excluded).
     pub lidar_points: Vec<LidarPoint>,
     /// Returns on the board's edges (the last on the board before a neighbour on the scan grid
-    /// misses it), if the extractor found them: the ML adjustment's outline evidence
-    /// ([`crate::solve::model`]).
+    /// misses it), if the extractor found them: the ML adjustment's optional outline evidence
+    /// (`MlConfig::board_edges`, [`crate::solve::model`]).
     pub lidar_edge_points: Vec<LidarPoint>,
     /// The plane fitted to `lidar_points`, LiDAR frame.
     pub lidar_plane: PlaneFit,

@@ -916,11 +916,12 @@ fn board_edges_reach_their_bound_with_an_inflated_outline() {
         .map(|s| run_trial(&cfg, &cam, 3000 + s).unwrap())
         .collect();
     println!("{}", accuracy_table(&trials));
-    let ml = summarise(&trials, |t| &t.ml);
+    let ml = super::bench::summarise_against(&trials, |t| &t.ml_edges, |t| &t.bound_edges);
     assert!(ml.rotation_ratio_to_bound <= 1.2, "{ml:?}");
     assert!(ml.translation_ratio_to_bound <= 1.2, "{ml:?}");
     assert!((0.5..=2.0).contains(&ml.mean_nees_per_dof), "{ml:?}");
-    let planes = super::bench::summarise_against(&trials, |t| &t.ml_planes, |t| &t.bound_planes);
+    // The default is the planes alone: its bound is the planes'.
+    let planes = summarise(&trials, |t| &t.ml);
     for axis in [3, 4] {
         assert!(
             ml.rms_bound[axis] < 0.9 * planes.rms_bound[axis],
