@@ -143,6 +143,20 @@ const MAX_LIMB_CROSSING_M: f64 = 0.2;
 /// ... and over at most this fraction of the side as far as it is seen (a box face a little
 /// larger than the board crosses all of it).
 const MAX_LIMB_CROSSING_FRACTION: f64 = 0.6;
+/// ... or, whatever length of outline it touches, every connected piece beyond the rectangle is
+/// another surface than the board's: at most this wide (its lesser in-plane extent), metres (an
+/// arm held near the board's plane runs alongside a side from the grip to the shoulder; a
+/// forearm is ~9 cm across), or rougher against the plane than the board itself (a body or a
+/// limb crossing the plane fills the residual gate; a larger plate going on is as flat as the
+/// board). A larger plate goes on beyond the side by more than a limb's width, as flat.
+const MAX_LIMB_WIDTH_M: f64 = 0.12;
+/// Returns beyond the rectangle this many pixels apart (rows or columns) are one piece.
+const PIECE_REACH_PX: usize = 2;
+/// Rougher: the piece's median absolute residual exceeds the board's by this many standard
+/// errors of such a median of n residuals (`MEDIAN_ABS_REL_SE`/√n relative, for Gaussian
+/// noise: 1/(2·f(m)·m) with m = 0.674σ the median and f(m) = 2φ(0.674)/σ the density there).
+const ROUGH_PIECE_SES: f64 = 4.0;
+const MEDIAN_ABS_REL_SE: f64 = 1.17;
 /// Cutting fewer returns than this (or than `1/MIN_CUT_SHARE` of those kept) is not worth the
 /// evidence it removes from the outline: a few stray returns do not make a limb.
 const MIN_CUT_RETURNS: usize = 10;
@@ -387,6 +401,10 @@ pub struct Extractor {
     rect_rot: Vec<[f64; 2]>,
     /// Sorted coordinates for the rectangle fit's one-dimensional windows.
     rect_sorted: Vec<f64>,
+    /// Queue of the flood over the returns beyond the rectangle.
+    piece_queue: Vec<u32>,
+    /// The returns cut off at the board's rectangle.
+    cut_px: Vec<u32>,
 }
 
 impl Extractor {
@@ -424,6 +442,8 @@ impl Extractor {
             rect_sat: Vec::new(),
             rect_rot: Vec::new(),
             rect_sorted: Vec::new(),
+            piece_queue: Vec::new(),
+            cut_px: Vec::new(),
         }
     }
 
@@ -688,12 +708,13 @@ impl Extractor {
     }
 
     /// Cuts a candidate that outgrew the board down to the board's rectangle (see the call).
-    /// `first_px` holds the candidate's returns on `plane`; returns cut are taken out of it and
-    /// marked `cut` in `visit`.
+    /// `first_px` holds the candidate's returns on `plane` (marked `member` in `visit`); returns
+    /// cut are taken out of it and marked `cut` in `visit`.
     // Indices: pixels from `first_px` (< h·w); grid indices are bounded by the grid's own
     // dimensions, computed from the same coordinates.
     #[allow(clippy::indexing_slicing)]
-    fn cut_to_board_rectangle(&mut self, scan: &ScanView, plane: &Plane, cut: u32) {
+    fn cut_to_board_rectangle(&mut self, scan: &ScanView, plane: &Plane, member: u32, cut: u32) {
+        self.cut_px.clear();
         let n = self.first_px.len();
         if n < self.config.min_board_returns {
             return;
@@ -948,26 +969,195 @@ impl Extractor {
             ?ext,
             "board rectangle in an oversized region"
         );
-        if outside < MIN_CUT_RETURNS.max(inside / MIN_CUT_SHARE)
-            || outside > inside
-            || crossing > MAX_LIMB_CROSSING_M
-            || crossing_fraction > MAX_LIMB_CROSSING_FRACTION
-        {
+        if outside < MIN_CUT_RETURNS.max(inside / MIN_CUT_SHARE) || outside > inside {
             self.rect_uv = uv;
             return;
         }
-        let mut k = 0;
-        let visit = &mut self.visit;
+        let crosses_as_limb =
+            crossing <= MAX_LIMB_CROSSING_M && crossing_fraction <= MAX_LIMB_CROSSING_FRACTION;
+        for (&p, q) in self.first_px.iter().zip(&uv) {
+            let (u, v) = to_uv(q);
+            if !(u >= u0 && u <= u1 && v >= v0 && v <= v1) {
+                self.visit[p as usize] = cut;
+            }
+        }
+        if !crosses_as_limb && !self.cut_pieces_are_limbs(scan, plane, &mean, &b1, &b2, cut, smear)
+        {
+            // A larger surface: nothing is cut.
+            for &p in &self.first_px {
+                if self.visit[p as usize] == cut {
+                    self.visit[p as usize] = member;
+                }
+            }
+            self.rect_uv = uv;
+            return;
+        }
+        let visit = &self.visit;
+        let cut_px = &mut self.cut_px;
         self.first_px.retain(|&p| {
-            let (u, v) = to_uv(&uv[k]);
-            k += 1;
-            let keep = u >= u0 && u <= u1 && v >= v0 && v <= v1;
+            let keep = visit[p as usize] != cut;
             if !keep {
-                visit[p as usize] = cut;
+                cut_px.push(p);
             }
             keep
         });
         self.rect_uv = uv;
+    }
+
+    /// Whether every connected piece (within `PIECE_REACH_PX` on the grid) of the returns marked
+    /// `cut` in `visit` is another surface than the board's: rougher against `plane` than the
+    /// returns kept, or at most a limb's width across in the plane spanned by `b1`, `b2`
+    /// (coordinates about `mean`; `smear` is the in-plane spread of the range noise) without
+    /// reaching the edge of what the sensor sees. Pieces are marked `cut` in `excl` as they are
+    /// flooded.
+    // Indices: pixels from `first_px` and their grid neighbours (< h·w; `visit` and `excl` have
+    // h·w entries, set up by `evaluate`).
+    #[allow(clippy::indexing_slicing)]
+    #[allow(clippy::too_many_arguments)]
+    fn cut_pieces_are_limbs(
+        &mut self,
+        scan: &ScanView,
+        plane: &Plane,
+        mean: &Vector3<f64>,
+        b1: &Vector3<f64>,
+        b2: &Vector3<f64>,
+        cut: u32,
+        smear: f64,
+    ) -> bool {
+        let (w, h) = (scan.width, scan.height);
+        let max_width2 = (MAX_LIMB_WIDTH_M + smear).powi(2);
+        // The board's own roughness: the median absolute residual of the returns kept (a
+        // median: a strip of another surface at a crease does not move it).
+        let mut abs_e = std::mem::take(&mut self.rect_sorted);
+        abs_e.clear();
+        abs_e.extend(
+            self.first_px
+                .iter()
+                .filter(|&&p| self.visit[p as usize] != cut)
+                .filter_map(|&p| beam_residual(scan, plane, p as usize))
+                .map(f64::abs),
+        );
+        let kept_median = median(&mut abs_e);
+        let mut queue = std::mem::take(&mut self.piece_queue);
+        let mut limbs = true;
+        for &start in &self.first_px {
+            let start = start as usize;
+            if self.visit[start] != cut || self.excl[start] == cut {
+                continue;
+            }
+            queue.clear();
+            queue.push(start as u32);
+            self.excl[start] = cut;
+            let (mut sa, mut sb, mut saa, mut sab, mut sbb) = (0.0, 0.0, 0.0, 0.0, 0.0);
+            abs_e.clear();
+            // Reaching the first or last beam or the azimuth window, the piece may go on beyond
+            // what the sensor sees: its width is only a lower bound, no evidence of a limb.
+            let mut open = false;
+            let mut head = 0;
+            while let Some(&p) = queue.get(head) {
+                head += 1;
+                let p = p as usize;
+                let x = scan.xyz_m[p];
+                let v = Vector3::new(x[0] as f64, x[1] as f64, x[2] as f64) - mean;
+                let (a, b) = (v.dot(b1), v.dot(b2));
+                sa += a;
+                sb += b;
+                saa += a * a;
+                sab += a * b;
+                sbb += b * b;
+                if let Some(e) = beam_residual(scan, plane, p) {
+                    abs_e.push(e.abs());
+                }
+                // Joined over gaps of up to PIECE_REACH_PX - 1 pixels: dropouts and rows or
+                // columns without returns (a staggered window) do not split one surface into
+                // strips a limb's width across.
+                let (row, col) = (p / w, p % w);
+                open |= row == 0
+                    || row + 1 == h
+                    || (1..=WINDOW_EDGE_PX).any(|k| {
+                        !self.col_has_return[(col + k) % w]
+                            || !self.col_has_return[(col + w - k) % w]
+                    });
+                let reach = PIECE_REACH_PX as isize;
+                for r in row.saturating_sub(PIECE_REACH_PX)..=(row + PIECE_REACH_PX).min(h - 1) {
+                    for dc in -reach..=reach {
+                        let c = (col as isize + dc).rem_euclid(w as isize) as usize;
+                        let q = r * w + c;
+                        if self.visit[q] == cut && self.excl[q] != cut {
+                            self.excl[q] = cut;
+                            queue.push(q as u32);
+                        }
+                    }
+                }
+            }
+            // Lesser eigenvalue of the piece's in-plane covariance: a strip of width W has
+            // variance W²/12 across it.
+            let n = queue.len() as f64;
+            let (ma, mb) = (sa / n, sb / n);
+            let (caa, cab, cbb) = (saa / n - ma * ma, sab / n - ma * mb, sbb / n - mb * mb);
+            let half_tr = 0.5 * (caa + cbb);
+            let det = caa * cbb - cab * cab;
+            let lesser = half_tr - (half_tr * half_tr - det).max(0.0).sqrt();
+            let rough = median(&mut abs_e)
+                > kept_median * (1.0 + ROUGH_PIECE_SES * MEDIAN_ABS_REL_SE / n.sqrt());
+            tracing::debug!(
+                n,
+                width = (12.0 * lesser).max(0.0).sqrt(),
+                length = (12.0 * (2.0 * half_tr - lesser)).max(0.0).sqrt(),
+                rough,
+                open,
+                "piece beyond the board rectangle"
+            );
+            if !(rough || (12.0 * lesser <= max_width2 && !open)) {
+                limbs = false;
+                break;
+            }
+        }
+        tracing::debug!(limbs, "pieces beyond the board rectangle");
+        self.piece_queue = queue;
+        self.rect_sorted = abs_e;
+        limbs
+    }
+
+    /// Marks `cut` in `visit` every blob return of the candidate (NaN residual, `member`)
+    /// connected through blob returns to a return already cut.
+    // Indices: pixels from `first_px` and their grid neighbours (< h·w = the buffers' length).
+    #[allow(clippy::indexing_slicing)]
+    fn extend_cut_over_blobs(&mut self, w: usize, h: usize, member: u32, cut: u32) {
+        let mut queue = std::mem::take(&mut self.piece_queue);
+        queue.clear();
+        let nbrs = |p: usize| {
+            let (row, col) = (p / w, p % w);
+            let left = if col > 0 { p - 1 } else { p + w - 1 };
+            let right = if col + 1 < w { p + 1 } else { p + 1 - w };
+            [
+                Some(left),
+                Some(right),
+                (row > 0).then(|| p - w),
+                (row + 1 < h).then(|| p + w),
+            ]
+        };
+        for &b in &self.blob {
+            let b = b as usize;
+            if self.visit[b] == member
+                && self.resid[b].is_nan()
+                && nbrs(b).into_iter().flatten().any(|q| self.visit[q] == cut)
+            {
+                self.visit[b] = cut;
+                queue.push(b as u32);
+            }
+        }
+        let mut head = 0;
+        while let Some(&p) = queue.get(head) {
+            head += 1;
+            for q in nbrs(p as usize).into_iter().flatten() {
+                if self.visit[q] == member && self.resid[q].is_nan() {
+                    self.visit[q] = cut;
+                    queue.push(q as u32);
+                }
+            }
+        }
+        self.piece_queue = queue;
     }
 
     /// Most beams (rows) within an elevation span of `span_rad`, from the measured row gaps.
@@ -1209,8 +1399,10 @@ impl Extractor {
         // A forearm or the hand lying in the board's plane joins it: the region outgrows the
         // board. Fit the board's rectangle inside it (the board's size is known) and cut what
         // lies beyond, if that is an appendage (it crosses the rectangle's outline over no more
-        // than a limb's width per side); a larger surface crosses it all along and stays whole.
-        self.cut_to_board_rectangle(scan, &first.plane, cut);
+        // than a limb's width per side, or what lies beyond is in pieces a limb's width across:
+        // an arm held near the plane runs alongside a side); a larger surface crosses it all
+        // along, goes on beyond it by more than a limb's width, and stays whole.
+        self.cut_to_board_rectangle(scan, &first.plane, member, cut);
 
         // Hands hold the board from the front: their rims come within the residual gate but are
         // not the board and pull its normal. Leave out every return within
@@ -1247,7 +1439,8 @@ impl Extractor {
                 }
             }
         }
-        for &f in &self.front {
+        // And of a limb cut off at the board's rectangle: it goes on into the rectangle's slack.
+        for &f in self.front.iter().chain(&self.cut_px) {
             let f = f as usize;
             let (row, col) = (f / w, f % w);
             for r in row.saturating_sub(OCCLUDER_MARGIN_PX)..=(row + OCCLUDER_MARGIN_PX).min(h - 1)
@@ -1328,6 +1521,9 @@ impl Extractor {
             .ok_or(Reject::FitFailed)?;
         }
         let normal = fit.plane.normal;
+        // A limb cut off at the rectangle goes on inside its slack (the noise's allowance), where
+        // the blob test took it out: those returns are the limb too, not the board's rim.
+        self.extend_cut_over_blobs(w, h, member, cut);
 
         // Inliers: their centroid, in-plane principal axes, beams, time and reflectivity.
         let mut inliers = Vec::with_capacity(fit.inliers);
@@ -1750,6 +1946,13 @@ impl Extractor {
             * refl_score
             * identity_score
             * free_score;
+        tracing::debug!(
+            count,
+            ni,
+            cut_returns = self.cut_px.len(),
+            confidence,
+            "candidate"
+        );
         let quality = Quality {
             inliers: ni,
             beams_hit,
@@ -1788,6 +1991,16 @@ fn beam_residual(scan: &ScanView, plane: &Plane, q: usize) -> Option<f64> {
     let o = Vector3::new(o[0] as f64, o[1] as f64, o[2] as f64);
     let u = Vector3::new(u[0] as f64, u[1] as f64, u[2] as f64);
     Some(plane.beam_range(&o, &u)? - r)
+}
+
+/// Median of `values` (reordered in place); 0 when empty.
+fn median(values: &mut [f64]) -> f64 {
+    if values.is_empty() {
+        return 0.0;
+    }
+    let mid = values.len() / 2;
+    let (_, m, _) = values.select_nth_unstable_by(mid, f64::total_cmp);
+    *m
 }
 
 /// Ratio of the mean of the brighter to the darker half of a two-level split at the mean

@@ -209,7 +209,12 @@ fn run_case(case: &Case) -> Tally {
         },
     );
     let mut t = Tally::default();
+    // SEED=<n>: only that seed (tuning aid).
+    let only_seed: Option<u64> = std::env::var("SEED").ok().and_then(|v| v.parse().ok());
     for seed in case.seeds.clone() {
+        if only_seed.is_some_and(|k| k != seed) {
+            continue;
+        }
         let mut rng = SplitMix64(seed.wrapping_mul(7919) ^ case.salt);
         let sc = Scene::random(scene, board, &mut rng);
         if let Some((lo, hi)) = case.tilt_deg
@@ -240,29 +245,39 @@ fn run_case(case: &Case) -> Tally {
         t.eligible_returns += eligible_returns as usize;
         let Some(d) = d else {
             if eligible || eligible_returns {
-                let why: Vec<_> = ex
+                let on_board: Vec<_> = ex
                     .candidates(&s.scan.view(), None)
                     .unwrap()
                     .into_iter()
                     .filter(|c| overlap(c, &s).0 >= 0.8)
-                    .map(|c| c.quality)
                     .collect();
+                let why: Vec<_> = on_board.iter().map(|c| c.quality).collect();
                 eprintln!(
                     "seed {seed}: missed a board with {} returns on {} beams: {why:?}",
                     s.board_returns, s.board_beams
                 );
+                if std::env::var_os("MISS_PICTURE").is_some() {
+                    for c in &on_board {
+                        eprintln!("  candidate inliers, extent {:?}:", c.extent_m);
+                        picture(&s, &c.inliers);
+                    }
+                }
                 if why.is_empty() && eligible {
                     for (px, r) in ex.explain(&s.scan.view()).unwrap() {
                         let on = px
                             .iter()
                             .filter(|&&p| s.surface[p as usize] == Surface::Board)
                             .count();
-                        if on * 5 > px.len() {
+                        if on * 5 > px.len() || on >= 50 {
                             let mut c = [0usize; 6];
                             for &p in &px {
                                 c[s.surface[p as usize] as usize] += 1;
                             }
                             eprintln!("  region {} px, {on} on the board ({c:?}): {r:?}", px.len());
+                            // MISS_PICTURE=1: the region over the board's bounding box.
+                            if std::env::var_os("MISS_PICTURE").is_some() {
+                                picture(&s, &px);
+                            }
                         }
                     }
                 }
@@ -295,6 +310,43 @@ fn run_case(case: &Case) -> Tally {
         }
     }
     t
+}
+
+/// The pixels `px` over the board's bounding box (board b/B, person p/P, other o/O; upper case in
+/// `px`, '.' no return), for tuning.
+fn picture(s: &SimScan, px: &[u32]) {
+    let w = s.scan.width;
+    let on: Vec<usize> = (0..s.surface.len())
+        .filter(|&i| s.surface[i] == Surface::Board)
+        .collect();
+    let (r0, r1) = (
+        on.iter().map(|i| i / w).min().unwrap_or(0),
+        on.iter().map(|i| i / w).max().unwrap_or(0),
+    );
+    let (c0, c1) = (
+        on.iter().map(|i| i % w).min().unwrap_or(0),
+        on.iter().map(|i| i % w).max().unwrap_or(0),
+    );
+    let set: std::collections::HashSet<u32> = px.iter().copied().collect();
+    for r in r0.saturating_sub(3)..(r1 + 4).min(s.scan.height) {
+        let line: String = (c0.saturating_sub(6)..(c1 + 7).min(w))
+            .map(|c| {
+                let i = r * w + c;
+                let ch = match s.surface[i] {
+                    Surface::Nothing => '.',
+                    Surface::Board => 'b',
+                    Surface::Person => 'p',
+                    _ => 'o',
+                };
+                if set.contains(&(i as u32)) {
+                    ch.to_ascii_uppercase()
+                } else {
+                    ch
+                }
+            })
+            .collect();
+        eprintln!("{line}");
+    }
 }
 
 /// Where a false board lies and what surrounds it (tuning aid, `FALSE_DETAIL=1`).
@@ -824,41 +876,9 @@ fn explain_one() {
         if c[1] > 0 || r.is_ok() {
             eprintln!("region {} px on {c:?}: {r:?}", px.len());
         }
-        // PICTURE=1: the region over the board's bounding box (board b/B, person p/P, other
-        // o/O; upper case in the region, '.' no return).
+        // PICTURE=1: the region over the board's bounding box.
         if std::env::var_os("PICTURE").is_some() && c[1] * 2 > px.len().min(s.board_returns) {
-            let w = s.scan.width;
-            let on: Vec<usize> = (0..s.surface.len())
-                .filter(|&i| s.surface[i] == Surface::Board)
-                .collect();
-            let (r0, r1) = (
-                on.iter().map(|i| i / w).min().unwrap_or(0),
-                on.iter().map(|i| i / w).max().unwrap_or(0),
-            );
-            let (c0, c1) = (
-                on.iter().map(|i| i % w).min().unwrap_or(0),
-                on.iter().map(|i| i % w).max().unwrap_or(0),
-            );
-            let set: std::collections::HashSet<u32> = px.iter().copied().collect();
-            for r in r0.saturating_sub(3)..(r1 + 4).min(s.scan.height) {
-                let line: String = (c0.saturating_sub(6)..(c1 + 7).min(w))
-                    .map(|c| {
-                        let i = r * w + c;
-                        let ch = match s.surface[i] {
-                            Surface::Nothing => '.',
-                            Surface::Board => 'b',
-                            Surface::Person => 'p',
-                            _ => 'o',
-                        };
-                        if set.contains(&(i as u32)) {
-                            ch.to_ascii_uppercase()
-                        } else {
-                            ch
-                        }
-                    })
-                    .collect();
-                eprintln!("{line}");
-            }
+            picture(&s, &px);
         }
     }
 }
