@@ -1245,6 +1245,40 @@ fn sweep_other_sensors_and_boards() {
     }
 }
 
+/// Two scans of `sweep_other_sensors_and_boards` where an arm reaching back from the grip lies
+/// within the residual gate of the board's plane and runs alongside a side (the region outgrew
+/// the board and the rectangle cut refused, the arm touching most of the side): an A4 board and
+/// an A3 board with 1 mm ranges, OS1-128 at 1-2 m. Both are found now.
+#[test]
+fn finds_a_board_with_an_arm_alongside_its_side() {
+    let os1_128 = os1_128();
+    let scene = SceneSpec {
+        sensor_height_m: (1.2, 1.2),
+        ..near((1.0, 2.0), HOLD)
+    };
+    let s01 = sensor(1024, 0.01);
+    for (board, seed, salt, step) in [
+        (sim::a4_board(), 41u64, 101u64, None),
+        (sim::a3_board(), 55, 109, Some(0.001)),
+    ] {
+        let t = run_case(&Case {
+            beams: &os1_128,
+            scene: &scene,
+            sensor: &s01,
+            board: &board,
+            tilt_deg: None,
+            range_step_m: step,
+            seeds: seed..seed + 1,
+            salt,
+        });
+        assert_eq!(
+            (t.eligible, t.found, t.false_boards),
+            (1, 1, 0),
+            "seed {seed}: {t:?}"
+        );
+    }
+}
+
 /// The `bench extract` scenes (uniform 128 × 1024, default scenes, seed 1): which scans miss
 /// the board and why (tuning aid: `--ignored --nocapture`).
 #[test]
