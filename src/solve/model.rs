@@ -131,8 +131,10 @@ impl RangeModel {
         }
     }
 
-    /// The residual of one return.
-    pub fn residual(&self, point: &LidarPoint) -> Option<RangeResidual> {
+    /// Where `point`'s beam meets the board plane: the beam direction `b` (camera frame),
+    /// `c = n·b`, the range `ρ*` along the beam and the hit `q` (camera frame); `None` at
+    /// grazing incidence or when the plane is behind the beam's origin.
+    fn beam_hit(&self, point: &LidarPoint) -> Option<(Vector3<f64>, f64, f64, Vector3<f64>)> {
         let n = &self.normal;
         let o = self.rotation * point.beam_origin_in_lidar + self.translation;
         let b = self.rotation * point.beam_direction_in_lidar;
@@ -140,11 +142,17 @@ impl RangeModel {
         if c.abs() < MIN_BEAM_INCIDENCE_COS {
             return None;
         }
-        let rho_pred = (self.d - n.dot(&o)) / c;
-        if rho_pred <= 0.0 {
+        let rho = (self.d - n.dot(&o)) / c;
+        if rho <= 0.0 {
             return None;
         }
-        let q = o + b * rho_pred;
+        Some((b, c, rho, o + b * rho))
+    }
+
+    /// The residual of one return.
+    pub fn residual(&self, point: &LidarPoint) -> Option<RangeResidual> {
+        let n = &self.normal;
+        let (_, c, rho_pred, q) = self.beam_hit(point)?;
         let rot = q.cross(n) / c;
         let tr = n / c;
         Some(RangeResidual {
@@ -176,17 +184,7 @@ impl RangeModel {
         side_normal_in_board: &Vector3<f64>,
     ) -> Option<(f64, RowVector6<f64>, f64)> {
         let n = &self.normal;
-        let o = self.rotation * point.beam_origin_in_lidar + self.translation;
-        let b = self.rotation * point.beam_direction_in_lidar;
-        let c = n.dot(&b);
-        if c.abs() < MIN_BEAM_INCIDENCE_COS {
-            return None;
-        }
-        let rho = (self.d - n.dot(&o)) / c;
-        if rho <= 0.0 {
-            return None;
-        }
-        let q = o + b * rho;
+        let (b, c, rho, q) = self.beam_hit(point)?;
         let h = self.board_from_camera_rotation * q + self.board_from_camera_translation;
         let m_c = self.board_from_camera_rotation.transpose() * side_normal_in_board;
         let w = m_c - n * (b.dot(&m_c) / c);
