@@ -65,26 +65,20 @@ pub fn run_trial(
     let mut rng = SynthRng::new(seed);
     let truth = random_extrinsic(&mut rng);
     let scene = simulate(cfg, camera, &truth, &mut rng)?;
-    let bound = cramer_rao_bound(
-        camera,
-        &cfg.board,
-        &scene.observations,
-        &truth,
-        &scene.camera_from_board,
-        cfg.sigma_px,
-        cfg.sigma_range_m,
-        MlConfig::default().board_edges,
-    )?;
-    let bound_edges = cramer_rao_bound(
-        camera,
-        &cfg.board,
-        &scene.observations,
-        &truth,
-        &scene.camera_from_board,
-        cfg.sigma_px,
-        cfg.sigma_range_m,
-        true,
-    )?;
+    let bound_with = |board_edges: bool| {
+        cramer_rao_bound(
+            camera,
+            &cfg.board,
+            &scene.observations,
+            &truth,
+            &scene.camera_from_board,
+            cfg.sigma_px,
+            cfg.sigma_range_m,
+            board_edges,
+        )
+    };
+    let bound = bound_with(MlConfig::default().board_edges)?;
+    let bound_edges = bound_with(true)?;
     let start = closed_form(&scene.observations)?;
     let t0 = crate::cpu_time::thread_cpu_s();
     let ml = solve_ml(

@@ -339,9 +339,7 @@ impl Excess {
     fn significant(&self) -> bool {
         self.se.is_finite() && self.value > MIN_TREMOR_SIGNIFICANCE * self.se
     }
-}
 
-impl Excess {
     /// Precision-weighted combination of two estimates of the same variance, clamped at zero
     /// (the moment estimator of a variance component).
     fn combine(estimates: &[Excess]) -> f64 {

@@ -613,6 +613,24 @@ mod tests {
     use crate::solve::synth::PinholeCamera;
     use nalgebra::Vector6;
 
+    /// A 2 m return of the beam from `origin` (LiDAR frame) through `in_board` (board frame),
+    /// with `camera_from_lidar` `t` and `camera_from_board` `b`.
+    fn beam_through(
+        t: &Isometry3<f64>,
+        b: &Isometry3<f64>,
+        in_board: Point3<f64>,
+        origin: Vector3<f64>,
+    ) -> LidarPoint {
+        let target_in_lidar = t.inverse() * (b * in_board);
+        let dir = (target_in_lidar.coords - origin).normalize();
+        LidarPoint {
+            p_in_lidar: origin + dir * 2.0,
+            beam_origin_in_lidar: origin,
+            beam_direction_in_lidar: dir,
+            range_m: 2.0,
+        }
+    }
+
     fn poses() -> (Isometry3<f64>, Isometry3<f64>) {
         let t = Isometry3::new(
             Vector3::new(0.03, -0.12, 0.05),
@@ -647,16 +665,12 @@ mod tests {
     fn range_jacobians_match_finite_differences() {
         let (t, b) = poses();
         // A beam from a 15 mm-offset origin that hits the board near its middle.
-        let target_in_camera = b * Point3::new(0.15, 0.1, 0.0);
-        let origin = Vector3::new(0.015, 0.0, 0.0);
-        let target_in_lidar = t.inverse() * target_in_camera;
-        let dir = (target_in_lidar.coords - origin).normalize();
-        let point = LidarPoint {
-            p_in_lidar: origin + dir * 2.0,
-            beam_origin_in_lidar: origin,
-            beam_direction_in_lidar: dir,
-            range_m: 2.0,
-        };
+        let point = beam_through(
+            &t,
+            &b,
+            Point3::new(0.15, 0.1, 0.0),
+            Vector3::new(0.015, 0.0, 0.0),
+        );
         let r0 = range_residual(&t, &b, &point).unwrap();
         assert!((r0.hit_in_board - Point3::new(0.15, 0.1, 0.0)).norm() < 1e-9);
         let h = 1e-7;
@@ -683,15 +697,12 @@ mod tests {
     #[test]
     fn outward_jacobian_matches_finite_differences() {
         let (t, b) = poses();
-        let target_in_lidar = t.inverse() * (b * Point3::new(0.33, 0.1, 0.0));
-        let origin = Vector3::new(0.0, 0.015, 0.0);
-        let dir = (target_in_lidar.coords - origin).normalize();
-        let point = LidarPoint {
-            p_in_lidar: origin + dir * 2.0,
-            beam_origin_in_lidar: origin,
-            beam_direction_in_lidar: dir,
-            range_m: 2.0,
-        };
+        let point = beam_through(
+            &t,
+            &b,
+            Point3::new(0.33, 0.1, 0.0),
+            Vector3::new(0.0, 0.015, 0.0),
+        );
         for m in [Vector3::x(), -Vector3::y()] {
             let (u0, j, _) = RangeModel::new(&t, &b).outward(&point, &m).unwrap();
             assert!(
