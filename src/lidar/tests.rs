@@ -1459,6 +1459,37 @@ fn decoy_box(rng: &mut SplitMix64) -> super::sim::raycast::BoxShape {
     }
 }
 
+/// The timeline of a [`session`], in 10 Hz scans.
+#[derive(Debug, Clone, Copy)]
+struct SessionShape {
+    /// Scans without the board first.
+    empty: usize,
+    /// Holds.
+    holds: usize,
+    /// Scans per hold.
+    hold_scans: usize,
+    /// Scans per move between two holds.
+    move_scans: usize,
+    /// The board left on a stand after the last hold, seconds.
+    stand_s: f64,
+    /// Scans with neither board nor person at the end.
+    gone: usize,
+}
+
+impl SessionShape {
+    /// 2 s without the board, six holds of 1.5 s with 1 s moves, `stand_s` on a stand, 5 s gone.
+    fn full(stand_s: f64) -> Self {
+        SessionShape {
+            empty: 20,
+            holds: 6,
+            hold_scans: 15,
+            move_scans: 10,
+            stand_s,
+            gone: 50,
+        }
+    }
+}
+
 /// One session at 10 Hz over a static room with a decoy box face: 2 s without the board, six
 /// holds of 1.5 s with 1 s moves between them, the board left on a stand for `stand_s`, then 5 s
 /// with neither. Calls `each` with every scan and its phase, in time order.
@@ -1470,6 +1501,26 @@ fn session(
     decoy: bool,
     mut each: impl FnMut(Phase, &SimScan),
 ) {
+    session_shaped(
+        seed,
+        beams,
+        board,
+        SessionShape::full(stand_s),
+        decoy,
+        |phase, s, _| each(phase, s),
+    );
+}
+
+/// [`session`] with another timeline (shorter moves are faster); `each` also gets the board's
+/// pose in the scene (what a camera sees, whether or not the LiDAR's beams hit it).
+fn session_shaped(
+    seed: u64,
+    beams: &BeamModel,
+    board: &crate::board::Board,
+    shape: SessionShape,
+    decoy: bool,
+    mut each: impl FnMut(Phase, &SimScan, Option<nalgebra::Isometry3<f64>>),
+) {
     use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion};
     let mut rng = SplitMix64(seed.wrapping_mul(0x9E37_79B9) ^ 0x5E55);
     let spec = SceneSpec {
@@ -1480,7 +1531,7 @@ fn session(
     if decoy {
         base.boxes.push(decoy_box(&mut rng));
     }
-    let holds: Vec<Scene> = (0..6)
+    let holds: Vec<Scene> = (0..shape.holds.max(1))
         .map(|_| {
             let mut s = Scene::random(&spec, board, &mut rng);
             s.planes = base.planes.clone();
@@ -1493,18 +1544,20 @@ fn session(
     let mut scenes: Vec<(Phase, Scene)> = Vec::new();
     let mut empty = holds[0].clone();
     empty.board_in_sensor = None;
-    for _ in 0..20 {
+    for _ in 0..shape.empty {
         scenes.push((Phase::Empty, empty.clone()));
     }
     for (k, h) in holds.iter().enumerate() {
-        for _ in 0..15 {
+        for _ in 0..shape.hold_scans {
             scenes.push((Phase::Held, h.clone()));
         }
         let Some(next) = holds.get(k + 1) else { break };
         let (a, b) = (h.board_in_sensor.unwrap(), next.board_in_sensor.unwrap());
-        let v = (b * centre) - (a * centre);
-        let w = (b.rotation * a.rotation.inverse()).scaled_axis();
-        for i in 0..10 {
+        // The move lasts its scans (1 s in the full session).
+        let move_s = (shape.move_scans as f64 * 0.1).max(0.1);
+        let v = ((b * centre) - (a * centre)) / move_s;
+        let w = (b.rotation * a.rotation.inverse()).scaled_axis() / move_s;
+        for i in 0..shape.move_scans {
             let dt = i as f64 * 0.1;
             let rot = UnitQuaternion::from_scaled_axis(w * dt);
             let ca = a * centre;
@@ -1521,15 +1574,15 @@ fn session(
             scenes.push((Phase::Moving, s));
         }
     }
-    let mut stand = holds[5].clone();
+    let mut stand = holds[holds.len() - 1].clone();
     stand.person = None;
     stand.motion = BoardMotion::Hold { tremor_m: 0.0 };
-    for _ in 0..(stand_s * 10.0).round() as usize {
+    for _ in 0..(shape.stand_s * 10.0).round() as usize {
         scenes.push((Phase::Stand, stand.clone()));
     }
     let mut gone = stand.clone();
     gone.board_in_sensor = None;
-    for _ in 0..50 {
+    for _ in 0..shape.gone {
         scenes.push((Phase::Gone, gone.clone()));
     }
     for (k, (phase, sc)) in scenes.iter().enumerate() {
@@ -1538,7 +1591,7 @@ fn session(
             ..sensor(beams.width, 0.01)
         };
         let s = sim::render(sc, board, beams, &sensor, &mut rng);
-        each(*phase, &s);
+        each(*phase, &s, sc.board_in_sensor);
     }
 }
 
@@ -1631,4 +1684,252 @@ fn sweep_sessions() {
         t.found,
         t.wrong
     );
+}
+
+/// The extrinsic the prior tests take for the truth: an optical camera (z forward along the
+/// LiDAR's x, x right, y down) a few centimetres beside the LiDAR.
+fn prior_test_extrinsic() -> nalgebra::Isometry3<f64> {
+    let r = nalgebra::Rotation3::from_matrix_unchecked(nalgebra::Matrix3::new(
+        0.0, -1.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0,
+    ));
+    nalgebra::Isometry3::from_parts(
+        nalgebra::Translation3::new(0.05, -0.1, 0.02),
+        nalgebra::UnitQuaternion::from_rotation_matrix(&r),
+    )
+}
+
+/// `t` moved on the left (camera frame) by `rot_deg` about and `trans_m` along fixed diagonal
+/// directions: a calibration that has drifted (or is wrong) by that much.
+fn moved_extrinsic(
+    t: &nalgebra::Isometry3<f64>,
+    rot_deg: f64,
+    trans_m: f64,
+) -> nalgebra::Isometry3<f64> {
+    let w = Vector3::new(1.0, 1.0, 1.0).normalize() * rot_deg.to_radians();
+    let d = Vector3::new(1.0, -1.0, 1.0).normalize() * trans_m;
+    nalgebra::Isometry3::new(d, w) * t
+}
+
+/// Tracker decisions over sessions with the prior predicted from the true extrinsic, from one
+/// drifted by 2 cm / 1°, from one wrong by 0.5 m / 20° and with none.
+#[derive(Debug, Default, Clone, Copy)]
+struct PriorSweep {
+    /// Per variant (none, exact, drifted, far off) and phase (as in [`Phase`]).
+    tally: [[PhaseTally; 5]; 4],
+    /// Scans with a prior, and among them those where the drifted prior took the same plate
+    /// (the same inliers, or none) as the exact one.
+    with_prior: usize,
+    drifted_same: usize,
+    /// Scans where the far-off prior took the same plate as no prior.
+    far_same: usize,
+    /// Scans with a prior where the far-off one had a candidate inside it.
+    far_inside: usize,
+    /// Per variant, over the held scans with a prior: wrong plates taken where the board has
+    /// returns (≥ `MIN_BOARD_RETURNS`), and where it has fewer (out of the beams' reach).
+    held_wrong_seen: [usize; 4],
+    held_wrong_unseen: [usize; 4],
+}
+
+const PRIOR_PHASES: [Phase; 5] = [
+    Phase::Empty,
+    Phase::Held,
+    Phase::Moving,
+    Phase::Stand,
+    Phase::Gone,
+];
+
+/// Runs [`session_shaped`] over `seeds` with four trackers side by side. The camera sees the
+/// board where the previous scan (0.1 s before) had it, with a pose σ of 0.05° / 1 mm; the
+/// stored extrinsic's covariance is 0.02° / 0.5 mm per axis (the boot check tests' store).
+fn sweep_priors(
+    seeds: std::ops::Range<u64>,
+    beams: &BeamModel,
+    shape: SessionShape,
+    decoy: bool,
+) -> PriorSweep {
+    use crate::pipeline::prior::{ExtrinsicPrior, Predictor};
+    use nalgebra::{Matrix6, Vector6};
+    let board = sim::a3_board();
+    let truth = prior_test_extrinsic();
+    let diag = |r_deg: f64, t_m: f64| {
+        let r = r_deg.to_radians().powi(2);
+        let t = t_m * t_m;
+        Matrix6::from_diagonal(&Vector6::new(r, r, r, t, t, t))
+    };
+    let stored_cov = diag(0.02, 0.0005);
+    let pose_cov = diag(0.05, 0.001);
+    let stored = [
+        truth,
+        moved_extrinsic(&truth, 1.0, 0.02),
+        moved_extrinsic(&truth, 20.0, 0.5),
+    ];
+    let mut out = PriorSweep::default();
+    for seed in seeds {
+        let mut trackers: Vec<Tracker> = (0..4)
+            .map(|_| Tracker::new(Extractor::new(&board, ExtractConfig::default())))
+            .collect();
+        let mut predictors: Vec<Predictor> = stored
+            .iter()
+            .map(|s| {
+                Predictor::new(
+                    ExtrinsicPrior {
+                        camera_from_lidar: *s,
+                        covariance: stored_cov,
+                    },
+                    &board,
+                    &ExtractConfig::default(),
+                )
+            })
+            .collect();
+        let mut k = 0u64;
+        session_shaped(seed, beams, &board, shape, decoy, |phase, s, seen| {
+            let i = PRIOR_PHASES.iter().position(|p| *p == phase).unwrap();
+            let start = SensorSpec::default().start_ns + k * 100_000_000;
+            let arrival = start + 100_000_000;
+            k += 1;
+            let priors: Vec<_> = predictors
+                .iter()
+                .map(|p| p.predict(start, arrival))
+                .collect();
+            let view = s.scan.view();
+            let mut took = Vec::new();
+            for (v, tr) in trackers.iter_mut().enumerate() {
+                let prior = v.checked_sub(1).and_then(|j| priors[j].as_ref());
+                let t = tr.update_with_prior(&view, prior).unwrap();
+                tally(&mut out.tally[v][i], t.as_ref().map(|t| &t.detection), s);
+                took.push(t);
+            }
+            let key = |t: &Option<super::tracker::TrackedBoard>| {
+                t.as_ref().map(|t| t.detection.inliers.clone())
+            };
+            if priors[0].is_some() && phase == Phase::Held {
+                for (v, t) in took.iter().enumerate() {
+                    let wrong = t.as_ref().is_some_and(|t| overlap(&t.detection, s).0 < 0.5);
+                    if s.board_returns >= MIN_BOARD_RETURNS {
+                        out.held_wrong_seen[v] += wrong as usize;
+                    } else {
+                        out.held_wrong_unseen[v] += wrong as usize;
+                    }
+                }
+            }
+            if priors[0].is_some() {
+                out.with_prior += 1;
+                out.drifted_same += (key(&took[2]) == key(&took[1])) as usize;
+                out.far_same += (key(&took[3]) == key(&took[0])) as usize;
+                out.far_inside += took[3].as_ref().is_some_and(|t| t.in_prior) as usize;
+            }
+            // The camera's pose for the next scan: this one's board.
+            if let Some(lidar_from_board) = seen {
+                for p in &mut predictors {
+                    p.observe_pose(arrival, &(truth * lidar_from_board), &pose_cov);
+                }
+            }
+        });
+    }
+    out
+}
+
+fn print_prior_sweep(label: &str, r: &PriorSweep) {
+    for (v, name) in ["none", "exact", "2 cm/1°", "0.5 m/20°"].iter().enumerate() {
+        let line: Vec<String> = PRIOR_PHASES
+            .iter()
+            .zip(&r.tally[v])
+            .filter(|(_, t)| t.scans > 0)
+            .map(|(p, t)| {
+                format!(
+                    "{p:?} {}/{} found, {} wrong of {}",
+                    t.found, t.eligible, t.wrong, t.scans
+                )
+            })
+            .collect();
+        eprintln!("{label} prior {name}: {}", line.join("; "));
+    }
+    eprintln!(
+        "{label}: {} scans with a prior; drifted took the exact prior's plate in {}, far off took \
+         no prior's in {} (a candidate inside it in {}); held scans with a prior, wrong plates \
+         (none, exact, drifted, far) where the board has returns {:?}, where it has none {:?}",
+        r.with_prior,
+        r.drifted_same,
+        r.far_same,
+        r.far_inside,
+        r.held_wrong_seen,
+        r.held_wrong_unseen
+    );
+}
+
+/// A board-sized box face beside the held board, in the first seconds (before the tracker finds
+/// it static): with no prior the tracker takes it where it outranks the board; predicted from
+/// the true extrinsic or one drifted by 2 cm / 1°, the board is taken instead (and in the same
+/// scans); from one wrong by 0.5 m / 20° nothing is inside the prediction and the tracker
+/// decides as with no prior. 64 beams, two short sessions (1 s empty, three 0.8 s holds).
+#[test]
+fn prior_takes_the_board_not_a_box_face_and_falls_back_when_far_off() {
+    let shape = SessionShape {
+        empty: 10,
+        holds: 3,
+        hold_scans: 8,
+        move_scans: 4,
+        stand_s: 0.0,
+        gone: 0,
+    };
+    let r = sweep_priors(0..2, &os1_64(), shape, true);
+    print_prior_sweep("decoy, first seconds", &r);
+    let held = 1;
+    let [none, exact, drifted, far] = r.tally.map(|t| t[held]);
+    // The limit shows without a prior (else the test shows nothing): the box face is taken
+    // where the board is in view but not found.
+    assert!(r.held_wrong_seen[0] > 0, "{r:?}");
+    assert_eq!(r.held_wrong_seen[1], 0, "{r:?}");
+    assert!(r.held_wrong_unseen[1] <= r.held_wrong_unseen[0], "{r:?}");
+    assert!(exact.found >= none.found, "{exact:?} {none:?}");
+    assert_eq!(r.drifted_same, r.with_prior, "{r:?}");
+    assert_eq!((drifted.found, drifted.wrong), (exact.found, exact.wrong));
+    assert_eq!(r.far_inside, 0, "{r:?}");
+    assert_eq!(r.far_same, r.with_prior, "{r:?}");
+    assert_eq!((far.found, far.wrong), (none.found, none.wrong));
+}
+
+/// A board on a stand in view from the first scan (never brought in front of the background),
+/// with the box face beside it: the tracker alone leaves it out once it has stood for
+/// `STATIC_AFTER_S`; predicted from the extrinsic it is taken all along. 64 beams, 6 s.
+#[test]
+fn prior_keeps_a_board_still_in_view_from_the_start() {
+    use super::tracker::STATIC_AFTER_S;
+    let shape = SessionShape {
+        empty: 0,
+        holds: 1,
+        hold_scans: 0,
+        move_scans: 0,
+        stand_s: 6.0,
+        gone: 0,
+    };
+    let r = sweep_priors(0..1, &os1_64(), shape, true);
+    print_prior_sweep("board still from the start", &r);
+    let stand = 3;
+    let [none, exact, drifted, _] = r.tally.map(|t| t[stand]);
+    assert!(exact.eligible >= 50, "{exact:?}");
+    assert_eq!(exact.wrong, 0, "{exact:?}");
+    assert!(exact.found + 2 >= exact.eligible, "{exact:?}");
+    // Without the prior it is dropped after STATIC_AFTER_S (of 6 s).
+    let after = ((6.0 - STATIC_AFTER_S) * 10.0) as usize;
+    assert!(none.found + after - 2 <= exact.found, "{none:?} {exact:?}");
+    assert_eq!((drifted.found, drifted.wrong), (exact.found, exact.wrong));
+}
+
+/// [`sweep_priors`] over full sessions (`SEEDS`, default 10; `BEAMS` 32, 64 or 128, default 64;
+/// `STAND_S`, default 30; `NO_DECOY=1` leaves the decoy out). `--ignored --nocapture`.
+#[test]
+#[ignore]
+fn sweep_sessions_with_prior() {
+    let env = |k: &str| std::env::var(k).ok();
+    let seeds: u64 = env("SEEDS").and_then(|s| s.parse().ok()).unwrap_or(10);
+    let stand_s: f64 = env("STAND_S").and_then(|s| s.parse().ok()).unwrap_or(30.0);
+    let decoy = env("NO_DECOY").is_none();
+    let b = match env("BEAMS").as_deref() {
+        Some("32") => os1_32(),
+        Some("128") => os1_128(),
+        _ => os1_64(),
+    };
+    let r = sweep_priors(0..seeds, &b, SessionShape::full(stand_s), decoy);
+    print_prior_sweep("sessions", &r);
 }

@@ -21,10 +21,25 @@
 //! over the `sweep_sessions` sessions it found 182 of 450 held boards where the extractor alone
 //! found 416.
 //!
-//! Deterministic: the result of a scan depends only on the scans before it, in order.
+//! A prior (the board predicted from an earlier extrinsic and the camera's board pose,
+//! [`Tracker::update_with_prior`]) does not narrow the search either: the scan is still searched
+//! whole and the plate memory updated from every confident candidate exactly as without one, so
+//! the memory (and a restarted detector's journal of it) does not depend on whether a prior was
+//! given. Among the candidates, one inside the prior wins over the ranking and over the static
+//! rule (the camera sees the board there: a board left still since before the first scan is the
+//! board, a box face elsewhere is not). With none inside, the ranking decides as without a
+//! prior — a prior far off must not lose the board — unless a plate seen in the last
+//! [`CONFIRMED_WITHIN_S`] lies inside the prediction: then the prior has been confirmed where
+//! the camera sees the board, the board was just not found inside it in this scan, and a plate
+//! farther than [`CONFIRMED_REACH`] radii from the prediction (the box face beside it) is not
+//! taken for it either (a board moved faster than the prediction allows is still found). The confirmation comes from the plate
+//! memory, so a restarted detector (its plates journaled) confirms as its predecessor did.
+//!
+//! Deterministic: the result of a scan depends only on the scans before it, in order (and on the
+//! prior given with it).
 
 use super::LidarError;
-use super::extract::{BoardDetection, Extractor};
+use super::extract::{BoardDetection, BoardPrior, Extractor};
 use super::plane::Plane;
 use super::scan::ScanView;
 use nalgebra::Vector3;
@@ -62,6 +77,12 @@ const FORGET_S: f64 = 30.0;
 /// covers what was behind it with all of its returns, a box face seen from the first scan with
 /// none.
 const ARRIVED_FRACTION: f64 = 0.5;
+/// A prior is confirmed by a remembered plate inside it that was seen at most this long before
+/// the scan, seconds (the board's last scans).
+pub const CONFIRMED_WITHIN_S: f64 = 1.0;
+/// With a confirmed prior, candidates outside it are ranked only within this many radii of its
+/// centre.
+pub const CONFIRMED_REACH: f64 = 2.0;
 /// Most plates remembered (the oldest seen goes first).
 const MAX_PLATES: usize = 64;
 
@@ -77,6 +98,8 @@ pub struct TrackedBoard {
     /// Whether the plate was brought where it is (seen in front of the background there), so
     /// that its stillness does not make it scene.
     pub arrived: bool,
+    /// Whether it was taken for lying inside the prior given with the scan.
+    pub in_prior: bool,
 }
 
 /// A plate seen in earlier scans: where it was first seen, when, and whether it arrived there.
@@ -149,13 +172,36 @@ impl Tracker {
 
     /// Processes the next scan.
     pub fn update(&mut self, scan: &ScanView) -> Result<Option<TrackedBoard>, LidarError> {
+        self.update_with_prior(scan, None)
+    }
+
+    /// Processes the next scan with a predicted board region: the confident candidate inside
+    /// `prior` that lies nearest the prediction is the board; with none inside, the ranking
+    /// decides as [`Tracker::update`] does. The plate memory is updated the same either way.
+    pub fn update_with_prior(
+        &mut self,
+        scan: &ScanView,
+        prior: Option<&BoardPrior>,
+    ) -> Result<Option<TrackedBoard>, LidarError> {
         scan.validate()?;
         if self.background_m.len() != scan.range_m.len() {
             self.background_m = scan.range_m.to_vec();
         }
         let min_conf = self.extractor.config().min_confidence;
         let mut best: Option<(f64, TrackedBoard)> = None;
+        // Inside the prior, by how far from the prediction (smallest first).
+        let mut best_in_prior: Option<(f64, TrackedBoard)> = None;
         let mut seen = Vec::new();
+        // A plate in memory inside the prior, seen lately: where the board was found last.
+        let confirmed = prior.is_some_and(|p| {
+            let now = scan.column_time_ns.iter().copied().max().unwrap_or(0);
+            let within = (CONFIRMED_WITHIN_S * 1e9) as u64;
+            self.plates.iter().any(|pl| {
+                pl.last_ns <= now
+                    && now - pl.last_ns <= within
+                    && inside_prior(p, &pl.centre_m, &pl.plane.normal).is_some()
+            })
+        });
         for d in self.extractor.candidates(scan, None)? {
             // Motion ranks boards, it does not make one: a candidate is taken on the extractor's
             // own confidence, and among those the one that moved in wins.
@@ -165,6 +211,28 @@ impl Tracker {
             let moved = moved_fraction(&d, scan.range_m, &self.background_m);
             let (still_s, arrived) = self.still_for(&d, moved);
             seen.push((d.centroid_m, d.fit.plane, d.time_ns, moved));
+            if let Some(miss) = prior.and_then(|p| prior_miss(p, &d)) {
+                if best_in_prior.as_ref().is_none_or(|(m, _)| miss < *m) {
+                    best_in_prior = Some((
+                        miss,
+                        TrackedBoard {
+                            detection: d,
+                            moved_fraction: moved,
+                            still_s,
+                            arrived,
+                            in_prior: true,
+                        },
+                    ));
+                }
+                continue;
+            }
+            if confirmed
+                && prior.is_some_and(|p| {
+                    (d.centroid_m - p.centre_m).norm() > CONFIRMED_REACH * p.radius_m
+                })
+            {
+                continue;
+            }
             // What has stood where it is for longer than any hold, since it was first seen, is
             // scene; what was brought there is the board on a stand.
             if still_s >= STATIC_AFTER_S && !arrived {
@@ -179,6 +247,7 @@ impl Tracker {
                         moved_fraction: moved,
                         still_s,
                         arrived,
+                        in_prior: false,
                     },
                 ));
             }
@@ -200,8 +269,23 @@ impl Tracker {
                 *bg += (r - *bg) * BACKGROUND_ADAPT;
             }
         }
-        Ok(best.map(|(_, b)| b))
+        Ok(best_in_prior.or(best).map(|(_, b)| b))
     }
+}
+
+/// How far `d` is from the prediction `p`, as the sum of its centroid's distance over the
+/// radius and its normal's angle over the largest angle (each at most 1 inside); `None` when
+/// it is outside (the extractor's test of a region against a prior, on the fitted plane).
+fn prior_miss(p: &BoardPrior, d: &BoardDetection) -> Option<f64> {
+    inside_prior(p, &d.centroid_m, &d.fit.plane.normal)
+}
+
+/// [`prior_miss`] of a plate at `centre_m` facing along `normal`.
+fn inside_prior(p: &BoardPrior, centre_m: &Vector3<f64>, normal: &Vector3<f64>) -> Option<f64> {
+    let dist = (centre_m - p.centre_m).norm();
+    let angle = normal.dot(&p.plane.normal).abs().min(1.0).acos();
+    let inside = dist <= p.radius_m && angle <= p.max_angle_rad;
+    inside.then(|| dist / p.radius_m.max(f64::MIN_POSITIVE) + angle / p.max_angle_rad.max(1e-9))
 }
 
 impl Tracker {

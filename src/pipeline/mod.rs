@@ -11,6 +11,7 @@
 
 pub mod camera;
 pub mod lidar;
+pub mod prior;
 pub mod recording;
 pub mod solver;
 
