@@ -100,6 +100,11 @@ fn simulate_into(dir: &Path, s: &Settings, meta: &str) -> Isometry3<f64> {
 
 /// Runs `planecal calibrate` on `dir/rec` into `dir/out`; (exit code, stdout, stderr).
 fn calibrate_bin(dir: &Path, mode: &str) -> (i32, String, String) {
+    calibrate_bin_with(dir, mode, &[])
+}
+
+/// [`calibrate_bin`] with more arguments.
+fn calibrate_bin_with(dir: &Path, mode: &str, extra: &[&std::ffi::OsStr]) -> (i32, String, String) {
     let o = Command::new(env!("CARGO_BIN_EXE_planecal"))
         .arg("calibrate")
         .arg(dir.join("rec"))
@@ -107,6 +112,7 @@ fn calibrate_bin(dir: &Path, mode: &str) -> (i32, String, String) {
         .arg(dir.join("out"))
         .arg("--mode")
         .arg(mode)
+        .args(extra)
         .output()
         .unwrap();
     (
@@ -199,6 +205,53 @@ fn a_board_sized_box_face_in_view_is_not_taken_for_the_board() {
     assert_eq!(code, 0, "stdout:\n{out}\nstderr:\n{err}");
     eprintln!("box face in view:\n{out}");
     assert_within_covariance("box face in view", &truth, tmp.path());
+    // And with the truth as `--prior` (0.02° / 0.5 mm per axis): it solves within its
+    // covariance too, with at least as many observations accepted.
+    let prior = tmp.path().join("prior.json");
+    write_prior(&prior, &truth);
+    std::fs::remove_dir_all(tmp.path().join("out")).unwrap();
+    let (code, out_prior, err) =
+        calibrate_bin_with(tmp.path(), "ml", &["--prior".as_ref(), prior.as_os_str()]);
+    assert_eq!(code, 0, "stdout:\n{out_prior}\nstderr:\n{err}");
+    eprintln!("box face in view, --prior truth:\n{out_prior}");
+    assert_within_covariance("box face in view, --prior truth", &truth, tmp.path());
+    assert!(accepted(&out_prior) >= accepted(&out), "{out}\n{out_prior}");
+}
+
+/// Writes `camera_from_lidar` with a covariance of 0.02° / 0.5 mm per axis to `path`.
+fn write_prior(path: &Path, camera_from_lidar: &Isometry3<f64>) {
+    use planecal::output::extrinsic::{Extrinsic, Mode, Provenance, Residuals, write_extrinsic};
+    let (r, t) = (0.02_f64.to_radians().powi(2), 0.0005_f64.powi(2));
+    let cov = Matrix6::from_diagonal(&Vector6::new(r, r, r, t, t, t));
+    let ex = Extrinsic::new(
+        camera_from_lidar,
+        &cov,
+        20,
+        Residuals {
+            camera_rms_px: 0.2,
+            lidar_rms_m: 0.01,
+        },
+        std::time::SystemTime::now(),
+        Provenance {
+            lidar_serial: "0".into(),
+            lidar_firmware: "test".into(),
+            camera: "test".into(),
+            software: Provenance::this_software(),
+            input: "0".repeat(64),
+            mode: Mode::Replay,
+        },
+    );
+    write_extrinsic(path, &ex, Default::default()).unwrap();
+}
+
+/// The accepted observations a summary names.
+fn accepted(summary: &str) -> usize {
+    summary
+        .lines()
+        .find_map(|l| l.strip_prefix("observations: "))
+        .and_then(|l| l.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or(0)
 }
 
 /// Over seeds, the ML adjustment's error is no larger than the plane-to-plane baseline's on the

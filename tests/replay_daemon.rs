@@ -221,6 +221,67 @@ fn replay_gives_what_calibrate_gives() {
     }
 }
 
+/// Writes `camera_from_lidar` with a covariance of 0.02° / 0.5 mm per axis as `dir/prior.json`.
+fn write_prior(dir: &Path, camera_from_lidar: &nalgebra::Isometry3<f64>) -> PathBuf {
+    use planecal::output::extrinsic::{Extrinsic, Mode, Provenance, Residuals, write_extrinsic};
+    let (r, t) = (0.02_f64.to_radians().powi(2), 0.0005_f64.powi(2));
+    let cov = nalgebra::Matrix6::from_diagonal(&nalgebra::Vector6::new(r, r, r, t, t, t));
+    let ex = Extrinsic::new(
+        camera_from_lidar,
+        &cov,
+        20,
+        Residuals {
+            camera_rms_px: 0.2,
+            lidar_rms_m: 0.01,
+        },
+        std::time::SystemTime::now(),
+        Provenance {
+            lidar_serial: "0".into(),
+            lidar_firmware: "test".into(),
+            camera: "test".into(),
+            software: Provenance::this_software(),
+            input: "0".repeat(64),
+            mode: Mode::Replay,
+        },
+    );
+    let path = dir.join("prior.json");
+    write_extrinsic(&path, &ex, Default::default()).unwrap();
+    path
+}
+
+/// With a prior (the truth, as `--prior`) and a board-sized box face in view, the replay's
+/// detector searches each scan where its merger releases it, with the camera detections before
+/// it, as `calibrate` does: the same decisions in the same order, the same result.
+#[test]
+fn replay_with_a_prior_gives_what_calibrate_gives() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("rec");
+    let s = Settings {
+        decoy: true,
+        ..settings(11, 7)
+    };
+    let truth = simulate(&s, META_32, "os1-32", &board(), &rec)
+        .unwrap()
+        .camera_from_lidar;
+    let prior_path = write_prior(dir.path(), &truth);
+    let options = CalibrateOptions {
+        prior: Some(planecal::pipeline::prior::ExtrinsicPrior::read(&prior_path).unwrap()),
+        ..CalibrateOptions::default()
+    };
+    let report = calibrate(&rec, &options).unwrap();
+    assert!(!report.decisions.is_empty());
+    let out = tempfile::tempdir().unwrap();
+    let instance = unique("prior");
+    let _shm = Shm(instance.clone());
+    let root = tempfile::tempdir().unwrap();
+    let o = replay_cmd(&rec, out.path(), &instance, root.path())
+        .arg("--prior")
+        .arg(&prior_path)
+        .output()
+        .unwrap();
+    assert_same_as_calibrate(&report, out.path(), &o);
+}
+
 #[test]
 fn two_instances_side_by_side_do_not_interfere() {
     let (a, b) = (case(), second_case());

@@ -1,5 +1,6 @@
-//! `planecal calibrate <recording> --out <dir> [--mode ml|plane]`: the whole pipeline in one
-//! process. Exit 0: a result was written to `<dir>/extrinsic.json`; 2: the recording was read but
+//! `planecal calibrate <recording> --out <dir> [--mode ml|plane] [--prior FILE]`: the whole
+//! pipeline in one process (`--prior`: an earlier extrinsic.json predicts where the board is in
+//! each scan, `crate::pipeline::prior`). Exit 0: a result was written to `<dir>/extrinsic.json`; 2: the recording was read but
 //! coverage (or the solution's uncertainty) did not reach the targets, the weak directions are
 //! named; 1: an input could not be read, the file is named. Nothing is written unless a result
 //! passes.
@@ -39,6 +40,10 @@ pub struct Args {
     /// Replace an existing result even if the new one has a larger uncertainty.
     #[arg(long)]
     pub force: bool,
+    /// A known extrinsic (an earlier extrinsic.json): the LiDAR search prefers the board where it
+    /// and the camera's pose put it, and searches each scan whole when nothing is there.
+    #[arg(long)]
+    pub prior: Option<PathBuf>,
     /// Also write every observation the hold tracker made (accepted or not), as a JSON array, to
     /// this file: to compare them with a simulator's truth or re-solve them another way.
     #[arg(long)]
@@ -66,6 +71,13 @@ pub fn run(args: &Args) -> anyhow::Result<bool> {
             SolveMode::Ml
         },
         board: args.board.clone(),
+        prior: match &args.prior {
+            Some(p) => Some(
+                crate::pipeline::prior::ExtrinsicPrior::read(p)
+                    .with_context(|| format!("reading the prior {}", p.display()))?,
+            ),
+            None => None,
+        },
         ..CalibrateOptions::default()
     };
     let report = calibrate(&args.recording, &options)

@@ -89,6 +89,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         board: None,
         realtime: false,
         force: false,
+        prior: None,
         instance: None,
         ipc_root: Some(work.path().join("ipc")),
         exe: None,

@@ -1,4 +1,4 @@
-//! `planecal replay <recording> --out <dir> [--mode ml|plane] [--realtime]`: the four processes on
+//! `planecal replay <recording> --out <dir> [--mode ml|plane] [--realtime] [--prior FILE]`: the four processes on
 //! a recording. Exit status as `planecal calibrate`: 0 with a result in `<dir>/extrinsic.json`, 2
 //! when coverage is not reached (the weak directions are named), 1 for input errors (nothing is
 //! written).
@@ -30,6 +30,10 @@ pub struct Args {
     /// Replace an existing result even if the new one has a larger uncertainty.
     #[arg(long)]
     pub force: bool,
+    /// A known extrinsic (an earlier extrinsic.json): the LiDAR search prefers the board where
+    /// it and the camera's pose put it (as `planecal calibrate --prior`).
+    #[arg(long)]
+    pub prior: Option<PathBuf>,
     /// iceoryx2 instance name (default: derived from the process id).
     #[arg(long)]
     pub instance: Option<String>,
@@ -51,6 +55,7 @@ pub fn main(args: &Args) -> ExitCode {
         board: args.board.clone(),
         realtime: args.realtime,
         force: args.force,
+        prior: args.prior.clone(),
         instance: args.instance.clone(),
         ipc_root: args.ipc_root.clone(),
         exe: None,

@@ -1,8 +1,11 @@
 //! The detector process: camera frames and LiDAR scans in, observations out.
 //!
-//! Each frame goes through the camera stage and each scan through the LiDAR stage as it arrives;
-//! the results wait in a [`Merger`] that hands them to the hold tracker in the order
-//! [`crate::pipeline::calibrate`] uses, so both give the same observations.
+//! Each frame goes through the camera stage as it arrives; frames' detections and received
+//! scans wait in a [`Merger`] that hands them on in the order [`crate::pipeline::calibrate`]
+//! uses, so both give the same observations. A scan goes through the LiDAR stage when the merger
+//! releases it (as `calibrate` searches it where it takes its place in that order): the camera
+//! detections before it are known then, and with a known extrinsic (`--prior`, the boot check's
+//! stored result) they predict where the board is ([`crate::pipeline::prior`]).
 
 use super::bench::StatKind;
 use super::camera::stopped_or;
@@ -16,6 +19,7 @@ use crate::ipc::{
 use crate::lidar::ExtractConfig;
 use crate::pipeline::camera::{CameraStage, CameraStageError};
 use crate::pipeline::lidar::LidarStage;
+use crate::pipeline::prior::{ExtrinsicPrior, Predictor};
 use crate::solve::Observation;
 use crate::solve::hold::{HoldConfig, HoldTracker};
 use crate::solve::pairing::{CameraDetection, LidarBoardScan, PacketTime};
@@ -34,16 +38,58 @@ pub struct TimedScan {
     pub packets: Vec<PacketTime>,
 }
 
+/// What the merger orders scans by: the host time the scan's last packet arrived.
+pub trait Arrival {
+    /// Host time its last packet arrived, ns.
+    fn arrival_host_ns(&self) -> u64;
+}
+
+impl Arrival for TimedScan {
+    fn arrival_host_ns(&self) -> u64 {
+        self.arrival_host_ns
+    }
+}
+
+/// A scan in the detector's merger: received and not yet searched, or searched already (a
+/// crashed predecessor's, from its journal).
+// Moved, never copied, and few wait at a time: boxing would only add an allocation per scan.
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug)]
+pub enum PendingScan {
+    /// Received: searched when the merger releases it.
+    Received {
+        /// Host time its first packet arrived, ns.
+        first_host_ns: u64,
+        /// Host time its last packet arrived, ns.
+        arrival_host_ns: u64,
+        /// The scan.
+        scan: LidarScan,
+    },
+    /// The LiDAR stage's result.
+    Searched(TimedScan),
+}
+
+impl Arrival for PendingScan {
+    fn arrival_host_ns(&self) -> u64 {
+        match self {
+            PendingScan::Received {
+                arrival_host_ns, ..
+            } => *arrival_host_ns,
+            PendingScan::Searched(s) => s.arrival_host_ns,
+        }
+    }
+}
+
 /// What the merger hands to the tracker next.
 // Short-lived (one per item, moved straight into the tracker): boxing would only add an
 // allocation per frame.
 #[allow(clippy::large_enum_variant)]
 #[derive(Debug)]
-pub enum Merged {
+pub enum Merged<S = TimedScan> {
     /// A camera detection.
     Frame(CameraDetection),
     /// A LiDAR scan.
-    Scan(TimedScan),
+    Scan(S),
 }
 
 /// Orders two independently arriving streams as `calibrate` does: before each frame, every scan
@@ -52,10 +98,10 @@ pub enum Merged {
 /// A frame is released once the LiDAR stream has passed its time (a later scan arrived after it)
 /// or ended; a scan once a frame at or after its arrival is known, or the camera stream ended.
 /// Each stream must arrive in its own time order (a driver publishes in order).
-#[derive(Debug, Default)]
-pub struct Merger {
+#[derive(Debug)]
+pub struct Merger<S = TimedScan> {
     frames: VecDeque<CameraDetection>,
-    scans: VecDeque<TimedScan>,
+    scans: VecDeque<S>,
     camera_ended: bool,
     lidar_ended: bool,
     last_scan_arrival_ns: Option<u64>,
@@ -64,7 +110,21 @@ pub struct Merger {
     newest_ns: u64,
 }
 
-impl Merger {
+impl<S> Default for Merger<S> {
+    fn default() -> Self {
+        Merger {
+            frames: VecDeque::new(),
+            scans: VecDeque::new(),
+            camera_ended: false,
+            lidar_ended: false,
+            last_scan_arrival_ns: None,
+            max_wait_ns: None,
+            newest_ns: 0,
+        }
+    }
+}
+
+impl<S: Arrival> Merger<S> {
     /// A merger for replay (waits for the other stream however long it takes).
     pub fn new() -> Self {
         Self::default()
@@ -86,11 +146,12 @@ impl Merger {
     }
 
     /// Adds a scan.
-    pub fn push_scan(&mut self, s: TimedScan) {
-        self.newest_ns = self.newest_ns.max(s.arrival_host_ns);
+    pub fn push_scan(&mut self, s: S) {
+        let arrival = s.arrival_host_ns();
+        self.newest_ns = self.newest_ns.max(arrival);
         self.last_scan_arrival_ns = Some(
             self.last_scan_arrival_ns
-                .map_or(s.arrival_host_ns, |t| t.max(s.arrival_host_ns)),
+                .map_or(arrival, |t| t.max(arrival)),
         );
         self.scans.push_back(s);
     }
@@ -117,9 +178,9 @@ impl Merger {
 
     /// The next item in time order whatever the other stream may still bring (live, once both
     /// sensors went quiet: nothing earlier is coming).
-    pub fn pop_any(&mut self) -> Option<Merged> {
+    pub fn pop_any(&mut self) -> Option<Merged<S>> {
         match (self.scans.front(), self.frames.front()) {
-            (Some(s), Some(f)) if s.arrival_host_ns > f.host_time_ns => {
+            (Some(s), Some(f)) if s.arrival_host_ns() > f.host_time_ns => {
                 self.frames.pop_front().map(Merged::Frame)
             }
             (Some(_), _) => self.scans.pop_front().map(Merged::Scan),
@@ -129,17 +190,17 @@ impl Merger {
     }
 
     /// The next item whose place in the order is settled.
-    pub fn pop(&mut self) -> Option<Merged> {
+    pub fn pop(&mut self) -> Option<Merged<S>> {
         match (self.scans.front(), self.frames.front()) {
             (Some(s), Some(f)) => {
-                if s.arrival_host_ns <= f.host_time_ns {
+                if s.arrival_host_ns() <= f.host_time_ns {
                     self.scans.pop_front().map(Merged::Scan)
                 } else {
                     self.frames.pop_front().map(Merged::Frame)
                 }
             }
             (Some(s), None) => {
-                if self.camera_ended || self.overdue(s.arrival_host_ns) {
+                if self.camera_ended || self.overdue(s.arrival_host_ns()) {
                     self.scans.pop_front().map(Merged::Scan)
                 } else {
                     None
@@ -160,14 +221,23 @@ impl Merger {
     }
 }
 
+/// Spare scan buffers the detector keeps for the scans waiting in its merger (more are
+/// allocated while more wait, as when the camera stalls; the extra ones are dropped).
+const SPARE_SCANS: usize = 4;
+
 /// The detector's computation without IPC: stages, merger and tracker.
 #[derive(Debug)]
 pub struct DetectorCore {
     camera: CameraStage,
     lidar: LidarStage,
-    scan: LidarScan,
+    /// A scan of the metadata's shape, the pattern of every received one.
+    template: LidarScan,
+    /// Buffers of scans searched already, for the next received ones.
+    spare: Vec<LidarScan>,
     tracker: HoldTracker,
-    merger: Merger,
+    merger: Merger<PendingScan>,
+    /// With a known extrinsic: the board predicted in each scan from the frames before it.
+    predictor: Option<Predictor>,
     summary: DetectorSummary,
     /// Live: the stages' outputs are journaled for a restarted detector ([`super::journal`]).
     journal: Option<super::journal::Journal>,
@@ -175,7 +245,7 @@ pub struct DetectorCore {
 
 impl DetectorCore {
     /// The stages for `rec`'s camera, board and LiDAR, with `calibrate`'s default settings.
-    pub fn new(rec: &Recording, merger: Merger) -> Result<Self, DaemonError> {
+    pub fn new(rec: &Recording, merger: Merger<PendingScan>) -> Result<Self, DaemonError> {
         let batcher = rec.batcher()?;
         let lidar = LidarStage::new(
             &rec.info,
@@ -194,16 +264,24 @@ impl DetectorCore {
             rec.board.clone(),
             DetectorConfig::default(),
         );
-        let scan = batcher.new_scan();
+        let template = batcher.new_scan();
         Ok(Self {
             camera,
             lidar,
-            scan,
+            template,
+            spare: Vec::new(),
             tracker: HoldTracker::new(&rec.board, HoldConfig::default()),
             merger,
+            predictor: None,
             summary: DetectorSummary::default(),
             journal: None,
         })
+    }
+
+    /// Searches each scan with the board predicted from `prior` and the camera's pose (as
+    /// `calibrate` with [`crate::pipeline::CalibrateOptions::prior`]). Before any input.
+    pub fn set_prior(&mut self, prior: ExtrinsicPrior, board: &crate::board::Board) {
+        self.predictor = Some(Predictor::new(prior, board, self.lidar.config()));
     }
 
     /// Runs the camera stage on one grey frame and queues the detection.
@@ -229,29 +307,31 @@ impl DetectorCore {
         }
     }
 
-    /// Rebuilds the decoder's scan from a received one and runs the LiDAR stage on it.
+    /// Rebuilds the decoder's scan from a received one and queues it; the LiDAR stage searches
+    /// it when the merger releases it.
     pub fn scan(
         &mut self,
         header: &crate::ipc::LidarScanHeader,
         view: &crate::ipc::LidarScanView<'_>,
     ) -> Result<(), DaemonError> {
-        let s = &mut self.scan;
+        let t = &self.template;
         let (w, h) = (header.width as usize, header.height as usize);
-        if w != s.width
-            || h != s.height
-            || view.packet_host_time_ns.len() != s.packet_host_time_ns.len()
+        if w != t.width
+            || h != t.height
+            || view.packet_host_time_ns.len() != t.packet_host_time_ns.len()
         {
             return Err(DaemonError::Protocol {
                 what: "lidar scan",
                 detail: format!(
                     "{h}×{w} with {} packet slots, the metadata describes {}×{} with {}",
                     view.packet_host_time_ns.len(),
-                    s.height,
-                    s.width,
-                    s.packet_host_time_ns.len()
+                    t.height,
+                    t.width,
+                    t.packet_host_time_ns.len()
                 ),
             });
         }
+        let mut s = self.spare.pop().unwrap_or_else(|| self.template.clone());
         s.frame_id = header.frame_id;
         s.complete = header.valid_columns == header.width;
         fill(&mut s.timestamps_ns, view.column_timestamps_ns);
@@ -260,25 +340,19 @@ impl DetectorCore {
         fill(&mut s.status, view.column_status);
         fill(&mut s.reflectivity, view.reflectivity);
         self.summary.scans += 1;
-        match self.lidar.process(&self.scan) {
-            Ok(Some((scan, packets))) => {
-                if scan.board.is_some() {
-                    self.summary.scans_with_board += 1;
-                }
-                let arrival_host_ns = packets.iter().map(|p| p.host_ns).max().unwrap_or(0);
-                let timed = TimedScan {
+        let packets = self.lidar.packet_times(&s);
+        let first = packets.iter().map(|p| p.host_ns).min();
+        let last = packets.iter().map(|p| p.host_ns).max();
+        match (first, last) {
+            (Some(first_host_ns), Some(arrival_host_ns)) => {
+                self.merger.push_scan(PendingScan::Received {
+                    first_host_ns,
                     arrival_host_ns,
-                    scan,
-                    packets,
-                };
-                if let Some(j) = &mut self.journal {
-                    j.record_scan(&timed);
-                    j.record_plates(arrival_host_ns, self.lidar.plates());
-                }
-                self.merger.push_scan(timed);
+                    scan: s,
+                });
             }
-            Ok(None) => {}
-            Err(e) => tracing::warn!(frame_id = header.frame_id, error = %e, "skipping lidar scan"),
+            // No packet with a valid column: nothing to search (as the stage says).
+            _ => self.spare.push(s),
         }
         Ok(())
     }
@@ -291,30 +365,78 @@ impl DetectorCore {
         for item in restored {
             match item {
                 Merged::Frame(d) => self.merger.push_frame(d),
-                Merged::Scan(s) => self.merger.push_scan(s),
+                Merged::Scan(s) => self.merger.push_scan(PendingScan::Searched(s)),
             }
         }
         self.journal = Some(journal);
     }
 
     /// The merger (to end streams).
-    pub fn merger_mut(&mut self) -> &mut Merger {
+    pub fn merger_mut(&mut self) -> &mut Merger<PendingScan> {
         &mut self.merger
+    }
+
+    /// Hands one released item to the tracker (a received scan searched first, with the board
+    /// predicted from the frames released before it); the observations it completed go to `out`.
+    fn hand_on(&mut self, item: Merged<PendingScan>, out: &mut Vec<Observation>) {
+        let timed = match item {
+            Merged::Frame(d) => {
+                if let Some(p) = &mut self.predictor {
+                    p.observe(&d);
+                }
+                out.extend(self.tracker.push_camera(d));
+                return;
+            }
+            Merged::Scan(PendingScan::Searched(s)) => s,
+            Merged::Scan(PendingScan::Received {
+                first_host_ns,
+                arrival_host_ns,
+                scan,
+            }) => {
+                let prior = self
+                    .predictor
+                    .as_ref()
+                    .and_then(|p| p.predict(first_host_ns, arrival_host_ns));
+                let result = self.lidar.process(&scan, prior.as_ref());
+                let frame_id = scan.frame_id;
+                if self.spare.len() < SPARE_SCANS {
+                    self.spare.push(scan);
+                }
+                match result {
+                    Ok(Some((scan, packets))) => {
+                        if scan.board.is_some() {
+                            self.summary.scans_with_board += 1;
+                        }
+                        let timed = TimedScan {
+                            arrival_host_ns,
+                            scan,
+                            packets,
+                        };
+                        if let Some(j) = &mut self.journal {
+                            j.record_scan(&timed);
+                            j.record_plates(arrival_host_ns, self.lidar.plates());
+                        }
+                        timed
+                    }
+                    Ok(None) => return,
+                    Err(e) => {
+                        tracing::warn!(frame_id, error = %e, "skipping lidar scan");
+                        return;
+                    }
+                }
+            }
+        };
+        for p in &timed.packets {
+            self.tracker.observe_packet(*p);
+        }
+        out.extend(self.tracker.push_scan(timed.scan));
     }
 
     /// Hands every settled item to the tracker; the observations it completed.
     pub fn drain(&mut self) -> Vec<Observation> {
         let mut out = Vec::new();
         while let Some(item) = self.merger.pop() {
-            match item {
-                Merged::Frame(d) => out.extend(self.tracker.push_camera(d)),
-                Merged::Scan(s) => {
-                    for p in &s.packets {
-                        self.tracker.observe_packet(*p);
-                    }
-                    out.extend(self.tracker.push_scan(s.scan));
-                }
-            }
+            self.hand_on(item, &mut out);
         }
         out
     }
@@ -325,15 +447,7 @@ impl DetectorCore {
     pub fn flush_idle(&mut self) -> Vec<Observation> {
         let mut out = Vec::new();
         while let Some(item) = self.merger.pop_any() {
-            match item {
-                Merged::Frame(d) => out.extend(self.tracker.push_camera(d)),
-                Merged::Scan(s) => {
-                    for p in &s.packets {
-                        self.tracker.observe_packet(*p);
-                    }
-                    out.extend(self.tracker.push_scan(s.scan));
-                }
-            }
+            self.hand_on(item, &mut out);
         }
         out.extend(self.tracker.finish());
         out
@@ -354,6 +468,21 @@ impl DetectorCore {
     }
 }
 
+/// The prior at `path` for [`DetectorCore::set_prior`]; `None`, with a warning, when it cannot
+/// be used (the detector then searches as without one).
+pub fn load_prior(path: &std::path::Path) -> Option<ExtrinsicPrior> {
+    match ExtrinsicPrior::read(path) {
+        Ok(p) => {
+            tracing::info!(path = %path.display(), "predicting the board in each scan from this extrinsic");
+            Some(p)
+        }
+        Err(e) => {
+            tracing::warn!(path = %path.display(), error = %e, "prior not usable; searching each scan without it");
+            None
+        }
+    }
+}
+
 fn fill<T: Copy>(dst: &mut Vec<T>, src: &[T]) {
     dst.clear();
     dst.extend_from_slice(src);
@@ -361,9 +490,16 @@ fn fill<T: Copy>(dst: &mut Vec<T>, src: &[T]) {
 
 /// Runs the detector until both input streams ended (replay) or a stop: receives, processes,
 /// publishes observations, and at the end a [`DetectorMessage::EndOfStream`].
-pub fn run(config: &IpcConfig, rec: &Recording) -> Result<DetectorSummary, DaemonError> {
+pub fn run(
+    config: &IpcConfig,
+    rec: &Recording,
+    prior: Option<ExtrinsicPrior>,
+) -> Result<DetectorSummary, DaemonError> {
     let ipc = Ipc::open(config, Role::Detector)?;
     let mut core = DetectorCore::new(rec, Merger::new())?;
+    if let Some(p) = prior {
+        core.set_prior(p, &rec.board);
+    }
     let mut publisher = ipc.observation_publisher::<DetectorMessage>()?;
     // Observations sent before the solver subscribes would reach no one.
     if !wait_for(&ipc, PEER_WAIT_TIMEOUT, || publisher.subscriber_count() > 0)? {

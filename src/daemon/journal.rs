@@ -6,7 +6,9 @@
 //! restarted detector also lost the frames of the hold in progress from before the crash, and
 //! with them the hold (a kill in the middle of a hold's camera window left too short a run).
 //! The journal holds each frame's detection and each scan's board extraction (small: the image is
-//! not kept), in the order the stages produced them; the restarted detector feeds the recent ones
+//! not kept), in the order the stages produced them (a scan's when the merger released it to the
+//! LiDAR stage, `super::detector`: a scan still waiting there at the crash is lost with the
+//! restart's gap); the restarted detector feeds the recent ones
 //! to its merger before the live stream, so its tracker sees the hold from its start, with only
 //! the restart's gap (a tenth of a second, within the tracker's gap allowance) missing.
 //!

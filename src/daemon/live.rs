@@ -698,10 +698,17 @@ pub fn run_lidar(config: &Config, config_path: &Path) -> Result<(), DaemonError>
 /// The live detector: frames and scans in, observations out, until SIGTERM. Subscribes at once
 /// (a live sensor does not wait for it) and does not wait for the solver (a restarted solver
 /// restores its log and takes what comes next).
-pub fn run_detector(config: &Config, config_path: &Path) -> Result<(), DaemonError> {
+pub fn run_detector(
+    config: &Config,
+    config_path: &Path,
+    prior: Option<crate::pipeline::prior::ExtrinsicPrior>,
+) -> Result<(), DaemonError> {
     let ipc = Ipc::open(&ipc_config(config), Role::Detector)?;
     let rec = inputs(config, config_path, &|| ipc.keep_running())?;
     let mut core = DetectorCore::new(&rec, Merger::live(LIVE_MERGE_WAIT))?;
+    if let Some(p) = prior {
+        core.set_prior(p, &rec.board);
+    }
     // A crashed predecessor's recent stage outputs: the hold in progress is formed again.
     let journal_path = super::journal::journal_path(&config.ipc.root_dir, &config.ipc.prefix());
     let (journal, restored) = super::journal::Journal::open(&journal_path, super::now_ns());

@@ -68,6 +68,9 @@ pub enum DaemonError {
     /// Writing the result failed.
     #[error(transparent)]
     Extrinsic(#[from] crate::output::extrinsic::ExtrinsicError),
+    /// The extrinsic given as the LiDAR search's prior cannot be used.
+    #[error("prior: {0}")]
+    Prior(#[from] crate::pipeline::prior::PriorError),
     /// A peer process did not appear in time.
     #[error(
         "{what}: no {peer} subscribed within {timeout:?} (is it running with the same instance and root?)"

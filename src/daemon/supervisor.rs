@@ -52,6 +52,8 @@ pub struct ReplayOptions {
     pub realtime: bool,
     /// Replace a result even if the new one has a larger uncertainty.
     pub force: bool,
+    /// A known extrinsic (extrinsic.json) the detector predicts the board in each scan from.
+    pub prior: Option<PathBuf>,
     /// iceoryx2 instance name (default: one derived from the pid).
     pub instance: Option<String>,
     /// iceoryx2 root (default: [`default_ipc_root`]).
@@ -271,9 +273,17 @@ pub fn replay(options: &ReplayOptions) -> Result<ReplayOutcome, DaemonError> {
     if options.force {
         solver.push("--force".into());
     }
+    let mut detector = common;
+    if let Some(p) = &options.prior {
+        // Checked here, so that a bad file is the replay's input error and not a detector that
+        // quietly searches without it.
+        crate::pipeline::prior::ExtrinsicPrior::read(p)?;
+        detector.push("--prior".into());
+        detector.push(std::path::absolute(p).unwrap_or_else(|_| p.clone()).into());
+    }
     let mut role_args = BTreeMap::new();
     role_args.insert("solver", solver);
-    role_args.insert("detector", common);
+    role_args.insert("detector", detector);
     role_args.insert("lidar", driver.clone());
     role_args.insert("camera", driver);
     let mut children = Children {
@@ -635,9 +645,17 @@ pub fn run_live(options: &RunOptions) -> Result<ReplayOutcome, DaemonError> {
     if options.boot_check {
         solver.push("--boot-check".into());
     }
+    let mut detector = common.clone();
+    // The boot check's stored result predicts where the board is in each scan (a board-sized
+    // box face beside it is then not taken for it, nor a board already still in view dropped).
+    let stored = config.state.extrinsic_path();
+    if options.boot_check && stored.exists() {
+        detector.push("--prior".into());
+        detector.push(stored.into());
+    }
     let mut role_args = BTreeMap::new();
     role_args.insert("solver", solver);
-    role_args.insert("detector", common.clone());
+    role_args.insert("detector", detector);
     role_args.insert("lidar", common.clone());
     role_args.insert("camera", common);
     let mut children = Children {

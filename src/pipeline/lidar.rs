@@ -7,10 +7,15 @@
 //! background, and a plate that has stood where it is since it was first seen left out after
 //! [`crate::lidar::tracker::STATIC_AFTER_S`]), so a stage's result depends on the scans before
 //! it: `calibrate` and the detector give it the same scans in the same (capture) order.
+//!
+//! With a known extrinsic the caller passes the board predicted from the camera's pose
+//! ([`crate::pipeline::prior::Predictor`]): a candidate inside it is the board. Both callers search
+//! a scan where the merged stream of frames and scans releases it, so the camera detections
+//! before it are the same offline and in the detector.
 
 use crate::board::Board;
 use crate::lidar::adapter::{Adapter, AdapterError};
-use crate::lidar::{ExtractConfig, Extractor, LidarError, Tracker};
+use crate::lidar::{BoardPrior, ExtractConfig, Extractor, LidarError, Tracker};
 use crate::solve::pairing::{LidarBoardScan, PacketTime, ScanBoard};
 use crate::solve::{LidarPoint, PlaneFit};
 use nalgebra::Vector3;
@@ -65,6 +70,11 @@ impl LidarStage {
         self.tracker.restore_plates(plates);
     }
 
+    /// The extractor's configuration.
+    pub fn config(&self) -> &ExtractConfig {
+        self.tracker.config()
+    }
+
     /// The (sensor, host) time of every packet of `scan`: the sensor time of a packet is its last
     /// valid column's (the one measured just before it left).
     pub fn packet_times(&self, scan: &LidarScan) -> Vec<PacketTime> {
@@ -83,18 +93,19 @@ impl LidarStage {
             .collect()
     }
 
-    /// Searches `scan` for the board (the scans before it are the tracker's history). `Ok(None)`:
-    /// the scan has no packet with a valid column.
+    /// Searches `scan` for the board (the scans before it are the tracker's history), preferring
+    /// a candidate inside `prior`. `Ok(None)`: the scan has no packet with a valid column.
     pub fn process(
         &mut self,
         scan: &LidarScan,
+        prior: Option<&BoardPrior>,
     ) -> Result<Option<(LidarBoardScan, Vec<PacketTime>)>, LidarStageError> {
         let packets = self.packet_times(scan);
         let (Some(&first_packet), Some(&last_packet)) = (packets.first(), packets.last()) else {
             return Ok(None);
         };
         let view = self.adapter.adapt(scan)?;
-        let found = self.tracker.update(&view)?;
+        let found = self.tracker.update_with_prior(&view, prior)?;
         if let Some(t) = &found {
             tracing::debug!(
                 frame_id = scan.frame_id,
@@ -103,6 +114,7 @@ impl LidarStage {
                 moved = t.moved_fraction,
                 still_s = t.still_s,
                 arrived = t.arrived,
+                in_prior = t.in_prior,
                 "lidar board"
             );
         }

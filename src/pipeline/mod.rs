@@ -8,6 +8,12 @@
 //! [`solver::SolverStage`] (coverage, stop rule, solve). [`calibrate`] feeds camera frames and
 //! LiDAR scans to the tracker in host-time order (a scan at the host time its last packet
 //! arrived, a frame at its capture time) and never writes anything: the caller writes the result.
+//!
+//! A scan is searched for the board where it takes its place in that order, not when it is
+//! read: with a known extrinsic ([`CalibrateOptions::prior`]) the camera detections before it
+//! predict where the board is ([`prior::Predictor`]), and the detector process, which has the
+//! frames before a scan only once its merger releases the scan, searches it at the same point.
+//! The capture is read as the order reaches it (one assembled scan ahead), not all at first.
 
 pub mod camera;
 pub mod lidar;
@@ -139,6 +145,9 @@ pub struct CalibrateOptions {
     pub hold: HoldConfig,
     /// Acceptance and stop rule.
     pub coverage: CoverageConfig,
+    /// A known extrinsic (an earlier result): the LiDAR search prefers the board where the
+    /// camera's pose and it put the board. `None`: the search as without it.
+    pub prior: Option<prior::ExtrinsicPrior>,
 }
 
 /// What a run saw and concluded.
@@ -177,9 +186,8 @@ pub struct CalibrationReport {
     pub extrinsic: Option<Extrinsic>,
 }
 
-/// A LiDAR scan ready for the tracker, with its arrival time and packet clock pairs.
+/// A LiDAR scan ready for the tracker, with its packet clock pairs.
 struct TimedScan {
-    arrival_host_ns: u64,
     scan: LidarBoardScan,
     packets: Vec<PacketTime>,
 }
@@ -202,14 +210,18 @@ pub fn calibrate(
     } = rec.clone();
 
     let mut warnings = Vec::new();
-    let (scans, scans_with_board) = read_scans(
-        &capture_path,
-        &meta_path,
-        &info,
-        &board,
-        options,
-        &mut warnings,
-    )?;
+    let mut stream = ScanStream::open(&capture_path, &meta_path, &info, &board, options)?;
+    // The first scan now: a capture without one is an input error before any frame is read.
+    let mut next = stream.next_times(&mut warnings);
+    if stream.assembled == 0 {
+        return Err(PipelineError::NoScans {
+            capture: capture_path.clone(),
+            metadata: meta_path.clone(),
+        });
+    }
+    let mut predictor = options
+        .prior
+        .map(|p| prior::Predictor::new(p, &board, &options.extract));
 
     let mut source = rec.frames()?;
     let frame_files: Vec<PathBuf> = source
@@ -245,7 +257,6 @@ pub fn calibrate(
         }
     };
 
-    let mut scans = scans.into_iter().peekable();
     let mut frames = 0usize;
     let mut frames_with_board = 0usize;
     let mut undecodable = 0usize;
@@ -263,8 +274,11 @@ pub fn calibrate(
         };
         frames += 1;
         // Every scan that had arrived by the frame's capture time goes first.
-        while let Some(s) = scans.next_if(|s| s.arrival_host_ns <= frame.t_ns) {
-            push_scan(&mut tracker, s, &mut solver, &mut offer);
+        while let Some(t) = next.filter(|t| t.arrival_host_ns <= frame.t_ns) {
+            if let Some(s) = stream.search(t, predictor.as_ref()) {
+                push_scan(&mut tracker, s, &mut solver, &mut offer);
+            }
+            next = stream.next_times(&mut warnings);
         }
         let width = frame.width as usize;
         let height = frame.height as usize;
@@ -289,11 +303,17 @@ pub fn calibrate(
             sigma_px = detection.board.as_ref().map(|b| b.pose.sigma_px),
             "camera frame"
         );
+        if let Some(p) = &mut predictor {
+            p.observe(&detection);
+        }
         let obs = tracker.push_camera(detection);
         offer(obs, &mut solver);
     }
-    for s in scans {
-        push_scan(&mut tracker, s, &mut solver, &mut offer);
+    while let Some(t) = next {
+        if let Some(s) = stream.search(t, predictor.as_ref()) {
+            push_scan(&mut tracker, s, &mut solver, &mut offer);
+        }
+        next = stream.next_times(&mut warnings);
     }
     let obs = tracker.finish();
     offer(obs, &mut solver);
@@ -336,8 +356,8 @@ pub fn calibrate(
         frames,
         frames_with_board,
         frames_undecodable: undecodable,
-        scans: scans_with_board.0,
-        scans_with_board: scans_with_board.1,
+        scans: stream.assembled,
+        scans_with_board: stream.with_board,
         warnings,
         holds: tracker.stats(),
         decisions,
@@ -363,89 +383,153 @@ fn push_scan(
     offer(obs, solver);
 }
 
-/// Decodes the capture into board scans, in arrival order. Returns the scans and (scans
-/// assembled, scans with the board). A capture that ends mid-record is a warning, not an error:
+/// When a scan's packets arrived (host clock): the first and the last.
+#[derive(Debug, Clone, Copy)]
+struct ScanTimes {
+    first_host_ns: u64,
+    arrival_host_ns: u64,
+}
+
+/// The capture's scans, assembled one at a time as the merged order reaches them, and the LiDAR
+/// stage that searches them. A capture that ends mid-record is a warning, not an error:
 /// everything before the damage is used.
-fn read_scans(
-    capture_path: &Path,
-    meta_path: &Path,
-    info: &SensorInfo,
-    board: &Board,
-    options: &CalibrateOptions,
-    warnings: &mut Vec<String>,
-) -> Result<(Vec<TimedScan>, (usize, usize)), PipelineError> {
-    let mut batcher = ScanBatcher::new(info).map_err(|e| PipelineError::Profile {
-        path: meta_path.to_path_buf(),
-        message: e.to_string(),
-    })?;
-    let mut stage = lidar::LidarStage::new(
-        info,
-        board,
-        options.extract.clone(),
-        batcher.format().columns_per_packet,
-    )
-    .map_err(|e| PipelineError::Profile {
-        path: meta_path.to_path_buf(),
-        message: e.to_string(),
-    })?;
-    let mut reader =
-        CaptureReader::open(capture_path).map_err(|source| PipelineError::Capture {
-            path: capture_path.to_path_buf(),
-            source,
+struct ScanStream {
+    capture_path: PathBuf,
+    info: SensorInfo,
+    batcher: ScanBatcher,
+    reader: CaptureReader<'static>,
+    stage: lidar::LidarStage,
+    /// The last scan assembled (until the next is).
+    scan: ouster::LidarScan,
+    /// The capture has more records.
+    reading: bool,
+    /// Scans assembled.
+    assembled: usize,
+    /// Scans in which the board was found.
+    with_board: usize,
+}
+
+impl ScanStream {
+    fn open(
+        capture_path: &Path,
+        meta_path: &Path,
+        info: &SensorInfo,
+        board: &Board,
+        options: &CalibrateOptions,
+    ) -> Result<Self, PipelineError> {
+        let batcher = ScanBatcher::new(info).map_err(|e| PipelineError::Profile {
+            path: meta_path.to_path_buf(),
+            message: e.to_string(),
         })?;
-    let mut scan = batcher.new_scan();
-    let mut out = Vec::new();
-    let mut assembled = 0usize;
-    let mut with_board = 0usize;
-    let mut handle = |scan: &ouster::LidarScan, out: &mut Vec<TimedScan>| {
-        assembled += 1;
-        match stage.process(scan) {
-            Ok(Some((s, packets))) => {
-                if s.board.is_some() {
-                    with_board += 1;
+        let stage = lidar::LidarStage::new(
+            info,
+            board,
+            options.extract.clone(),
+            batcher.format().columns_per_packet,
+        )
+        .map_err(|e| PipelineError::Profile {
+            path: meta_path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        let reader =
+            CaptureReader::open(capture_path).map_err(|source| PipelineError::Capture {
+                path: capture_path.to_path_buf(),
+                source,
+            })?;
+        Ok(ScanStream {
+            capture_path: capture_path.to_path_buf(),
+            info: info.clone(),
+            scan: batcher.new_scan(),
+            batcher,
+            reader,
+            stage,
+            reading: true,
+            assembled: 0,
+            with_board: 0,
+        })
+    }
+
+    /// Assembles the next scan into `self.scan`; false at the end of the capture.
+    fn advance(&mut self, warnings: &mut Vec<String>) -> bool {
+        while self.reading {
+            let d = match self.reader.next() {
+                Ok(Some(d)) => d,
+                Ok(None) => {
+                    self.reading = false;
+                    break;
                 }
-                let arrival_host_ns = packets.iter().map(|p| p.host_ns).max().unwrap_or(0);
-                out.push(TimedScan {
+                Err(e) => {
+                    let w = format!(
+                        "{}: {e}; using the scans before it",
+                        self.capture_path.display()
+                    );
+                    tracing::warn!("{w}");
+                    warnings.push(w);
+                    self.reading = false;
+                    break;
+                }
+            };
+            let kind = classify(
+                &self.info,
+                Some(self.batcher.format()),
+                d.dst.port(),
+                d.payload.len(),
+            );
+            if kind != DatagramKind::Lidar {
+                continue;
+            }
+            match self.batcher.push(d.payload, d.host_time_ns, &mut self.scan) {
+                Ok(true) => {
+                    self.assembled += 1;
+                    return true;
+                }
+                Ok(false) => {}
+                Err(e) => tracing::debug!(error = %e, "lidar packet rejected"),
+            }
+        }
+        let flushed = self.batcher.flush(&mut self.scan);
+        self.assembled += usize::from(flushed);
+        flushed
+    }
+
+    /// Assembles the next scan with a packet that has a valid column and gives its packets'
+    /// times; `None` at the end of the capture.
+    fn next_times(&mut self, warnings: &mut Vec<String>) -> Option<ScanTimes> {
+        while self.advance(warnings) {
+            let packets = self.stage.packet_times(&self.scan);
+            let first = packets.iter().map(|p| p.host_ns).min();
+            let last = packets.iter().map(|p| p.host_ns).max();
+            if let (Some(first_host_ns), Some(arrival_host_ns)) = (first, last) {
+                return Some(ScanTimes {
+                    first_host_ns,
                     arrival_host_ns,
-                    scan: s,
-                    packets,
                 });
             }
-            Ok(None) => {}
-            Err(e) => tracing::warn!(frame_id = scan.frame_id, error = %e, "skipping lidar scan"),
         }
-    };
-    loop {
-        let d = match reader.next() {
-            Ok(Some(d)) => d,
-            Ok(None) => break,
-            Err(e) => {
-                let w = format!("{}: {e}; using the scans before it", capture_path.display());
-                tracing::warn!("{w}");
-                warnings.push(w);
-                break;
+        None
+    }
+
+    /// Searches the scan assembled last (whose packets arrived at `times`) for the board, with
+    /// the prediction of `predictor` if any.
+    fn search(
+        &mut self,
+        times: ScanTimes,
+        predictor: Option<&prior::Predictor>,
+    ) -> Option<TimedScan> {
+        let board_prior =
+            predictor.and_then(|p| p.predict(times.first_host_ns, times.arrival_host_ns));
+        match self.stage.process(&self.scan, board_prior.as_ref()) {
+            Ok(Some((scan, packets))) => {
+                if scan.board.is_some() {
+                    self.with_board += 1;
+                }
+                Some(TimedScan { scan, packets })
             }
-        };
-        let kind = classify(info, Some(batcher.format()), d.dst.port(), d.payload.len());
-        if kind != DatagramKind::Lidar {
-            continue;
-        }
-        match batcher.push(d.payload, d.host_time_ns, &mut scan) {
-            Ok(true) => handle(&scan, &mut out),
-            Ok(false) => {}
-            Err(e) => tracing::debug!(error = %e, "lidar packet rejected"),
+            Ok(None) => None,
+            Err(e) => {
+                tracing::warn!(frame_id = self.scan.frame_id, error = %e, "skipping lidar scan");
+                None
+            }
         }
     }
-    while batcher.flush(&mut scan) {
-        handle(&scan, &mut out);
-    }
-    if assembled == 0 {
-        return Err(PipelineError::NoScans {
-            capture: capture_path.to_path_buf(),
-            metadata: meta_path.to_path_buf(),
-        });
-    }
-    // Scans complete in arrival order already; a stable sort keeps it so under reordering.
-    out.sort_by_key(|s| s.arrival_host_ns);
-    Ok((out, (assembled, with_board)))
 }
