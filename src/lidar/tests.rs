@@ -1858,10 +1858,12 @@ fn print_prior_sweep(label: &str, r: &PriorSweep) {
 }
 
 /// A board-sized box face beside the held board, in the first seconds (before the tracker finds
-/// it static): with no prior the tracker takes it where it outranks the board; predicted from
-/// the true extrinsic or one drifted by 2 cm / 1°, the board is taken instead (and in the same
-/// scans); from one wrong by 0.5 m / 20° nothing is inside the prediction and the tracker
-/// decides as with no prior. 64 beams, two short sessions (1 s empty, three 0.8 s holds).
+/// it static): with no prior the tracker takes it where it outranks the board or the board is
+/// not found; predicted from the true extrinsic or one drifted by 2 cm / 1°, the board is taken
+/// where it is found (the same plates from both) and the box face, which never arrived, is not
+/// taken elsewhere; from one wrong by 0.5 m / 20° nothing is inside the prediction, the boards
+/// found are those found with no prior, and the box face is not taken either. 64 beams, two
+/// short sessions (1 s empty, three 0.8 s holds).
 #[test]
 fn prior_takes_the_board_not_a_box_face_and_falls_back_when_far_off() {
     let shape = SessionShape {
@@ -1885,13 +1887,17 @@ fn prior_takes_the_board_not_a_box_face_and_falls_back_when_far_off() {
     assert_eq!(r.drifted_same, r.with_prior, "{r:?}");
     assert_eq!((drifted.found, drifted.wrong), (exact.found, exact.wrong));
     assert_eq!(r.far_inside, 0, "{r:?}");
-    assert_eq!(r.far_same, r.with_prior, "{r:?}");
-    assert_eq!((far.found, far.wrong), (none.found, none.wrong));
+    assert_eq!(far.found, none.found, "{far:?} {none:?}");
+    assert!(far.wrong <= none.wrong, "{far:?} {none:?}");
+    let moving = 2;
+    assert_eq!(r.tally[3][moving].found, r.tally[0][moving].found, "{r:?}");
 }
 
 /// A board on a stand in view from the first scan (never brought in front of the background),
 /// with the box face beside it: the tracker alone leaves it out once it has stood for
-/// `STATIC_AFTER_S`; predicted from the extrinsic it is taken all along. 64 beams, 6 s.
+/// `STATIC_AFTER_S`; predicted from the extrinsic (or one drifted by 2 cm / 1°) it is taken all
+/// along. (From one wrong by 0.5 m / 20° it is not taken at all until moved: outside the
+/// prediction, a plate that never arrived is scene — printed, 1 of 60.) 64 beams, 6 s.
 #[test]
 fn prior_keeps_a_board_still_in_view_from_the_start() {
     use super::tracker::STATIC_AFTER_S;

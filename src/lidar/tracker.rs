@@ -27,13 +27,19 @@
 //! the memory (and a restarted detector's journal of it) does not depend on whether a prior was
 //! given. Among the candidates, one inside the prior wins over the ranking and over the static
 //! rule (the camera sees the board there: a board left still since before the first scan is the
-//! board, a box face elsewhere is not). With none inside, the ranking decides as without a
-//! prior — a prior far off must not lose the board — unless a plate seen in the last
-//! [`CONFIRMED_WITHIN_S`] lies inside the prediction: then the prior has been confirmed where
-//! the camera sees the board, the board was just not found inside it in this scan, and a plate
-//! farther than [`CONFIRMED_REACH`] radii from the prediction (the box face beside it) is not
-//! taken for it either (a board moved faster than the prediction allows is still found). The confirmation comes from the plate
-//! memory, so a restarted detector (its plates journaled) confirms as its predecessor did.
+//! board, a box face elsewhere is not). With none inside (a prior far off, or the board not
+//! found in this scan):
+//! - a plate that never arrived is not taken: it stood there before the camera saw the board
+//!   elsewhere (the box face beside it, in the first seconds too);
+//! - if a plate seen in the last [`CONFIRMED_WITHIN_S`] lies inside the prediction, the prior
+//!   is confirmed where the camera sees the board and a plate farther than [`CONFIRMED_REACH`]
+//!   radii from it is not taken either (a board moved faster than the prediction allows is);
+//! - the rest is ranked as without a prior: a prior far off does not lose a board brought into
+//!   view. (It does lose one that stood in view from the first scan, which without a prior is
+//!   taken for [`STATIC_AFTER_S`].)
+//!
+//! Confirmation and arrival come from the plate memory, so a restarted detector (its plates
+//! journaled) decides as its predecessor did.
 //!
 //! Deterministic: the result of a scan depends only on the scans before it, in order (and on the
 //! prior given with it).
@@ -224,6 +230,11 @@ impl Tracker {
                         },
                     ));
                 }
+                continue;
+            }
+            // Outside the prior, a plate that never arrived is what stood there before the
+            // camera saw the board elsewhere: scene, whether or not it has stood for long.
+            if prior.is_some() && !arrived {
                 continue;
             }
             if confirmed
