@@ -8,7 +8,9 @@
 //!   degrees, the new extrinsic within 3σ of the truth, the old one byte-identical in history/;
 //! - no camera frames: exit 2 after the configured (short) timeout, a clear "no board in view",
 //!   the stored extrinsic byte-identical, no "verified";
-//! - nothing stored: the check calibrates normally and writes a result within 3σ of the truth.
+//! - nothing stored: the check calibrates normally and writes a result within 3σ of the truth;
+//! - stored = truth with a board-sized box face in view the whole recording (`Settings::decoy`):
+//!   the detector predicts the board from the stored extrinsic (`--prior`), exit 0, "verified".
 //!
 //! The tests share one recording and run one at a time (a live-paced pipeline each: run side by
 //! side on a shared 2-core machine they would compete for the CPU the detector needs in time).
@@ -136,6 +138,35 @@ fn stored_truth_is_verified_and_left_untouched() {
     let t0 = t0.duration_since(SystemTime::UNIX_EPOCH).unwrap().as_secs() as i64;
     assert!(finished >= t0 - 1, "{} vs {t0}", r.finished_utc);
     assert_eq!(boot_record(&s.state, BOOT_CHECK_FILE_NAME), r);
+}
+
+/// The stored result reaches the detector as its prior (`planecal run --boot-check` passes
+/// `--prior <state>/extrinsic.json`): with a box face of the board's size beside the board's
+/// poses, the check still verifies the stored truth.
+#[test]
+fn stored_truth_is_verified_with_a_box_face_in_view() {
+    let _one = serial();
+    let sim = simulate_recording_with(SEED, HOLDS, |s| s.decoy = true);
+    let s = setup(&sim.rec, "bx", VERDICT_TIMEOUT_S);
+    let before = store(&s.state, &sim.truth);
+    let child = spawn_run_logged(&s, true, "warn,planecal::daemon::detector=info");
+    let start = Instant::now();
+    play_limited(&sim.rec, &s, true, None);
+    let left = Duration::from_secs_f64(VERDICT_TIMEOUT_S + 30.0).saturating_sub(start.elapsed());
+    let (code, out, err) = finish(child, left);
+    assert_eq!(code, Some(0), "stdout:\n{out}\nstderr:\n{err}");
+    assert!(out.contains("verified"), "stdout:\n{out}\nstderr:\n{err}");
+    assert!(
+        err.contains("predicting the board in each scan"),
+        "the detector got the stored extrinsic as its prior: stderr:\n{err}"
+    );
+    assert_eq!(
+        std::fs::read(s.state.join("extrinsic.json")).unwrap(),
+        before
+    );
+    let r = boot_record(&s.state, VERIFIED_FILE_NAME);
+    assert_eq!(r.outcome, "verified");
+    assert!(r.observations >= 3, "{r:?}");
 }
 
 #[test]

@@ -155,6 +155,24 @@ impl LatencyLog {
         }
     }
 
+    /// Keeps one record done at `done_ns` (a scan searched after it waited in the merger).
+    pub fn record_done(
+        &mut self,
+        kind: StatKind,
+        reference_ns: u64,
+        received_ns: u64,
+        done_ns: u64,
+    ) {
+        if self.enabled() {
+            self.records.push(LatencyRecord {
+                kind,
+                reference_ns,
+                received_ns,
+                done_ns,
+            });
+        }
+    }
+
     /// The records so far.
     pub fn records(&self) -> &[LatencyRecord] {
         &self.records

@@ -241,6 +241,9 @@ pub struct DetectorCore {
     summary: DetectorSummary,
     /// Live: the stages' outputs are journaled for a restarted detector ([`super::journal`]).
     journal: Option<super::journal::Journal>,
+    /// `planecal bench pipeline`: each searched scan's (last packet, search started, searched)
+    /// host times, ns.
+    searches: Option<Vec<(u64, u64, u64)>>,
 }
 
 impl DetectorCore {
@@ -275,7 +278,23 @@ impl DetectorCore {
             predictor: None,
             summary: DetectorSummary::default(),
             journal: None,
+            searches: None,
         })
+    }
+
+    /// Logs when each scan's search starts and ends (for the latency records of `planecal bench
+    /// pipeline`: a scan is searched when the merger releases it, not when it arrives, so its
+    /// record is taken then: end to end from its last packet, 'in detector' the search).
+    pub fn log_searches(&mut self) {
+        self.searches.get_or_insert_with(Vec::new);
+    }
+
+    /// The searches logged since the last call: (last packet, started, done) host times.
+    pub fn take_searches(&mut self) -> Vec<(u64, u64, u64)> {
+        self.searches
+            .as_mut()
+            .map(std::mem::take)
+            .unwrap_or_default()
     }
 
     /// Searches each scan with the board predicted from `prior` and the camera's pose (as
@@ -393,11 +412,15 @@ impl DetectorCore {
                 arrival_host_ns,
                 scan,
             }) => {
+                let started_ns = self.searches.is_some().then(super::now_ns);
                 let prior = self
                     .predictor
                     .as_ref()
                     .and_then(|p| p.predict(first_host_ns, arrival_host_ns));
                 let result = self.lidar.process(&scan, prior.as_ref());
+                if let (Some(log), Some(t0)) = (&mut self.searches, started_ns) {
+                    log.push((arrival_host_ns, t0, super::now_ns()));
+                }
                 let frame_id = scan.frame_id;
                 if self.spare.len() < SPARE_SCANS {
                     self.spare.push(scan);
@@ -518,6 +541,9 @@ pub fn run(
     let mut published = 0u64;
     // Latency records for `planecal bench pipeline` (off unless its variable names a file).
     let mut stats = super::bench::LatencyLog::from_env();
+    if stats.enabled() {
+        core.log_searches();
+    }
     // The reference time of the last input handled: an observation is charged to it.
     let mut last_reference_ns = 0u64;
     let mut step = |woken: Woken,
@@ -558,14 +584,11 @@ pub fn run(
                 if h.flags & FLAG_END_OF_STREAM != 0 {
                     core.merger_mut().end_lidar();
                 } else {
-                    let received_ns = super::now_ns();
                     let view = sample.scan()?;
                     core.scan(&h, &view)?;
                     // A scan is complete with its last packet.
                     let last_packet_ns = view.packet_host_time_ns.iter().copied().max();
-                    let reference_ns = last_packet_ns.unwrap_or(h.host_receive_time_ns);
-                    stats.record(StatKind::Scan, reference_ns, received_ns);
-                    last_reference_ns = reference_ns;
+                    last_reference_ns = last_packet_ns.unwrap_or(h.host_receive_time_ns);
                 }
             }
             if !progress {
@@ -578,6 +601,9 @@ pub fn run(
                 stats.record(StatKind::Observation, last_reference_ns, received_ns);
                 published += 1;
             }
+            for (reference_ns, received_ns, done_ns) in core.take_searches() {
+                stats.record_done(StatKind::Scan, reference_ns, received_ns, done_ns);
+            }
         }
         let ended = {
             let m = core.merger_mut();
@@ -589,6 +615,9 @@ pub fn run(
             publisher.publish(&DetectorMessage::Observation(Box::new(o)))?;
             stats.record(StatKind::Observation, last_reference_ns, received_ns);
             published += 1;
+        }
+        for (reference_ns, received_ns, done_ns) in core.take_searches() {
+            stats.record_done(StatKind::Scan, reference_ns, received_ns, done_ns);
         }
         if ended {
             let mut summary = core.summary();

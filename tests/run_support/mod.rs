@@ -68,9 +68,17 @@ pub struct Sim {
 }
 
 pub fn simulate_recording(seed: u64, holds: usize) -> Sim {
+    simulate_recording_with(seed, holds, |_| {})
+}
+
+/// [`simulate_recording`] with its settings changed by `edit` (a decoy, say).
+#[allow(dead_code)]
+pub fn simulate_recording_with(seed: u64, holds: usize, edit: impl FnOnce(&mut Settings)) -> Sim {
     let dir = tempfile::tempdir().unwrap();
     let rec = dir.path().join("rec");
-    let sim = simulate(&settings(seed, holds), META_32, "os1-32", &board(), &rec).unwrap();
+    let mut settings = settings(seed, holds);
+    edit(&mut settings);
+    let sim = simulate(&settings, META_32, "os1-32", &board(), &rec).unwrap();
     if let Some(keep) = std::env::var_os("PLANECAL_TEST_KEEP") {
         // Debugging: a copy of the recording to run by hand.
         let to = std::path::Path::new(&keep).join(format!("rec{seed}_{holds}"));
