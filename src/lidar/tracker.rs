@@ -36,7 +36,9 @@
 //!   radii from it is not taken either (a board moved faster than the prediction allows is);
 //! - the rest is ranked as without a prior: a prior far off does not lose a board brought into
 //!   view. (It does lose one that stood in view from the first scan, which without a prior is
-//!   taken for [`STATIC_AFTER_S`].)
+//!   taken for [`STATIC_AFTER_S`], and one moved to a pose without coming in front of what was
+//!   behind it: over the 64-beam `sweep_sessions_with_prior` sessions, 10 seeds, a prior 0.5 m /
+//!   20° off found 717 of the 732 held boards found with none.)
 //!
 //! Confirmation and arrival come from the plate memory, so a restarted detector (its plates
 //! journaled) decides as its predecessor did.
