@@ -216,6 +216,45 @@ fn a_board_sized_box_face_in_view_is_not_taken_for_the_board() {
     eprintln!("box face in view, --prior truth:\n{out_prior}");
     assert_within_covariance("box face in view, --prior truth", &truth, tmp.path());
     assert!(accepted(&out_prior) >= accepted(&out), "{out}\n{out_prior}");
+    // A stored result drifted by 2 cm and 1° predicts the same boards: the same observations
+    // as the truth's prior, bit for bit; one wrong by 0.5 m and 20° has nothing inside its
+    // prediction and solves within its covariance too.
+    let rec = tmp.path().join("rec");
+    let with = |t: &Isometry3<f64>| {
+        let path = tmp.path().join("p.json");
+        let _ = std::fs::remove_file(&path);
+        write_prior(&path, t);
+        let options = CalibrateOptions {
+            prior: Some(planecal::pipeline::prior::ExtrinsicPrior::read(&path).unwrap()),
+            ..CalibrateOptions::default()
+        };
+        calibrate(&rec, &options).unwrap()
+    };
+    let moved = |deg: f64, m: f64| {
+        let w = nalgebra::Vector3::new(1.0, -2.0, 0.5).normalize() * deg.to_radians();
+        let t = nalgebra::Vector3::new(-0.5, 1.0, 2.0).normalize() * m;
+        planecal::geometry::perturb_left(&truth, &Vector6::new(w.x, w.y, w.z, t.x, t.y, t.z))
+    };
+    let exact = with(&truth);
+    let drifted = with(&moved(1.0, 0.02));
+    assert_eq!(drifted.observations, exact.observations);
+    let far = with(&moved(20.0, 0.5));
+    eprintln!(
+        "observations: prior truth {}, drifted 2 cm/1° {}, 0.5 m/20° off {}",
+        exact.observations.len(),
+        drifted.observations.len(),
+        far.observations.len()
+    );
+    match &far.outcome {
+        SolverOutcome::Solved(sol) => {
+            let (e, nees) = error_and_nees(&truth, &sol.camera_from_lidar, &sol.covariance);
+            assert!(
+                nees < NEES_6DOF_999,
+                "prior 0.5 m/20° off: NEES {nees:.1}, error {e:?}"
+            );
+        }
+        SolverOutcome::Refused(r) => panic!("prior 0.5 m/20° off: refused: {}", r.reason),
+    }
 }
 
 /// Writes `camera_from_lidar` with a covariance of 0.02° / 0.5 mm per axis to `path`.
