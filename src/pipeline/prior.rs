@@ -226,3 +226,107 @@ impl Predictor {
         finite.then_some(prior)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::indexing_slicing)]
+    use super::*;
+    use crate::lidar::sim::a3_board;
+    use nalgebra::{Translation3, UnitQuaternion};
+
+    fn camera_from_lidar() -> Isometry3<f64> {
+        Isometry3::from_parts(
+            Translation3::new(0.05, -0.1, 0.02),
+            UnitQuaternion::from_euler_angles(-1.5, 0.1, -1.6),
+        )
+    }
+
+    fn predictor() -> Predictor {
+        let (r, t) = (0.02_f64.to_radians().powi(2), 0.0005_f64.powi(2));
+        Predictor::new(
+            ExtrinsicPrior {
+                camera_from_lidar: camera_from_lidar(),
+                covariance: Matrix6::from_diagonal(&nalgebra::Vector6::new(r, r, r, t, t, t)),
+            },
+            &a3_board(),
+            &ExtractConfig::default(),
+        )
+    }
+
+    /// The board 2 m in front of the LiDAR, facing it, seen by the camera through the true
+    /// extrinsic: the prediction's centre is the board's centre in the LiDAR frame, its normal
+    /// the board's, and the region holds the drift allowance and the part-seen centroid.
+    #[test]
+    fn predicts_the_board_where_it_is_in_the_lidar_frame() {
+        let board = a3_board();
+        let [x0, y0, x1, y1] = board.outline();
+        let centre_b = Point3::new(0.5 * (x0 + x1), 0.5 * (y0 + y1), 0.0);
+        let lidar_from_board = Isometry3::from_parts(
+            Translation3::new(2.0, 0.3, -0.2),
+            UnitQuaternion::from_euler_angles(0.1, 1.4, 0.2),
+        );
+        let mut p = predictor();
+        let t0 = 1_000_000_000_000u64;
+        assert!(p.predict(t0, t0 + 100_000_000).is_none(), "no pose yet");
+        p.observe_pose(
+            t0,
+            &(camera_from_lidar() * lidar_from_board),
+            &Matrix6::zeros(),
+        );
+        let pr = p.predict(t0, t0 + 100_000_000).unwrap();
+        let centre = lidar_from_board * centre_b;
+        assert!((pr.centre_m - centre.coords).norm() < 1e-9);
+        let n = lidar_from_board.rotation * Vector3::z();
+        assert!(pr.plane.normal.dot(&n).abs() > 1.0 - 1e-12);
+        assert!(pr.plane.d >= 0.0);
+        // 5 cm + 3° at ~2 m + 0.5 m/s · 0.1 s + half the unseen 45 % of the long side, and a
+        // little for the covariance.
+        let lever = (camera_from_lidar() * centre).coords.norm();
+        let floor = DRIFT_TRANSLATION_M + DRIFT_ROTATION_RAD * lever + 0.05 + 0.5 * 0.45 * 0.42;
+        assert!(
+            pr.radius_m >= floor && pr.radius_m < floor + 0.02,
+            "{}",
+            pr.radius_m
+        );
+        assert!(pr.max_angle_rad > DRIFT_ROTATION_RAD + 0.05);
+        assert!(
+            pr.max_angle_rad < 20_f64.to_radians(),
+            "{}",
+            pr.max_angle_rad
+        );
+        // An older pose predicts nothing; nor does one from after the scan.
+        assert!(p.predict(t0, t0 + MAX_POSE_AGE_NS + 1).is_none());
+        assert!(p.predict(t0 - 200, t0 - 100).is_none());
+    }
+
+    /// A stored file with a non-finite or negative variance is refused, not used.
+    #[test]
+    fn an_unusable_covariance_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut c = Matrix6::identity() * 1e-6;
+        c[(2, 2)] = -1e-6;
+        let ex = crate::output::extrinsic::Extrinsic::new(
+            &camera_from_lidar(),
+            &c,
+            5,
+            crate::output::extrinsic::Residuals {
+                camera_rms_px: 0.2,
+                lidar_rms_m: 0.01,
+            },
+            std::time::SystemTime::now(),
+            crate::output::extrinsic::Provenance {
+                lidar_serial: "0".into(),
+                lidar_firmware: "t".into(),
+                camera: "t".into(),
+                software: crate::output::extrinsic::Provenance::this_software(),
+                input: "0".repeat(64),
+                mode: crate::output::extrinsic::Mode::Replay,
+            },
+        );
+        assert!(ExtrinsicPrior::from_extrinsic(&ex).is_err());
+        let path = dir.path().join("extrinsic.json");
+        std::fs::write(&path, b"{ not json").unwrap();
+        assert!(ExtrinsicPrior::read(&path).is_err());
+        assert!(ExtrinsicPrior::read(&dir.path().join("missing.json")).is_err());
+    }
+}
