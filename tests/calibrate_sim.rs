@@ -100,6 +100,11 @@ fn simulate_into(dir: &Path, s: &Settings, meta: &str) -> Isometry3<f64> {
 
 /// Runs `planecal calibrate` on `dir/rec` into `dir/out`; (exit code, stdout, stderr).
 fn calibrate_bin(dir: &Path, mode: &str) -> (i32, String, String) {
+    calibrate_bin_with(dir, mode, &[])
+}
+
+/// [`calibrate_bin`] with more arguments.
+fn calibrate_bin_with(dir: &Path, mode: &str, extra: &[&std::ffi::OsStr]) -> (i32, String, String) {
     let o = Command::new(env!("CARGO_BIN_EXE_planecal"))
         .arg("calibrate")
         .arg(dir.join("rec"))
@@ -107,6 +112,7 @@ fn calibrate_bin(dir: &Path, mode: &str) -> (i32, String, String) {
         .arg(dir.join("out"))
         .arg("--mode")
         .arg(mode)
+        .args(extra)
         .output()
         .unwrap();
     (
@@ -199,6 +205,92 @@ fn a_board_sized_box_face_in_view_is_not_taken_for_the_board() {
     assert_eq!(code, 0, "stdout:\n{out}\nstderr:\n{err}");
     eprintln!("box face in view:\n{out}");
     assert_within_covariance("box face in view", &truth, tmp.path());
+    // And with the truth as `--prior` (0.02° / 0.5 mm per axis): it solves within its
+    // covariance too, with at least as many observations accepted.
+    let prior = tmp.path().join("prior.json");
+    write_prior(&prior, &truth);
+    std::fs::remove_dir_all(tmp.path().join("out")).unwrap();
+    let (code, out_prior, err) =
+        calibrate_bin_with(tmp.path(), "ml", &["--prior".as_ref(), prior.as_os_str()]);
+    assert_eq!(code, 0, "stdout:\n{out_prior}\nstderr:\n{err}");
+    eprintln!("box face in view, --prior truth:\n{out_prior}");
+    assert_within_covariance("box face in view, --prior truth", &truth, tmp.path());
+    assert!(accepted(&out_prior) >= accepted(&out), "{out}\n{out_prior}");
+    // A stored result drifted by 2 cm and 1° predicts the same boards: the same observations
+    // as the truth's prior, bit for bit; one wrong by 0.5 m and 20° has nothing inside its
+    // prediction and solves within its covariance too.
+    let rec = tmp.path().join("rec");
+    let with = |t: &Isometry3<f64>| {
+        let path = tmp.path().join("p.json");
+        let _ = std::fs::remove_file(&path);
+        write_prior(&path, t);
+        let options = CalibrateOptions {
+            prior: Some(planecal::pipeline::prior::ExtrinsicPrior::read(&path).unwrap()),
+            ..CalibrateOptions::default()
+        };
+        calibrate(&rec, &options).unwrap()
+    };
+    let moved = |deg: f64, m: f64| {
+        let w = nalgebra::Vector3::new(1.0, -2.0, 0.5).normalize() * deg.to_radians();
+        let t = nalgebra::Vector3::new(-0.5, 1.0, 2.0).normalize() * m;
+        planecal::geometry::perturb_left(&truth, &Vector6::new(w.x, w.y, w.z, t.x, t.y, t.z))
+    };
+    let exact = with(&truth);
+    let drifted = with(&moved(1.0, 0.02));
+    assert_eq!(drifted.observations, exact.observations);
+    let far = with(&moved(20.0, 0.5));
+    eprintln!(
+        "observations: prior truth {}, drifted 2 cm/1° {}, 0.5 m/20° off {}",
+        exact.observations.len(),
+        drifted.observations.len(),
+        far.observations.len()
+    );
+    match &far.outcome {
+        SolverOutcome::Solved(sol) => {
+            let (e, nees) = error_and_nees(&truth, &sol.camera_from_lidar, &sol.covariance);
+            assert!(
+                nees < NEES_6DOF_999,
+                "prior 0.5 m/20° off: NEES {nees:.1}, error {e:?}"
+            );
+        }
+        SolverOutcome::Refused(r) => panic!("prior 0.5 m/20° off: refused: {}", r.reason),
+    }
+}
+
+/// Writes `camera_from_lidar` with a covariance of 0.02° / 0.5 mm per axis to `path`.
+fn write_prior(path: &Path, camera_from_lidar: &Isometry3<f64>) {
+    use planecal::output::extrinsic::{Extrinsic, Mode, Provenance, Residuals, write_extrinsic};
+    let (r, t) = (0.02_f64.to_radians().powi(2), 0.0005_f64.powi(2));
+    let cov = Matrix6::from_diagonal(&Vector6::new(r, r, r, t, t, t));
+    let ex = Extrinsic::new(
+        camera_from_lidar,
+        &cov,
+        20,
+        Residuals {
+            camera_rms_px: 0.2,
+            lidar_rms_m: 0.01,
+        },
+        std::time::SystemTime::now(),
+        Provenance {
+            lidar_serial: "0".into(),
+            lidar_firmware: "test".into(),
+            camera: "test".into(),
+            software: Provenance::this_software(),
+            input: "0".repeat(64),
+            mode: Mode::Replay,
+        },
+    );
+    write_extrinsic(path, &ex, Default::default()).unwrap();
+}
+
+/// The accepted observations a summary names.
+fn accepted(summary: &str) -> usize {
+    summary
+        .lines()
+        .find_map(|l| l.strip_prefix("observations: "))
+        .and_then(|l| l.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or(0)
 }
 
 /// Over seeds, the ML adjustment's error is no larger than the plane-to-plane baseline's on the
