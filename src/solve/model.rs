@@ -358,6 +358,12 @@ impl EdgeMeasurement {
 /// The angular steps of the scan grid, (azimuth, elevation) radians, from the beams of the
 /// returns: the median gap between neighbouring distinct azimuths of one beam, and between
 /// neighbouring distinct beam elevations. `None` with too few returns to tell.
+///
+/// A beam's returns share its elevation only to within rounding (the sensor's direction table
+/// is single precision, and a direction is normalised again here), so a beam's returns are
+/// gathered by elevation first and only then put in azimuth order: sorted by (elevation,
+/// azimuth) at once, the last bits of the elevation ordered them, and the median azimuth gap
+/// of a real scan came out 3–10 steps.
 pub fn scan_steps(points: &[LidarPoint]) -> Option<(f64, f64)> {
     const SAME_RAD: f64 = 1e-5;
     let mut beams: Vec<(f64, f64)> = points
@@ -378,7 +384,8 @@ pub fn scan_steps(points: &[LidarPoint]) -> Option<(f64, f64)> {
         while beams.get(end).is_some_and(|b| b.0 - e0 < SAME_RAD) {
             end += 1;
         }
-        if let Some(row) = beams.get(start..end) {
+        if let Some(row) = beams.get_mut(start..end) {
+            row.sort_by(|x, y| x.1.total_cmp(&y.1));
             azimuth_gaps.extend(
                 row.windows(2)
                     .filter_map(|w| match w {
@@ -758,10 +765,32 @@ mod tests {
             }
         }
         let (az, el) = scan_steps(&points).unwrap();
+        // As a real sensor's table gives them: single precision (a beam's elevation then
+        // differs from column to column in the last bits).
+        let rounded: Vec<LidarPoint> = points
+            .iter()
+            .map(|p| {
+                let f = |v: Vector3<f64>| v.map(|x| f64::from(x as f32));
+                LidarPoint {
+                    beam_direction_in_lidar: f(p.beam_direction_in_lidar),
+                    beam_origin_in_lidar: f(p.beam_origin_in_lidar),
+                    ..*p
+                }
+            })
+            .collect();
+        let (az_rounded, el_rounded) = scan_steps(&rounded).unwrap();
         let want_az = 2.0 * std::f64::consts::PI / beams.columns as f64;
         let want_el = 45_f64.to_radians() / 127.0;
         assert!((az / want_az - 1.0).abs() < 1e-6, "{az} vs {want_az}");
         assert!((el / want_el - 1.0).abs() < 1e-6, "{el} vs {want_el}");
+        assert!(
+            (az_rounded / want_az - 1.0).abs() < 1e-4,
+            "{az_rounded} vs {want_az}"
+        );
+        assert!(
+            (el_rounded / want_el - 1.0).abs() < 1e-4,
+            "{el_rounded} vs {want_el}"
+        );
         assert!(scan_steps(&points[..1]).is_none());
     }
 
