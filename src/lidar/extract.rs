@@ -1805,7 +1805,11 @@ impl Extractor {
                 if rq <= 0.0 || rq > rp + edge_jump {
                     far += 1;
                     side_step[side] += 1;
-                    is_edge = true;
+                    // A border return: the border lies between p and q only where q itself is
+                    // off the board, a return far behind it. A missing q may be a dropout on the
+                    // board, the border then a step or more beyond q (and with the return beyond
+                    // it missing too, p may lie anywhere inside the board).
+                    is_edge |= scan.range_m[q] > 0.0;
                 } else if rq < rp - edge_jump {
                     near += 1;
                     side_step[side] += 1;
