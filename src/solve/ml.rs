@@ -48,11 +48,19 @@
 //! `Q` is its maximum-likelihood value by EM (`Q ← mean_i(μ_i μ_iᵀ + Σ_i)` over the posterior
 //! `Σ_i = (M_i + Q⁻¹)⁻¹`, `μ_i = Σ_i b_i`). Nothing about the tremor's size, frequency or kind is
 //! assumed: with a still board `Q` goes to (nearly) zero and the model is the shared-pose one.
+//!
+//! With the border returns, η_i has three more directions, the ones only they show: the shift
+//! within the plane along the board's x and y and the turn about its normal, with
+//! `σ_in², σ_in², σ_spin²` in `Q`, estimated by the same EM (planes alone hold them at zero).
+//! The hand moves the board within its plane as much as across it; a side's offset is pinned to
+//! a fraction of a millimetre, finer than that motion, and without these directions the
+//! covariance was overconfident on tremulous holds (`planecal bench accuracy --recordings 20
+//! --tremor-mm 1`: mean NEES 23.7 with the three directions, against 10 without tremor).
 
 use crate::board::Board;
 use crate::camera::Projection;
 use crate::geometry::perturb_left;
-use nalgebra::{Isometry3, Matrix3, Matrix6, Matrix6x3, Point3, Vector3, Vector6};
+use nalgebra::{Isometry3, Matrix6, Point3, Vector3, Vector6};
 
 use super::model::{
     EdgeSide, RangeModel, corner_in_board, corner_residual, edge_measurements, inside_outline,
@@ -476,6 +484,14 @@ pub struct HoldDisagreement {
     pub offset_sigma_m: f64,
     /// Tilt of the LiDAR's board plane about each in-plane axis of the board, radians.
     pub tilt_sigma_rad: f64,
+    /// Shift of the LiDAR's board within its plane, along each in-plane axis, metres: what the
+    /// border returns see of the hand's tremor (the planes do not). Zero without
+    /// [`MlConfig::board_edges`].
+    #[serde(default)]
+    pub in_plane_sigma_m: f64,
+    /// Turn of the LiDAR's board about its normal, radians; zero without the border returns.
+    #[serde(default)]
+    pub spin_sigma_rad: f64,
 }
 
 impl HoldDisagreement {
@@ -487,6 +503,25 @@ impl HoldDisagreement {
             self.offset_sigma_m.powi(2),
         )
     }
+
+    /// All six: `diag(σ_tilt², σ_tilt², σ_offset², σ_in², σ_in², σ_spin²)` in the board-frame
+    /// coordinates [φ_x, φ_y, w_z, w_x, w_y, φ_z] of [`disagreement_basis`].
+    fn full_variances(&self) -> Vector6<f64> {
+        pad_variances(&self.variances())
+            + Vector6::new(
+                0.0,
+                0.0,
+                0.0,
+                self.in_plane_sigma_m.powi(2),
+                self.in_plane_sigma_m.powi(2),
+                self.spin_sigma_rad.powi(2),
+            )
+    }
+}
+
+/// Plane-only disagreement variances [φ_x, φ_y, w_z] as all six (nothing within the plane).
+fn pad_variances(v: &Vector3<f64>) -> Vector6<f64> {
+    Vector6::new(v.x, v.y, v.z, 0.0, 0.0, 0.0)
 }
 
 /// A re-estimated noise factor outside [1/this, this] means the nominal σ's the detector reported
@@ -524,7 +559,7 @@ struct Blocks {
     l_gauss: Vec<Matrix6<f64>>,
     gl_gauss: Vec<Vector6<f64>>,
     /// Per board, the basis `A_i` of the disagreement's left perturbation (camera frame).
-    bases: Vec<Matrix6x3<f64>>,
+    bases: Vec<Matrix6<f64>>,
     /// Per board, the disagreement's variance measured inside the hold (board frame
     /// [φ_x, φ_y, w_z], see [`MeasuredTremor`]), added to the estimated `Q`.
     measured: Vec<Vector3<f64>>,
@@ -899,23 +934,26 @@ fn outline_centre(board: &Board) -> Point3<f64> {
     Point3::new(0.5 * (x0 + x1), 0.5 * (y0 + y1), 0.0)
 }
 
-/// The left perturbation (camera frame, [ω, t]) of a board-frame motion η = [φ_x, φ_y, w_z] of
-/// `camera_from_board` about `centre_in_board`: `B · exp(η) = exp(A η) · B` to first order, with
-/// `ω = R φ` and `t = R w + p_c × ω` (`p_c` the centre in the camera frame).
+/// The left perturbation (camera frame, [ω, t]) of a board-frame motion
+/// η = [φ_x, φ_y, w_z, w_x, w_y, φ_z] of `camera_from_board` about `centre_in_board` (the two
+/// tilts and the offset along the normal a plane shows, then the shift within the plane and the
+/// turn about the normal only the border returns show): `B · exp(η) = exp(A η) · B` to first
+/// order, with `ω = R φ` and `t = R w + p_c × ω` (`p_c` the centre in the camera frame).
 fn disagreement_basis(
     camera_from_board: &Isometry3<f64>,
     centre_in_board: &Point3<f64>,
-) -> Matrix6x3<f64> {
+) -> Matrix6<f64> {
     let r = camera_from_board.rotation.to_rotation_matrix().into_inner();
     let pc = (camera_from_board * centre_in_board).coords;
-    let mut a = Matrix6x3::zeros();
-    for (k, axis) in [Vector3::x(), Vector3::y()].iter().enumerate() {
+    let mut a = Matrix6::zeros();
+    for (k, axis) in [(0, Vector3::x()), (1, Vector3::y()), (5, Vector3::z())] {
         let w = r * axis;
         a.fixed_view_mut::<3, 1>(0, k).copy_from(&w);
         a.fixed_view_mut::<3, 1>(3, k).copy_from(&pc.cross(&w));
     }
-    a.fixed_view_mut::<3, 1>(3, 2)
-        .copy_from(&(r * Vector3::z()));
+    for (k, axis) in [(2, Vector3::z()), (3, Vector3::x()), (4, Vector3::y())] {
+        a.fixed_view_mut::<3, 1>(3, k).copy_from(&(r * axis));
+    }
     a
 }
 
@@ -933,7 +971,7 @@ fn marginalise_disagreement(blocks: &mut Blocks, q: &HoldDisagreement, lid_facto
         .zip(&blocks.bases)
         .zip(&blocks.measured)
     {
-        let Some(k) = woodbury_gain(l, a, &(q.variances() + w)) else {
+        let Some(k) = woodbury_gain(l, a, &(q.full_variances() + pad_variances(w))) else {
             continue;
         };
         let kg = k * *g;
@@ -955,10 +993,10 @@ fn marginalise_disagreement(blocks: &mut Blocks, q: &HoldDisagreement, lid_facto
 /// Woodbury update that integrates a disagreement of those variances out of a range block.
 fn woodbury_gain(
     l: &Matrix6<f64>,
-    a: &Matrix6x3<f64>,
-    variances: &Vector3<f64>,
+    a: &Matrix6<f64>,
+    variances: &Vector6<f64>,
 ) -> Option<Matrix6<f64>> {
-    let qi = a * Matrix3::from_diagonal(variances) * a.transpose();
+    let qi = a * Matrix6::from_diagonal(variances) * a.transpose();
     let inv = (Matrix6::identity() + qi * l).try_inverse()?;
     let k = inv * qi;
     Some((k + k.transpose()) * 0.5)
@@ -977,6 +1015,8 @@ const DISAGREEMENT_TILT_FLOOR_RAD: f64 = 1e-4;
 const DISAGREEMENT_START: HoldDisagreement = HoldDisagreement {
     offset_sigma_m: 0.001,
     tilt_sigma_rad: 0.001,
+    in_plane_sigma_m: 0.001,
+    spin_sigma_rad: 0.001,
 };
 
 /// The restricted maximum-likelihood `Q` of the per-hold disagreement, by EM on the model
@@ -992,8 +1032,12 @@ const DISAGREEMENT_START: HoldDisagreement = HoldDisagreement {
 /// `Q ← mean_i(μ_i μ_iᵀ + cov_i)` (the two tilts pooled). In the current normalised units, which
 /// give `Q` in metres and radians.
 #[allow(clippy::type_complexity)]
-fn estimate_disagreement(blocks: &Blocks, start: &HoldDisagreement) -> HoldDisagreement {
-    let per_board: Vec<(Matrix6<f64>, Vector6<f64>, Matrix6x3<f64>)> = blocks
+fn estimate_disagreement(
+    blocks: &Blocks,
+    start: &HoldDisagreement,
+    in_plane: bool,
+) -> HoldDisagreement {
+    let per_board: Vec<(Matrix6<f64>, Vector6<f64>, Matrix6<f64>)> = blocks
         .c_gauss
         .iter()
         .zip(&blocks.l_gauss)
@@ -1002,7 +1046,7 @@ fn estimate_disagreement(blocks: &Blocks, start: &HoldDisagreement) -> HoldDisag
         .filter_map(|(((c, l), (gc, gl)), (a, w))| {
             // The measured part of the disagreement is known: integrated out first, so that `Q`
             // is what the data show beyond it.
-            let (l, gl) = match woodbury_gain(l, a, w) {
+            let (l, gl) = match woodbury_gain(l, a, &pad_variances(w)) {
                 Some(k) if w.iter().any(|v| *v > 0.0) => {
                     let lkl = l * k * l;
                     (l - (lkl + lkl.transpose()) * 0.5, gl - l * (k * gl))
@@ -1020,18 +1064,28 @@ fn estimate_disagreement(blocks: &Blocks, start: &HoldDisagreement) -> HoldDisag
         return *start;
     }
     let k = per_board.len() as f64;
-    let mut q = start.variances();
-    if !(q.iter().all(|v| v.is_finite() && *v > 0.0)) {
-        q = DISAGREEMENT_START.variances();
+    // The shift within the plane and the turn about the normal are estimated only where the
+    // border returns show them (else held at zero: the planes say nothing of them).
+    let mut q = start.full_variances();
+    if !(q.iter().take(3).all(|v| v.is_finite() && *v > 0.0)) {
+        q = DISAGREEMENT_START.full_variances();
+    }
+    let start_q = DISAGREEMENT_START.full_variances();
+    for (v, v0) in q.iter_mut().zip(start_q.iter()).skip(3) {
+        *v = match (in_plane, v.is_finite() && *v > 0.0) {
+            (false, _) => 0.0,
+            (true, true) => *v,
+            (true, false) => *v0,
+        };
     }
     for _ in 0..DISAGREEMENT_EM_ITERATIONS {
-        let sq = Matrix3::from_diagonal(&q.map(f64::sqrt));
+        let sq = Matrix6::from_diagonal(&q.map(f64::sqrt));
         // Σ_i = (M + Q⁻¹)⁻¹ = Q^½ (Q^½ M Q^½ + I)⁻¹ Q^½: no inverse of a small Q.
-        let sigmas: Vec<Option<Matrix3<f64>>> = per_board
+        let sigmas: Vec<Option<Matrix6<f64>>> = per_board
             .iter()
             .map(|(n, _, a)| {
                 let m = a.transpose() * n * a;
-                let inner = (sq * m * sq + Matrix3::identity()).cholesky()?;
+                let inner = (sq * m * sq + Matrix6::identity()).cholesky()?;
                 Some(sq * inner.inverse() * sq)
             })
             .collect();
@@ -1050,7 +1104,7 @@ fn estimate_disagreement(blocks: &Blocks, start: &HoldDisagreement) -> HoldDisag
             break;
         };
         let dt = -(s_inv * g);
-        let mut second = Vector3::zeros();
+        let mut second = Vector6::zeros();
         for ((n, u, a), sigma) in per_board.iter().zip(&sigmas) {
             let Some(sigma) = sigma else {
                 continue;
@@ -1062,10 +1116,16 @@ fn estimate_disagreement(blocks: &Blocks, start: &HoldDisagreement) -> HoldDisag
         }
         second /= k;
         let tilt = 0.5 * (second.x + second.y);
-        let new = Vector3::new(tilt, tilt, second.z);
+        let (shift, spin) = if in_plane {
+            (0.5 * (second.w + second.a), second.b)
+        } else {
+            (0.0, 0.0)
+        };
+        let new = Vector6::new(tilt, tilt, second.z, shift, shift, spin);
         let change = new
             .iter()
             .zip(q.iter())
+            .filter(|(_, o)| **o > 0.0)
             .map(|(n, o)| ((n / o).sqrt() - 1.0).abs())
             .fold(0.0, f64::max);
         q = new;
@@ -1076,6 +1136,8 @@ fn estimate_disagreement(blocks: &Blocks, start: &HoldDisagreement) -> HoldDisag
     HoldDisagreement {
         offset_sigma_m: q.z.max(0.0).sqrt(),
         tilt_sigma_rad: q.x.max(0.0).sqrt(),
+        in_plane_sigma_m: q.w.max(0.0).sqrt(),
+        spin_sigma_rad: q.b.max(0.0).sqrt(),
     }
 }
 
@@ -1103,7 +1165,7 @@ pub fn marginal_information(
     variances: &Vector3<f64>,
 ) -> Matrix6<f64> {
     let a = disagreement_basis(camera_from_board, &outline_centre(board));
-    let l = match woodbury_gain(l, &a, variances) {
+    let l = match woodbury_gain(l, &a, &pad_variances(variances)) {
         Some(k) if variances.iter().any(|v| *v > 0.0) => {
             let lkl = l * k * l;
             l - (lkl + lkl.transpose()) * 0.5
@@ -1392,7 +1454,7 @@ pub fn solve_ml(
         let (b, stats) = (&current, &current.stats);
         let mut change = 0.0_f64;
         if config.model_hold_disagreement {
-            let new = estimate_disagreement(b, &disagreement);
+            let new = estimate_disagreement(b, &disagreement, config.board_edges);
             change = change
                 .max(
                     (new.offset_sigma_m - disagreement.offset_sigma_m).abs()
@@ -1401,11 +1463,21 @@ pub fn solve_ml(
                 .max(
                     (new.tilt_sigma_rad - disagreement.tilt_sigma_rad).abs()
                         / new.tilt_sigma_rad.max(DISAGREEMENT_TILT_FLOOR_RAD),
+                )
+                .max(
+                    (new.in_plane_sigma_m - disagreement.in_plane_sigma_m).abs()
+                        / new.in_plane_sigma_m.max(DISAGREEMENT_OFFSET_FLOOR_M),
+                )
+                .max(
+                    (new.spin_sigma_rad - disagreement.spin_sigma_rad).abs()
+                        / new.spin_sigma_rad.max(DISAGREEMENT_TILT_FLOOR_RAD),
                 );
             tracing::debug!(
                 round,
                 offset_sigma_m = new.offset_sigma_m,
                 tilt_sigma_rad = new.tilt_sigma_rad,
+                in_plane_sigma_m = new.in_plane_sigma_m,
+                spin_sigma_rad = new.spin_sigma_rad,
                 "ML hold disagreement"
             );
             disagreement = new;
