@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use super::closed_form::closed_form;
 use super::ml::{
     HoldDisagreement, MeasuredTremor, MlConfig, marginal_information, observation_blocks,
-    schur_information, solve_ml,
+    pad_variances, schur_information, solve_ml,
 };
 use super::model::{corner_in_board, corner_residual};
 use super::{
@@ -274,7 +274,8 @@ impl Coverage {
         if let Some(t) = self.estimate {
             let (disagreement, tremor) = (self.disagreement, self.tremor);
             for k in &mut self.kept {
-                let variances = disagreement.variances() + tremor.hold_variances(&k.observation);
+                let variances = disagreement.full_variances()
+                    + pad_variances(&tremor.hold_variances(&k.observation));
                 k.information = observation_information_with_disagreement(
                     camera,
                     board,
@@ -306,8 +307,8 @@ impl Coverage {
 
     /// The disagreement variances (board frame) an observation's range block is integrated
     /// over: the estimated one plus what its hold's tremor leaves.
-    fn disagreement_variances(&self, o: &Observation) -> nalgebra::Vector3<f64> {
-        self.disagreement.variances() + self.tremor.hold_variances(o)
+    fn disagreement_variances(&self, o: &Observation) -> nalgebra::Vector6<f64> {
+        self.disagreement.full_variances() + pad_variances(&self.tremor.hold_variances(o))
     }
 
     /// Information about the extrinsic of the accepted set.
@@ -704,7 +705,7 @@ fn planes_information(
     board: &Board,
     o: &Observation,
     camera_from_lidar: &Isometry3<f64>,
-    variances: &nalgebra::Vector3<f64>,
+    variances: &nalgebra::Vector6<f64>,
 ) -> Matrix6<f64> {
     own_blocks_with(camera, board, o, camera_from_lidar, false).map_or_else(
         |_| Matrix6::zeros(),
@@ -725,14 +726,15 @@ pub fn observation_information(
 }
 
 /// [`observation_information`] with a disagreement between the sensors' board poses of the
-/// given variances (board frame `[φ_x, φ_y, w_z]`) integrated out, as the ML solve's covariance
-/// has it: what the observation adds to the solve's information.
+/// given variances (board frame `[φ_x, φ_y, w_z, w_x, w_y, φ_z]`, as [`marginal_information`])
+/// integrated out, as the ML solve's covariance has it: what the observation adds to the
+/// solve's information.
 pub fn observation_information_with_disagreement(
     camera: &dyn Projection,
     board: &Board,
     o: &Observation,
     camera_from_lidar: &Isometry3<f64>,
-    variances: &nalgebra::Vector3<f64>,
+    variances: &nalgebra::Vector6<f64>,
 ) -> Result<Matrix6<f64>, super::SolveError> {
     let (c, l) = own_blocks(camera, board, o, camera_from_lidar)?;
     Ok(marginal_information(

@@ -3,13 +3,14 @@
 //! optionally, the LiDAR returns on the board's border (where the outline is; see
 //! [`super::model`]).
 //!
-//! With [`MlConfig::board_edges`] (off by default, see there why), the border returns enter as
-//! each side's offset and direction from the second noise round on (the first, the planes'
-//! alone, brings the poses close enough to tell the sides); like the ranges they touch the board
-//! and the extrinsic with Jacobians of opposite sign, so they add to `L_i` below, with each
-//! hold's outline inflation eliminated. They tie what planes leave weak, the in-plane position and the
-//! rotation about the normal of each board: on synthetic observations (`planecal bench accuracy
-//! --seeds 20 --holds 10`) the translation error went from 2.3, 3.5, 1.1 mm to 0.5, 0.4, 0.3 mm.
+//! With [`MlConfig::board_edges`] (off by default, see there why), the border
+//! returns enter as each side's offset and direction from the second noise round on (the first,
+//! the planes' alone, brings the poses close enough to tell the sides); like the ranges they
+//! touch the board and the extrinsic with Jacobians of opposite sign, so they add to `L_i`
+//! below, with each hold's outline inflation eliminated. They tie what planes leave weak, the
+//! in-plane position and the rotation about the normal of each board: on synthetic
+//! observations (`planecal bench accuracy --seeds 20 --holds 10`) the translation error went
+//! from 2.3, 3.5, 1.1 mm to 0.5, 0.4, 0.3 mm.
 //!
 //! Cost: `Σ ρ(‖(π(B_i X_j) − u_ij) / σ_px‖) + Σ ρ((ρ_k − ρ*_k(T, B_i)) / σ_r)` (see [`super::model`]
 //! for the range likelihood), ρ the robust loss. Sparse structure: camera residuals touch only
@@ -140,16 +141,15 @@ pub struct MlConfig {
     /// [`super::model`]) as evidence of where the board's outline is; else planes only.
     ///
     /// Off by default. On synthetic observations (`planecal bench accuracy --seeds 20
-    /// --holds 10`, border returns marked on the scan grid as the model assumes) they cut the
-    /// translation error from 2.3, 3.5, 1.1 mm to 0.5, 0.4, 0.3 mm at the bound with an honest
-    /// covariance (NEES 4.0). On simulated recordings through the extractor they do not help
-    /// and the covariance is not honest (`--recordings 20 --tremor-mm 1`, all observations:
-    /// 1.69, 2.00, 0.62 mm and mean NEES 214 with them, 1.05, 1.33, 0.48 mm and NEES 3.4
-    /// without). Mostly the hands: the same recordings without tremor gave NEES 157 with them,
-    /// without the person holding the board (`--no-person --tremor-mm 0`, five recordings)
-    /// 15.9 (3.7 without them), still no better than the planes (1.24, 1.72 mm against 1.05,
-    /// 0.78 mm): the extractor's border returns are not yet the model's (which of its steps,
-    /// rim gating or stagger, is not known).
+    /// --holds 10`) they cut the translation error from 2.3, 3.5, 1.1 mm to 0.5, 0.4, 0.3 mm
+    /// with an honest covariance (mean NEES 3.8). On simulated recordings through the
+    /// extractor (`--recordings 20 --tremor-mm 1`, all observations) 0.53, 0.48, 0.39 mm and
+    /// 0.015, 0.014, 0.020° with mean NEES 6.7, against 1.05, 1.33, 0.48 mm and 0.027, 0.014,
+    /// 0.064° (NEES 3.4) with the planes only (they were at NEES 214 until the scan grid's
+    /// azimuth step was read right and the hold disagreement given its in-plane directions).
+    /// Turned on, `tests/calibrate_sim.rs`'s recording at another cadence (seed 11, 3 fps,
+    /// 1.2 s of scans per hold, 15 holds) solved with NEES 22.6, above χ²₆'s 99.9 % point
+    /// (22.5), its worst axes at 2.4–2.7σ: not yet known why, so off.
     pub board_edges: bool,
 }
 
@@ -163,8 +163,8 @@ impl Default for MlConfig {
             noise_rounds: 4,
             outline_margin_m: 0.015,
             model_hold_disagreement: true,
-            // Off: on simulated recordings through the extractor they made the covariance
-            // dishonest (see the field's docs).
+            // Off: one CI recording's covariance is still not honest with them (see the field's
+            // docs).
             board_edges: false,
         }
     }
@@ -505,8 +505,9 @@ impl HoldDisagreement {
     }
 
     /// All six: `diag(σ_tilt², σ_tilt², σ_offset², σ_in², σ_in², σ_spin²)` in the board-frame
-    /// coordinates [φ_x, φ_y, w_z, w_x, w_y, φ_z] of [`disagreement_basis`].
-    fn full_variances(&self) -> Vector6<f64> {
+    /// coordinates [φ_x, φ_y, w_z, w_x, w_y, φ_z] (tilts, offset along the normal, shift within
+    /// the plane, turn about the normal; [`marginal_information`] takes them so).
+    pub fn full_variances(&self) -> Vector6<f64> {
         pad_variances(&self.variances())
             + Vector6::new(
                 0.0,
@@ -520,7 +521,7 @@ impl HoldDisagreement {
 }
 
 /// Plane-only disagreement variances [φ_x, φ_y, w_z] as all six (nothing within the plane).
-fn pad_variances(v: &Vector3<f64>) -> Vector6<f64> {
+pub(crate) fn pad_variances(v: &Vector3<f64>) -> Vector6<f64> {
     Vector6::new(v.x, v.y, v.z, 0.0, 0.0, 0.0)
 }
 
@@ -1154,18 +1155,19 @@ pub fn schur_information(c: &[Matrix6<f64>], l: &[Matrix6<f64>]) -> Matrix6<f64>
 
 /// The information about the extrinsic of one board's blocks (`C`, `L` of
 /// [`observation_blocks`]) with a disagreement between the sensors' board poses of the given
-/// variances (board frame `[φ_x, φ_y, w_z]` about the outline's centre, as [`HoldDisagreement`]
-/// and [`MeasuredTremor::hold_variances`] give them) integrated out of the range block: what
-/// the ML adjustment's covariance counts for that board.
+/// variances (board frame `[φ_x, φ_y, w_z, w_x, w_y, φ_z]` about the outline's centre, as
+/// [`HoldDisagreement::full_variances`] gives them, plus the first three of
+/// [`MeasuredTremor::hold_variances`]) integrated out of the range block: what the ML
+/// adjustment's covariance counts for that board.
 pub fn marginal_information(
     board: &Board,
     camera_from_board: &Isometry3<f64>,
     c: &Matrix6<f64>,
     l: &Matrix6<f64>,
-    variances: &Vector3<f64>,
+    variances: &Vector6<f64>,
 ) -> Matrix6<f64> {
     let a = disagreement_basis(camera_from_board, &outline_centre(board));
-    let l = match woodbury_gain(l, &a, &pad_variances(variances)) {
+    let l = match woodbury_gain(l, &a, variances) {
         Some(k) if variances.iter().any(|v| *v > 0.0) => {
             let lkl = l * k * l;
             l - (lkl + lkl.transpose()) * 0.5
