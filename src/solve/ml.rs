@@ -61,7 +61,7 @@
 use crate::board::Board;
 use crate::camera::Projection;
 use crate::geometry::perturb_left;
-use nalgebra::{Isometry3, Matrix6, Point3, Vector3, Vector6};
+use nalgebra::{Isometry3, Matrix6, Point3, SMatrix, SVector, Vector3, Vector6};
 
 use super::model::{
     EdgeSide, RangeModel, corner_in_board, corner_residual, edge_measurements, inside_outline,
@@ -1020,6 +1020,67 @@ const DISAGREEMENT_START: HoldDisagreement = HoldDisagreement {
     spin_sigma_rad: 0.001,
 };
 
+/// The EM iterations of [`estimate_disagreement`] over the first `N` directions of the
+/// disagreement (3: the plane's; 6: with the shift within the plane and the turn), `pool`
+/// averaging the second moments of directions that share a variance.
+fn disagreement_em<const N: usize>(
+    per_board: &[(Matrix6<f64>, Vector6<f64>, SMatrix<f64, 6, N>)],
+    mut q: SVector<f64, N>,
+    pool: impl Fn(&SVector<f64, N>) -> SVector<f64, N>,
+) -> SVector<f64, N> {
+    let k = per_board.len() as f64;
+    for _ in 0..DISAGREEMENT_EM_ITERATIONS {
+        let sq = SMatrix::<f64, N, N>::from_diagonal(&q.map(f64::sqrt));
+        // Σ_i = (M + Q⁻¹)⁻¹ = Q^½ (Q^½ M Q^½ + I)⁻¹ Q^½: no inverse of a small Q.
+        let sigmas: Vec<Option<SMatrix<f64, N, N>>> = per_board
+            .iter()
+            .map(|(n, _, a)| {
+                let m = a.transpose() * n * a;
+                let inner = (sq * m * sq + SMatrix::<f64, N, N>::identity()).cholesky()?;
+                Some(sq * inner.inverse() * sq)
+            })
+            .collect();
+        let mut s = Matrix6::zeros();
+        let mut g = Vector6::zeros();
+        for ((n, u, a), sigma) in per_board.iter().zip(&sigmas) {
+            s += n;
+            g += u;
+            if let Some(sigma) = sigma {
+                let na = n * a;
+                s -= na * sigma * na.transpose();
+                g -= na * sigma * (a.transpose() * u);
+            }
+        }
+        let Some(s_inv) = spd_inverse6(&s) else {
+            break;
+        };
+        let dt = -(s_inv * g);
+        let mut second = SVector::<f64, N>::zeros();
+        for ((n, u, a), sigma) in per_board.iter().zip(&sigmas) {
+            let Some(sigma) = sigma else {
+                continue;
+            };
+            let mu = sigma * (a.transpose() * (u + n * dt));
+            let coupling = sigma * (a.transpose() * n);
+            let cov = sigma + coupling * s_inv * coupling.transpose();
+            second += mu.component_mul(&mu) + cov.diagonal();
+        }
+        second /= k;
+        let new = pool(&second);
+        let change = new
+            .iter()
+            .zip(q.iter())
+            .filter(|(_, o)| **o > 0.0)
+            .map(|(n, o)| ((n / o).sqrt() - 1.0).abs())
+            .fold(0.0, f64::max);
+        q = new;
+        if change.is_nan() || change <= DISAGREEMENT_EM_TOLERANCE {
+            break;
+        }
+    }
+    q
+}
+
 /// The restricted maximum-likelihood `Q` of the per-hold disagreement, by EM on the model
 /// linearised at the current poses, from the unmarginalised blocks. Per board the pose is
 /// eliminated first: with `N = L − L(C+L)⁻¹L` (the board's information about the extrinsic) and
@@ -1064,9 +1125,9 @@ fn estimate_disagreement(
     if per_board.is_empty() {
         return *start;
     }
-    let k = per_board.len() as f64;
     // The shift within the plane and the turn about the normal are estimated only where the
-    // border returns show them (else held at zero: the planes say nothing of them).
+    // border returns show them (else held at zero: the planes say nothing of them, and the EM
+    // runs on the plane's three directions alone, at the cost it had before).
     let mut q = start.full_variances();
     if !(q.iter().take(3).all(|v| v.is_finite() && *v > 0.0)) {
         q = DISAGREEMENT_START.full_variances();
@@ -1079,61 +1140,22 @@ fn estimate_disagreement(
             (true, false) => *v0,
         };
     }
-    for _ in 0..DISAGREEMENT_EM_ITERATIONS {
-        let sq = Matrix6::from_diagonal(&q.map(f64::sqrt));
-        // Σ_i = (M + Q⁻¹)⁻¹ = Q^½ (Q^½ M Q^½ + I)⁻¹ Q^½: no inverse of a small Q.
-        let sigmas: Vec<Option<Matrix6<f64>>> = per_board
+    let q = if in_plane {
+        disagreement_em(&per_board, q, |s| {
+            let (tilt, shift) = (0.5 * (s.x + s.y), 0.5 * (s.w + s.a));
+            Vector6::new(tilt, tilt, s.z, shift, shift, s.b)
+        })
+    } else {
+        let plane: Vec<(Matrix6<f64>, Vector6<f64>, SMatrix<f64, 6, 3>)> = per_board
             .iter()
-            .map(|(n, _, a)| {
-                let m = a.transpose() * n * a;
-                let inner = (sq * m * sq + Matrix6::identity()).cholesky()?;
-                Some(sq * inner.inverse() * sq)
-            })
+            .map(|(n, u, a)| (*n, *u, a.fixed_columns::<3>(0).into_owned()))
             .collect();
-        let mut s = Matrix6::zeros();
-        let mut g = Vector6::zeros();
-        for ((n, u, a), sigma) in per_board.iter().zip(&sigmas) {
-            s += n;
-            g += u;
-            if let Some(sigma) = sigma {
-                let na = n * a;
-                s -= na * sigma * na.transpose();
-                g -= na * sigma * (a.transpose() * u);
-            }
-        }
-        let Some(s_inv) = spd_inverse6(&s) else {
-            break;
-        };
-        let dt = -(s_inv * g);
-        let mut second = Vector6::zeros();
-        for ((n, u, a), sigma) in per_board.iter().zip(&sigmas) {
-            let Some(sigma) = sigma else {
-                continue;
-            };
-            let mu = sigma * (a.transpose() * (u + n * dt));
-            let coupling = sigma * (a.transpose() * n);
-            let cov = sigma + coupling * s_inv * coupling.transpose();
-            second += mu.component_mul(&mu) + cov.diagonal();
-        }
-        second /= k;
-        let tilt = 0.5 * (second.x + second.y);
-        let (shift, spin) = if in_plane {
-            (0.5 * (second.w + second.a), second.b)
-        } else {
-            (0.0, 0.0)
-        };
-        let new = Vector6::new(tilt, tilt, second.z, shift, shift, spin);
-        let change = new
-            .iter()
-            .zip(q.iter())
-            .filter(|(_, o)| **o > 0.0)
-            .map(|(n, o)| ((n / o).sqrt() - 1.0).abs())
-            .fold(0.0, f64::max);
-        q = new;
-        if change.is_nan() || change <= DISAGREEMENT_EM_TOLERANCE {
-            break;
-        }
-    }
+        let q3 = disagreement_em(&plane, q.fixed_rows::<3>(0).into_owned(), |s| {
+            let tilt = 0.5 * (s.x + s.y);
+            Vector3::new(tilt, tilt, s.z)
+        });
+        pad_variances(&q3)
+    };
     HoldDisagreement {
         offset_sigma_m: q.z.max(0.0).sqrt(),
         tilt_sigma_rad: q.x.max(0.0).sqrt(),
