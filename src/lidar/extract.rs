@@ -70,9 +70,12 @@ const LOCAL_MEAN_SIGMAS: f64 = 4.0;
 /// Blob tests, each against the plane refitted without the previous one's blobs. Two passes
 /// (the first plane is pulled by what of the hands lies in its gate) cut the normal error
 /// (RMS/bound 1.54 -> 1.13 at OS1-128 1-2 m) but lifted a patch in the real OS1-128 capture
-/// (frame 1797, 6 m, 62 returns) from confidence 0.35 to 0.73: one pass until a second can
-/// be had without it.
+/// (frame 1797, 6 m, 62 returns) from confidence 0.35 to 0.73: one pass for the figures the
+/// confidence is made of ...
 const BLOB_PASSES: usize = 1;
+/// ... and this many more for the plane reported of a candidate that reached the confidence
+/// (which they leave as it was): the hands' fringe that the first plane, pulled by it, kept.
+const PLANE_BLOB_PASSES: usize = 1;
 /// Least fraction of a side seen when the board reaches the edge of the vertical field of view.
 const FOV_EDGE_MIN_VISIBLE_FRACTION: f64 = 0.3;
 /// Size fit credited to the cut side of a board at the edge of the field of view (or of the
@@ -1004,6 +1007,72 @@ impl Extractor {
         self.rect_uv = uv;
     }
 
+    /// The candidate's plane refitted `PLANE_BLOB_PASSES` times, each time without the returns
+    /// (of `first_px`, marked `member` in `visit`, not yet blobs: NaN in `resid`) whose
+    /// neighbourhood's mean residual against the last plane is off it (the blob test of
+    /// `evaluate`), nor those left out of the fit before (`excl` marked `member`).
+    // Indices: pixels from `first_px` and their grid neighbours (< h·w = the buffers' length).
+    #[allow(clippy::indexing_slicing)]
+    fn refine_without_blobs(
+        &mut self,
+        scan: &ScanView,
+        fit: PlaneFit,
+        member: u32,
+        sigma: f64,
+    ) -> PlaneFit {
+        let (w, h) = (scan.width, scan.height);
+        let local_gate2 = (LOCAL_MEAN_SIGMAS * sigma).powi(2);
+        let mut fit = fit;
+        for _ in 0..PLANE_BLOB_PASSES {
+            for &p in &self.first_px {
+                let p = p as usize;
+                if !self.resid[p].is_nan() {
+                    self.resid[p] = beam_residual(scan, &fit.plane, p).unwrap_or(0.0) as f32;
+                }
+            }
+            self.kept_samples.clear();
+            for &p in &self.first_px {
+                let p = p as usize;
+                if self.resid[p].is_nan() || self.excl[p] == member {
+                    continue;
+                }
+                let (row, col) = (p / w, p % w);
+                let (mut sum, mut n) = (0.0f64, 0usize);
+                for r in row.saturating_sub(LOCAL_HALF)..=(row + LOCAL_HALF).min(h - 1) {
+                    for dc in -(LOCAL_HALF as isize)..=LOCAL_HALF as isize {
+                        let c = (col as isize + dc).rem_euclid(w as isize) as usize;
+                        let q = r * w + c;
+                        if self.visit[q] == member && !self.resid[q].is_nan() {
+                            sum += self.resid[q] as f64;
+                            n += 1;
+                        }
+                    }
+                }
+                if n >= LOCAL_MIN_COUNT && sum * sum > local_gate2 * n as f64 {
+                    continue;
+                }
+                let o = scan.beam_origin_m[p];
+                let u = scan.beam_dir[p];
+                self.kept_samples.push(BeamSample {
+                    origin: Vector3::new(o[0] as f64, o[1] as f64, o[2] as f64),
+                    dir: Vector3::new(u[0] as f64, u[1] as f64, u[2] as f64),
+                    range: scan.range_m[p] as f64,
+                });
+            }
+            match refine_plane_on_beams(
+                &self.kept_samples,
+                fit.plane,
+                sigma,
+                OUTLIER_SIGMAS,
+                &mut self.keep,
+            ) {
+                Some(f) if f.inliers >= self.config.min_board_returns => fit = f,
+                _ => break,
+            }
+        }
+        fit
+    }
+
     /// Whether every connected piece (within `PIECE_REACH_PX` on the grid) of the returns marked
     /// `cut` in `visit` is another surface than the board's: rougher against `plane` than the
     /// returns kept, or at most a limb's width across in the plane spanned by `b1`, `b2`
@@ -1242,6 +1311,8 @@ impl Extractor {
         region: &Region,
         prior: Option<&BoardPrior>,
     ) -> Result<BoardDetection, Reject> {
+        // Diagnostics name the region by its seed pixel (as `explain` lists it first).
+        let _span = tracing::debug_span!("region", seed = self.order[region.start]).entered();
         // A copy (a few numbers): the evaluation also changes the extractor's scratch buffers.
         let cfg = &self.config.clone();
         let (w, h) = (scan.width, scan.height);
@@ -1951,8 +2022,19 @@ impl Extractor {
             ni,
             cut_returns = self.cut_px.len(),
             confidence,
+            first_normal = ?first.plane.normal.as_slice(),
+            first_inliers = first.inliers,
+            normal = ?fit.plane.normal.as_slice(),
             "candidate"
         );
+        // The plane only (not the figures above, which scored the candidate): more blob passes,
+        // each against the plane refitted without the last one's blobs. Only for a candidate
+        // that can be reported: the others' planes are never used.
+        let plane_fit = if confidence >= cfg.min_confidence {
+            self.refine_without_blobs(scan, fit, member, cfg.range_sigma_m)
+        } else {
+            fit
+        };
         let quality = Quality {
             inliers: ni,
             beams_hit,
@@ -1968,7 +2050,7 @@ impl Extractor {
             confidence,
         };
         Ok(BoardDetection {
-            fit,
+            fit: plane_fit,
             inliers,
             edge_pixels: self.edges.clone(),
             centroid_m: centroid,

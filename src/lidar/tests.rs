@@ -273,7 +273,11 @@ fn run_case(case: &Case) -> Tally {
                             for &p in &px {
                                 c[s.surface[p as usize] as usize] += 1;
                             }
-                            eprintln!("  region {} px, {on} on the board ({c:?}): {r:?}", px.len());
+                            eprintln!(
+                                "  region {} px (seed {}), {on} on the board ({c:?}): {r:?}",
+                                px.len(),
+                                px.first().copied().unwrap_or(0)
+                            );
                             // MISS_PICTURE=1: the region over the board's bounding box.
                             if std::env::var_os("MISS_PICTURE").is_some() {
                                 picture(&s, &px);
@@ -285,6 +289,17 @@ fn run_case(case: &Case) -> Tally {
             continue;
         };
         let (purity, cover) = overlap(&d, &s);
+        // FOUND_DETAIL=1: each reported board's figures and inliers (tuning aid).
+        if std::env::var_os("FOUND_DETAIL").is_some() {
+            eprintln!(
+                "seed {seed}: reported purity {purity:.2} cover {cover:.2} χ² {:.2} true normal {:?} {:?}",
+                normal_chi2(&d, &s),
+                s.board_in_sensor
+                    .map(|p| (p.rotation * Vector3::z()).as_slice().to_vec()),
+                d.quality
+            );
+            picture(&s, &d.inliers);
+        }
         if purity < 0.5 {
             t.false_boards += 1;
             let mut c = [0usize; 6];
@@ -306,7 +321,10 @@ fn run_case(case: &Case) -> Tally {
                 t.found_conf.push(d.quality.confidence);
             }
         } else if eligible || eligible_returns {
-            eprintln!("seed {seed}: part of the board only: purity {purity:.2} cover {cover:.2}");
+            eprintln!(
+                "seed {seed}: part of the board only: purity {purity:.2} cover {cover:.2}, {} returns on {} beams",
+                s.board_returns, s.board_beams
+            );
         }
     }
     t
@@ -1387,6 +1405,36 @@ fn finds_a_board_with_an_arm_alongside_its_side() {
             "seed {seed}: {t:?}"
         );
     }
+}
+
+/// A scan of `sweep_other_sensors_and_boards` (12 × 9 squares of 25 mm, OS1-128 at 1-2 m, seed
+/// 12) where the hands' fringe lay within the first plane's gate and pulled it: its normal
+/// error was χ² 10.2 against the noise bound with one blob pass, above the 99 % quantile of
+/// χ²(2) (9.21); the plane refitted without the fringe the first plane kept gives 4.8.
+#[test]
+fn the_hands_fringe_does_not_tilt_the_reported_plane() {
+    let os1_128 = os1_128();
+    let scene = SceneSpec {
+        sensor_height_m: (1.2, 1.2),
+        ..near((1.0, 2.0), HOLD)
+    };
+    let fine = crate::board::Board {
+        inner_corners: [11, 8],
+        square_m: 0.025,
+        outline_m: Some([-0.045, -0.03, 0.335, 0.23]),
+    };
+    let t = run_case(&Case {
+        beams: &os1_128,
+        scene: &scene,
+        sensor: &sensor(1024, 0.01),
+        board: &fine,
+        tilt_deg: None,
+        range_step_m: None,
+        seeds: 12..13,
+        salt: 104,
+    });
+    assert_eq!((t.found_returns, t.false_boards), (1, 0), "{t:?}");
+    assert!(t.chi2[0] < 9.21, "normal error χ² {}", t.chi2[0]);
 }
 
 /// The `bench extract` scenes (uniform 128 × 1024, default scenes, seed 1): which scans miss
