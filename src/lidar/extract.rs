@@ -178,6 +178,10 @@ const RECT_MIN_SAMPLES_ACROSS: f64 = 16.0;
 const RECT_CELL_MIN_M: f64 = 0.01;
 const RECT_CELL_MAX_M: f64 = 0.05;
 
+/// A scan whose own range noise (estimated from it) exceeds the configured one by this factor is
+/// searched with its own.
+const NOISIER_THAN_CONFIGURED: f64 = 1.25;
+
 /// Tunables of the extractor.
 #[derive(Debug, Clone)]
 pub struct ExtractConfig {
@@ -366,7 +370,13 @@ struct Region {
 /// The extractor, holding its scratch buffers so that repeated scans do not allocate.
 #[derive(Debug)]
 pub struct Extractor {
+    /// The configuration, its range noise that of the scan being searched (see
+    /// [`Extractor::config`]).
     config: ExtractConfig,
+    /// The range noise configured: the least that is assumed, metres.
+    configured_sigma_m: f64,
+    /// Second differences of range along rows (the noise estimate's scratch).
+    d2: Vec<f32>,
     /// Board sides, long then short, metres.
     sides_m: [f64; 2],
     label: Vec<u32>,
@@ -416,7 +426,9 @@ impl Extractor {
         let [x0, y0, x1, y1] = board.outline();
         let (a, b) = ((x1 - x0).abs(), (y1 - y0).abs());
         Extractor {
+            configured_sigma_m: config.range_sigma_m,
             config,
+            d2: Vec::new(),
             sides_m: [a.max(b), a.min(b)],
             label: Vec::new(),
             tested: Vec::new(),
@@ -450,7 +462,8 @@ impl Extractor {
         }
     }
 
-    /// The configuration.
+    /// The configuration; its range noise is the one assumed for the last scan searched (the
+    /// configured one, or more where the scan's own returns show more).
     pub fn config(&self) -> &ExtractConfig {
         &self.config
     }
@@ -533,6 +546,21 @@ impl Extractor {
     fn segment(&mut self, scan: &ScanView, prior: Option<&BoardPrior>) {
         let (w, h) = (scan.width, scan.height);
         let n = w * h;
+        // Every gate below is in units of the range noise: a sensor noisier than configured
+        // (another model, a darker or farther scene) would split the board at its own noise.
+        let estimate = estimate_range_sigma(
+            scan.range_m,
+            w,
+            (self.config.min_range_m, self.config.max_range_m),
+            &mut self.d2,
+        );
+        // Only a scan clearly noisier than configured (beyond the estimate's own error, within
+        // 10 % on simulated scans) changes it: near the configured noise the gates stay put.
+        self.config.range_sigma_m = match estimate {
+            Some(e) if e > NOISIER_THAN_CONFIGURED * self.configured_sigma_m => e,
+            _ => self.configured_sigma_m,
+        };
+        tracing::debug!(?estimate, sigma = self.config.range_sigma_m, "range noise");
         self.label.clear();
         self.label.resize(n, 0);
         self.tested.clear();
@@ -2060,6 +2088,51 @@ impl Extractor {
             quality,
         })
     }
+}
+
+/// The range noise of a scan, 1σ, from the second differences of range along its rows
+/// (`r[c-1] - 2 r[c] + r[c+1]`, variance 6σ² on a surface flat over three columns; the
+/// curvature of a plane over 3 columns is well under a millimetre): the median of their
+/// magnitudes is 0.6745·√6·σ for Gaussian noise. Range steps (edges, occlusions) are
+/// outliers: a first median sets a gate at `D2_GATE_MEDIANS` times it (2.7σ of the differences) and the median within it is the
+/// estimate. About `D2_ROWS` rows evenly spread, returns within `window` only; `None` with fewer than
+/// `D2_MIN_COUNT` differences.
+pub(super) fn estimate_range_sigma(
+    range_m: &[f32],
+    w: usize,
+    window: (f64, f64),
+    d2: &mut Vec<f32>,
+) -> Option<f64> {
+    // Rows read: enough for a median to a few per cent, few enough to cost ~1 % of a search.
+    const D2_ROWS: usize = 16;
+    const D2_MIN_COUNT: usize = 500;
+    const D2_GATE_MEDIANS: f32 = 4.0;
+    // 0.6745 · √6: the median of |N(0, 6σ²)| over σ.
+    const MEDIAN_OVER_SIGMA: f32 = 1.652;
+    let (lo, hi) = (window.0 as f32, window.1 as f32);
+    d2.clear();
+    if w < 3 {
+        return None;
+    }
+    let row_step = (range_m.len() / w / D2_ROWS).max(1);
+    for row in range_m.chunks_exact(w).step_by(row_step) {
+        for t in row.windows(3).step_by(2) {
+            let &[a, b, c] = t else { continue };
+            if a >= lo && a <= hi && b >= lo && b <= hi && c >= lo && c <= hi {
+                d2.push((a - 2.0 * b + c).abs());
+            }
+        }
+    }
+    if d2.len() < D2_MIN_COUNT {
+        return None;
+    }
+    let mid = d2.len() / 2;
+    let (_, &mut m0, _) = d2.select_nth_unstable_by(mid, f32::total_cmp);
+    let gate = D2_GATE_MEDIANS * m0;
+    d2.retain(|&v| v <= gate);
+    let mid = d2.len() / 2;
+    let (_, &mut m1, _) = d2.select_nth_unstable_by(mid, f32::total_cmp);
+    Some((m1 / MEDIAN_OVER_SIGMA) as f64)
 }
 
 /// Range residual of pixel `q` against `plane`, if it has a return and meets the plane.

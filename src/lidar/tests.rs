@@ -150,6 +150,7 @@ fn run_with(
         board: &sim::a3_board(),
         tilt_deg: None,
         range_step_m: None,
+        configured_sigma_m: None,
         seeds,
         salt,
     })
@@ -167,6 +168,9 @@ struct Case<'a> {
     /// Ranges are quantised to this step as the packet format stores them (1 mm in LEGACY and
     /// RNG19, 8 mm in the low-data RNG15 profile), and xyz recomputed from them.
     range_step_m: Option<f64>,
+    /// The range noise the extractor is configured with, if not the sensor's own (the daemon's
+    /// default 1 cm against a noisier sensor).
+    configured_sigma_m: Option<f64>,
     seeds: std::ops::Range<u64>,
     salt: u64,
 }
@@ -204,7 +208,7 @@ fn run_case(case: &Case) -> Tally {
     let mut ex = Extractor::new(
         board,
         ExtractConfig {
-            range_sigma_m: sigma,
+            range_sigma_m: case.configured_sigma_m.unwrap_or(sigma),
             ..ExtractConfig::default()
         },
     );
@@ -1183,6 +1187,7 @@ fn sweep_other_sensors_and_boards() {
         ..near((lo, hi), HOLD)
     };
     let s01 = sensor(1024, 0.01);
+    let (s02, s03) = (sensor(1024, 0.02), sensor(1024, 0.03));
     let (s12, s0610, s0408, s1530) = (
         near_at(1.0, 2.0),
         near_at(0.6, 1.0),
@@ -1204,6 +1209,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &a4,
                 tilt_deg: None,
                 range_step_m: None,
+                configured_sigma_m: None,
                 seeds: 0..60,
                 salt: 101,
             },
@@ -1217,6 +1223,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &a4,
                 tilt_deg: None,
                 range_step_m: None,
+                configured_sigma_m: None,
                 seeds: 0..60,
                 salt: 102,
             },
@@ -1230,6 +1237,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &coarse,
                 tilt_deg: None,
                 range_step_m: None,
+                configured_sigma_m: None,
                 seeds: 0..60,
                 salt: 103,
             },
@@ -1243,6 +1251,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &fine,
                 tilt_deg: None,
                 range_step_m: None,
+                configured_sigma_m: None,
                 seeds: 0..60,
                 salt: 104,
             },
@@ -1256,6 +1265,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &a3,
                 tilt_deg: None,
                 range_step_m: None,
+                configured_sigma_m: None,
                 seeds: 0..60,
                 salt: 105,
             },
@@ -1269,6 +1279,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &a3,
                 tilt_deg: None,
                 range_step_m: None,
+                configured_sigma_m: None,
                 seeds: 0..60,
                 salt: 106,
             },
@@ -1282,6 +1293,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &a3,
                 tilt_deg: None,
                 range_step_m: None,
+                configured_sigma_m: None,
                 seeds: 0..60,
                 salt: 107,
             },
@@ -1295,6 +1307,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &a3,
                 tilt_deg: Some((30.0, 50.0)),
                 range_step_m: None,
+                configured_sigma_m: None,
                 seeds: 0..120,
                 salt: 108,
             },
@@ -1308,6 +1321,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &a3,
                 tilt_deg: None,
                 range_step_m: Some(0.001),
+                configured_sigma_m: None,
                 seeds: 0..60,
                 salt: 109,
             },
@@ -1321,8 +1335,51 @@ fn sweep_other_sensors_and_boards() {
                 board: &a3,
                 tilt_deg: None,
                 range_step_m: Some(0.008),
+                configured_sigma_m: None,
                 seeds: 0..60,
                 salt: 110,
+            },
+        ),
+        (
+            "A3, OS1-128, 2 cm range noise, 1 cm configured",
+            Case {
+                beams: &os1_128,
+                scene: &s12,
+                sensor: &s02,
+                board: &a3,
+                tilt_deg: None,
+                range_step_m: None,
+                configured_sigma_m: Some(0.01),
+                seeds: 0..60,
+                salt: 114,
+            },
+        ),
+        (
+            "A3, OS1-128, 3 cm range noise, 1 cm configured",
+            Case {
+                beams: &os1_128,
+                scene: &s12,
+                sensor: &s03,
+                board: &a3,
+                tilt_deg: None,
+                range_step_m: None,
+                configured_sigma_m: Some(0.01),
+                seeds: 0..60,
+                salt: 115,
+            },
+        ),
+        (
+            "no board, A3 looked for, OS1-128, 3 cm range noise, 1 cm configured",
+            Case {
+                beams: &os1_128,
+                scene: &no_board,
+                sensor: &s03,
+                board: &a3,
+                tilt_deg: None,
+                range_step_m: None,
+                configured_sigma_m: Some(0.01),
+                seeds: 0..150,
+                salt: 116,
             },
         ),
         (
@@ -1334,6 +1391,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &a4,
                 tilt_deg: None,
                 range_step_m: None,
+                configured_sigma_m: None,
                 seeds: 0..150,
                 salt: 111,
             },
@@ -1347,6 +1405,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &a3,
                 tilt_deg: None,
                 range_step_m: None,
+                configured_sigma_m: None,
                 seeds: 0..150,
                 salt: 112,
             },
@@ -1360,6 +1419,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &a3,
                 tilt_deg: None,
                 range_step_m: None,
+                configured_sigma_m: None,
                 seeds: 0..150,
                 salt: 113,
             },
@@ -1396,6 +1456,7 @@ fn finds_a_board_with_an_arm_alongside_its_side() {
             board: &board,
             tilt_deg: None,
             range_step_m: step,
+            configured_sigma_m: None,
             seeds: seed..seed + 1,
             salt,
         });
@@ -1405,6 +1466,75 @@ fn finds_a_board_with_an_arm_alongside_its_side() {
             "seed {seed}: {t:?}"
         );
     }
+}
+
+/// The range noise estimated from a scan's own returns is the simulated one (with the range
+/// step's share) within 10 %, at 0.5–3 cm, on 128 and 64 beams, with 1 mm and 8 mm steps.
+#[test]
+fn range_noise_is_estimated_from_the_scan() {
+    let board = sim::a3_board();
+    let mut d2 = Vec::new();
+    for (b, salt) in [(os1_128(), 31u64), (os1_64(), 32)] {
+        for sigma in [0.005, 0.01, 0.02, 0.03] {
+            // An 8 mm step over 5 mm of noise is no longer Gaussian (and under the 1 cm the
+            // extractor assumes at least).
+            let steps: &[f64] = if sigma < 0.01 {
+                &[0.001]
+            } else {
+                &[0.001, 0.008]
+            };
+            for &step in steps {
+                for seed in 0..3u64 {
+                    let mut rng = SplitMix64(seed.wrapping_mul(7919) ^ salt);
+                    let sc = Scene::random(&spec(true, true, HOLD), &board, &mut rng);
+                    let mut s = sim::render(&sc, &board, &b, &sensor(b.width, sigma), &mut rng);
+                    for r in s.scan.range_m.iter_mut() {
+                        *r = ((*r as f64 / step).round() * step) as f32;
+                    }
+                    let e = super::extract::estimate_range_sigma(
+                        &s.scan.range_m,
+                        s.scan.width,
+                        (0.3, 10.0),
+                        &mut d2,
+                    )
+                    .unwrap();
+                    // Quantisation adds step²/12 to the variance.
+                    let truth = (sigma * sigma + step * step / 12.0).sqrt();
+                    assert!(
+                        (e / truth - 1.0).abs() < 0.1,
+                        "σ {sigma} step {step} seed {seed}: estimated {e}"
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// A sensor noisier than the extractor is configured for (3 cm of range noise, the default 1 cm
+/// configured, as the daemon runs): every gate in units of the configured noise split the board,
+/// and `planecal simulate --range-sigma-m 0.03` recordings gave 0-1 boards in 46 scans. The
+/// noise estimated from the scan itself finds the held board in these scans of
+/// `sweep_other_sensors_and_boards` (OS1-128, 1-2 m).
+#[test]
+fn finds_the_board_on_a_sensor_noisier_than_configured() {
+    let os1_128 = os1_128();
+    let scene = SceneSpec {
+        sensor_height_m: (1.2, 1.2),
+        ..near((1.0, 2.0), HOLD)
+    };
+    let t = run_case(&Case {
+        beams: &os1_128,
+        scene: &scene,
+        sensor: &sensor(1024, 0.03),
+        board: &sim::a3_board(),
+        tilt_deg: None,
+        range_step_m: None,
+        configured_sigma_m: Some(0.01),
+        seeds: 1..4,
+        salt: 115,
+    });
+    assert!(t.eligible >= 2, "{t:?}");
+    assert_eq!((t.found, t.false_boards), (t.eligible, 0), "{t:?}");
 }
 
 /// A scan of `sweep_other_sensors_and_boards` (12 × 9 squares of 25 mm, OS1-128 at 1-2 m, seed
@@ -1430,6 +1560,7 @@ fn the_hands_fringe_does_not_tilt_the_reported_plane() {
         board: &fine,
         tilt_deg: None,
         range_step_m: None,
+        configured_sigma_m: None,
         seeds: 12..13,
         salt: 104,
     });
