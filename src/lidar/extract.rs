@@ -70,9 +70,12 @@ const LOCAL_MEAN_SIGMAS: f64 = 4.0;
 /// Blob tests, each against the plane refitted without the previous one's blobs. Two passes
 /// (the first plane is pulled by what of the hands lies in its gate) cut the normal error
 /// (RMS/bound 1.54 -> 1.13 at OS1-128 1-2 m) but lifted a patch in the real OS1-128 capture
-/// (frame 1797, 6 m, 62 returns) from confidence 0.35 to 0.73: one pass until a second can
-/// be had without it.
+/// (frame 1797, 6 m, 62 returns) from confidence 0.35 to 0.73: one pass for the figures the
+/// confidence is made of ...
 const BLOB_PASSES: usize = 1;
+/// ... and this many more for the plane reported of a candidate that reached the confidence
+/// (which they leave as it was): the hands' fringe that the first plane, pulled by it, kept.
+const PLANE_BLOB_PASSES: usize = 1;
 /// Least fraction of a side seen when the board reaches the edge of the vertical field of view.
 const FOV_EDGE_MIN_VISIBLE_FRACTION: f64 = 0.3;
 /// Size fit credited to the cut side of a board at the edge of the field of view (or of the
@@ -174,6 +177,10 @@ const RECT_CELLS_ALONG: f64 = 24.0;
 const RECT_MIN_SAMPLES_ACROSS: f64 = 16.0;
 const RECT_CELL_MIN_M: f64 = 0.01;
 const RECT_CELL_MAX_M: f64 = 0.05;
+
+/// A scan whose own range noise (estimated from it) exceeds the configured one by this factor is
+/// searched with its own.
+const NOISIER_THAN_CONFIGURED: f64 = 1.25;
 
 /// Tunables of the extractor.
 #[derive(Debug, Clone)]
@@ -363,7 +370,13 @@ struct Region {
 /// The extractor, holding its scratch buffers so that repeated scans do not allocate.
 #[derive(Debug)]
 pub struct Extractor {
+    /// The configuration, its range noise that of the scan being searched (see
+    /// [`Extractor::config`]).
     config: ExtractConfig,
+    /// The range noise configured: the least that is assumed, metres.
+    configured_sigma_m: f64,
+    /// Second differences of range along rows (the noise estimate's scratch).
+    d2: Vec<f32>,
     /// Board sides, long then short, metres.
     sides_m: [f64; 2],
     label: Vec<u32>,
@@ -413,7 +426,9 @@ impl Extractor {
         let [x0, y0, x1, y1] = board.outline();
         let (a, b) = ((x1 - x0).abs(), (y1 - y0).abs());
         Extractor {
+            configured_sigma_m: config.range_sigma_m,
             config,
+            d2: Vec::new(),
             sides_m: [a.max(b), a.min(b)],
             label: Vec::new(),
             tested: Vec::new(),
@@ -447,7 +462,8 @@ impl Extractor {
         }
     }
 
-    /// The configuration.
+    /// The configuration; its range noise is the one assumed for the last scan searched (the
+    /// configured one, or more where the scan's own returns show more).
     pub fn config(&self) -> &ExtractConfig {
         &self.config
     }
@@ -530,6 +546,21 @@ impl Extractor {
     fn segment(&mut self, scan: &ScanView, prior: Option<&BoardPrior>) {
         let (w, h) = (scan.width, scan.height);
         let n = w * h;
+        // Every gate below is in units of the range noise: a sensor noisier than configured
+        // (another model, a darker or farther scene) would split the board at its own noise.
+        let estimate = estimate_range_sigma(
+            scan.range_m,
+            w,
+            (self.config.min_range_m, self.config.max_range_m),
+            &mut self.d2,
+        );
+        // Only a scan clearly noisier than configured (beyond the estimate's own error, within
+        // 10 % on simulated scans) changes it: near the configured noise the gates stay put.
+        self.config.range_sigma_m = match estimate {
+            Some(e) if e > NOISIER_THAN_CONFIGURED * self.configured_sigma_m => e,
+            _ => self.configured_sigma_m,
+        };
+        tracing::debug!(?estimate, sigma = self.config.range_sigma_m, "range noise");
         self.label.clear();
         self.label.resize(n, 0);
         self.tested.clear();
@@ -1004,6 +1035,72 @@ impl Extractor {
         self.rect_uv = uv;
     }
 
+    /// The candidate's plane refitted `PLANE_BLOB_PASSES` times, each time without the returns
+    /// (of `first_px`, marked `member` in `visit`, not yet blobs: NaN in `resid`) whose
+    /// neighbourhood's mean residual against the last plane is off it (the blob test of
+    /// `evaluate`), nor those left out of the fit before (`excl` marked `member`).
+    // Indices: pixels from `first_px` and their grid neighbours (< h·w = the buffers' length).
+    #[allow(clippy::indexing_slicing)]
+    fn refine_without_blobs(
+        &mut self,
+        scan: &ScanView,
+        fit: PlaneFit,
+        member: u32,
+        sigma: f64,
+    ) -> PlaneFit {
+        let (w, h) = (scan.width, scan.height);
+        let local_gate2 = (LOCAL_MEAN_SIGMAS * sigma).powi(2);
+        let mut fit = fit;
+        for _ in 0..PLANE_BLOB_PASSES {
+            for &p in &self.first_px {
+                let p = p as usize;
+                if !self.resid[p].is_nan() {
+                    self.resid[p] = beam_residual(scan, &fit.plane, p).unwrap_or(0.0) as f32;
+                }
+            }
+            self.kept_samples.clear();
+            for &p in &self.first_px {
+                let p = p as usize;
+                if self.resid[p].is_nan() || self.excl[p] == member {
+                    continue;
+                }
+                let (row, col) = (p / w, p % w);
+                let (mut sum, mut n) = (0.0f64, 0usize);
+                for r in row.saturating_sub(LOCAL_HALF)..=(row + LOCAL_HALF).min(h - 1) {
+                    for dc in -(LOCAL_HALF as isize)..=LOCAL_HALF as isize {
+                        let c = (col as isize + dc).rem_euclid(w as isize) as usize;
+                        let q = r * w + c;
+                        if self.visit[q] == member && !self.resid[q].is_nan() {
+                            sum += self.resid[q] as f64;
+                            n += 1;
+                        }
+                    }
+                }
+                if n >= LOCAL_MIN_COUNT && sum * sum > local_gate2 * n as f64 {
+                    continue;
+                }
+                let o = scan.beam_origin_m[p];
+                let u = scan.beam_dir[p];
+                self.kept_samples.push(BeamSample {
+                    origin: Vector3::new(o[0] as f64, o[1] as f64, o[2] as f64),
+                    dir: Vector3::new(u[0] as f64, u[1] as f64, u[2] as f64),
+                    range: scan.range_m[p] as f64,
+                });
+            }
+            match refine_plane_on_beams(
+                &self.kept_samples,
+                fit.plane,
+                sigma,
+                OUTLIER_SIGMAS,
+                &mut self.keep,
+            ) {
+                Some(f) if f.inliers >= self.config.min_board_returns => fit = f,
+                _ => break,
+            }
+        }
+        fit
+    }
+
     /// Whether every connected piece (within `PIECE_REACH_PX` on the grid) of the returns marked
     /// `cut` in `visit` is another surface than the board's: rougher against `plane` than the
     /// returns kept, or at most a limb's width across in the plane spanned by `b1`, `b2`
@@ -1242,6 +1339,8 @@ impl Extractor {
         region: &Region,
         prior: Option<&BoardPrior>,
     ) -> Result<BoardDetection, Reject> {
+        // Diagnostics name the region by its seed pixel (as `explain` lists it first).
+        let _span = tracing::debug_span!("region", seed = self.order[region.start]).entered();
         // A copy (a few numbers): the evaluation also changes the extractor's scratch buffers.
         let cfg = &self.config.clone();
         let (w, h) = (scan.width, scan.height);
@@ -1955,8 +2054,19 @@ impl Extractor {
             ni,
             cut_returns = self.cut_px.len(),
             confidence,
+            first_normal = ?first.plane.normal.as_slice(),
+            first_inliers = first.inliers,
+            normal = ?fit.plane.normal.as_slice(),
             "candidate"
         );
+        // The plane only (not the figures above, which scored the candidate): more blob passes,
+        // each against the plane refitted without the last one's blobs. Only for a candidate
+        // that can be reported: the others' planes are never used.
+        let plane_fit = if confidence >= cfg.min_confidence {
+            self.refine_without_blobs(scan, fit, member, cfg.range_sigma_m)
+        } else {
+            fit
+        };
         let quality = Quality {
             inliers: ni,
             beams_hit,
@@ -1972,7 +2082,7 @@ impl Extractor {
             confidence,
         };
         Ok(BoardDetection {
-            fit,
+            fit: plane_fit,
             inliers,
             edge_pixels: self.edges.clone(),
             centroid_m: centroid,
@@ -1982,6 +2092,51 @@ impl Extractor {
             quality,
         })
     }
+}
+
+/// The range noise of a scan, 1σ, from the second differences of range along its rows
+/// (`r[c-1] - 2 r[c] + r[c+1]`, variance 6σ² on a surface flat over three columns; the
+/// curvature of a plane over 3 columns is well under a millimetre): the median of their
+/// magnitudes is 0.6745·√6·σ for Gaussian noise. Range steps (edges, occlusions) are
+/// outliers: a first median sets a gate at `D2_GATE_MEDIANS` times it (2.7σ of the differences) and the median within it is the
+/// estimate. About `D2_ROWS` rows evenly spread, returns within `window` only; `None` with fewer than
+/// `D2_MIN_COUNT` differences.
+pub(super) fn estimate_range_sigma(
+    range_m: &[f32],
+    w: usize,
+    window: (f64, f64),
+    d2: &mut Vec<f32>,
+) -> Option<f64> {
+    // Rows read: enough for a median to a few per cent, few enough to cost ~1 % of a search.
+    const D2_ROWS: usize = 16;
+    const D2_MIN_COUNT: usize = 500;
+    const D2_GATE_MEDIANS: f32 = 4.0;
+    // 0.6745 · √6: the median of |N(0, 6σ²)| over σ.
+    const MEDIAN_OVER_SIGMA: f32 = 1.652;
+    let (lo, hi) = (window.0 as f32, window.1 as f32);
+    d2.clear();
+    if w < 3 {
+        return None;
+    }
+    let row_step = (range_m.len() / w / D2_ROWS).max(1);
+    for row in range_m.chunks_exact(w).step_by(row_step) {
+        for t in row.windows(3).step_by(2) {
+            let &[a, b, c] = t else { continue };
+            if a >= lo && a <= hi && b >= lo && b <= hi && c >= lo && c <= hi {
+                d2.push((a - 2.0 * b + c).abs());
+            }
+        }
+    }
+    if d2.len() < D2_MIN_COUNT {
+        return None;
+    }
+    let mid = d2.len() / 2;
+    let (_, &mut m0, _) = d2.select_nth_unstable_by(mid, f32::total_cmp);
+    let gate = D2_GATE_MEDIANS * m0;
+    d2.retain(|&v| v <= gate);
+    let mid = d2.len() / 2;
+    let (_, &mut m1, _) = d2.select_nth_unstable_by(mid, f32::total_cmp);
+    Some((m1 / MEDIAN_OVER_SIGMA) as f64)
 }
 
 /// Range residual of pixel `q` against `plane`, if it has a return and meets the plane.

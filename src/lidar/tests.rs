@@ -150,6 +150,7 @@ fn run_with(
         board: &sim::a3_board(),
         tilt_deg: None,
         range_step_m: None,
+        configured_sigma_m: None,
         seeds,
         salt,
     })
@@ -167,6 +168,9 @@ struct Case<'a> {
     /// Ranges are quantised to this step as the packet format stores them (1 mm in LEGACY and
     /// RNG19, 8 mm in the low-data RNG15 profile), and xyz recomputed from them.
     range_step_m: Option<f64>,
+    /// The range noise the extractor is configured with, if not the sensor's own (the daemon's
+    /// default 1 cm against a noisier sensor).
+    configured_sigma_m: Option<f64>,
     seeds: std::ops::Range<u64>,
     salt: u64,
 }
@@ -204,7 +208,7 @@ fn run_case(case: &Case) -> Tally {
     let mut ex = Extractor::new(
         board,
         ExtractConfig {
-            range_sigma_m: sigma,
+            range_sigma_m: case.configured_sigma_m.unwrap_or(sigma),
             ..ExtractConfig::default()
         },
     );
@@ -273,7 +277,11 @@ fn run_case(case: &Case) -> Tally {
                             for &p in &px {
                                 c[s.surface[p as usize] as usize] += 1;
                             }
-                            eprintln!("  region {} px, {on} on the board ({c:?}): {r:?}", px.len());
+                            eprintln!(
+                                "  region {} px (seed {}), {on} on the board ({c:?}): {r:?}",
+                                px.len(),
+                                px.first().copied().unwrap_or(0)
+                            );
                             // MISS_PICTURE=1: the region over the board's bounding box.
                             if std::env::var_os("MISS_PICTURE").is_some() {
                                 picture(&s, &px);
@@ -285,6 +293,17 @@ fn run_case(case: &Case) -> Tally {
             continue;
         };
         let (purity, cover) = overlap(&d, &s);
+        // FOUND_DETAIL=1: each reported board's figures and inliers (tuning aid).
+        if std::env::var_os("FOUND_DETAIL").is_some() {
+            eprintln!(
+                "seed {seed}: reported purity {purity:.2} cover {cover:.2} χ² {:.2} true normal {:?} {:?}",
+                normal_chi2(&d, &s),
+                s.board_in_sensor
+                    .map(|p| (p.rotation * Vector3::z()).as_slice().to_vec()),
+                d.quality
+            );
+            picture(&s, &d.inliers);
+        }
         if purity < 0.5 {
             t.false_boards += 1;
             let mut c = [0usize; 6];
@@ -306,7 +325,10 @@ fn run_case(case: &Case) -> Tally {
                 t.found_conf.push(d.quality.confidence);
             }
         } else if eligible || eligible_returns {
-            eprintln!("seed {seed}: part of the board only: purity {purity:.2} cover {cover:.2}");
+            eprintln!(
+                "seed {seed}: part of the board only: purity {purity:.2} cover {cover:.2}, {} returns on {} beams",
+                s.board_returns, s.board_beams
+            );
         }
     }
     t
@@ -1165,6 +1187,7 @@ fn sweep_other_sensors_and_boards() {
         ..near((lo, hi), HOLD)
     };
     let s01 = sensor(1024, 0.01);
+    let (s02, s03) = (sensor(1024, 0.02), sensor(1024, 0.03));
     let (s12, s0610, s0408, s1530) = (
         near_at(1.0, 2.0),
         near_at(0.6, 1.0),
@@ -1186,6 +1209,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &a4,
                 tilt_deg: None,
                 range_step_m: None,
+                configured_sigma_m: None,
                 seeds: 0..60,
                 salt: 101,
             },
@@ -1199,6 +1223,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &a4,
                 tilt_deg: None,
                 range_step_m: None,
+                configured_sigma_m: None,
                 seeds: 0..60,
                 salt: 102,
             },
@@ -1212,6 +1237,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &coarse,
                 tilt_deg: None,
                 range_step_m: None,
+                configured_sigma_m: None,
                 seeds: 0..60,
                 salt: 103,
             },
@@ -1225,6 +1251,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &fine,
                 tilt_deg: None,
                 range_step_m: None,
+                configured_sigma_m: None,
                 seeds: 0..60,
                 salt: 104,
             },
@@ -1238,6 +1265,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &a3,
                 tilt_deg: None,
                 range_step_m: None,
+                configured_sigma_m: None,
                 seeds: 0..60,
                 salt: 105,
             },
@@ -1251,6 +1279,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &a3,
                 tilt_deg: None,
                 range_step_m: None,
+                configured_sigma_m: None,
                 seeds: 0..60,
                 salt: 106,
             },
@@ -1264,6 +1293,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &a3,
                 tilt_deg: None,
                 range_step_m: None,
+                configured_sigma_m: None,
                 seeds: 0..60,
                 salt: 107,
             },
@@ -1277,6 +1307,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &a3,
                 tilt_deg: Some((30.0, 50.0)),
                 range_step_m: None,
+                configured_sigma_m: None,
                 seeds: 0..120,
                 salt: 108,
             },
@@ -1290,6 +1321,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &a3,
                 tilt_deg: None,
                 range_step_m: Some(0.001),
+                configured_sigma_m: None,
                 seeds: 0..60,
                 salt: 109,
             },
@@ -1303,8 +1335,51 @@ fn sweep_other_sensors_and_boards() {
                 board: &a3,
                 tilt_deg: None,
                 range_step_m: Some(0.008),
+                configured_sigma_m: None,
                 seeds: 0..60,
                 salt: 110,
+            },
+        ),
+        (
+            "A3, OS1-128, 2 cm range noise, 1 cm configured",
+            Case {
+                beams: &os1_128,
+                scene: &s12,
+                sensor: &s02,
+                board: &a3,
+                tilt_deg: None,
+                range_step_m: None,
+                configured_sigma_m: Some(0.01),
+                seeds: 0..60,
+                salt: 114,
+            },
+        ),
+        (
+            "A3, OS1-128, 3 cm range noise, 1 cm configured",
+            Case {
+                beams: &os1_128,
+                scene: &s12,
+                sensor: &s03,
+                board: &a3,
+                tilt_deg: None,
+                range_step_m: None,
+                configured_sigma_m: Some(0.01),
+                seeds: 0..60,
+                salt: 115,
+            },
+        ),
+        (
+            "no board, A3 looked for, OS1-128, 3 cm range noise, 1 cm configured",
+            Case {
+                beams: &os1_128,
+                scene: &no_board,
+                sensor: &s03,
+                board: &a3,
+                tilt_deg: None,
+                range_step_m: None,
+                configured_sigma_m: Some(0.01),
+                seeds: 0..150,
+                salt: 116,
             },
         ),
         (
@@ -1316,6 +1391,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &a4,
                 tilt_deg: None,
                 range_step_m: None,
+                configured_sigma_m: None,
                 seeds: 0..150,
                 salt: 111,
             },
@@ -1329,6 +1405,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &a3,
                 tilt_deg: None,
                 range_step_m: None,
+                configured_sigma_m: None,
                 seeds: 0..150,
                 salt: 112,
             },
@@ -1342,6 +1419,7 @@ fn sweep_other_sensors_and_boards() {
                 board: &a3,
                 tilt_deg: None,
                 range_step_m: None,
+                configured_sigma_m: None,
                 seeds: 0..150,
                 salt: 113,
             },
@@ -1378,6 +1456,7 @@ fn finds_a_board_with_an_arm_alongside_its_side() {
             board: &board,
             tilt_deg: None,
             range_step_m: step,
+            configured_sigma_m: None,
             seeds: seed..seed + 1,
             salt,
         });
@@ -1387,6 +1466,106 @@ fn finds_a_board_with_an_arm_alongside_its_side() {
             "seed {seed}: {t:?}"
         );
     }
+}
+
+/// The range noise estimated from a scan's own returns is the simulated one (with the range
+/// step's share) within 10 %, at 0.5–3 cm, on 128 and 64 beams, with 1 mm and 8 mm steps.
+#[test]
+fn range_noise_is_estimated_from_the_scan() {
+    let board = sim::a3_board();
+    let mut d2 = Vec::new();
+    for (b, salt) in [(os1_128(), 31u64), (os1_64(), 32)] {
+        for sigma in [0.005, 0.01, 0.02, 0.03] {
+            // An 8 mm step over 5 mm of noise is no longer Gaussian (and under the 1 cm the
+            // extractor assumes at least).
+            let steps: &[f64] = if sigma < 0.01 {
+                &[0.001]
+            } else {
+                &[0.001, 0.008]
+            };
+            for &step in steps {
+                for seed in 0..3u64 {
+                    let mut rng = SplitMix64(seed.wrapping_mul(7919) ^ salt);
+                    let sc = Scene::random(&spec(true, true, HOLD), &board, &mut rng);
+                    let mut s = sim::render(&sc, &board, &b, &sensor(b.width, sigma), &mut rng);
+                    for r in s.scan.range_m.iter_mut() {
+                        *r = ((*r as f64 / step).round() * step) as f32;
+                    }
+                    let e = super::extract::estimate_range_sigma(
+                        &s.scan.range_m,
+                        s.scan.width,
+                        (0.3, 10.0),
+                        &mut d2,
+                    )
+                    .unwrap();
+                    // Quantisation adds step²/12 to the variance.
+                    let truth = (sigma * sigma + step * step / 12.0).sqrt();
+                    assert!(
+                        (e / truth - 1.0).abs() < 0.1,
+                        "σ {sigma} step {step} seed {seed}: estimated {e}"
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// A sensor noisier than the extractor is configured for (3 cm of range noise, the default 1 cm
+/// configured, as the daemon runs): every gate in units of the configured noise split the board,
+/// and `planecal simulate --range-sigma-m 0.03` recordings gave 0-1 boards in 46 scans. The
+/// noise estimated from the scan itself finds the held board in these scans of
+/// `sweep_other_sensors_and_boards` (OS1-128, 1-2 m).
+#[test]
+fn finds_the_board_on_a_sensor_noisier_than_configured() {
+    let os1_128 = os1_128();
+    let scene = SceneSpec {
+        sensor_height_m: (1.2, 1.2),
+        ..near((1.0, 2.0), HOLD)
+    };
+    let t = run_case(&Case {
+        beams: &os1_128,
+        scene: &scene,
+        sensor: &sensor(1024, 0.03),
+        board: &sim::a3_board(),
+        tilt_deg: None,
+        range_step_m: None,
+        configured_sigma_m: Some(0.01),
+        seeds: 1..4,
+        salt: 115,
+    });
+    assert!(t.eligible >= 2, "{t:?}");
+    assert_eq!((t.found, t.false_boards), (t.eligible, 0), "{t:?}");
+}
+
+/// A scan of `sweep_other_sensors_and_boards` (12 × 9 squares of 25 mm, OS1-128 at 1-2 m, seed
+/// 12) where the hands' fringe lay within the first plane's gate and pulled it: its normal
+/// error was χ² 10.2 against the noise bound with one blob pass, above the 99 % quantile of
+/// χ²(2) (9.21); the plane refitted without the fringe the first plane kept gives 4.8.
+#[test]
+fn the_hands_fringe_does_not_tilt_the_reported_plane() {
+    let os1_128 = os1_128();
+    let scene = SceneSpec {
+        sensor_height_m: (1.2, 1.2),
+        ..near((1.0, 2.0), HOLD)
+    };
+    let fine = crate::board::Board {
+        inner_corners: [11, 8],
+        square_m: 0.025,
+        outline_m: Some([-0.045, -0.03, 0.335, 0.23]),
+    };
+    let t = run_case(&Case {
+        beams: &os1_128,
+        scene: &scene,
+        sensor: &sensor(1024, 0.01),
+        board: &fine,
+        tilt_deg: None,
+        range_step_m: None,
+        configured_sigma_m: None,
+        seeds: 12..13,
+        salt: 104,
+    });
+    assert_eq!((t.found_returns, t.false_boards), (1, 0), "{t:?}");
+    assert!(t.chi2[0] < 9.21, "normal error χ² {}", t.chi2[0]);
 }
 
 /// The `bench extract` scenes (uniform 128 × 1024, default scenes, seed 1): which scans miss
