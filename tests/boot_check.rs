@@ -27,11 +27,9 @@ use common::child_pid;
 
 mod run_support;
 
-use nalgebra::{Matrix6, Vector6};
+use nalgebra::Vector6;
 use planecal::daemon::live::{BOOT_CHECK_FILE_NAME, BootCheckRecord, VERIFIED_FILE_NAME};
-use planecal::output::extrinsic::{
-    Extrinsic, Mode, Provenance, Residuals, WritePolicy, read_extrinsic, write_extrinsic,
-};
+use planecal::output::extrinsic::{Mode, read_extrinsic};
 use run_support::*;
 use std::path::Path;
 use std::sync::OnceLock;
@@ -54,36 +52,13 @@ fn recording() -> &'static Sim {
 /// Writes `camera_from_lidar` with a small covariance (0.02°, 0.5 mm per axis) as the stored
 /// calibration of `state`, and returns the file's bytes.
 fn store(state: &Path, camera_from_lidar: &nalgebra::Isometry3<f64>) -> Vec<u8> {
-    let sr = 0.02_f64.to_radians();
-    let st = 0.0005;
-    let cov = Matrix6::from_diagonal(&Vector6::new(
-        sr * sr,
-        sr * sr,
-        sr * sr,
-        st * st,
-        st * st,
-        st * st,
-    ));
-    let ex = Extrinsic::new(
-        camera_from_lidar,
-        &cov,
-        20,
-        Residuals {
-            camera_rms_px: 0.2,
-            lidar_rms_m: 0.01,
-        },
-        SystemTime::now() - Duration::from_secs(86_400),
-        Provenance {
-            lidar_serial: "0".into(),
-            lidar_firmware: "test".into(),
-            camera: "test".into(),
-            software: Provenance::this_software(),
-            input: "0".repeat(64),
-            mode: Mode::Replay,
-        },
-    );
     let path = state.join("extrinsic.json");
-    write_extrinsic(&path, &ex, WritePolicy::default()).unwrap();
+    // A day old, as a calibration stored at an earlier boot.
+    common::write_small_covariance_extrinsic(
+        &path,
+        camera_from_lidar,
+        SystemTime::now() - Duration::from_secs(86_400),
+    );
     std::fs::read(&path).unwrap()
 }
 

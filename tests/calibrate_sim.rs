@@ -11,6 +11,7 @@
     clippy::indexing_slicing
 )]
 
+mod common;
 use nalgebra::{Isometry3, Matrix6, Vector6};
 use planecal::board::Board;
 use planecal::geometry::left_delta;
@@ -259,28 +260,7 @@ fn a_board_sized_box_face_in_view_is_not_taken_for_the_board() {
 
 /// Writes `camera_from_lidar` with a covariance of 0.02° / 0.5 mm per axis to `path`.
 fn write_prior(path: &Path, camera_from_lidar: &Isometry3<f64>) {
-    use planecal::output::extrinsic::{Extrinsic, Mode, Provenance, Residuals, write_extrinsic};
-    let (r, t) = (0.02_f64.to_radians().powi(2), 0.0005_f64.powi(2));
-    let cov = Matrix6::from_diagonal(&Vector6::new(r, r, r, t, t, t));
-    let ex = Extrinsic::new(
-        camera_from_lidar,
-        &cov,
-        20,
-        Residuals {
-            camera_rms_px: 0.2,
-            lidar_rms_m: 0.01,
-        },
-        std::time::SystemTime::now(),
-        Provenance {
-            lidar_serial: "0".into(),
-            lidar_firmware: "test".into(),
-            camera: "test".into(),
-            software: Provenance::this_software(),
-            input: "0".repeat(64),
-            mode: Mode::Replay,
-        },
-    );
-    write_extrinsic(path, &ex, Default::default()).unwrap();
+    common::write_small_covariance_extrinsic(path, camera_from_lidar, std::time::SystemTime::now());
 }
 
 /// The accepted observations a summary names.

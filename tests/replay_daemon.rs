@@ -223,29 +223,12 @@ fn replay_gives_what_calibrate_gives() {
 
 /// Writes `camera_from_lidar` with a covariance of 0.02° / 0.5 mm per axis as `dir/prior.json`.
 fn write_prior(dir: &Path, camera_from_lidar: &nalgebra::Isometry3<f64>) -> PathBuf {
-    use planecal::output::extrinsic::{Extrinsic, Mode, Provenance, Residuals, write_extrinsic};
-    let (r, t) = (0.02_f64.to_radians().powi(2), 0.0005_f64.powi(2));
-    let cov = nalgebra::Matrix6::from_diagonal(&nalgebra::Vector6::new(r, r, r, t, t, t));
-    let ex = Extrinsic::new(
-        camera_from_lidar,
-        &cov,
-        20,
-        Residuals {
-            camera_rms_px: 0.2,
-            lidar_rms_m: 0.01,
-        },
-        std::time::SystemTime::now(),
-        Provenance {
-            lidar_serial: "0".into(),
-            lidar_firmware: "test".into(),
-            camera: "test".into(),
-            software: Provenance::this_software(),
-            input: "0".repeat(64),
-            mode: Mode::Replay,
-        },
-    );
     let path = dir.join("prior.json");
-    write_extrinsic(&path, &ex, Default::default()).unwrap();
+    common::write_small_covariance_extrinsic(
+        &path,
+        camera_from_lidar,
+        std::time::SystemTime::now(),
+    );
     path
 }
 

@@ -1799,6 +1799,31 @@ fn tally(t: &mut PhaseTally, d: Option<&BoardDetection>, s: &SimScan) {
     }
 }
 
+/// The session sweeps' settings from the environment: `SEEDS` (default 10), `STAND_S` (default
+/// 30), `NO_DECOY=1` (no decoy box), `BEAMS` 32, 64 or 128 (default 64).
+struct SessionSweepEnv {
+    seeds: u64,
+    stand_s: f64,
+    decoy: bool,
+    beams: BeamModel,
+}
+
+impl SessionSweepEnv {
+    fn read() -> Self {
+        let env = |k: &str| std::env::var(k).ok();
+        SessionSweepEnv {
+            seeds: env("SEEDS").and_then(|s| s.parse().ok()).unwrap_or(10),
+            stand_s: env("STAND_S").and_then(|s| s.parse().ok()).unwrap_or(30.0),
+            decoy: env("NO_DECOY").is_none(),
+            beams: match env("BEAMS").as_deref() {
+                Some("32") => os1_32(),
+                Some("128") => os1_128(),
+                _ => os1_64(),
+            },
+        }
+    }
+}
+
 /// The per-scan extractor against the tracker over sessions (`SEEDS`, default 10; `BEAMS` 32, 64
 /// or 128, default 64; `STAND_S`, default 30; `NO_DECOY=1` leaves the decoy box out): found
 /// boards per eligible scan and wrong plates per scan, by phase. Run with `--ignored
@@ -1806,15 +1831,12 @@ fn tally(t: &mut PhaseTally, d: Option<&BoardDetection>, s: &SimScan) {
 #[test]
 #[ignore]
 fn sweep_sessions() {
-    let env = |k: &str| std::env::var(k).ok();
-    let seeds: u64 = env("SEEDS").and_then(|s| s.parse().ok()).unwrap_or(10);
-    let stand_s: f64 = env("STAND_S").and_then(|s| s.parse().ok()).unwrap_or(30.0);
-    let decoy = env("NO_DECOY").is_none();
-    let b = match env("BEAMS").as_deref() {
-        Some("32") => os1_32(),
-        Some("128") => os1_128(),
-        _ => os1_64(),
-    };
+    let SessionSweepEnv {
+        seeds,
+        stand_s,
+        decoy,
+        beams: b,
+    } = SessionSweepEnv::read();
     let board = sim::a3_board();
     let phases = [
         Phase::Empty,
@@ -2106,15 +2128,12 @@ fn prior_keeps_a_board_still_in_view_from_the_start() {
 #[test]
 #[ignore]
 fn sweep_sessions_with_prior() {
-    let env = |k: &str| std::env::var(k).ok();
-    let seeds: u64 = env("SEEDS").and_then(|s| s.parse().ok()).unwrap_or(10);
-    let stand_s: f64 = env("STAND_S").and_then(|s| s.parse().ok()).unwrap_or(30.0);
-    let decoy = env("NO_DECOY").is_none();
-    let b = match env("BEAMS").as_deref() {
-        Some("32") => os1_32(),
-        Some("128") => os1_128(),
-        _ => os1_64(),
-    };
+    let SessionSweepEnv {
+        seeds,
+        stand_s,
+        decoy,
+        beams: b,
+    } = SessionSweepEnv::read();
     let r = sweep_priors(0..seeds, &b, SessionShape::full(stand_s), decoy);
     print_prior_sweep("sessions", &r);
 }

@@ -55,3 +55,36 @@ pub fn child_pid(parent: u32, role: &str) -> Option<i32> {
     }
     None
 }
+
+/// Writes `camera_from_lidar` to `path` as an `extrinsic.json` (the calibration a boot check finds
+/// stored, or a `--prior`): a covariance of 0.02° per rotation axis and 0.5 mm per translation
+/// axis, written at `written_at`. Panics if it cannot be written (a failed test).
+#[allow(clippy::unwrap_used)] // test helper
+pub fn write_small_covariance_extrinsic(
+    path: &Path,
+    camera_from_lidar: &nalgebra::Isometry3<f64>,
+    written_at: std::time::SystemTime,
+) {
+    use planecal::output::extrinsic::{Extrinsic, Mode, Provenance, Residuals, write_extrinsic};
+    let (r, t) = (0.02_f64.to_radians().powi(2), 0.0005_f64.powi(2));
+    let cov = nalgebra::Matrix6::from_diagonal(&nalgebra::Vector6::new(r, r, r, t, t, t));
+    let ex = Extrinsic::new(
+        camera_from_lidar,
+        &cov,
+        20,
+        Residuals {
+            camera_rms_px: 0.2,
+            lidar_rms_m: 0.01,
+        },
+        written_at,
+        Provenance {
+            lidar_serial: "0".into(),
+            lidar_firmware: "test".into(),
+            camera: "test".into(),
+            software: Provenance::this_software(),
+            input: "0".repeat(64),
+            mode: Mode::Replay,
+        },
+    );
+    write_extrinsic(path, &ex, Default::default()).unwrap();
+}
