@@ -12,8 +12,8 @@
 )]
 
 mod common;
+use common::a3_board as board;
 use nalgebra::{Isometry3, Matrix6, Vector6};
-use planecal::board::Board;
 use planecal::geometry::left_delta;
 use planecal::output::extrinsic::read_extrinsic;
 use planecal::pipeline::solver::SolverStage;
@@ -30,14 +30,6 @@ const META_32: &str = include_str!("../config/ouster/os1-32_v2.1.1_1024x10.json"
 
 /// χ²₆ at 99.9 %: the NEES bound of one run.
 const NEES_6DOF_999: f64 = 22.46;
-
-fn board() -> Board {
-    Board::from_toml_str(
-        include_str!("../config/boards/a3_9x6_40mm.toml"),
-        "a3_9x6_40mm.toml",
-    )
-    .unwrap()
-}
 
 /// The CI-sized recording: 640×400 pinhole camera at 5 fps, 12 holds, the central 0.6 s of
 /// each hold scanned by the LiDAR, σ_r 1 cm.

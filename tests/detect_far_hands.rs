@@ -11,6 +11,9 @@
 //! found rates in the branch report come from 200.
 
 #![allow(clippy::unwrap_used, clippy::indexing_slicing)] // test helpers: a failed unwrap is a failed test
+
+mod common;
+use common::a3_board as a3;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use planecal::board::Board;
 use planecal::board::detect::{DetectorConfig, detect_explained};
@@ -18,15 +21,6 @@ use planecal::camera::{CameraModel, Projection};
 use planecal::sim::Rng;
 use planecal::sim::recording::{LensKind, Settings};
 use planecal::sim::render::{Appearance, Scene, hand, render};
-
-/// The shipped A3 board, `config/boards/a3_9x6_40mm.toml`.
-fn a3() -> Board {
-    Board::from_toml_str(
-        include_str!("../config/boards/a3_9x6_40mm.toml"),
-        "a3_9x6_40mm.toml",
-    )
-    .unwrap()
-}
 
 /// The shipped A4 board, `config/boards/a4_9x6_28mm.toml`.
 fn a4() -> Board {

@@ -11,21 +11,14 @@
     clippy::print_stderr
 )]
 
+mod common;
+use common::a3_board as board;
 use nalgebra::{Isometry3, Point3, Vector3};
-use planecal::board::Board;
 use planecal::pipeline::{CalibrateOptions, calibrate};
 use planecal::sim::recording::{LensKind, Settings, simulate};
 use planecal::solve::LidarPoint;
 
 const META_128: &str = include_str!("../config/ouster/os1-128_v2.4.0_1024x10.json");
-
-fn board() -> Board {
-    Board::from_toml_str(
-        include_str!("../config/boards/a3_9x6_40mm.toml"),
-        "a3_9x6_40mm.toml",
-    )
-    .unwrap()
-}
 
 /// Where `p`'s beam meets the board plane of `lidar_from_board`, board frame.
 fn hit(

@@ -18,9 +18,9 @@
 )]
 
 mod common;
+use common::a3_board as board;
 use common::child_pid;
 
-use planecal::board::Board;
 use planecal::output::extrinsic::read_extrinsic;
 use planecal::output::obslog::{ObsLog, Record};
 use planecal::pipeline::{CalibrateOptions, CalibrationReport, SolverOutcome, calibrate};
@@ -42,14 +42,6 @@ const KILL_WINDOW: (f64, f64) = (0.0, 0.5);
 
 /// Upper bound of one replay; only reached when something hangs.
 const REPLAY_DEADLINE: Duration = Duration::from_secs(300);
-
-fn board() -> Board {
-    Board::from_toml_str(
-        include_str!("../config/boards/a3_9x6_40mm.toml"),
-        "a3_9x6_40mm.toml",
-    )
-    .unwrap()
-}
 
 /// A small recording (640×400 frames, 32 beams, a few holds), every simulator option explicit.
 fn settings(seed: u64, holds: usize) -> Settings {

@@ -11,8 +11,9 @@
     clippy::indexing_slicing
 )]
 
+mod common;
+use common::a3_board as board;
 use nalgebra::{Isometry3, Matrix6};
-use planecal::board::Board;
 use planecal::output::{
     Extrinsic, Mode, Provenance, Residuals, WritePolicy, input_digest, write_extrinsic,
 };
@@ -21,14 +22,6 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 const META_32: &str = include_str!("../config/ouster/os1-32_v2.1.1_1024x10.json");
-
-fn board() -> Board {
-    Board::from_toml_str(
-        include_str!("../config/boards/a3_9x6_40mm.toml"),
-        "a3_9x6_40mm.toml",
-    )
-    .unwrap()
-}
 
 fn write_result(path: &Path, camera_from_lidar: &Isometry3<f64>) {
     let ex = Extrinsic::new(

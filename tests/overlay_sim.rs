@@ -10,8 +10,9 @@
     clippy::indexing_slicing
 )]
 
+mod common;
+use common::a3_board as board;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector2, Vector3};
-use planecal::board::Board;
 use planecal::board::detect::{GreyView, detect};
 use planecal::camera::{PixelNoise, estimate_board_pose};
 use planecal::lidar::sim::Surface;
@@ -27,14 +28,6 @@ const META_32: &str = include_str!("../config/ouster/os1-32_v2.1.1_1024x10.json"
 const REGION_SLACK_PX: f64 = 1.5;
 /// Simulated recordings checked.
 const SEEDS_CHECKED: usize = 4;
-
-fn board() -> Board {
-    Board::from_toml_str(
-        include_str!("../config/boards/a3_9x6_40mm.toml"),
-        "a3_9x6_40mm.toml",
-    )
-    .unwrap()
-}
 
 /// Distance from `p` to the polygon's boundary; negative inside (even–odd rule).
 fn signed_distance(poly: &[[f64; 2]], p: Vector2<f64>) -> f64 {

@@ -15,9 +15,9 @@
 )]
 
 mod common;
+use common::a3_board as board;
 use common::child_pid;
 
-use planecal::board::Board;
 use planecal::output::extrinsic::read_extrinsic;
 use planecal::output::obslog::{ObsLog, Record};
 use planecal::pipeline::{CalibrateOptions, CalibrationReport, SolverOutcome, calibrate};
@@ -30,14 +30,6 @@ use std::time::{Duration, Instant};
 
 const META_32: &str = include_str!("../config/ouster/os1-32_v2.1.1_1024x10.json");
 const EXE: &str = env!("CARGO_BIN_EXE_planecal");
-
-fn board() -> Board {
-    Board::from_toml_str(
-        include_str!("../config/boards/a3_9x6_40mm.toml"),
-        "a3_9x6_40mm.toml",
-    )
-    .unwrap()
-}
 
 fn settings(seed: u64, holds: usize) -> Settings {
     Settings {

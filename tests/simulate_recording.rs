@@ -8,6 +8,8 @@
     clippy::indexing_slicing
 )]
 
+mod common;
+use common::a3_board as board;
 use nalgebra::{Isometry3, Matrix4, Point3, Vector3};
 use ouster::capture::CaptureReader;
 use ouster::meta::SensorInfo;
@@ -23,14 +25,6 @@ use std::path::Path;
 const META_32: &str = include_str!("../config/ouster/os1-32_v2.1.1_1024x10.json");
 const META_64: &str = include_str!("../config/ouster/os1-64_v2.1.2_1024x10.json");
 const META_128: &str = include_str!("../config/ouster/os1-128_v2.4.0_1024x10.json");
-
-fn board() -> Board {
-    Board::from_toml_str(
-        include_str!("../config/boards/a3_9x6_40mm.toml"),
-        "a3_9x6_40mm.toml",
-    )
-    .unwrap()
-}
 
 fn small(seed: u64) -> Settings {
     Settings {

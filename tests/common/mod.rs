@@ -88,3 +88,14 @@ pub fn write_small_covariance_extrinsic(
     );
     write_extrinsic(path, &ex, Default::default()).unwrap();
 }
+
+/// The shipped A3 board, parsed from `config/boards/a3_9x6_40mm.toml` (so a test using it also
+/// checks the file a user gets).
+#[allow(clippy::unwrap_used)] // test helper: the shipped file must parse
+pub fn a3_board() -> planecal::board::Board {
+    planecal::board::Board::from_toml_str(
+        include_str!("../../config/boards/a3_9x6_40mm.toml"),
+        "a3_9x6_40mm.toml",
+    )
+    .unwrap()
+}
