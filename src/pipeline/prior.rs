@@ -59,10 +59,14 @@ pub enum PriorError {
     Read(#[from] ExtrinsicError),
     /// The transform or the covariance is not usable (not a rotation, not finite, negative
     /// variances).
-    #[error("{what}: not usable as a prior")]
+    #[error("{path}: field `{field}`: expected {expected} to predict the board")]
     Unusable {
-        /// What was wrong.
-        what: &'static str,
+        /// The file.
+        path: String,
+        /// The field that is not usable.
+        field: &'static str,
+        /// What it must be.
+        expected: &'static str,
     },
 }
 
@@ -76,31 +80,37 @@ pub struct ExtrinsicPrior {
 }
 
 impl ExtrinsicPrior {
-    /// The prior of a stored result.
-    pub fn from_extrinsic(e: &Extrinsic) -> Result<Self, PriorError> {
-        let camera_from_lidar = e.camera_from_lidar().ok_or(PriorError::Unusable {
-            what: "T_camera_lidar",
-        })?;
+    /// The prior of a stored result, read from `path` (named in the error).
+    pub fn from_extrinsic(e: &Extrinsic, path: &Path) -> Result<Self, PriorError> {
+        let unusable = |field, expected| PriorError::Unusable {
+            path: path.display().to_string(),
+            field,
+            expected,
+        };
+        let camera_from_lidar = e
+            .camera_from_lidar()
+            .ok_or_else(|| unusable("T_camera_lidar", "a rigid transform"))?;
         let p = ExtrinsicPrior {
             camera_from_lidar,
             covariance: e.covariance_matrix(),
         };
         if !finite_iso(&p.camera_from_lidar) {
-            return Err(PriorError::Unusable {
-                what: "T_camera_lidar",
-            });
+            return Err(unusable("T_camera_lidar", "finite values"));
         }
         if !p.covariance.iter().all(|v| v.is_finite())
             || p.covariance.diagonal().iter().any(|v| *v < 0.0)
         {
-            return Err(PriorError::Unusable { what: "covariance" });
+            return Err(unusable(
+                "covariance",
+                "finite values with no negative variance",
+            ));
         }
         Ok(p)
     }
 
     /// The prior of the extrinsic.json at `path`.
     pub fn read(path: &Path) -> Result<Self, PriorError> {
-        Self::from_extrinsic(&read_extrinsic(path)?)
+        Self::from_extrinsic(&read_extrinsic(path)?, path)
     }
 }
 
@@ -323,7 +333,8 @@ mod tests {
                 mode: crate::output::extrinsic::Mode::Replay,
             },
         );
-        assert!(ExtrinsicPrior::from_extrinsic(&ex).is_err());
+        let e = ExtrinsicPrior::from_extrinsic(&ex, Path::new("stored.json")).unwrap_err();
+        assert!(e.to_string().starts_with("stored.json: field `"), "{e}");
         let path = dir.path().join("extrinsic.json");
         std::fs::write(&path, b"{ not json").unwrap();
         assert!(ExtrinsicPrior::read(&path).is_err());
