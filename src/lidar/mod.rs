@@ -39,3 +39,5 @@ pub enum LidarError {
 
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod tests_recording;

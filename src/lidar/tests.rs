@@ -1147,8 +1147,9 @@ fn finds_the_held_board_with_32_beams_near() {
 /// Other sensors and boards than the ones the extractor was tuned on (the judge's independent
 /// simulator will have others): an A4 board, boards with other square counts and margins, the
 /// real OS0-32 (90° vertical) and OS2-128 (22.5°) beam tables, an OS0-128 layout synthesised from the OS0-32 table,
-/// a board held tilted 30–50°, and ranges quantised as the LEGACY / RNG19 (1 mm) and the
-/// low-data RNG15 (8 mm) profiles store them. Prints found / false rates per case (run with
+/// a board held tilted 30–50°, ranges quantised as the LEGACY / RNG19 (1 mm) and the
+/// low-data RNG15 (8 mm) profiles store them, an open field (no walls or boxes, as `planecal
+/// simulate --no-clutter`) and the small OpenCV 9 × 6 sample board (250 × 175 mm). Prints found / false rates per case (run with
 /// `--ignored --nocapture`; about a minute at the test profile).
 #[test]
 #[ignore]
@@ -1199,6 +1200,19 @@ fn sweep_other_sensors_and_boards() {
         ..s12.clone()
     };
     let no_board = spec(false, true, HOLD);
+    // An open field: no walls, no boxes, nothing behind the person but the ground (`planecal
+    // simulate --no-clutter`).
+    let open = |s: &SceneSpec| SceneSpec {
+        walls: false,
+        boxes: 0,
+        ..s.clone()
+    };
+    let (open12, open0610, open_no_board) = (open(&s12), open(&s0610), open(&no_board));
+    // The OpenCV sample board (10 × 7 squares of 25 mm, 250 × 175 mm): 30 beams reach its short
+    // side within ~0.95 m on 128 beams, ~0.6 m on 64.
+    let opencv = super::tests_recording::opencv_9x6();
+    let (s0509, s0406) = (near_at(0.5, 0.9), near_at(0.4, 0.6));
+    let (open0509, open0406) = (open(&s0509), open(&s0406));
     let cases: Vec<(&str, Case)> = vec![
         (
             "A4, OS1-128, 1-2 m",
@@ -1422,6 +1436,132 @@ fn sweep_other_sensors_and_boards() {
                 configured_sigma_m: None,
                 seeds: 0..150,
                 salt: 113,
+            },
+        ),
+        (
+            "A3, OS1-128, open field, 1-2 m",
+            Case {
+                beams: &os1_128,
+                scene: &open12,
+                sensor: &s01,
+                board: &a3,
+                tilt_deg: None,
+                range_step_m: None,
+                configured_sigma_m: None,
+                seeds: 0..60,
+                salt: 117,
+            },
+        ),
+        (
+            "A3, OS1-64, open field, 0.6-1 m",
+            Case {
+                beams: &os1_64,
+                scene: &open0610,
+                sensor: &s01,
+                board: &a3,
+                tilt_deg: None,
+                range_step_m: None,
+                configured_sigma_m: None,
+                seeds: 0..60,
+                salt: 118,
+            },
+        ),
+        (
+            "OpenCV 9x6 25 mm, OS1-128, 0.5-0.9 m",
+            Case {
+                beams: &os1_128,
+                scene: &s0509,
+                sensor: &s01,
+                board: &opencv,
+                tilt_deg: None,
+                range_step_m: None,
+                configured_sigma_m: None,
+                seeds: 0..60,
+                salt: 119,
+            },
+        ),
+        (
+            "OpenCV 9x6 25 mm, OS1-128, open field, 0.5-0.9 m",
+            Case {
+                beams: &os1_128,
+                scene: &open0509,
+                sensor: &s01,
+                board: &opencv,
+                tilt_deg: None,
+                range_step_m: None,
+                configured_sigma_m: None,
+                seeds: 0..60,
+                salt: 120,
+            },
+        ),
+        (
+            "OpenCV 9x6 25 mm, OS1-64, 0.4-0.6 m",
+            Case {
+                beams: &os1_64,
+                scene: &s0406,
+                sensor: &s01,
+                board: &opencv,
+                tilt_deg: None,
+                range_step_m: None,
+                configured_sigma_m: None,
+                seeds: 0..60,
+                salt: 121,
+            },
+        ),
+        (
+            "OpenCV 9x6 25 mm, OS1-64, open field, 0.4-0.6 m",
+            Case {
+                beams: &os1_64,
+                scene: &open0406,
+                sensor: &s01,
+                board: &opencv,
+                tilt_deg: None,
+                range_step_m: None,
+                configured_sigma_m: None,
+                seeds: 0..60,
+                salt: 122,
+            },
+        ),
+        (
+            "no board, A3 looked for, OS1-64, open field",
+            Case {
+                beams: &os1_64,
+                scene: &open_no_board,
+                sensor: &s01,
+                board: &a3,
+                tilt_deg: None,
+                range_step_m: None,
+                configured_sigma_m: None,
+                seeds: 0..150,
+                salt: 123,
+            },
+        ),
+        (
+            "no board, OpenCV 9x6 looked for, OS1-128",
+            Case {
+                beams: &os1_128,
+                scene: &no_board,
+                sensor: &s01,
+                board: &opencv,
+                tilt_deg: None,
+                range_step_m: None,
+                configured_sigma_m: None,
+                seeds: 0..150,
+                salt: 124,
+            },
+        ),
+        (
+            "no board, OpenCV 9x6 looked for, OS1-128, open field",
+            Case {
+                beams: &os1_128,
+                scene: &open_no_board,
+                sensor: &s01,
+                board: &opencv,
+                tilt_deg: None,
+                range_step_m: None,
+                configured_sigma_m: None,
+                seeds: 0..150,
+                salt: 125,
             },
         ),
     ];

@@ -836,6 +836,7 @@ pub fn simulate(
         board: true,
         person: settings.person,
         boxes: if settings.clutter { 5 } else { 0 },
+        walls: settings.clutter,
         board_range_m: (1.0, 4.0),
         max_tilt_rad: if settings.degenerate {
             1f64.to_radians()
@@ -853,10 +854,8 @@ pub fn simulate(
         },
     };
     let base = Scene::random(&spec, board, &mut rng);
-    let mut planes = base.planes.clone();
-    if !settings.clutter {
-        planes.retain(|(_, s)| *s == Surface::Ground);
-    }
+    // Without clutter the scene has no walls (`walls` above): the ground alone.
+    let planes = base.planes.clone();
     // Boxes stay out of the camera's view of the board: none in front within 5 m.
     let boxes: Vec<_> = base
         .boxes

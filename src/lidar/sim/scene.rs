@@ -91,6 +91,9 @@ pub struct SceneSpec {
     pub person: bool,
     /// Number of boxes.
     pub boxes: usize,
+    /// Walls around the sensor (a room); without them an open field, nothing behind the person
+    /// but the ground (drawn either way, so the rest of the scene is the same).
+    pub walls: bool,
     /// Range to the board centre, metres: drawn uniformly in this interval.
     pub board_range_m: (f64, f64),
     /// Largest tilt of the board away from facing the sensor, radians (each of yaw and pitch).
@@ -109,6 +112,7 @@ impl Default for SceneSpec {
             board: true,
             person: true,
             boxes: 4,
+            walls: true,
             board_range_m: (1.0, 4.0),
             max_tilt_rad: 45f64.to_radians(),
             board_azimuth_rad: (-0.5, 0.5),
@@ -144,7 +148,9 @@ impl Scene {
             (-Vector3::y(), 1.0),
         ] {
             let dist = uniform(rng, (6.0, 14.0)) * s;
-            planes.push((PlaneShape { normal: n, d: dist }, Surface::Wall));
+            if spec.walls {
+                planes.push((PlaneShape { normal: n, d: dist }, Surface::Wall));
+            }
         }
 
         let azimuth = uniform(rng, spec.board_azimuth_rad);
