@@ -49,6 +49,11 @@ pub struct Args {
     /// it), to tell what they do to the border returns.
     #[arg(long)]
     pub no_person: bool,
+    /// With `--recordings`: the simulated LiDAR's range noise, 1σ, metres (`planecal simulate
+    /// --range-sigma-m`). The pipeline keeps its configured noise (1 cm), as it would on a
+    /// sensor noisier than configured.
+    #[arg(long, default_value_t = crate::sim::recording::Settings::default().range_sigma_m)]
+    pub range_sigma_m: f64,
 }
 
 /// First seed of the trials (the library report uses the same, so the tables agree).
@@ -65,6 +70,11 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             args.tremor_mm.iter().all(|t| t.is_finite() && *t >= 0.0),
             "--tremor-mm: amplitudes must be finite and non-negative, got {:?}",
             args.tremor_mm
+        );
+        anyhow::ensure!(
+            args.range_sigma_m.is_finite() && args.range_sigma_m >= 0.0,
+            "--range-sigma-m must be finite and non-negative, got {}",
+            args.range_sigma_m
         );
         for &tremor_mm in &args.tremor_mm {
             run_recordings(n, args.holds.unwrap_or(12), tremor_mm, args)?;
@@ -135,8 +145,9 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, args: &Args) -> anyh
     };
     let root = std::env::temp_dir().join(format!("planecal-bench-rec-{}", std::process::id()));
     println!(
-        "{count} recordings, {holds} holds, 640x400 pinhole {} fps, {beams} beams, 0.6 s of scans per hold, tremor {tremor_mm} mm {tremor_model:?} (in {})",
+        "{count} recordings, {holds} holds, 640x400 pinhole {} fps, {beams} beams, 0.6 s of scans per hold, tremor {tremor_mm} mm {tremor_model:?}, range noise {} mm (in {})",
         args.fps,
+        args.range_sigma_m * 1e3,
         root.display()
     );
     println!(
@@ -163,6 +174,7 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, args: &Args) -> anyh
             tremor_m: tremor_mm * 1e-3,
             tremor_model: tremor_model.clone(),
             person: !args.no_person,
+            range_sigma_m: args.range_sigma_m,
             ..Settings::default()
         };
         let sim = simulate(&settings, meta, "bench metadata", &board, &dir)

@@ -38,7 +38,6 @@ pub enum LidarStageError {
 pub struct LidarStage {
     tracker: Tracker,
     adapter: Adapter,
-    sigma_range_m: f64,
     columns_per_packet: usize,
 }
 
@@ -53,7 +52,6 @@ impl LidarStage {
     ) -> Result<Self, LidarStageError> {
         let lut = XyzLut::new(info);
         Ok(LidarStage {
-            sigma_range_m: config.range_sigma_m,
             tracker: Tracker::new(Extractor::new(board, config)),
             adapter: Adapter::new(info, &lut)?,
             columns_per_packet: columns_per_packet.max(1),
@@ -106,6 +104,12 @@ impl LidarStage {
         };
         let view = self.adapter.adapt(scan)?;
         let found = self.tracker.update_with_prior(&view, prior)?;
+        // The noise the extractor assumed for this scan: the configured one, or the scan's own
+        // where its returns show clearly more. The hold's plane covariance, the per-scan tremor
+        // and the solver's plane-RMS gate are all in units of it; with the configured 1 cm on
+        // 3 cm data every hold failed that gate (`planecal bench accuracy --recordings 20
+        // --range-sigma-m 0.03`: 0 of 20 solved, no observation accepted).
+        let sigma_range_m = self.tracker.config().range_sigma_m;
         if let Some(t) = &found {
             tracing::debug!(
                 frame_id = scan.frame_id,
@@ -139,7 +143,7 @@ impl LidarStage {
                     covariance: det.fit.covariance,
                     rms_m: det.fit.rms_range_m,
                 },
-                sigma_range_m: self.sigma_range_m,
+                sigma_range_m,
             }
         });
         Ok(Some((
