@@ -2099,8 +2099,9 @@ impl Extractor {
 /// curvature of a plane over 3 columns is well under a millimetre): the median of their
 /// magnitudes is 0.6745·√6·σ for Gaussian noise. Range steps (edges, occlusions) are
 /// outliers: a first median sets a gate at `D2_GATE_MEDIANS` times it (2.7σ of the differences) and the median within it is the
-/// estimate. About `D2_ROWS` rows evenly spread, returns within `window` only; `None` with fewer than
-/// `D2_MIN_COUNT` differences.
+/// estimate. About `D2_ROWS` rows evenly spread (more where those hold too few differences),
+/// returns within `window` only; `None` with fewer than `D2_MIN_COUNT` differences in the whole
+/// scan.
 pub(super) fn estimate_range_sigma(
     range_m: &[f32],
     w: usize,
@@ -2119,12 +2120,20 @@ pub(super) fn estimate_range_sigma(
         return None;
     }
     let row_step = (range_m.len() / w / D2_ROWS).max(1);
-    for row in range_m.chunks_exact(w).step_by(row_step) {
-        for t in row.windows(3).step_by(2) {
-            let &[a, b, c] = t else { continue };
-            if a >= lo && a <= hi && b >= lo && b <= hi && c >= lo && c <= hi {
-                d2.push((a - 2.0 * b + c).abs());
+    // A sparse scan (few beams, a narrow azimuth window, rows above the horizon without a
+    // return) may hold too few differences in the rows sampled first: the rows between them are
+    // read in further passes until there are enough or none is left.
+    for offset in 0..row_step {
+        for row in range_m.chunks_exact(w).skip(offset).step_by(row_step) {
+            for t in row.windows(3).step_by(2) {
+                let &[a, b, c] = t else { continue };
+                if a >= lo && a <= hi && b >= lo && b <= hi && c >= lo && c <= hi {
+                    d2.push((a - 2.0 * b + c).abs());
+                }
             }
+        }
+        if d2.len() >= D2_MIN_COUNT {
+            break;
         }
     }
     if d2.len() < D2_MIN_COUNT {

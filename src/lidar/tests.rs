@@ -1469,12 +1469,12 @@ fn finds_a_board_with_an_arm_alongside_its_side() {
 }
 
 /// The range noise estimated from a scan's own returns is the simulated one (with the range
-/// step's share) within 10 %, at 0.5–3 cm, on 128 and 64 beams, with 1 mm and 8 mm steps.
+/// step's share) within 10 %, at 0.5–3 cm, on 128, 64 and 32 beams, with 1 mm and 8 mm steps.
 #[test]
 fn range_noise_is_estimated_from_the_scan() {
     let board = sim::a3_board();
     let mut d2 = Vec::new();
-    for (b, salt) in [(os1_128(), 31u64), (os1_64(), 32)] {
+    for (b, salt) in [(os1_128(), 31u64), (os1_64(), 32), (os1_32(), 33)] {
         for sigma in [0.005, 0.01, 0.02, 0.03] {
             // An 8 mm step over 5 mm of noise is no longer Gaussian (and under the 1 cm the
             // extractor assumes at least).
@@ -1506,6 +1506,40 @@ fn range_noise_is_estimated_from_the_scan() {
                     );
                 }
             }
+        }
+    }
+}
+
+/// On a sparse scan (32 beams, the ±45° azimuth window `planecal simulate` sends, many rows
+/// without a return above the horizon) the rows the estimate samples first hold too few second
+/// differences: it must read more rows, not give up (it gave `None`, and the configured 1 cm
+/// was assumed, on the 32-beam recordings of `tests/noisy_lidar.rs`'s sweep at 2 cm).
+#[test]
+fn range_noise_is_estimated_on_a_sparse_scan() {
+    let board = sim::a3_board();
+    let b = os1_32();
+    let mut d2 = Vec::new();
+    for sigma in [0.01, 0.02, 0.03] {
+        for seed in 0..3u64 {
+            let mut rng = SplitMix64(seed.wrapping_mul(7919) ^ 34);
+            let sc = Scene::random(&spec(true, true, HOLD), &board, &mut rng);
+            let sensor = SensorSpec {
+                range_sigma_m: sigma,
+                columns: Some((b.width / 2 - b.width / 8, b.width / 2 + b.width / 8)),
+                ..SensorSpec::default()
+            };
+            let s = sim::render(&sc, &board, &b, &sensor, &mut rng);
+            let e = super::extract::estimate_range_sigma(
+                &s.scan.range_m,
+                s.scan.width,
+                (0.3, 10.0),
+                &mut d2,
+            );
+            let truth = (sigma * sigma + 0.001f64.powi(2) / 12.0).sqrt();
+            assert!(
+                e.is_some_and(|e| (e / truth - 1.0).abs() < 0.1),
+                "σ {sigma} seed {seed}: estimated {e:?}"
+            );
         }
     }
 }
