@@ -137,11 +137,12 @@ pub fn summary(r: &CalibrationReport) -> String {
     let h = &r.holds;
     let _ = writeln!(
         s,
-        "holds: {} ({} without lidar, {} with too few returns, {} scans straddling motion, {} ambiguous frames)",
+        "holds: {} ({} without lidar, {} with too few returns, {} scans straddling motion, {} scans off their hold's plane, {} ambiguous frames)",
         h.holds,
         h.holds_without_lidar,
         h.holds_with_too_few_returns,
         h.scans_straddling_motion,
+        h.scans_off_the_hold,
         h.ambiguous_frames
     );
     let _ = writeln!(

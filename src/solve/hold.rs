@@ -44,11 +44,14 @@
 //!
 //! # The LiDAR side
 //!
-//! The board returns of the scans used are concatenated and the plane refitted
-//! ([`fit_lidar_plane`]) with the scans' range σ; its covariance gets the hold's tremor added:
-//! thousands of returns pin the plane at each scan's instant to a fraction of a millimetre,
-//! finer than the board stays still. The tremor is measured, from the scatter of the scans'
-//! own planes beyond their fit noise over their count, with
+//! The scans inside a hold must have seen one plate: the largest set of them whose planes agree
+//! within the hold's tremor allowance and their fits' noise is kept, the rest (a box face or the
+//! wall taken for the board in one scan, likelier on a noisy sensor) left out
+//! (`HoldStats::scans_off_the_hold`). The board returns of the scans used are concatenated and
+//! the plane refitted ([`fit_lidar_plane`]) with the scans' range σ; its covariance gets the
+//! hold's tremor added: thousands of returns pin the plane at each scan's instant to a fraction
+//! of a millimetre, finer than the board stays still. The tremor is measured, from the scatter
+//! of the scans' own planes beyond their fit noise over their count, with
 //! [`HoldConfig::lidar_tremor_sigma_m`] as its floor.
 //!
 //! # The within-hold scatter
@@ -182,6 +185,9 @@ pub struct HoldStats {
     pub scans_straddling_motion: usize,
     /// Camera frames whose pose was ambiguous (treated as frames without the board).
     pub ambiguous_frames: usize,
+    /// Scans inside a hold whose plane disagreed with the hold's other scans beyond the
+    /// tremor allowance and their fit noise (another plate taken for the board), left out.
+    pub scans_off_the_hold: usize,
     /// Runs of frames within the tremor allowance that drifted (a slow move, or a move creeping
     /// into or out of a hold): trimmed to their flat stretch, or dropped.
     pub drifting_runs: usize,
@@ -875,24 +881,33 @@ impl HoldTracker {
         let mut variance_sum = 0.0;
         let mut used = 0usize;
         let (mut first_hit, mut last_hit) = (u64::MAX, 0u64);
+        let mut inside = Vec::new();
         let mut straddling = 0usize;
-        for scan in &self.scans {
-            let (Some((lo, hi)), Some(board)) = (self.board_span_host(scan), scan.board.as_ref())
-            else {
+        for (k, scan) in self.scans.iter().enumerate() {
+            let Some((lo, hi)) = self.board_span_host(scan) else {
                 continue;
             };
             if lo >= hold.start_ns && hi <= hold.end_ns {
-                points.extend_from_slice(&board.points);
-                edge_points.extend_from_slice(&board.edge_points);
-                variance_sum += board.sigma_range_m * board.sigma_range_m;
-                used += 1;
-                first_hit = first_hit.min(lo);
-                last_hit = last_hit.max(hi);
+                inside.push(k);
             } else if lo <= hold.end_ns && hi >= hold.start_ns {
                 straddling += 1;
             }
         }
         self.stats.scans_straddling_motion += straddling;
+        let kept = self.consistent_scans(&inside);
+        self.stats.scans_off_the_hold += inside.len() - kept.len();
+        for scan in kept.iter().filter_map(|&k| self.scans.get(k)) {
+            let (Some((lo, hi)), Some(board)) = (self.board_span_host(scan), scan.board.as_ref())
+            else {
+                continue;
+            };
+            points.extend_from_slice(&board.points);
+            edge_points.extend_from_slice(&board.edge_points);
+            variance_sum += board.sigma_range_m * board.sigma_range_m;
+            used += 1;
+            first_hit = first_hit.min(lo);
+            last_hit = last_hit.max(hi);
+        }
         if used == 0 {
             self.stats.holds_without_lidar += 1;
             tracing::debug!(
@@ -911,7 +926,7 @@ impl HoldTracker {
             tracing::debug!(points = points.len(), "hold with too few board returns");
             return None;
         };
-        let lidar_scatter = self.lidar_scatter(hold, &lidar_plane, &points);
+        let lidar_scatter = self.lidar_scatter(&kept, &lidar_plane, &points);
         // The tremor the plane of the scans keeps: what their planes scatter by beyond their own
         // fit noise, over their count; never less than the configured allowance.
         let (tilt_var, offset_var) = if lidar_scatter.is_measured() {
@@ -988,12 +1003,56 @@ impl HoldTracker {
         })
     }
 
+    /// The scans among `inside` (indices into `self.scans`, all with the board, all within one
+    /// hold) that saw the same plate: the largest set that agrees with one of them. Within a hold
+    /// the board stays within the tremor allowance the camera's stillness test granted
+    /// ([`HoldConfig::tremor_translation_m`], [`HoldConfig::tremor_rotation_rad`]), so two
+    /// scans of it give planes that differ by no more than that and their fits' noise; a scan
+    /// whose plane is off by more took another plate (a box face, the wall behind the holder, a
+    /// board grown into the person holding it), which a noisier sensor makes likelier. Its
+    /// returns would make the hold's plane a blend and its plane's offset would enter the
+    /// measured tremor: on `planecal bench accuracy --recordings 20 --range-sigma-m 0.03` half
+    /// the recordings measured 5–10 cm of LiDAR "tremor" per scan. With fewer than three scans
+    /// no majority can be told: all are kept (the solver's plane-RMS gate judges the blend).
+    fn consistent_scans(&self, inside: &[usize]) -> Vec<usize> {
+        let planes: Vec<(usize, ScanPlane)> = inside
+            .iter()
+            .filter_map(|&k| Some((k, ScanPlane::of(self.scans.get(k)?.board.as_ref()?)?)))
+            .collect();
+        if planes.len() < 3 {
+            return inside.to_vec();
+        }
+        let agrees = |a: &ScanPlane, b: &ScanPlane| {
+            a.agrees_with(
+                b,
+                self.config.tremor_translation_m,
+                self.config.tremor_rotation_rad,
+            )
+        };
+        let Some((best, _)) = planes
+            .iter()
+            .map(|(_, a)| planes.iter().filter(|(_, b)| agrees(a, b)).count())
+            .enumerate()
+            .max_by_key(|&(i, n)| (n, std::cmp::Reverse(i)))
+        else {
+            return inside.to_vec();
+        };
+        let Some((_, anchor)) = planes.get(best) else {
+            return inside.to_vec();
+        };
+        planes
+            .iter()
+            .filter(|(_, b)| agrees(anchor, b))
+            .map(|&(k, _)| k)
+            .collect()
+    }
+
     /// The scatter of the per-scan planes of the scans a hold used (each refitted alone with its
     /// scan's σ) about the plane of all of them: tilt in the plane's tangent basis, offset along
     /// the normal at the returns' centroid (where the board's centre is, near enough).
     fn lidar_scatter(
         &self,
-        hold: &ClosedHold,
+        kept: &[usize],
         joint: &super::PlaneFit,
         points: &[LidarPoint],
     ) -> WithinHoldScatter {
@@ -1003,13 +1062,12 @@ impl HoldTracker {
         let mut samples: Vec<Vector3<f64>> = Vec::new();
         let mut times_ns: Vec<u64> = Vec::new();
         let mut noise = Vector3::zeros();
-        for scan in &self.scans {
+        for scan in kept.iter().filter_map(|&k| self.scans.get(k)) {
             let (Some((lo, hi)), Some(board)) = (self.board_span_host(scan), scan.board.as_ref())
             else {
                 continue;
             };
-            if lo < hold.start_ns || hi > hold.end_ns || board.points.len() < MIN_SCAN_PLANE_POINTS
-            {
+            if board.points.len() < MIN_SCAN_PLANE_POINTS {
                 continue;
             }
             let Some(plane) = fit_lidar_plane(&board.points, board.sigma_range_m) else {
@@ -1036,6 +1094,71 @@ impl HoldTracker {
             );
         }
         scatter_of(&samples, &times_ns, &noise)
+    }
+}
+
+/// Two scans' planes agree when they differ by at most the hold's tremor allowance and this many
+/// standard deviations of their fits (the fits' covariances are a little optimistic about the
+/// tilt on hand-held boards, `src/lidar/plane.rs`; a different plate is off by centimetres or
+/// degrees, far beyond).
+const SCAN_AGREEMENT_SIGMAS: f64 = 5.0;
+
+/// One scan's board plane for the consistency test: the extractor's fit and its returns'
+/// centroid.
+#[derive(Debug, Clone, Copy)]
+struct ScanPlane {
+    fit: super::PlaneFit,
+    centroid: Vector3<f64>,
+}
+
+impl ScanPlane {
+    fn of(board: &super::pairing::ScanBoard) -> Option<ScanPlane> {
+        if board.points.is_empty() || !board.plane.normal.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+        let centroid = board
+            .points
+            .iter()
+            .map(|p| p.p_in_lidar)
+            .sum::<Vector3<f64>>()
+            / board.points.len() as f64;
+        Some(ScanPlane {
+            fit: board.plane,
+            centroid,
+        })
+    }
+
+    /// Offset along the normal at `p` (the plane's `n·p − d`) and its variance.
+    fn offset_at(&self, p: &Vector3<f64>) -> (f64, f64) {
+        let g = nalgebra::Vector4::new(p.x, p.y, p.z, -1.0);
+        (
+            self.fit.normal.dot(p) - self.fit.d_m,
+            g.dot(&(self.fit.covariance * g)).max(0.0),
+        )
+    }
+
+    /// Variance of the normal's direction (both tangent directions summed), rad².
+    fn tilt_variance(&self) -> f64 {
+        self.fit
+            .covariance
+            .fixed_view::<3, 3>(0, 0)
+            .trace()
+            .max(0.0)
+    }
+
+    /// Whether `other` sees the same plate within the allowances and the fits' noise: the
+    /// angle between the normals, and each plane's offset at the midpoint of the centroids.
+    fn agrees_with(&self, other: &ScanPlane, allowance_m: f64, allowance_rad: f64) -> bool {
+        let k2 = SCAN_AGREEMENT_SIGMAS * SCAN_AGREEMENT_SIGMAS;
+        let cos = self.fit.normal.dot(&other.fit.normal).clamp(-1.0, 1.0);
+        let tilt2 = cos.acos().powi(2);
+        let tilt_gate2 =
+            allowance_rad * allowance_rad + k2 * (self.tilt_variance() + other.tilt_variance());
+        let mid = 0.5 * (self.centroid + other.centroid);
+        let (a, va) = self.offset_at(&mid);
+        let (b, vb) = other.offset_at(&mid);
+        let offset_gate2 = allowance_m * allowance_m + k2 * (va + vb);
+        tilt2 <= tilt_gate2 && (a - b).powi(2) <= offset_gate2
     }
 }
 

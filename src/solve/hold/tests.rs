@@ -78,6 +78,7 @@ impl Timeline {
     }
 }
 
+#[derive(Clone)]
 struct Stream {
     camera: Vec<CameraDetection>,
     /// (arrival ns, scan, every packet of it).
@@ -1048,4 +1049,54 @@ fn scatter_carries_the_lag_one_sum_in_time_order() {
         None
     );
     assert_eq!(s.samples, 4);
+}
+
+/// A scan inside a hold whose board is another plate (here the returns of a surface 20 % farther
+/// along every beam: a wall behind the holder) is left out of the hold: the observation's plane
+/// is the one the other scans give, not a blend of the two. Unmodified streams lose no scan.
+#[test]
+fn a_scan_of_another_plate_inside_a_hold_is_left_out() {
+    for seed in 50..54u64 {
+        let stream = make_stream(seed, 3, [1.5, 2.0]);
+        let (clean, tracker) = run_tracker(&stream, HoldConfig::default());
+        assert_eq!(tracker.stats().scans_off_the_hold, 0, "seed {seed}");
+        let hold = stream.holds[1].clone();
+        let mut spoiled = stream.clone();
+        let inside: Vec<usize> = spoiled
+            .scans
+            .iter()
+            .enumerate()
+            .filter(|(_, (_, s, _))| {
+                s.board.is_some()
+                    && s.first_packet.host_ns > hold.start_ns + 300_000_000
+                    && s.last_packet.host_ns + 300_000_000 < hold.end_ns
+            })
+            .map(|(k, _)| k)
+            .collect();
+        assert!(inside.len() >= 3, "seed {seed}: {} scans", inside.len());
+        let k = inside[inside.len() / 2];
+        let board = spoiled.scans[k].1.board.as_mut().unwrap();
+        for p in &mut board.points {
+            p.range_m *= 1.2;
+            p.p_in_lidar = p.beam_origin_in_lidar + p.beam_direction_in_lidar * p.range_m;
+        }
+        board.plane = fit_lidar_plane(&board.points, SIGMA_RANGE_M).unwrap();
+        let (obs, tracker) = run_tracker(&spoiled, HoldConfig::default());
+        assert_eq!(tracker.stats().scans_off_the_hold, 1, "seed {seed}");
+        assert_eq!(obs.len(), clean.len(), "seed {seed}");
+        let in_hold =
+            |o: &&Observation| o.host_time_ns > hold.start_ns && o.host_time_ns < hold.end_ns;
+        let (a, b) = (
+            clean.iter().find(in_hold).unwrap(),
+            obs.iter().find(in_hold).unwrap(),
+        );
+        // One scan fewer moves the plane by its noise (a fraction of a millimetre); the blend
+        // moved it by centimetres.
+        assert!(
+            (a.lidar_plane.d_m - b.lidar_plane.d_m).abs() < 2e-3,
+            "seed {seed}: d {} vs {}",
+            a.lidar_plane.d_m,
+            b.lidar_plane.d_m
+        );
+    }
 }
