@@ -80,7 +80,10 @@ fn observations_carry_the_measured_range_noise() {
 }
 
 /// The sweep: `NOISY_SEEDS` (default 10) twelve-hold recordings per noise level, 1, 2 and 3 cm.
-/// `cargo test --release --test noisy_lidar -- --ignored --nocapture`.
+/// `cargo test --release --test noisy_lidar -- --ignored --nocapture`. With `NOISY_SEEDS=5`
+/// (150 s release): 1 cm 50 observations at 1.00 × the noise (the configured value, the estimate
+/// being within 25 % of it); 2 cm 51 at 0.94–1.04 ×; 3 cm 46 at 0.94–1.04 ×; none quarantined on
+/// its plane RMS. Before the estimate read more rows on sparse scans, 2 cm gave 48 at 0.50–1.04 ×.
 #[test]
 #[ignore = "sweep: cargo test --release --test noisy_lidar -- --ignored --nocapture"]
 fn observations_carry_the_measured_range_noise_sweep() {
