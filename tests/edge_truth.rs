@@ -36,6 +36,26 @@ fn hit(
     (t > 0.0).then(|| ol + ul * t)
 }
 
+/// `tests/calibrate_sim.rs`'s `an_independent_looking_recording_still_solves` recording.
+fn independent_settings(seed: u64, tremor_m: f64, person: bool) -> Settings {
+    Settings {
+        seed,
+        holds: 15,
+        fps: 3.0,
+        size: [640, 400],
+        lens: LensKind::Pinhole,
+        lidar_window_s: Some(1.2),
+        range_sigma_m: 0.01,
+        degenerate: false,
+        move_fps: 5.0,
+        camera_window_s: None,
+        lidar_half_window_deg: None,
+        tremor_m,
+        person,
+        ..Settings::default()
+    }
+}
+
 #[derive(Default, Clone)]
 struct Stats {
     n: usize,
@@ -116,20 +136,27 @@ fn border_returns_against_the_true_border() {
     // model's side residuals, raw and with each hold's weighted mean offset (β) taken out.
     let mut side_z = [(0usize, 0.0f64, 0.0f64, 0.0f64, 0.0f64); 4];
     let d_az = std::f64::consts::TAU / 1024.0;
+    // `EDGE_TRUTH_CASE=independent`: `tests/calibrate_sim.rs`'s recording at another cadence
+    // (3 fps, 1.2 s of scans per hold, 15 holds, seeds from 11).
+    let independent = std::env::var("EDGE_TRUTH_CASE").is_ok_and(|v| v == "independent");
     for k in 0..seeds {
-        let seed = 10_000 + k;
         let dir = tempfile::tempdir().unwrap();
-        let settings = Settings {
-            seed,
-            holds: 12,
-            fps: 5.0,
-            size: [640, 400],
-            lens: LensKind::Pinhole,
-            lidar_window_s: Some(0.6),
-            tremor_m,
-            person,
-            ..Settings::default()
+        let settings = if independent {
+            independent_settings(11 + k, tremor_m, person)
+        } else {
+            Settings {
+                seed: 10_000 + k,
+                holds: 12,
+                fps: 5.0,
+                size: [640, 400],
+                lens: LensKind::Pinhole,
+                lidar_window_s: Some(0.6),
+                tremor_m,
+                person,
+                ..Settings::default()
+            }
         };
+        let seed = settings.seed;
         let sim = simulate(&settings, META_128, "meta", &board, dir.path()).unwrap();
         let report = calibrate(dir.path(), &CalibrateOptions::default()).unwrap();
         let beams = planecal::lidar::sim::BeamModel::from_metadata_json(
@@ -335,6 +362,30 @@ fn border_returns_against_the_true_border() {
                         .filter_map(|x| x.residual(&model).map(|(rr, _)| 0.5 - rr / x.step_m))
                         .collect();
                     let mf = fs.iter().sum::<f64>() / fs.len() as f64;
+                    if std::env::var("EDGE_TRUTH_VERBOSE").is_ok_and(|v| v == "2")
+                        && (r.offset_m / e.offset_variance_m2.sqrt()).abs() > 2.0
+                    {
+                        let mut rows: Vec<(f64, f64, f64, f64)> = e
+                            .returns
+                            .iter()
+                            .filter_map(|x| {
+                                let (rr, _) = x.residual(&model)?;
+                                Some((
+                                    x.along_m,
+                                    0.5 - rr / x.step_m,
+                                    x.point.range_m,
+                                    x.point.beam_direction_in_lidar.z.asin().to_degrees(),
+                                ))
+                            })
+                            .collect();
+                        rows.sort_by(|a, b| a.0.total_cmp(&b.0));
+                        for (t, f, rg, el) in rows {
+                            eprintln!(
+                                "    along {:+.3} m  f {f:+.2}  range {rg:.3}  el {el:+.2}°",
+                                t
+                            );
+                        }
+                    }
                     eprintln!(
                         "hold {hold} side {:?}: n {} used {} step {:.1} mm mean f {:.3} offset {:+.3} mm σ {:.3} mm (σ/a {:.3}) z {:+.2} slope z {:+.2}",
                         e.returns[0].side_normal_in_board.map(|v| v.round() as i32),
@@ -397,5 +448,238 @@ fn border_returns_against_the_true_border() {
     }
     for (k, s) in per_cos.iter().enumerate() {
         s.show(["cos > 0.9", "cos 0.7-0.9", "cos < 0.7"][k]);
+    }
+}
+
+/// The ML solution of `observations` with or without the border returns: (error against
+/// `truth`, NEES, per-axis error over σ).
+fn solve_against(
+    camera: &dyn planecal::camera::Projection,
+    observations: &[planecal::solve::Observation],
+    truth: &Isometry3<f64>,
+    edges: bool,
+) -> Option<(nalgebra::Vector6<f64>, f64, [f64; 6])> {
+    let config = planecal::solve::ml::MlConfig {
+        board_edges: edges,
+        ..planecal::solve::ml::MlConfig::default()
+    };
+    let start = planecal::solve::closed_form::closed_form(observations).ok()?;
+    let ml = planecal::solve::ml::solve_ml(camera, &board(), observations, &start, &config).ok()?;
+    let e = planecal::geometry::left_delta(truth, &ml.camera_from_lidar);
+    let nees = e.dot(&(ml.covariance.try_inverse()? * e));
+    let z = std::array::from_fn(|i| e[i] / ml.covariance[(i, i)].sqrt());
+    Some((e, nees, z))
+}
+
+/// What drives one recording's NEES with the border returns: the accepted set's error per axis
+/// over σ, with and without edges, and the NEES with each observation left out. The recording
+/// is `tests/calibrate_sim.rs`'s `an_independent_looking_recording_still_solves` one
+/// (`EDGE_SEED`, default 11; `EDGE_TRUTH_TREMOR_MM`, default 1; `EDGE_TRUTH_PERSON`, default 1).
+#[test]
+#[ignore = "diagnostic: cargo test --release --test edge_truth nees_drivers -- --ignored --nocapture"]
+fn nees_drivers_of_one_recording() {
+    let env = |k: &str, d: f64| {
+        std::env::var(k)
+            .ok()
+            .and_then(|s| s.parse::<f64>().ok())
+            .unwrap_or(d)
+    };
+    let seed = env("EDGE_SEED", 11.0) as u64;
+    let settings = independent_settings(
+        seed,
+        env("EDGE_TRUTH_TREMOR_MM", 1.0) * 1e-3,
+        env("EDGE_TRUTH_PERSON", 1.0) > 0.5,
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let sim = simulate(&settings, META_128, "meta", &board(), dir.path()).unwrap();
+    let report = calibrate(dir.path(), &CalibrateOptions::default()).unwrap();
+    let camera = planecal::camera::intrinsics::load_intrinsics(&dir.path().join("camera.yaml"))
+        .unwrap()
+        .model;
+    let mut stage = planecal::pipeline::solver::SolverStage::new(
+        Box::new(camera.clone()),
+        board(),
+        planecal::pipeline::SolveMode::Ml,
+        planecal::solve::coverage::CoverageConfig::default(),
+    );
+    for o in report.observations.iter().cloned() {
+        stage.push(o);
+    }
+    let accepted: Vec<planecal::solve::Observation> =
+        stage.coverage().accepted().into_iter().cloned().collect();
+    let truth = sim.camera_from_lidar;
+    eprintln!(
+        "seed {seed}: {} observations, {} accepted",
+        report.observations.len(),
+        accepted.len()
+    );
+    for (name, set) in [("accepted", &accepted), ("all", &report.observations)] {
+        for edges in [true, false] {
+            if let Some((e, nees, z)) = solve_against(&camera, set, &truth, edges) {
+                eprintln!(
+                    "{name:<8} edges {edges:<5}: NEES {nees:6.2}  z rot {:+.2} {:+.2} {:+.2} tr {:+.2} {:+.2} {:+.2}  err mdeg {:.1} {:.1} {:.1} mm {:.2} {:.2} {:.2}",
+                    z[0],
+                    z[1],
+                    z[2],
+                    z[3],
+                    z[4],
+                    z[5],
+                    e[0].to_degrees() * 1e3,
+                    e[1].to_degrees() * 1e3,
+                    e[2].to_degrees() * 1e3,
+                    e[3] * 1e3,
+                    e[4] * 1e3,
+                    e[5] * 1e3
+                );
+            }
+        }
+    }
+    // Per accepted observation against the truth of its hold (the nominal pose: the tremor
+    // only translates): the camera pose's rotation error and its z, and the LiDAR plane's tilt
+    // error (camera frame), mrad.
+    for (i, o) in accepted.iter().enumerate() {
+        let (hold, t) = sim
+            .lidar_from_board
+            .iter()
+            .enumerate()
+            .map(|(h, t)| {
+                let n = t.rotation * Vector3::z();
+                let d = n.dot(&t.translation.vector);
+                let s: f64 = o
+                    .lidar_points
+                    .iter()
+                    .map(|p| (n.dot(&p.p_in_lidar) - d).powi(2))
+                    .sum();
+                ((h, *t), s)
+            })
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .unwrap()
+            .0;
+        let cfb = truth * t;
+        let dc = planecal::geometry::left_delta(&cfb, &o.camera_from_board);
+        let cz: Vec<String> = (0..6)
+            .map(|k| {
+                format!(
+                    "{:+.1}",
+                    dc[k] / o.camera_from_board_covariance[(k, k)].sqrt()
+                )
+            })
+            .collect();
+        let n_true = t.rotation * Vector3::z();
+        let flip = if o.lidar_plane.normal.dot(&n_true) < 0.0 {
+            -1.0
+        } else {
+            1.0
+        };
+        let n_obs = o.lidar_plane.normal * flip;
+        let tilt = truth.rotation * n_true.cross(&n_obs);
+        let d_true = n_true.dot(&t.translation.vector);
+        let d_obs = o.lidar_plane.d_m * flip;
+        eprintln!(
+            "obs {i:>2} hold {hold:>2}: camera rot err mrad {:+.2} {:+.2} {:+.2} tr mm {:+.2} {:+.2} {:+.2} (z {}) | lidar tilt mrad {:+.2} {:+.2} {:+.2} offset mm {:+.2} | samples cam {} lidar {}",
+            dc[0] * 1e3,
+            dc[1] * 1e3,
+            dc[2] * 1e3,
+            dc[3] * 1e3,
+            dc[4] * 1e3,
+            dc[5] * 1e3,
+            cz.join(" "),
+            tilt.x * 1e3,
+            tilt.y * 1e3,
+            tilt.z * 1e3,
+            (d_obs - d_true) * 1e3,
+            o.camera_scatter.samples,
+            o.lidar_scatter.samples
+        );
+    }
+    // The returns against the true plane of their hold, board frame: where the simulated hands
+    // grip (the outline's left and right edges at mid-height, see `lidar::sim::scene`) and
+    // elsewhere, and the tilt a plane fitted to all of them and to those off the grips has.
+    let [x0, y0, x1, y1] = board().outline_m.unwrap();
+    let ymid = 0.5 * (y0 + y1);
+    for (i, o) in accepted.iter().enumerate() {
+        let t = sim
+            .lidar_from_board
+            .iter()
+            .min_by(|a, b| {
+                let f = |t: &Isometry3<f64>| {
+                    let inv = t.inverse();
+                    o.lidar_points
+                        .iter()
+                        .map(|p| (inv * Point3::from(p.p_in_lidar)).z.powi(2))
+                        .sum::<f64>()
+                };
+                f(a).total_cmp(&f(b))
+            })
+            .unwrap();
+        let inv = t.inverse();
+        let pts: Vec<(Point3<f64>, bool)> = o
+            .lidar_points
+            .iter()
+            .map(|p| {
+                let q = inv * Point3::from(p.p_in_lidar);
+                let grip = (q.x - x0 < 0.07 || x1 - q.x < 0.07) && (q.y - ymid).abs() < 0.06;
+                (q, grip)
+            })
+            .collect();
+        let fit = |keep: &dyn Fn(bool) -> bool| {
+            let mut a = nalgebra::Matrix3::<f64>::zeros();
+            let mut b = Vector3::<f64>::zeros();
+            let mut n = 0;
+            for (q, g) in &pts {
+                if !keep(*g) {
+                    continue;
+                }
+                let v = Vector3::new(1.0, q.x, q.y);
+                a += v * v.transpose();
+                b += v * q.z;
+                n += 1;
+            }
+            (a.try_inverse().map(|ai| ai * b), n)
+        };
+        let mean = |grip: bool| {
+            let v: Vec<f64> = pts.iter().filter(|p| p.1 == grip).map(|p| p.0.z).collect();
+            (v.iter().sum::<f64>() / v.len().max(1) as f64, v.len())
+        };
+        let ((mg, ng), (mo, no)) = (mean(true), mean(false));
+        let (Some(all), _) = fit(&|_| true) else {
+            continue;
+        };
+        let (Some(off), _) = fit(&|g| !g) else {
+            continue;
+        };
+        eprintln!(
+            "obs {i:>2}: grip returns {ng} mean z {:+.2} mm, others {no} mean z {:+.2} mm | fitted slope mrad all (x {:+.2}, y {:+.2}) off the grips (x {:+.2}, y {:+.2})",
+            mg * 1e3,
+            mo * 1e3,
+            all[1] * 1e3,
+            all[2] * 1e3,
+            off[1] * 1e3,
+            off[2] * 1e3
+        );
+    }
+    for i in 0..accepted.len() {
+        let rest: Vec<_> = accepted
+            .iter()
+            .enumerate()
+            .filter(|(k, _)| *k != i)
+            .map(|(_, o)| o.clone())
+            .collect();
+        if let Some((_, nees, z)) = solve_against(&camera, &rest, &truth, true) {
+            let t = accepted[i].camera_from_board.translation.vector;
+            eprintln!(
+                "without {i:>2} (board at {:+.2} {:+.2} {:+.2} m, {} edge returns): NEES {nees:6.2}  z rot {:+.2} {:+.2} {:+.2} tr {:+.2} {:+.2} {:+.2}",
+                t.x,
+                t.y,
+                t.z,
+                accepted[i].lidar_edge_points.len(),
+                z[0],
+                z[1],
+                z[2],
+                z[3],
+                z[4],
+                z[5]
+            );
+        }
     }
 }

@@ -32,7 +32,7 @@ pub struct Args {
     /// (one table each; the simulator's default is 1 mm).
     #[arg(long, value_delimiter = ',', default_value = "1")]
     pub tremor_mm: Vec<f64>,
-    /// With `--recordings`: LiDAR beams, 64 or 128.
+    /// With `--recordings`: LiDAR beams, 32, 64 or 128.
     #[arg(long, default_value_t = 128)]
     pub beams: u32,
     /// With `--recordings`: the tremor's frequencies, Hz, comma-separated (`planecal simulate
@@ -131,7 +131,8 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, args: &Args) -> anyh
     let meta = match beams {
         64 => include_str!("../../config/ouster/os1-64_v2.1.2_1024x10.json"),
         128 => include_str!("../../config/ouster/os1-128_v2.4.0_1024x10.json"),
-        other => anyhow::bail!("--beams {other}: 64 or 128 expected"),
+        32 => include_str!("../../config/ouster/os1-32_v2.1.1_1024x10.json"),
+        other => anyhow::bail!("--beams {other}: 32, 64 or 128 expected"),
     };
     let root = std::env::temp_dir().join(format!("planecal-bench-rec-{}", std::process::id()));
     println!(
@@ -143,14 +144,16 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, args: &Args) -> anyh
         "seed   holds obs acc  verdict    ML err/σ rot x,y,z tr x,y,z              NEES   ML/plane err (target units)  disagreement offset mm, tilt mrad | measured per-sample tremor offset mm, tilt mrad: camera; lidar"
     );
     let (mut solved, mut nees_sum, mut nees_over, mut ml_sq, mut plane_sq) = (0, 0.0, 0, 0.0, 0.0);
+    let mut nees_max = 0.0_f64;
     // Per axis, the sum over solved seeds of (error / reported σ)²: which axes the NEES's
     // pessimism or optimism sits in (each 1 on average when the covariance is honest).
     let mut z_sq = [0.0_f64; 6];
     let mut calibrate_s = 0.0;
     // The ML adjustment of all the recording's observations, with and without the board's
     // border returns (the same observations, no coverage selection): per mode the sum of the
-    // squared errors per axis, of the NEES, and the count solved.
-    let mut direct = [([0.0_f64; 6], 0.0_f64, 0usize); 2];
+    // squared errors per axis, of the NEES, the count solved, the largest NEES and how many
+    // were above the 99.9 % point.
+    let mut direct = [([0.0_f64; 6], 0.0_f64, 0usize, 0.0_f64, 0usize); 2];
     for k in 0..count {
         let seed = FIRST_SEED + k;
         let dir = root.join(format!("seed{seed}"));
@@ -176,7 +179,9 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, args: &Args) -> anyh
             .model;
         let scale = report.targets.scale();
         let mut direct_shown = Vec::new();
-        for (edges, (sq, nees_sum, n)) in [true, false].into_iter().zip(direct.iter_mut()) {
+        for (edges, (sq, nees_sum, n, nees_max, over)) in
+            [true, false].into_iter().zip(direct.iter_mut())
+        {
             let config = crate::solve::ml::MlConfig {
                 board_edges: edges,
                 ..crate::solve::ml::MlConfig::default()
@@ -203,6 +208,8 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, args: &Args) -> anyh
                     }
                     *nees_sum += nees;
                     *n += 1;
+                    *nees_max = nees_max.max(nees);
+                    *over += usize::from(nees > NEES_6DOF_999);
                     direct_shown.push(format!("{nees:.1} ({} edge returns)", ml.edge_returns));
                 }
                 Err(e) => direct_shown.push(format!("failed: {e}")),
@@ -276,6 +283,7 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, args: &Args) -> anyh
             solved += 1;
             nees_sum += nees;
             nees_over += usize::from(nees > NEES_6DOF_999);
+            nees_max = nees_max.max(nees);
             if errs.iter().all(|e| e.is_finite()) {
                 ml_sq += errs[0] * errs[0];
                 plane_sq += errs[1] * errs[1];
@@ -308,10 +316,12 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, args: &Args) -> anyh
         "mean (error/σ)² per axis, rot x,y,z tr x,y,z (1 each when honest): {}",
         per_axis.join(" ")
     );
-    for (name, (sq, nees_sum, n)) in ["ML with edges", "ML planes only"].iter().zip(direct) {
+    for (name, (sq, nees_sum, n, nees_max, over)) in
+        ["ML with edges", "ML planes only"].iter().zip(direct)
+    {
         let [rx, ry, rz, tx, ty, tz] = sq.map(|s| (s / n.max(1) as f64).sqrt());
         println!(
-            "{name} on all observations: {n}/{count} solved, RMS error rot {:.4},{:.4},{:.4} deg, tr {:.2},{:.2},{:.2} mm, mean NEES {:.2}",
+            "{name} on all observations: {n}/{count} solved, RMS error rot {:.4},{:.4},{:.4} deg, tr {:.2},{:.2},{:.2} mm, mean NEES {:.2}, max {nees_max:.2}, {over} above the 99.9 % point",
             rx.to_degrees(),
             ry.to_degrees(),
             rz.to_degrees(),
@@ -322,7 +332,7 @@ fn run_recordings(count: u64, holds: usize, tremor_mm: f64, args: &Args) -> anyh
         );
     }
     println!(
-        "solved {solved}/{count}; mean NEES {:.2} (6 expected), {nees_over} above the 99.9 % point; RMS error ML {:.2} vs plane {:.2} target units (solved seeds); pipeline {:.2} s per recording",
+        "solved {solved}/{count}; mean NEES {:.2} (6 expected), max {nees_max:.2}, {nees_over} above the 99.9 % point; RMS error ML {:.2} vs plane {:.2} target units (solved seeds); pipeline {:.2} s per recording",
         nees_sum / f64::from(u32::try_from(solved.max(1)).unwrap_or(u32::MAX)),
         (ml_sq / solved.max(1) as f64).sqrt(),
         (plane_sq / solved.max(1) as f64).sqrt(),

@@ -26,7 +26,8 @@
 //! (the next column along the scan line, or the next beam up or down) misses it. The border
 //! therefore crosses between the return's hit `h` and the neighbour's: along the outward normal
 //! `m` of the side it lies in `[m·h, m·h + a]`, `a` the largest shift along `m` of one grid step
-//! (azimuth or elevation) at that range and incidence. For a border at a random place relative to
+//! (azimuth or elevation) at that range and incidence; the elevation step is the gap to the
+//! return's own next row outwards, the rows of a real sensor being unevenly spaced. For a border at a random place relative to
 //! the grid the crossing is uniform there: mean `m·h + a/2`, variance `a²/12`. The beam's footprint
 //! makes the board look larger than it is (a return needs only part of the footprint on the
 //! board): by an amount that depends on the range, the board's reflectivity and the sensor, and
@@ -407,6 +408,61 @@ pub fn scan_steps(points: &[LidarPoint]) -> Option<(f64, f64)> {
     Some((median(azimuth_gaps)?, median(elevation_gaps)?))
 }
 
+/// Rows of the scan grid closer than this in elevation are one row, radians (see
+/// [`scan_steps`]).
+const SAME_ELEVATION_RAD: f64 = 1e-5;
+
+/// The distinct beam elevations (rows) among the returns, ascending, radians.
+fn elevation_levels<'a>(points: impl Iterator<Item = &'a LidarPoint>) -> Vec<f64> {
+    let mut e: Vec<f64> = points
+        .filter_map(|p| {
+            let b = p.beam_direction_in_lidar.try_normalize(f64::EPSILON)?;
+            let e = b.z.clamp(-1.0, 1.0).asin();
+            e.is_finite().then_some(e)
+        })
+        .collect();
+    e.sort_by(f64::total_cmp);
+    e.dedup_by(|a, b| (*a - *b).abs() < SAME_ELEVATION_RAD);
+    e
+}
+
+/// The elevation gap from the row at `elevation` to the next row up (`up`) or down, radians:
+/// the two rows' elevations where both are among `levels` and their gap is one row's
+/// (`median_gap` within a factor [`ROW_GAP_MAX_RATIO`]), else `median_gap`.
+///
+/// A real sensor's rows are not evenly spaced (an OS1-128's gaps run from 0.29° to 0.39°, median
+/// 0.34°), so the median gap put a border return's step off by up to 15 %, and the side's offset
+/// by half that share of a step. The next row beyond a side is among the returns wherever the
+/// side crosses rows (the returns of the same row farther along it); a side along one row has
+/// its offset from one draw of the uniform, which the median's few per cent do not change.
+fn elevation_gap(levels: &[f64], elevation: f64, up: bool, median_gap: f64) -> f64 {
+    let k = levels.partition_point(|&e| e < elevation - SAME_ELEVATION_RAD);
+    let here = levels
+        .get(k)
+        .copied()
+        .filter(|e| (e - elevation).abs() < SAME_ELEVATION_RAD);
+    let next = if up {
+        levels.get(k + 1).copied()
+    } else {
+        k.checked_sub(1).and_then(|j| levels.get(j).copied())
+    };
+    match (here, next) {
+        (Some(h), Some(n)) => {
+            let gap = (n - h).abs();
+            if gap * ROW_GAP_MAX_RATIO >= median_gap && gap <= median_gap * ROW_GAP_MAX_RATIO {
+                gap
+            } else {
+                median_gap
+            }
+        }
+        _ => median_gap,
+    }
+}
+
+/// A gap between two rows among the returns farther from the median gap than this factor is
+/// not one row's (a row missing between them, or a lone return): the median is used.
+const ROW_GAP_MAX_RATIO: f64 = 1.5;
+
 /// The usable border returns of one observation at the given poses (see
 /// the module docs for the model and the selection). Empty without a physical
 /// outline, without edge returns, or when the scan grid's steps cannot be told.
@@ -437,6 +493,12 @@ pub fn edge_measurements(
         (Vector3::y(), y1),
         (-Vector3::y(), -y0),
     ];
+    let levels = elevation_levels(
+        observation
+            .lidar_points
+            .iter()
+            .chain(&observation.lidar_edge_points),
+    );
     let model = RangeModel::new(camera_from_lidar, camera_from_board);
     // Per usable return: its side, the step along the side's normal, the other grid direction's
     // step along the side, its position along the side, its predicted range, and the share of a
@@ -447,9 +509,12 @@ pub fn edge_measurements(
         let b = p.beam_direction_in_lidar;
         let (se, ce) = (b.z.clamp(-1.0, 1.0), b.xy().norm());
         let az = b.y.atan2(b.x);
-        // One grid step in azimuth (about the LiDAR's z) and in elevation, LiDAR frame.
+        // One grid step in azimuth (about the LiDAR's z), LiDAR frame, and the beam's turn per
+        // radian of elevation (the step up and the step down differ: the rows are not evenly
+        // spaced).
         let db_az = Vector3::new(-b.y, b.x, 0.0) * d_az;
-        let db_el = Vector3::new(-se * az.cos(), -se * az.sin(), ce) * d_el;
+        let db_el_rad = Vector3::new(-se * az.cos(), -se * az.sin(), ce);
+        let el = se.asin();
         // (outward distance, step, other step along the side, position along the side, range,
         // side, phase advance)
         let mut per_side: Vec<(f64, f64, f64, f64, f64, usize, f64)> = Vec::with_capacity(4);
@@ -467,6 +532,10 @@ pub fn edge_measurements(
                     model.hit_shift_along(p, &tangent, db, rho).abs(),
                 )
             };
+            // The neighbour beyond the side in elevation is the next row up when going up moves
+            // the hit outwards, else the next row down.
+            let up = model.hit_shift_along(p, m, &db_el_rad, rho) > 0.0;
+            let db_el = db_el_rad * elevation_gap(&levels, el, up, d_el);
             let ((az_m, az_t), (el_m, el_t)) = (shift(&db_az), shift(&db_el));
             let (step, other_m, other_t) = if az_m >= el_m {
                 (az_m, el_m, el_t)
@@ -792,6 +861,40 @@ mod tests {
             "{el_rounded} vs {want_el}"
         );
         assert!(scan_steps(&points[..1]).is_none());
+    }
+
+    #[test]
+    fn the_elevation_step_is_the_gap_to_the_next_row_outwards() {
+        // Uneven rows, as an OS1-128's (degrees), the median gap 0.34°.
+        let rows: Vec<f64> = [0.0_f64, 0.31, 0.65, 0.99, 1.38, 1.72, 2.02]
+            .iter()
+            .map(|d| d.to_radians())
+            .collect();
+        let median = 0.34_f64.to_radians();
+        let gap = |row: usize, up| elevation_gap(&rows, rows[row], up, median).to_degrees();
+        assert!((gap(3, true) - 0.39).abs() < 1e-9, "{}", gap(3, true));
+        assert!((gap(3, false) - 0.34).abs() < 1e-9, "{}", gap(3, false));
+        assert!((gap(6, false) - 0.30).abs() < 1e-9, "{}", gap(6, false));
+        // No row beyond among the returns: the median.
+        assert!((gap(6, true) - 0.34).abs() < 1e-9);
+        assert!((gap(0, false) - 0.34).abs() < 1e-9);
+        // A row missing between two (a gap of two rows): the median.
+        let holed: Vec<f64> = rows.iter().copied().filter(|e| *e != rows[4]).collect();
+        assert!((elevation_gap(&holed, rows[3], true, median) - median).abs() < 1e-12);
+        // A return whose row is not among the levels (never in use, but no panic): the median.
+        assert!((elevation_gap(&rows, 0.5_f64.to_radians(), true, median) - median).abs() < 1e-12);
+        assert!((elevation_gap(&[], 0.0, true, median) - median).abs() < 1e-12);
+        // The levels merge a row's single-precision copies.
+        let points: Vec<LidarPoint> = [0.0, 1e-7, 0.006, 0.006 + 2e-7]
+            .iter()
+            .map(|e: &f64| LidarPoint {
+                p_in_lidar: Vector3::zeros(),
+                beam_origin_in_lidar: Vector3::zeros(),
+                beam_direction_in_lidar: Vector3::new(e.cos(), 0.0, e.sin()),
+                range_m: 2.0,
+            })
+            .collect();
+        assert_eq!(elevation_levels(points.iter()).len(), 2);
     }
 
     #[test]
