@@ -143,13 +143,23 @@ pub struct MlConfig {
     /// Off by default. On synthetic observations (`planecal bench accuracy --seeds 20
     /// --holds 10`) they cut the translation error from 2.3, 3.5, 1.1 mm to 0.5, 0.4, 0.3 mm
     /// with an honest covariance (mean NEES 3.8). On simulated recordings through the
-    /// extractor (`--recordings 20 --tremor-mm 1`, all observations) 0.53, 0.48, 0.39 mm and
-    /// 0.015, 0.014, 0.020° with mean NEES 6.7, against 1.05, 1.33, 0.48 mm and 0.027, 0.014,
-    /// 0.064° (NEES 3.4) with the planes only (they were at NEES 214 until the scan grid's
-    /// azimuth step was read right and the hold disagreement given its in-plane directions).
+    /// extractor (`--recordings 20 --tremor-mm 1`, all observations) 0.53, 0.48, 0.37 mm and
+    /// 0.014, 0.015, 0.019° with mean NEES 6.8 (largest 20.9), against 1.05, 1.33, 0.48 mm and
+    /// 0.027, 0.014, 0.064° (NEES 3.4) with the planes only (they were at NEES 214 until the
+    /// scan grid's azimuth step was read right and the hold disagreement given its in-plane
+    /// directions); without a person or tremor (`--no-person --tremor-mm 0`) NEES 8.7 (largest
+    /// 22.4; 11.0 and 25.3 while a row's elevation step was the median gap).
     /// Turned on, `tests/calibrate_sim.rs`'s recording at another cadence (seed 11, 3 fps,
-    /// 1.2 s of scans per hold, 15 holds) solved with NEES 22.6, above χ²₆'s 99.9 % point
-    /// (22.5), its worst axes at 2.4–2.7σ: not yet known why, so off.
+    /// 1.2 s of scans per hold, 15 holds) solves with NEES 22.7, above χ²₆'s 99.9 % point
+    /// (22.5), so they stay off. The edges are not what makes it fail: with the planes only
+    /// the same 14 observations give NEES 22.0 (the rotation about camera x 2.0σ off, its
+    /// translation along z 3.2σ), their LiDAR planes tilted against the truth by 0.7 mrad about
+    /// camera x on average; the same recording without the person gives NEES 4.5, without the
+    /// tremor 3.6 (`cargo test --release --test edge_truth nees_drivers -- --ignored`). The
+    /// edges there halve the error about z (65 → 32 mdeg), raise the one about y (21 → 34),
+    /// shrink σ, and leave the error about x (−52 → −32 mdeg) at 1.8σ. With
+    /// 32 beams (`--recordings 20 --beams 32`) one seed of 20 is at NEES 148 with them
+    /// (7.0 with planes).
     pub board_edges: bool,
 }
 
