@@ -158,8 +158,9 @@ pub struct MlConfig {
     /// tremor 3.6 (`cargo test --release --test edge_truth nees_drivers -- --ignored`). The
     /// edges there halve the error about z (65 → 32 mdeg), raise the one about y (21 → 34),
     /// shrink σ, and leave the error about x (−52 → −32 mdeg) at 1.8σ. With
-    /// 32 beams (`--recordings 20 --beams 32`) one seed of 20 is at NEES 148 with them
-    /// (7.0 with planes).
+    /// 32 beams (`--recordings 20 --beams 32`) one seed of 20 (10003) is at NEES 148 with
+    /// them (152 before the row-gap step; 7.0 with planes), its translation along camera y
+    /// at 6.6σ and rotation about x at 3.8σ: the top and bottom sides at 32 beams' row steps.
     pub board_edges: bool,
 }
 
