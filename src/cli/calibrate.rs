@@ -7,7 +7,7 @@
 
 use crate::output::extrinsic::{WriteOutcome, WritePolicy, write_extrinsic};
 use crate::pipeline::{CalibrateOptions, CalibrationReport, SolveMode, SolverOutcome, calibrate};
-use crate::solve::coverage::{Decision, QuarantineReason};
+use crate::solve::coverage::QuarantineReason;
 use anyhow::Context;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -154,16 +154,15 @@ pub fn summary(r: &CalibrationReport) -> String {
     // Grouped by kind (the figures differ per observation): count, and the first as example.
     let mut reasons: BTreeMap<&'static str, (usize, String)> = BTreeMap::new();
     let mut scale_ratios: Vec<f64> = Vec::new();
-    for (_, d) in &r.decisions {
-        if let Decision::Quarantined(q) = d {
-            if let QuarantineReason::BoardScale { ratio } = q {
-                scale_ratios.push(*ratio);
-            }
-            let e = reasons
-                .entry(reason_kind(q))
-                .or_insert_with(|| (0, q.to_string()));
-            e.0 += 1;
+    // The set's own list: it also holds an early board quarantined after it was accepted.
+    for (_, q) in &r.quarantined {
+        if let QuarantineReason::BoardScale { ratio } = q {
+            scale_ratios.push(*ratio);
         }
+        let e = reasons
+            .entry(reason_kind(q))
+            .or_insert_with(|| (0, q.to_string()));
+        e.0 += 1;
     }
     for (kind, (n, example)) in &reasons {
         if *n == 1 {
@@ -295,6 +294,7 @@ fn reason_kind(q: &QuarantineReason) -> &'static str {
         QuarantineReason::PixelsInconsistent { .. } => "corners inconsistent",
         QuarantineReason::RangesInconsistent { .. } => "LiDAR plane inconsistent",
         QuarantineReason::PlaneMismatch { .. } => "camera/LiDAR mismatch",
+        QuarantineReason::NormalsInconsistent { .. } => "another plate in the LiDAR",
         QuarantineReason::BoardScale { .. } => "board scale",
     }
 }

@@ -20,7 +20,7 @@ use super::ml::{
 };
 use super::model::{corner_in_board, corner_residual};
 use super::{
-    Axis, Observation, Targets, WeakDirection, spd_inverse6, weak_directions,
+    Axis, Observation, PlaneFit, Targets, WeakDirection, spd_inverse6, weak_directions,
     weak_directions_from_normals,
 };
 
@@ -119,6 +119,16 @@ pub enum QuarantineReason {
         /// Mahalanobis distance² of the plane difference (3 dof).
         chi2: f64,
     },
+    /// The angles between this board's normal and the other accepted boards' normals differ
+    /// between the camera and the LiDAR (an extrinsic keeps angles): the LiDAR took another
+    /// plate. Judged before the set has an estimate, when the first boards are taken on trust.
+    #[error(
+        "its LiDAR normal is off the angles the camera sees to most other accepted boards (by {angle_deg:.1}° or more): another plate?"
+    )]
+    NormalsInconsistent {
+        /// The smallest disagreement of its angle to another accepted board, degrees.
+        angle_deg: f64,
+    },
     /// The camera puts the board at a different distance than the LiDAR by a ratio that is not 1:
     /// the board is printed at another scale than `board.toml` says.
     #[error("board distance camera/LiDAR = {ratio:.3}: board printed at the wrong scale?")]
@@ -180,6 +190,16 @@ pub struct SetCheck {
 /// Regularising prior on the scaled information (σ of 100 targets per axis), so that the gain of
 /// a candidate is defined while some directions are still unobserved.
 const GAIN_PRIOR_SCALED_INFORMATION: f64 = 1e-4;
+/// How many σ of the four normals the camera's and the LiDAR's angle between two boards may
+/// differ by before the pair is inconsistent.
+const NORMAL_ANGLE_SIGMAS: f64 = 5.0;
+/// What the angles may differ by beyond the normals' σ: the hold's tilt disagreement, well above
+/// a hand's tremor (mrad), well below a wrong plate's usual tens of degrees.
+const NORMAL_ANGLE_FLOOR_RAD: f64 = 2.0 * std::f64::consts::PI / 180.0;
+/// Boards accepted without the information test when no estimate is given: the fewest among
+/// which one wrong plate shows by its normal's angles to the others (see
+/// `Coverage::drop_inconsistent_normals`).
+const TRUSTED_BOARDS: usize = 4;
 /// Fewest observations for the set-level scale and range-bias check (5 unknowns).
 const SET_CHECK_MIN_OBSERVATIONS: usize = 7;
 
@@ -293,6 +313,52 @@ impl Coverage {
         }
     }
 
+    /// The first boards are accepted before there is an estimate to judge them by, and one wrong
+    /// plate among them makes the set's estimate wrong, so that every later board's beams miss
+    /// the board it predicts and add no information: nothing could be accepted again. Without an
+    /// estimate given, an accepted board whose angles to most of the others disagree between the
+    /// camera and the LiDAR is quarantined (one at a time, the worst first). Three boards cannot
+    /// tell which one is wrong (a wrong normal can keep its angle to one of two others), so the
+    /// first `TRUSTED_BOARDS` are accepted without the information test.
+    fn drop_inconsistent_normals(&mut self) {
+        while self.kept.len() >= TRUSTED_BOARDS {
+            let planes: Vec<(PlaneFit, &PlaneFit)> = self
+                .kept
+                .iter()
+                .map(|k| (k.observation.camera_plane(), &k.observation.lidar_plane))
+                .collect();
+            // Per board: how many others it disagrees with, and its smallest disagreement.
+            let judged = planes.iter().enumerate().map(|(i, a)| {
+                planes.iter().enumerate().filter(|(j, _)| *j != i).fold(
+                    (0usize, f64::INFINITY),
+                    |(n, min), (_, b)| {
+                        let (diff, gate) = normal_angle_disagreement(a, b);
+                        (n + usize::from(diff > gate), min.min(diff))
+                    },
+                )
+            });
+            let others = planes.len() - 1;
+            let worst = judged
+                .enumerate()
+                .filter(|(_, (n, _))| 2 * n > others)
+                .max_by(|(_, (n, a)), (_, (m, b))| n.cmp(m).then(a.total_cmp(b)));
+            let Some((i, (_, diff))) = worst else {
+                return;
+            };
+            let removed = self.kept.remove(i);
+            let reason = QuarantineReason::NormalsInconsistent {
+                angle_deg: diff.to_degrees(),
+            };
+            tracing::info!(
+                host_time_ns = removed.observation.host_time_ns,
+                %reason,
+                "accepted observation quarantined"
+            );
+            self.quarantined
+                .push((removed.observation.host_time_ns, reason));
+        }
+    }
+
     /// Sets the hold disagreement the set's observations are weighed with (an explicit
     /// estimate's caller has it from its own ML solve; without one the set's solve gives it).
     pub fn set_hold_disagreement(
@@ -353,6 +419,9 @@ impl Coverage {
                     information,
                     planes_information,
                 });
+                if !self.explicit_estimate {
+                    self.drop_inconsistent_normals();
+                }
                 self.refresh(camera, board);
             }
             Decision::Quarantined(reason) => {
@@ -400,6 +469,13 @@ impl Coverage {
                 relative_gain: None,
             };
         };
+        if !self.explicit_estimate && self.kept.len() < TRUSTED_BOARDS {
+            // Not yet enough boards to find a wrong plate among them: judging this one by an
+            // estimate that may rest on one could quarantine every later board.
+            return Decision::Accepted {
+                relative_gain: None,
+            };
+        }
         // Consistency with the set needs the set's estimate to be known well enough to judge.
         if let Some(cov) = self.estimate_covariance {
             let (ratio, chi2) = plane_agreement(o, &t, Some(&cov));
@@ -744,6 +820,20 @@ pub fn observation_information_with_disagreement(
         &l,
         variances,
     ))
+}
+
+/// How far the angle between two boards' normals differs between the camera's planes and the
+/// LiDAR's (radians), and the gate it is judged by: `NORMAL_ANGLE_SIGMAS` times the σ of the four
+/// normals (each its whole tangent variance, on the safe side) plus `NORMAL_ANGLE_FLOOR_RAD`.
+fn normal_angle_disagreement(a: &(PlaneFit, &PlaneFit), b: &(PlaneFit, &PlaneFit)) -> (f64, f64) {
+    let variance = |p: &PlaneFit| p.covariance.fixed_view::<3, 3>(0, 0).trace().max(0.0);
+    let camera = a.0.normal.angle(&b.0.normal);
+    let lidar = a.1.normal.angle(&b.1.normal);
+    let sigma = (variance(&a.0) + variance(&b.0) + variance(a.1) + variance(b.1)).sqrt();
+    (
+        (camera - lidar).abs(),
+        NORMAL_ANGLE_SIGMAS * sigma + NORMAL_ANGLE_FLOOR_RAD,
+    )
 }
 
 /// Relative shrink of the trace of the target-scaled predicted covariance when `candidate` is

@@ -929,3 +929,66 @@ fn board_edges_reach_their_bound_with_an_inflated_outline() {
         );
     }
 }
+
+#[test]
+fn a_wrong_plate_among_the_first_boards_is_quarantined_and_the_set_still_stops() {
+    // The first boards are accepted before there is an estimate. When the LiDAR took another
+    // plate in one of them (here: the LiDAR side of a later hold, the board elsewhere), the set's
+    // estimate was wrong, every later board's beams missed the board it predicted, and nothing
+    // was accepted again (a 3 cm recording: 3 accepted, 17 "adds too little information").
+    let cam = PinholeCamera::default_automotive();
+    let board = super::synth::a3_board();
+    let targets = Targets {
+        sigma_rotation_rad: 0.15_f64.to_radians(),
+        sigma_translation_m: 0.005,
+    };
+    for seed in 0..3 {
+        let mut s = scene(
+            &SceneConfig {
+                poses: 30,
+                ..SceneConfig::a3_default()
+            },
+            700 + seed,
+        );
+        let first = s.observations[0].lidar_plane.normal;
+        let other = (10..30)
+            .find(|&i| s.observations[i].lidar_plane.normal.angle(&first) > 20f64.to_radians())
+            .expect("a hold with another normal");
+        let wrong = s.observations[other].clone();
+        let o = &mut s.observations[seed as usize];
+        o.lidar_points = wrong.lidar_points;
+        o.lidar_edge_points = wrong.lidar_edge_points;
+        o.lidar_plane = wrong.lidar_plane;
+        o.lidar_scatter = wrong.lidar_scatter;
+        let wrong_time = o.host_time_ns;
+        let mut cov = Coverage::new(
+            CoverageConfig {
+                targets,
+                ..CoverageConfig::default()
+            },
+            None,
+        );
+        let ready = s.observations.iter().any(|o| {
+            cov.consider(&cam, &board, o.clone());
+            cov.stop() == StopStatus::Ready
+        });
+        assert!(ready, "seed {seed}: never ready; {:?}", cov.quarantined());
+        assert!(
+            cov.quarantined().iter().any(|(t, q)| *t == wrong_time
+                && matches!(q, QuarantineReason::NormalsInconsistent { .. })),
+            "seed {seed}: {:?}",
+            cov.quarantined()
+        );
+        assert!(cov.accepted().iter().all(|o| o.host_time_ns != wrong_time));
+        let accepted: Vec<_> = cov.accepted().into_iter().cloned().collect();
+        let start = closed_form(&accepted).unwrap();
+        let ml = solve_ml(&cam, &board, &accepted, &start, &MlConfig::default()).unwrap();
+        let e = left_delta(&s.camera_from_lidar, &ml.camera_from_lidar);
+        for k in 0..6 {
+            assert!(
+                e[k].abs() < 3.5 * ml.covariance[(k, k)].sqrt(),
+                "seed {seed} axis {k}: {e}"
+            );
+        }
+    }
+}
