@@ -312,15 +312,40 @@ fn following_the_guidance_constrains_the_weak_axis() {
     }
 }
 
+/// Loose targets so the stop rule is met within a short stream; the rule itself is what the
+/// coverage tests test.
+fn loose_targets() -> Targets {
+    Targets {
+        sigma_rotation_rad: 0.15_f64.to_radians(),
+        sigma_translation_m: 0.005,
+    }
+}
+
+/// The ML solve of the set's accepted observations: its error is within 3.5σ of its covariance.
+fn assert_accepted_set_solves_within_its_covariance(
+    cam: &PinholeCamera,
+    board: &crate::board::Board,
+    cov: &Coverage,
+    s: &Scene,
+    seed: u64,
+) {
+    let accepted: Vec<_> = cov.accepted().into_iter().cloned().collect();
+    let start = closed_form(&accepted).unwrap();
+    let ml = solve_ml(cam, board, &accepted, &start, &MlConfig::default()).unwrap();
+    let e = left_delta(&s.camera_from_lidar, &ml.camera_from_lidar);
+    for k in 0..6 {
+        assert!(
+            e[k].abs() < 3.5 * ml.covariance[(k, k)].sqrt(),
+            "seed {seed} axis {k}: {e}"
+        );
+    }
+}
+
 #[test]
 fn coverage_accepts_informative_holds_quarantines_duplicates_and_stops_on_target() {
     let cam = PinholeCamera::default_automotive();
     let board = super::synth::a3_board();
-    // Loose targets so the rule is met within a short stream; the rule itself is what is tested.
-    let targets = Targets {
-        sigma_rotation_rad: 0.15_f64.to_radians(),
-        sigma_translation_m: 0.005,
-    };
+    let targets = loose_targets();
     for seed in 0..3 {
         let s = scene(
             &SceneConfig {
@@ -373,17 +398,7 @@ fn coverage_accepts_informative_holds_quarantines_duplicates_and_stops_on_target
             assert!(pred[(k, k)].sqrt() <= target, "seed {seed} axis {k}");
         }
         assert!(cov.separated_normals() >= 3);
-        // The solve on the accepted set: its error is within 3.5σ of what was predicted.
-        let accepted: Vec<_> = cov.accepted().into_iter().cloned().collect();
-        let start = closed_form(&accepted).unwrap();
-        let ml = solve_ml(&cam, &board, &accepted, &start, &MlConfig::default()).unwrap();
-        let e = left_delta(&s.camera_from_lidar, &ml.camera_from_lidar);
-        for k in 0..6 {
-            assert!(
-                e[k].abs() < 3.5 * ml.covariance[(k, k)].sqrt(),
-                "seed {seed} axis {k}: {e}"
-            );
-        }
+        assert_accepted_set_solves_within_its_covariance(&cam, &board, &cov, &s, seed);
         assert!(i < 29);
     }
 }
@@ -938,10 +953,7 @@ fn a_wrong_plate_among_the_first_boards_is_quarantined_and_the_set_still_stops()
     // was accepted again (a 3 cm recording: 3 accepted, 17 "adds too little information").
     let cam = PinholeCamera::default_automotive();
     let board = super::synth::a3_board();
-    let targets = Targets {
-        sigma_rotation_rad: 0.15_f64.to_radians(),
-        sigma_translation_m: 0.005,
-    };
+    let targets = loose_targets();
     for seed in 0..3 {
         let mut s = scene(
             &SceneConfig {
@@ -980,15 +992,6 @@ fn a_wrong_plate_among_the_first_boards_is_quarantined_and_the_set_still_stops()
             cov.quarantined()
         );
         assert!(cov.accepted().iter().all(|o| o.host_time_ns != wrong_time));
-        let accepted: Vec<_> = cov.accepted().into_iter().cloned().collect();
-        let start = closed_form(&accepted).unwrap();
-        let ml = solve_ml(&cam, &board, &accepted, &start, &MlConfig::default()).unwrap();
-        let e = left_delta(&s.camera_from_lidar, &ml.camera_from_lidar);
-        for k in 0..6 {
-            assert!(
-                e[k].abs() < 3.5 * ml.covariance[(k, k)].sqrt(),
-                "seed {seed} axis {k}: {e}"
-            );
-        }
+        assert_accepted_set_solves_within_its_covariance(&cam, &board, &cov, &s, seed);
     }
 }
